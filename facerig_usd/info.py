@@ -1,0 +1,83 @@
+"""``facerig info``: what an actor stage holds, without loading its scan payloads."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from pxr import Usd, UsdGeom, UsdSkel
+
+from facerig_usd.stage import layer_provenance, open_actor
+from facerig_usd.validators.rules import region_instances
+
+__all__ = ["summarize"]
+
+
+def _frame_range(attr: Usd.Attribute) -> list[float] | None:
+    times = attr.GetTimeSamples()
+    return [times[0], times[-1]] if times else None
+
+
+def summarize(path: str | Path) -> dict:
+    """A JSON-able summary of the actor at ``path``; ``text`` holds the human version."""
+    stage = open_actor(path, load_payloads=False)
+    root = stage.GetDefaultPrim()
+    summary: dict = {
+        "stage": stage.GetRootLayer().realPath,
+        "actor": root.GetAttribute("faceRig:actor").Get() if root.HasAPI("FaceRigCaptureSessionAPI") else None,
+        "metersPerUnit": UsdGeom.GetStageMetersPerUnit(stage),
+        "upAxis": str(UsdGeom.GetStageUpAxis(stage)),
+        "timeCodesPerSecond": stage.GetTimeCodesPerSecond(),
+        "layers": [], "scans": [], "blendShapes": {}, "regions": {}, "pcaBases": [], "takes": [],
+    }
+    for sub in stage.GetRootLayer().subLayerPaths:
+        prov = layer_provenance(Path(stage.GetRootLayer().ComputeAbsolutePath(sub))) or {}
+        summary["layers"].append({"path": sub, "tool": prov.get("tool"), "version": prov.get("version")})
+    for prim in stage.Traverse(Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)):
+        if prim.HasAPI("FaceRigScanAPI"):
+            summary["scans"].append({
+                "path": str(prim.GetPath()),
+                "expression": prim.GetAttribute("faceRig:scan:expression").Get(),
+                "neutral": bool(prim.GetAttribute("faceRig:scan:isNeutral").Get()),
+                "triangles": prim.GetAttribute("faceRig:scan:triangleCount").Get(),
+            })
+        if prim.IsA(UsdGeom.Mesh):
+            names = UsdSkel.BindingAPI(prim).GetBlendShapesAttr().Get()
+            if names:
+                summary["blendShapes"][str(prim.GetPath())] = list(names)
+            if region_instances(prim):
+                summary["regions"][str(prim.GetPath())] = region_instances(prim)
+        if prim.GetTypeName() == "FaceRigPCABasis":
+            summary["pcaBases"].append({
+                "path": str(prim.GetPath()), "channel": prim.GetAttribute("channel").Get(),
+                "components": prim.GetAttribute("componentCount").Get(),
+                "regions": prim.GetAttribute("regionCount").Get(),
+                "resolution": list(prim.GetAttribute("resolution").Get()),
+            })
+        if prim.IsA(UsdSkel.Animation):
+            summary["takes"].append({"path": str(prim.GetPath()), "kind": "blendShapeWeights",
+                                     "frames": _frame_range(UsdSkel.Animation(prim).GetBlendShapeWeightsAttr())})
+        if prim.GetTypeName() == "FaceRigTextureWeights":
+            summary["takes"].append({"path": str(prim.GetPath()), "kind": "textureWeights",
+                                     "frames": _frame_range(prim.GetAttribute("weights"))})
+    summary["text"] = _text(summary)
+    return summary
+
+
+def _text(s: dict) -> str:
+    lines = [f"actor {s['actor']!r}  ({s['stage']})",
+             f"  units: {s['metersPerUnit']:g} m per unit, up {s['upAxis']}, {s['timeCodesPerSecond']:g} frames/s",
+             "  layers: " + (", ".join(f"{l['path']} ({l['tool'] or 'hand-made'})" for l in s["layers"]) or "none")]
+    neutral = [x["expression"] for x in s["scans"] if x["neutral"]]
+    lines.append(f"  scans: {len(s['scans'])}" + (f" (neutral: {neutral[0]}; " if neutral else " (")
+                 + ", ".join(x["expression"] for x in s["scans"] if not x["neutral"]) + ")" if s["scans"]
+                 else "  scans: none")
+    for mesh, names in s["blendShapes"].items():
+        lines.append(f"  blendshapes on {mesh}: {len(names)} ({', '.join(names)})")
+    for mesh, names in s["regions"].items():
+        lines.append(f"  regions on {mesh}: {len(names)} ({', '.join(names)})")
+    for b in s["pcaBases"]:
+        lines.append(f"  PCA basis {b['channel']}: {b['components']} components x {b['regions']} regions at "
+                     f"{b['resolution'][0]}x{b['resolution'][1]} ({b['path']})")
+    for t in s["takes"]:
+        frames = f"frames {t['frames'][0]:g}-{t['frames'][1]:g}" if t["frames"] else "no time samples"
+        lines.append(f"  take {t['path']}: {t['kind']}, {frames}")
+    return "\n".join(lines)

@@ -1,0 +1,58 @@
+"""Validation of actor stages: OpenUSD's registered validators plus the FaceRig rules (``faceRig:*``)."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from pxr import Usd, UsdValidation
+
+from facerig_usd.validators.rules import KEYWORD, RULES, register_rules
+
+__all__ = ["Finding", "validate_stage", "RULES", "KEYWORD"]
+
+_SEVERITY = {
+    UsdValidation.ValidationErrorType.Error: "error",
+    UsdValidation.ValidationErrorType.Warn: "warning",
+    UsdValidation.ValidationErrorType.Info: "info",
+}
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One validation finding, as printed by ``facerig validate`` (and as its ``--json`` objects)."""
+
+    id: str
+    severity: str
+    path: str
+    message: str
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def __str__(self) -> str:
+        return f"{self.severity.upper():7} {self.id}  {self.path}  {self.message}"
+
+
+def _finding(error: UsdValidation.ValidationError) -> Finding:
+    sites = error.GetSites()
+    paths = []
+    for site in sites:
+        if site.IsPrim() or site.IsProperty():
+            paths.append(str(site.GetPrim().GetPath() if site.IsPrim() else site.GetProperty().GetPath()))
+        elif site.GetLayer():
+            paths.append(site.GetLayer().identifier)
+    path = ", ".join(paths) or "/"
+    identifier = error.GetIdentifier() or error.GetName()
+    return Finding(identifier, _SEVERITY.get(error.GetType(), "info"), path, error.GetMessage().strip())
+
+
+def validate_stage(stage: Usd.Stage, *, only_facerig: bool = False) -> list[Finding]:
+    """Run every registered validator (OpenUSD's and FaceRig's) on ``stage``; findings sorted by path and id."""
+    register_rules()
+    registry = UsdValidation.ValidationRegistry()
+    if only_facerig:
+        validators = registry.GetOrLoadValidatorsByName([f"{KEYWORD}:{rule.name}" for rule in RULES])
+    else:
+        validators = registry.GetOrLoadAllValidators()
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    findings = {_finding(e) for e in errors if not e.HasNoError()}
+    return sorted(findings, key=lambda f: (f.path, f.id, f.message))

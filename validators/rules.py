@@ -1,0 +1,444 @@
+"""The FaceRig validation rules, registered with OpenUSD's ``UsdValidation`` registry.
+
+Each rule is a plain function with the ``UsdValidation`` Python signature (``(prim, timeRange)`` for prim
+rules, ``(stage, timeRange)`` for stage rules) returning ``ValidationError`` objects whose sites are the
+offending prims. A finding's identifier is ``faceRig:<Rule>.<ErrorName>``, as OpenUSD's own validators do.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdValidation
+
+from facerig_usd.schema import SCHEMA_VERSION
+
+__all__ = ["Rule", "RULES", "KEYWORD", "register_rules", "region_instances", "PARTITION_TOLERANCE"]
+
+PARTITION_TOLERANCE = 1e-3
+"""How far the region weights of a vertex may sum from one (weights are painted and stored as float32)."""
+
+_Error = UsdValidation.ValidationErrorType.Error
+_Warn = UsdValidation.ValidationErrorType.Warn
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One validator: its name (without the ``faceRig:`` prefix), what it checks, and where it runs."""
+
+    name: str
+    doc: str
+    function: Callable
+    kind: str = "prim"  # "prim" or "stage"
+    schema_types: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _finding(error_name: str, prim: Usd.Prim, message: str, severity=_Error) -> UsdValidation.ValidationError:
+    site = UsdValidation.ValidationErrorSite(prim.GetStage(), prim.GetPath())
+    return UsdValidation.ValidationError(error_name, severity, [site], message)
+
+
+def _stage_finding(error_name: str, stage: Usd.Stage, message: str, severity=_Error):
+    site = UsdValidation.ValidationErrorSite(stage, Sdf.Path.absoluteRootPath)
+    return UsdValidation.ValidationError(error_name, severity, [site], message)
+
+
+def _sample_times(attr: Usd.Attribute) -> list:
+    times = list(attr.GetTimeSamples())
+    if attr.HasAuthoredValue() and not times:
+        times = [Usd.TimeCode.Default()]
+    return times
+
+
+def _frame(time) -> str:
+    return "default value" if isinstance(time, Usd.TimeCode) and time.IsDefault() else f"frame {float(time):g}"
+
+
+def _point_count(prim: Usd.Prim) -> int | None:
+    points = UsdGeom.Mesh(prim).GetPointsAttr().Get() if prim.IsA(UsdGeom.Mesh) else None
+    return None if points is None else len(points)
+
+
+# --- regions -----------------------------------------------------------------------------------------------
+
+def region_instances(prim: Usd.Prim) -> list[str]:
+    return [name.split(":", 1)[1] for name in prim.GetAppliedSchemas() if name.startswith("FaceRigRegionAPI:")]
+
+
+def check_region_partition(prim: Usd.Prim, time_range=None) -> list:
+    """Region weights form a partition of unity: one weight in [0, 1] per vertex and region, summing to one."""
+    regions = region_instances(prim)
+    if not regions:
+        return []
+    count = _point_count(prim)
+    findings, total = [], None
+    for region in regions:
+        weights = prim.GetAttribute(f"faceRegion:{region}:vertexWeights").Get()
+        weights = np.zeros(0) if weights is None else np.asarray(weights, dtype=np.float64)
+        if count is not None and len(weights) != count:
+            findings.append(_finding("WeightCountMismatch", prim,
+                                     f"region '{region}' has {len(weights)} vertex weights for {count} points"))
+            continue
+        bad = np.flatnonzero((weights < -PARTITION_TOLERANCE) | (weights > 1 + PARTITION_TOLERANCE))
+        if len(bad):
+            findings.append(_finding("WeightOutOfRange", prim,
+                                     f"region '{region}': {len(bad)} weights outside [0, 1], first at vertex "
+                                     f"{bad[0]} ({weights[bad[0]]:g})"))
+        total = weights.copy() if total is None else total + weights
+    if findings or total is None:
+        return findings
+    off = np.flatnonzero(np.abs(total - 1.0) > PARTITION_TOLERANCE)
+    if len(off):
+        worst = off[np.argmax(np.abs(total[off] - 1.0))]
+        findings.append(_finding("NotPartitionOfUnity", prim,
+                                 f"region weights of {len(off)} of {len(total)} vertices do not sum to one; "
+                                 f"vertex {worst} sums to {total[worst]:.4g} over {len(regions)} regions"))
+    return findings
+
+
+# --- blendshapes -------------------------------------------------------------------------------------------
+
+def check_blendshape_targets(prim: Usd.Prim, time_range=None) -> list:
+    """Every ``skel:blendShapes`` name has a BlendShape target, and the target's offsets fit the mesh."""
+    binding = UsdSkel.BindingAPI(prim)
+    names_attr = binding.GetBlendShapesAttr()
+    if not names_attr.HasAuthoredValue() and not binding.GetBlendShapeTargetsRel().HasAuthoredTargets():
+        return []
+    names = list(names_attr.Get() or [])
+    targets = binding.GetBlendShapeTargetsRel().GetTargets()
+    findings = []
+    if len(names) != len(targets):
+        findings.append(_finding("CountMismatch", prim,
+                                 f"{len(names)} skel:blendShapes names but {len(targets)} skel:blendShapeTargets"))
+    count = _point_count(prim)
+    for name, path in zip(names, targets):
+        target = prim.GetStage().GetPrimAtPath(path)
+        if not target or not target.IsA(UsdSkel.BlendShape):
+            findings.append(_finding("MissingTarget", prim,
+                                     f"blendshape '{name}' targets {path}, which is not a BlendShape prim"))
+            continue
+        if count is None:
+            continue
+        shape = UsdSkel.BlendShape(target)
+        offsets = shape.GetOffsetsAttr().Get() or []
+        indices = shape.GetPointIndicesAttr().Get()
+        if indices is None or len(indices) == 0:
+            if len(offsets) != count:
+                findings.append(_finding("OffsetCountMismatch", prim,
+                                         f"blendshape '{name}' ({path}) has {len(offsets)} offsets and no "
+                                         f"pointIndices, but the mesh has {count} points"))
+        else:
+            idx = np.asarray(indices)
+            if idx.min() < 0 or idx.max() >= count:
+                findings.append(_finding("IndexOutOfRange", prim,
+                                         f"blendshape '{name}' ({path}) has pointIndices in "
+                                         f"[{idx.min()}, {idx.max()}] but the mesh has {count} points"))
+    return findings
+
+
+def check_blendshape_point_indices(prim: Usd.Prim, time_range=None) -> list:
+    """A BlendShape's pointIndices (when authored) and normalOffsets have one entry per offset, no duplicates."""
+    shape = UsdSkel.BlendShape(prim)
+    offsets = shape.GetOffsetsAttr().Get() or []
+    findings = []
+    indices = shape.GetPointIndicesAttr().Get()
+    if indices is not None and len(indices) > 0:
+        if len(indices) != len(offsets):
+            findings.append(_finding("IndicesLengthMismatch", prim,
+                                     f"{len(indices)} pointIndices for {len(offsets)} offsets"))
+        elif len(set(indices)) != len(indices):
+            findings.append(_finding("DuplicateIndices", prim, "pointIndices name the same point more than once"))
+    normals = shape.GetNormalOffsetsAttr().Get()
+    if normals is not None and len(normals) not in (0, len(offsets)):
+        findings.append(_finding("NormalOffsetsLengthMismatch", prim,
+                                 f"{len(normals)} normalOffsets for {len(offsets)} offsets"))
+    return findings
+
+
+def check_animation_weights(prim: Usd.Prim, time_range=None) -> list:
+    """A SkelAnimation's blendShapeWeights hold one weight per blendShapes name at every time sample."""
+    anim = UsdSkel.Animation(prim)
+    names = anim.GetBlendShapesAttr().Get() or []
+    attr = anim.GetBlendShapeWeightsAttr()
+    for time in _sample_times(attr):
+        weights = attr.Get(time) or []
+        if len(weights) != len(names):
+            return [_finding("WeightsLengthMismatch", prim,
+                             f"{_frame(time)}: {len(weights)} blendShapeWeights for {len(names)} blendShapes")]
+    return []
+
+
+def _solver_bounds(stage: Usd.Stage) -> tuple[float, float, Sdf.Path] | None:
+    for prim in stage.Traverse():
+        if prim.GetTypeName() == "FaceRigSolverSettings":
+            return (prim.GetAttribute("weightMin").Get(), prim.GetAttribute("weightMax").Get(), prim.GetPath())
+    return None
+
+
+def check_weight_bounds(prim: Usd.Prim, time_range=None) -> list:
+    """Solved blendshape weights stay within the bounds of the stage's FaceRigSolverSettings."""
+    bounds = _solver_bounds(prim.GetStage())
+    if bounds is None:
+        return []
+    low, high, settings = bounds
+    anim = UsdSkel.Animation(prim)
+    names = list(anim.GetBlendShapesAttr().Get() or [])
+    attr = anim.GetBlendShapeWeightsAttr()
+    for time in _sample_times(attr):
+        weights = np.asarray(attr.Get(time) or [], dtype=np.float64)
+        bad = np.flatnonzero((weights < low - 1e-6) | (weights > high + 1e-6))
+        if len(bad):
+            i = bad[0]
+            name = names[i] if i < len(names) else f"#{i}"
+            return [_finding("WeightOutOfBounds", prim,
+                             f"{_frame(time)}: weight {weights[i]:g} of '{name}' is outside [{low:g}, {high:g}] "
+                             f"set by {settings}")]
+    return []
+
+
+# --- PCA texture bases -------------------------------------------------------------------------------------
+
+def _region_names_on_stage(stage: Usd.Stage) -> set[str]:
+    names: set[str] = set()
+    for prim in stage.Traverse():
+        names.update(region_instances(prim))
+    return names
+
+
+def check_pca_basis(prim: Usd.Prim, time_range=None) -> list:
+    """A PCA basis has componentCount basis textures, regionCount regions that exist, and per-component arrays."""
+    components = prim.GetAttribute("componentCount").Get()
+    regions = prim.GetAttribute("regionCount").Get()
+    textures = prim.GetAttribute("basisTextures").Get() or []
+    findings = []
+    if len(textures) != components:
+        findings.append(_finding("BasisCountMismatch", prim,
+                                 f"{len(textures)} basisTextures for componentCount {components}"))
+    names = list(prim.GetAttribute("regionNames").Get() or [])
+    if len(names) != regions:
+        findings.append(_finding("RegionCountMismatch", prim, f"{len(names)} regionNames for regionCount {regions}"))
+    per_region = list(prim.GetAttribute("regionComponentCounts").Get() or [])
+    if per_region and (len(per_region) != regions or max(per_region) > components or min(per_region) < 0):
+        findings.append(_finding("RegionComponentsMismatch", prim,
+                                 f"regionComponentCounts {per_region} must hold {regions} counts in "
+                                 f"[0, {components}]"))
+    for attr_name in ("quantizeScale", "quantizeBias"):
+        values = prim.GetAttribute(attr_name).Get()
+        if values is not None and len(values) not in (0, components):
+            findings.append(_finding("QuantizationLengthMismatch", prim,
+                                     f"{len(values)} {attr_name} values for componentCount {components}"))
+    missing = sorted(set(names) - _region_names_on_stage(prim.GetStage()))
+    if missing:
+        findings.append(_finding("UnknownRegion", prim,
+                                 f"regionNames {missing} are not FaceRigRegionAPI instances on any prim"))
+    return findings
+
+
+def check_texture_weights(prim: Usd.Prim, time_range=None) -> list:
+    """Texture weights name a PCA basis and hold regionCount x componentCount weights at every sample."""
+    targets = prim.GetRelationship("basis").GetTargets()
+    basis = prim.GetStage().GetPrimAtPath(targets[0]) if targets else None
+    if not basis or basis.GetTypeName() != "FaceRigPCABasis":
+        return [_finding("MissingBasis", prim, f"basis {list(map(str, targets)) or 'unset'} is not a FaceRigPCABasis")]
+    expected = basis.GetAttribute("componentCount").Get() * basis.GetAttribute("regionCount").Get()
+    attr = prim.GetAttribute("weights")
+    for time in _sample_times(attr):
+        weights = attr.Get(time) or []
+        if len(weights) != expected:
+            return [_finding("WeightsLengthMismatch", prim,
+                             f"{_frame(time)}: {len(weights)} weights, but {basis.GetPath()} has "
+                             f"{basis.GetAttribute('regionCount').Get()} regions x "
+                             f"{basis.GetAttribute('componentCount').Get()} components = {expected}")]
+    return []
+
+
+# --- textures ----------------------------------------------------------------------------------------------
+
+_TEXTURE_ATTRIBUTES = {"faceRig:scan:sourceTexture", "meanTexture", "basisTextures", "inputs:file"}
+
+
+def _texture_attributes(prim: Usd.Prim) -> Iterable[Usd.Attribute]:
+    for attr in prim.GetAttributes():
+        name = attr.GetName()
+        if name in _TEXTURE_ATTRIBUTES or (name.startswith("faceRegion:") and name.endswith(":maskTexture")):
+            yield attr
+
+
+def _asset_paths(attr: Usd.Attribute) -> list[Sdf.AssetPath]:
+    value = attr.Get()
+    if value is None:
+        return []
+    return list(value) if not isinstance(value, Sdf.AssetPath) else [value]
+
+
+def check_texture_exists(prim: Usd.Prim, time_range=None) -> list:
+    """Every texture a FaceRig prim or a UsdShade texture reader names exists on disk."""
+    findings = []
+    for attr in _texture_attributes(prim):
+        for asset in _asset_paths(attr):
+            if not asset.path:
+                continue
+            if not asset.resolvedPath or not os.path.exists(asset.resolvedPath):
+                findings.append(_finding("MissingTexture", prim, f"{attr.GetName()}: texture @{asset.path}@ "
+                                         f"does not exist (relative to the layer that authored it)"))
+    return findings
+
+
+def _image_size(path: str) -> tuple[int, int] | None:
+    import OpenImageIO as oiio
+
+    image = oiio.ImageInput.open(path)
+    if image is None:
+        return None
+    spec = image.spec()
+    image.close()
+    return spec.width, spec.height
+
+
+def check_texture_resolution(prim: Usd.Prim, time_range=None) -> list:
+    """Every mean and basis texture of a PCA basis has the basis's declared resolution."""
+    declared = tuple(prim.GetAttribute("resolution").Get() or (0, 0))
+    if declared == (0, 0):
+        return []
+    findings = []
+    for attr_name in ("meanTexture", "basisTextures"):
+        for asset in _asset_paths(prim.GetAttribute(attr_name)):
+            if not asset.resolvedPath:
+                continue  # MissingTexture reports it
+            size = _image_size(asset.resolvedPath)
+            if size is None:
+                findings.append(_finding("UnreadableTexture", prim, f"{attr_name}: @{asset.path}@ is not an image"))
+            elif size != declared:
+                findings.append(_finding("ResolutionMismatch", prim,
+                                         f"{attr_name}: @{asset.path}@ is {size[0]}x{size[1]}, the basis declares "
+                                         f"{declared[0]}x{declared[1]}"))
+    return findings
+
+
+# --- capture, locators, alignment --------------------------------------------------------------------------
+
+def check_locator_set(prim: Usd.Prim, time_range=None) -> list:
+    """A locator set has one position (and vertex index, confidence where authored) per unique name."""
+    names = list(prim.GetAttribute("names").Get() or [])
+    findings = []
+    for attr_name in ("positions", "vertexIndices", "confidence"):
+        values = prim.GetAttribute(attr_name).Get()
+        count = 0 if values is None else len(values)
+        if (attr_name == "positions" or count) and count != len(names):
+            findings.append(_finding("LengthMismatch", prim, f"{count} {attr_name} for {len(names)} names"))
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        findings.append(_finding("DuplicateName", prim, f"locator names {duplicates} appear more than once"))
+    return findings
+
+
+def check_alignment(prim: Usd.Prim, time_range=None) -> list:
+    """An aligned shape names a scan it was solved to, and its residual statistics are consistent."""
+    if not prim.HasAPI("FaceRigAlignmentAPI"):
+        return []
+    findings = []
+    targets = prim.GetRelationship("faceRig:alignment:sourceScan").GetTargets()
+    scan = prim.GetStage().GetPrimAtPath(targets[0]) if targets else None
+    if not scan or not scan.HasAPI("FaceRigScanAPI"):
+        findings.append(_finding("MissingSourceScan", prim,
+                                 f"faceRig:alignment:sourceScan {list(map(str, targets)) or 'unset'} is not a scan"))
+    mean, p95, top = (prim.GetAttribute(f"faceRig:alignment:{n}").Get() for n in ("meanResidual", "p95Residual",
+                                                                                 "maxResidual"))
+    if not (0 <= mean <= top and 0 <= p95 <= top + 1e-9):
+        findings.append(_finding("InconsistentResiduals", prim,
+                                 f"residuals mean {mean:g}, p95 {p95:g}, max {top:g} must be >= 0 and <= max"))
+    return findings
+
+
+def check_scans(stage: Usd.Stage, time_range=None) -> list:
+    """The scans of a session have unique expression names and exactly one neutral."""
+    scans = [p for p in stage.Traverse() if p.HasAPI("FaceRigScanAPI")]
+    if not scans:
+        return []
+    findings = []
+    neutrals = [p for p in scans if p.GetAttribute("faceRig:scan:isNeutral").Get()]
+    if len(neutrals) != 1:
+        where = ", ".join(str(p.GetPath()) for p in neutrals) or "none"
+        findings.append(_stage_finding("NeutralCount", stage,
+                                       f"{len(neutrals)} scans are marked neutral ({where}); exactly one must be"))
+    seen: dict[str, Sdf.Path] = {}
+    for prim in scans:
+        name = prim.GetAttribute("faceRig:scan:expression").Get()
+        if name in seen:
+            findings.append(_finding("DuplicateExpression", prim, f"expression '{name}' is also {seen[name]}"))
+        seen.setdefault(name, prim.GetPath())
+    return findings
+
+
+def check_units(stage: Usd.Stage, time_range=None) -> list:
+    """The stage states its time units (timeCodesPerSecond) and a positive metersPerUnit.
+
+    Whether metersPerUnit and upAxis are authored at all is OpenUSD's own usdGeomValidators:StageMetadataChecker,
+    which runs beside this rule; this one adds what it does not check."""
+    findings = []
+    layer = stage.GetRootLayer().identifier
+    if not stage.HasAuthoredMetadata("timeCodesPerSecond"):
+        findings.append(_stage_finding("MissingTimeCodesPerSecond", stage,
+                                       f"{layer}: timeCodesPerSecond is not authored; takes and weight curves "
+                                       f"need it (for example timeCodesPerSecond = 30)"))
+    if stage.HasAuthoredMetadata("metersPerUnit") and not UsdGeom.GetStageMetersPerUnit(stage) > 0:
+        findings.append(_stage_finding("InvalidMetersPerUnit", stage,
+                                       f"{layer}: metersPerUnit is {UsdGeom.GetStageMetersPerUnit(stage)}; it must "
+                                       f"be positive (0.001 for millimetres)"))
+    return findings
+
+
+def check_schema_version(stage: Usd.Stage, time_range=None) -> list:
+    """The actor's defaultPrim carries FaceRigCaptureSessionAPI with a schema version this package knows."""
+    default = stage.GetDefaultPrim()
+    if not default or not default.HasAPI("FaceRigCaptureSessionAPI"):
+        return []
+    version = default.GetAttribute("faceRig:schemaVersion").Get()
+    if version > SCHEMA_VERSION:
+        return [_finding("UnknownSchemaVersion", default,
+                         f"schema version {version} is newer than {SCHEMA_VERSION}, the newest this package knows")]
+    return []
+
+
+RULES: tuple[Rule, ...] = (
+    Rule("RegionPartition", check_region_partition.__doc__, check_region_partition, schema_types=("UsdGeomMesh",)),
+    Rule("BlendShapeTargets", check_blendshape_targets.__doc__, check_blendshape_targets,
+         schema_types=("UsdGeomMesh",)),
+    Rule("BlendShapePointIndices", check_blendshape_point_indices.__doc__, check_blendshape_point_indices,
+         schema_types=("UsdSkelBlendShape",)),
+    Rule("AnimationWeights", check_animation_weights.__doc__, check_animation_weights,
+         schema_types=("UsdSkelAnimation",)),
+    Rule("WeightBounds", check_weight_bounds.__doc__, check_weight_bounds, schema_types=("UsdSkelAnimation",)),
+    Rule("PCABasis", check_pca_basis.__doc__, check_pca_basis, schema_types=("FaceRigPCABasis",)),
+    Rule("TextureWeights", check_texture_weights.__doc__, check_texture_weights,
+         schema_types=("FaceRigTextureWeights",)),
+    Rule("TextureExists", check_texture_exists.__doc__, check_texture_exists),
+    Rule("TextureResolution", check_texture_resolution.__doc__, check_texture_resolution,
+         schema_types=("FaceRigPCABasis",)),
+    Rule("LocatorSet", check_locator_set.__doc__, check_locator_set, schema_types=("FaceRigLocatorSet",)),
+    Rule("Alignment", check_alignment.__doc__, check_alignment, schema_types=("UsdGeomMesh",)),
+    Rule("Scans", check_scans.__doc__, check_scans, kind="stage"),
+    Rule("Units", check_units.__doc__, check_units, kind="stage"),
+    Rule("SchemaVersion", check_schema_version.__doc__, check_schema_version, kind="stage"),
+)
+
+KEYWORD = "faceRig"
+_registered = False
+
+
+def register_rules() -> None:
+    """Register every rule as ``faceRig:<name>`` with the UsdValidation registry (idempotent)."""
+    global _registered
+    if _registered:
+        return
+    registry = UsdValidation.ValidationRegistry()
+    for rule in RULES:
+        metadata = UsdValidation.ValidatorMetadata(name=f"{KEYWORD}:{rule.name}", doc=" ".join(rule.doc.split()),
+                                                   keywords=[KEYWORD], schemaTypes=list(rule.schema_types))
+        if rule.kind == "stage":
+            registry.RegisterStageValidator(metadata, rule.function)
+        else:
+            registry.RegisterPrimValidator(metadata, rule.function)
+    _registered = True
