@@ -9,6 +9,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from facerig_usd import __version__
 from facerig_usd.errors import FaceRigError
@@ -42,6 +43,30 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress(message: str) -> None:
+    print(f"  {message}", file=sys.stderr, flush=True)
+
+
+def _cmd_samples_make(args: argparse.Namespace) -> int:
+    from facerig_usd.samples.make import make_session
+
+    path = make_session(args.out, source=args.source, ict_dir=args.ict_dir, scans=args.scans,
+                        scan_faces=args.scan_faces, texture_size=args.texture_size, takes=args.takes,
+                        frames=args.frames, seed=args.seed, noise_mm=args.noise_mm, progress=_progress)
+    print(path)
+    return 0
+
+
+def _cmd_ingest(args: argparse.Namespace) -> int:
+    from facerig_usd.capture.ingest import ingest
+
+    problems = ingest(args.session, args.output, overwrite=args.overwrite, progress=_progress)
+    for problem in problems:
+        print(f"facerig: error: {problem}", file=sys.stderr)
+    print(args.output / "actor.usda")
+    return 1 if problems else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerig",
@@ -65,6 +90,34 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("stage", help="actor folder or .usd/.usda/.usdc file")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
     info.set_defaults(run=_cmd_info)
+
+    samples = sub.add_parser("samples", help="synthetic capture sessions with ground truth")
+    samples_sub = samples.add_subparsers(dest="samples_command", required=True, metavar="SAMPLES_COMMAND")
+    make = samples_sub.add_parser(
+        "make", help="write a synthetic capture session and its truth/ folder",
+        description="Write a capture session (session.json, rig/, scans/, mocap/) made from a procedural head or "
+                    "the ICT-FaceKit face, plus truth/ with the true rig points, UV map and weights.")
+    make.add_argument("--source", choices=("procedural", "ict"), default="procedural")
+    make.add_argument("--ict-dir", type=Path, default=None, help="ICT-FaceKit folder (default ../shared/data/ict-facekit)")
+    make.add_argument("--scans", type=int, default=6, help="number of scans, the neutral included (default 6)")
+    make.add_argument("--scan-faces", type=int, default=50_000, help="triangles per scan, at least (default 50000)")
+    make.add_argument("--texture-size", type=int, default=512, help="scan texture resolution (default 512)")
+    make.add_argument("--takes", type=int, default=1, help="mocap takes (default 1)")
+    make.add_argument("--frames", type=int, default=120, help="frames per take (default 120)")
+    make.add_argument("--noise-mm", type=float, default=0.05, help="scan noise in mm (default 0.05)")
+    make.add_argument("--seed", type=int, default=0)
+    make.add_argument("--out", type=Path, required=True, help="session folder to create")
+    make.set_defaults(run=_cmd_samples_make)
+
+    ingest = sub.add_parser(
+        "ingest", help="turn a capture session into an actor stage",
+        description="Read session.json and write an actor folder: the rig layer (base mesh, regions, marker sites), "
+                    "the ingest layer (scans as payloads, mocap markers). A scan that cannot be read is reported "
+                    "and skipped; the exit status is then 1.")
+    ingest.add_argument("session", type=Path, help="session folder or its session.json")
+    ingest.add_argument("-o", "--output", type=Path, required=True, help="actor folder to write")
+    ingest.add_argument("--overwrite", action="store_true", help="replace an existing actor's layers")
+    ingest.set_defaults(run=_cmd_ingest)
     return parser
 
 

@@ -320,14 +320,19 @@ def check_texture_resolution(prim: Usd.Prim, time_range=None) -> list:
 # --- capture, locators, alignment --------------------------------------------------------------------------
 
 def check_locator_set(prim: Usd.Prim, time_range=None) -> list:
-    """A locator set has one position (and vertex index, confidence where authored) per unique name."""
+    """A locator set has one position (and vertex index, confidence where authored) per unique name, at every
+    time sample of a mocap take."""
     names = list(prim.GetAttribute("names").Get() or [])
     findings = []
     for attr_name in ("positions", "vertexIndices", "confidence"):
-        values = prim.GetAttribute(attr_name).Get()
-        count = 0 if values is None else len(values)
-        if (attr_name == "positions" or count) and count != len(names):
-            findings.append(_finding("LengthMismatch", prim, f"{count} {attr_name} for {len(names)} names"))
+        attr = prim.GetAttribute(attr_name)
+        for time in _sample_times(attr) or [Usd.TimeCode.Default()]:
+            values = attr.Get(time)
+            count = 0 if values is None else len(values)
+            if (attr_name == "positions" or count) and count != len(names):
+                where = "" if time == Usd.TimeCode.Default() else f"{_frame(time)}: "
+                findings.append(_finding("LengthMismatch", prim, f"{where}{count} {attr_name} for {len(names)} names"))
+                break
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         findings.append(_finding("DuplicateName", prim, f"locator names {duplicates} appear more than once"))

@@ -1,0 +1,2 @@
+"""Capture sessions: the manifest format and ``facerig ingest``."""
+__all__: list[str] = []

@@ -1,0 +1,205 @@
+"""``facerig ingest SESSION -o ACTOR``: a capture session into an actor stage (rig layer, ingest layer, scan
+payloads, mocap markers), through the layer writer."""
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
+
+from facerig_usd.capture.manifest import UNITS_TO_MM, Session, read_manifest
+from facerig_usd.errors import FaceRigError
+from facerig_usd.stage import create_actor, write_asset_layer, write_layer
+
+__all__ = ["read_mesh", "clean_faces", "ingest"]
+
+
+def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Points, triangles, UVs and per-corner UV indices of an OBJ (polygons fanned) or PLY (trimesh)."""
+    if path.suffix.lower() == ".ply":
+        import trimesh
+
+        mesh = trimesh.load(path, process=False, force="mesh")
+        uv = getattr(mesh.visual, "uv", None)
+        return np.asarray(mesh.vertices), np.asarray(mesh.faces), uv, None if uv is None else np.asarray(mesh.faces)
+    if path.suffix.lower() != ".obj":
+        raise FaceRigError(f"{path}: scan meshes must be OBJ or PLY")
+    vertices, uvs, faces, uv_faces = [], [], [], []
+    with open(path) as handle:
+        for line in handle:
+            tag = line[:2]
+            if tag == "v ":
+                vertices.append(line.split()[1:4])
+            elif tag == "vt":
+                uvs.append(line.split()[1:3])
+            elif tag == "f ":
+                corners = [c.split("/") for c in line.split()[1:]]
+                v = [int(c[0]) - 1 for c in corners]
+                t = [int(c[1]) - 1 if len(c) > 1 and c[1] else -1 for c in corners]
+                for k in range(1, len(v) - 1):
+                    faces.append((v[0], v[k], v[k + 1]))
+                    uv_faces.append((t[0], t[k], t[k + 1]))
+    points = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    tris = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    uv = np.asarray(uvs, dtype=np.float64).reshape(-1, 2) if uvs else None
+    uv_index = np.asarray(uv_faces, dtype=np.int64).reshape(-1, 3) if uv is not None else None
+    if uv_index is not None and (uv_index < 0).any():
+        uv, uv_index = None, None
+    return points, tris, uv, uv_index
+
+
+def clean_faces(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Indices of the faces to keep: no repeated vertex, non-zero area, no duplicate of an earlier face."""
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
+    keep &= np.linalg.norm(np.cross(b - a, c - a), axis=1) > 1e-12
+    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    unique = np.zeros(len(faces), bool); unique[first] = True
+    return np.flatnonzero(keep & unique)
+
+
+def _merge_seams(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weld vertices that an exporter split at UV seams, so the USD mesh is one connected surface."""
+    _, first, inverse = np.unique(np.round(points, 6), axis=0, return_index=True, return_inverse=True)
+    return points[first], inverse.ravel()[faces]
+
+
+def _set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None) -> None:
+    mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(faces.astype(np.int32).ravel()))
+    mesh.GetSubdivisionSchemeAttr().Set(UsdGeom.Tokens.none)
+    lo, hi = points.min(0), points.max(0)
+    mesh.GetExtentAttr().Set([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])
+    if uv is not None:
+        primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                            UsdGeom.Tokens.faceVarying)
+        primvar.Set(Vt.Vec2fArray.FromNumpy(uv.astype(np.float32)))
+        primvar.SetIndices(Vt.IntArray.FromNumpy(uv_index.astype(np.int32).ravel()))
+
+
+def _relative(from_dir: Path, target: Path) -> str:
+    return os.path.relpath(target, from_dir).replace(os.sep, "/")
+
+
+def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool = False,
+           progress: Callable[[str], None] | None = None) -> list[str]:
+    """Ingest a session; returns the problems of scans that could not be ingested (the others are)."""
+    session = read_manifest(session_path)
+    actor_dir = Path(actor_dir)
+    say = progress or (lambda message: None)
+    scale = UNITS_TO_MM[session.units]
+    create_actor(actor_dir, session.actor, meters_per_unit=0.001, capture_units=session.units,
+                 camera_count=session.cameras, camera_resolution=session.resolution, overwrite=overwrite)
+    _write_rig(session, actor_dir, scale)
+    problems, ingested = [], []
+    for scan in session.scans:
+        say(f"scan {scan.name}")
+        try:
+            ingested.append(_write_scan(session, scan, actor_dir, scale))
+        except FaceRigError as exc:
+            problems.append(str(exc))
+    with write_layer(actor_dir, "ingest", parameters={"session": str(session.path)}) as stage:
+        UsdGeom.Scope.Define(stage, "/Actor/Capture")
+        layers_dir = actor_dir / "layers"
+        for scan, stats in ingested:
+            prim = UsdGeom.Mesh.Define(stage, f"/Actor/Capture/{scan.name}").GetPrim()
+            prim.GetPayloads().AddPayload(f"../scans/{scan.name}.usdc")
+            prim.ApplyAPI("FaceRigScanAPI")
+            prim.GetAttribute("faceRig:scan:expression").Set(scan.expression)
+            prim.GetAttribute("faceRig:scan:facsCodes").Set(scan.facs)
+            prim.GetAttribute("faceRig:scan:isNeutral").Set(scan.neutral)
+            prim.GetAttribute("faceRig:scan:sourceMesh").Set(Sdf.AssetPath(_relative(layers_dir, scan.mesh)))
+            if scan.texture:
+                prim.GetAttribute("faceRig:scan:sourceTexture").Set(
+                    Sdf.AssetPath(_relative(layers_dir, scan.texture)))
+            for key, value in stats.items():
+                prim.GetAttribute(f"faceRig:scan:{key}").Set(value)
+        _write_takes(stage, session, scale)
+    return problems
+
+
+def _write_rig(session: Session, actor_dir: Path, scale: float) -> None:
+    points, faces, uv, uv_index = read_mesh(session.rig_mesh)
+    points = points * scale
+    markers = json.loads(session.rig_markers.read_text())
+    if any(not 0 <= int(v) < len(points) for v in markers.values()):
+        raise FaceRigError(f"{session.rig_markers}: a marker site names a vertex outside the base mesh's "
+                           f"{len(points)} vertices")
+    regions = None
+    if session.rig_regions is not None:
+        with np.load(session.rig_regions, allow_pickle=False) as data:
+            names, weights = [str(n) for n in data["names"]], data["weights"]
+        if weights.shape != (len(points), len(names)):
+            raise FaceRigError(f"{session.rig_regions}: weights are {weights.shape}, expected "
+                               f"({len(points)}, {len(names)})")
+        if np.abs(weights.sum(1) - 1).max() > 1e-3:
+            raise FaceRigError(f"{session.rig_regions}: region weights do not sum to one at every vertex")
+        regions = dict(zip(names, weights.T))
+    with write_layer(actor_dir, "rig", parameters={"mesh": str(session.rig_mesh)}) as stage:
+        UsdSkel.Root.Define(stage, "/Actor/Rig")
+        mesh = UsdGeom.Mesh.Define(stage, "/Actor/Rig/Head")
+        _set_mesh(mesh, points, faces, uv, uv_index)
+        prim = mesh.GetPrim()
+        for name, weight in (regions or {}).items():
+            prim.ApplyAPI("FaceRigRegionAPI", name)
+            prim.GetAttribute(f"faceRegion:{name}:vertexWeights").Set(Vt.FloatArray.FromNumpy(
+                weight.astype(np.float32)))
+        locators = stage.DefinePrim("/Actor/Rig/Markers", "FaceRigLocatorSet")
+        ids = np.asarray([int(v) for v in markers.values()])
+        locators.GetAttribute("names").Set(list(markers))
+        locators.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(points[ids].astype(np.float32)))
+        locators.GetAttribute("vertexIndices").Set(Vt.IntArray.FromNumpy(ids.astype(np.int32)))
+        locators.GetAttribute("source").Set("rig")
+
+
+def _write_scan(session: Session, scan, actor_dir: Path, scale: float):
+    where = f"scan '{scan.name}' ({scan.mesh})"
+    if scan.texture is None:
+        raise FaceRigError(f"{where}: has no texture")
+    points, faces, uv, uv_index = read_mesh(scan.mesh)
+    if len(faces) == 0:
+        raise FaceRigError(f"{where}: mesh is empty")
+    keep = clean_faces(points, faces)
+    removed = len(faces) - len(keep)
+    faces = faces[keep]
+    uv_index = uv_index[keep] if uv_index is not None else None
+    points, faces = _merge_seams(points * scale, faces)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    mean_edge = float(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1).mean())
+    with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
+        mesh = UsdGeom.Mesh.Define(stage, "/Scan")
+        stage.SetDefaultPrim(mesh.GetPrim())
+        _set_mesh(mesh, points, faces, uv, uv_index)
+        if scan.markers is not None:
+            given = json.loads(scan.markers.read_text())
+            locators = stage.DefinePrim("/Scan/Locators", "FaceRigLocatorSet")
+            locators.GetAttribute("names").Set(list(given))
+            locators.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(
+                (np.asarray(list(given.values()), float) * scale).astype(np.float32)))
+            locators.GetAttribute("source").Set("manifest")
+    return scan, {"triangleCount": len(faces), "vertexCount": len(points), "meanEdgeLength": mean_edge,
+                  "removedFaceCount": removed}
+
+
+def _write_takes(stage, session: Session, scale: float) -> None:
+    import ezc3d
+
+    if not session.takes:
+        return
+    UsdGeom.Scope.Define(stage, "/Actor/Mocap")
+    for take in session.takes:
+        c3d = ezc3d.c3d(str(take.c3d))
+        names = list(c3d["parameters"]["POINT"]["LABELS"]["value"])
+        points = np.asarray(c3d["data"]["points"])[:3].transpose(2, 1, 0) * scale   # (frames, markers, 3)
+        prim = stage.DefinePrim(f"/Actor/Mocap/{take.name}", "FaceRigLocatorSet")
+        prim.GetAttribute("names").Set(names)
+        prim.GetAttribute("source").Set("manifest")
+        positions, confidence = prim.GetAttribute("positions"), prim.GetAttribute("confidence")
+        for frame, frame_points in enumerate(points):
+            seen = np.isfinite(frame_points).all(1)
+            positions.Set(Vt.Vec3fArray.FromNumpy(np.nan_to_num(frame_points).astype(np.float32)), frame)
+            confidence.Set(Vt.FloatArray.FromNumpy(seen.astype(np.float32)), frame)

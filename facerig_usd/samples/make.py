@@ -1,0 +1,142 @@
+"""``facerig samples make``: write a capture session (manifest, rig, scans, takes) and its ``truth/`` folder.
+
+Scans are made and written one at a time, so a session of many dense scans never holds them all in memory.
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from facerig_usd.errors import FaceRigError
+from facerig_usd.samples.heads import REGION_NAMES, SourceHead, ict_head, procedural_head
+from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
+from facerig_usd.samples.scans import make_scan, skin_albedo
+
+__all__ = ["make_session", "MANIFEST_NAME", "MANIFEST_VERSION"]
+
+MANIFEST_NAME = "session.json"
+MANIFEST_VERSION = 1
+
+
+def _write_image(path: Path, pixels: np.ndarray, srgb: bool) -> None:
+    import OpenImageIO as oiio
+
+    pixels = np.ascontiguousarray(pixels, dtype=np.float32)
+    if srgb:
+        pixels = np.where(pixels <= 0.0031308, 12.92 * pixels, 1.055 * np.power(pixels, 1 / 2.4) - 0.055)
+    fmt = oiio.UINT8 if path.suffix == ".png" else oiio.FLOAT
+    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], fmt)
+    if path.suffix == ".exr":
+        spec.attribute("compression", "zip")
+    out = oiio.ImageOutput.create(str(path))
+    if out is None or not out.open(str(path), spec) or not out.write_image(pixels):
+        raise FaceRigError(f"{path}: could not be written ({oiio.geterror()})")
+    out.close()
+
+
+def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None,
+               corner_uv_index: np.ndarray | None = None, texture: str | None = None) -> None:
+    lines = []
+    if texture:
+        lines.append(f"mtllib {path.stem}.mtl")
+    lines += [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in vertices]
+    if uv is not None:
+        lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
+    if texture:
+        lines.append("usemtl scan")
+    tex_index = corner_uv_index if corner_uv_index is not None else faces
+    for f, t in zip(faces + 1, tex_index + 1):
+        lines.append("f " + " ".join(f"{a}/{b}" for a, b in zip(f, t)) if uv is not None
+                     else "f " + " ".join(map(str, f)))
+    path.write_text("\n".join(lines) + "\n")
+    if texture:
+        (path.with_suffix(".mtl")).write_text(f"newmtl scan\nmap_Kd {texture}\n")
+
+
+def _marker_uv(head: SourceHead) -> np.ndarray:
+    out = []
+    for vertex in head.marker_vertices:
+        tri = int(np.argmax((head.triangles == vertex).any(axis=1)))
+        out.append(head.tri_uv[tri, list(head.triangles[tri]).index(vertex)])
+    return np.asarray(out)
+
+
+def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None = None, scans: int = 6,
+                 scan_faces: int = 50_000, texture_size: int = 512, takes: int = 1, frames: int = 120,
+                 seed: int = 0, noise_mm: float = 0.05, fps: float = 30.0,
+                 progress: Callable[[str], None] | None = None) -> Path:
+    """Write a session to ``out``; returns the manifest path. Same arguments, same bytes."""
+    out = Path(out)
+    if (out / MANIFEST_NAME).exists():
+        raise FaceRigError(f"{out / MANIFEST_NAME}: a session already exists here; choose another --out")
+    if source not in ("procedural", "ict"):
+        raise FaceRigError(f"unknown source '{source}' (procedural or ict)")
+    head = procedural_head() if source == "procedural" else ict_head(ict_dir)
+    if scans < 1 or scans > len(head.expressions) + 1:
+        raise FaceRigError(f"--scans must be between 1 and {len(head.expressions) + 1} for source {source}")
+    say = progress or (lambda message: None)
+    rng = np.random.default_rng(seed)
+    for folder in ("rig", "scans", "mocap", "truth/scans", "truth/takes"):
+        (out / folder).mkdir(parents=True, exist_ok=True)
+
+    # the rig: base mesh with its UVs (face-varying), marker sites, painted region weights
+    corner_uv = head.tri_uv.reshape(-1, 2)
+    _write_obj(out / "rig" / "base.obj", head.vertices, head.triangles, corner_uv,
+               np.arange(len(corner_uv)).reshape(-1, 3))
+    (out / "rig" / "markers.json").write_text(json.dumps(
+        {name: int(v) for name, v in zip(head.marker_names, head.marker_vertices)}, indent=1) + "\n")
+    np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
+
+    marker_uv = _marker_uv(head)
+    expression_names = ["neutral"] + list(head.expressions)[: scans - 1]
+    scan_entries = []
+    for index, name in enumerate(expression_names):
+        say(f"scan {index + 1}/{len(expression_names)}: {name}")
+        weights = {} if name == "neutral" else head.expressions[name]
+        offsets = head.expression_offsets(weights)
+        albedo = skin_albedo(head, offsets, texture_size, seed, marker_uv)
+        scan = make_scan(head, offsets, albedo, faces=scan_faces, texture_size=texture_size,
+                         rng=np.random.default_rng([seed, index]), noise_mm=noise_mm)
+        _write_obj(out / "scans" / f"{name}.obj", scan.vertices, scan.faces, scan.uv, texture=f"{name}.png")
+        _write_image(out / "scans" / f"{name}.png", scan.texture, srgb=True)
+        _write_image(out / "truth" / "scans" / f"{name}_diffuse_rig_uv.exr", albedo, srgb=False)
+        _write_image(out / "truth" / "scans" / f"{name}_scan_texel_rig_uv.exr", scan.rig_uv_of_texel, srgb=False)
+        rig_points = head.vertices + offsets
+        markers_rig = rig_points[head.marker_vertices]
+        markers_scan = markers_rig @ scan.rig_to_scan[:3, :3].T + scan.rig_to_scan[:3, 3]
+        np.savez_compressed(out / "truth" / "scans" / f"{name}.npz", rig_points=rig_points,
+                            rig_to_scan=scan.rig_to_scan, marker_names=np.asarray(head.marker_names),
+                            markers_rig=markers_rig, markers_scan=markers_scan,
+                            shape_names=np.asarray(sorted(weights), dtype=str),
+                            shape_weights=np.asarray([weights[k] for k in sorted(weights)]))
+        scan_entries.append({"name": name, "mesh": f"scans/{name}.obj", "texture": f"scans/{name}.png",
+                             "expression": name, "facs": head.facs.get(name, []), "neutral": name == "neutral"})
+        del scan, albedo
+
+    shape_names = sorted(head.shapes)
+    take_entries = []
+    for take in range(takes):
+        say(f"take {take + 1}/{takes}")
+        take_rng = np.random.default_rng([seed, 1000 + take])
+        weights = weight_curves(shape_names, frames, take_rng)
+        positions = marker_trajectories(head, shape_names, weights, take_rng)
+        write_c3d(out / "mocap" / f"take{take + 1:02d}.c3d", head.marker_names, positions, fps)
+        np.savez_compressed(out / "truth" / "takes" / f"take{take + 1:02d}.npz", shape_names=np.asarray(shape_names),
+                            weights=weights)
+        take_entries.append({"name": f"take{take + 1:02d}", "c3d": f"mocap/take{take + 1:02d}.c3d", "fps": fps})
+
+    manifest = {
+        "format": "facerig-session", "version": MANIFEST_VERSION,
+        "actor": f"synthetic {source} actor (seed {seed})", "units": "mm",
+        "capture": {"cameras": 48, "resolution": [5184, 3456]},
+        "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "regions": "rig/regions.npz"},
+        "scans": scan_entries, "takes": take_entries,
+        "generator": {"source": source, "seed": seed, "scan_faces": scan_faces, "texture_size": texture_size,
+                      "noise_mm": noise_mm},
+    }
+    path = out / MANIFEST_NAME
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return path
