@@ -57,6 +57,13 @@ def _cmd_samples_make(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_samples_preview(args: argparse.Namespace) -> int:
+    from facerig_usd.samples.preview import contact_sheet
+
+    print(contact_sheet(args.session, args.output, tile=args.tile))
+    return 0
+
+
 def _cmd_ingest(args: argparse.Namespace) -> int:
     from facerig_usd.capture.ingest import ingest
 
@@ -108,6 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--seed", type=int, default=0)
     make.add_argument("--out", type=Path, required=True, help="session folder to create")
     make.set_defaults(run=_cmd_samples_make)
+    preview = samples_sub.add_parser(
+        "preview", help="write a PNG contact sheet of a session's scans",
+        description="Render each scan from the front with its own texture, again with the true marker positions as "
+                    "green crosses, and its texture atlas; one row per scan.")
+    preview.add_argument("session", type=Path, help="session folder")
+    preview.add_argument("-o", "--output", type=Path, default=None, help="PNG to write (default SESSION/preview.png)")
+    preview.add_argument("--tile", type=int, default=320, help="pixel size of each picture (default 320)")
+    preview.set_defaults(run=_cmd_samples_preview)
 
     ingest = sub.add_parser(
         "ingest", help="turn a capture session into an actor stage",

@@ -13,7 +13,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.samples.heads import REGION_NAMES, SourceHead, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
-from facerig_usd.samples.scans import make_scan, skin_albedo
+from facerig_usd.samples.scans import dot_outlines, make_scan, skin_albedo
 
 __all__ = ["make_session", "MANIFEST_NAME", "MANIFEST_VERSION"]
 
@@ -31,6 +31,7 @@ def _write_image(path: Path, pixels: np.ndarray, srgb: bool) -> None:
     spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], fmt)
     if path.suffix == ".exr":
         spec.attribute("compression", "zip")
+        spec.attribute("DateTime", "2000:01:01 00:00:00")  # OIIO stamps the clock otherwise: same seed, same bytes
     out = oiio.ImageOutput.create(str(path))
     if out is None or not out.open(str(path), spec) or not out.write_image(pixels):
         raise FaceRigError(f"{path}: could not be written ({oiio.geterror()})")
@@ -54,14 +55,6 @@ def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarr
     path.write_text("\n".join(lines) + "\n")
     if texture:
         (path.with_suffix(".mtl")).write_text(f"newmtl scan\nmap_Kd {texture}\n")
-
-
-def _marker_uv(head: SourceHead) -> np.ndarray:
-    out = []
-    for vertex in head.marker_vertices:
-        tri = int(np.argmax((head.triangles == vertex).any(axis=1)))
-        out.append(head.tri_uv[tri, list(head.triangles[tri]).index(vertex)])
-    return np.asarray(out)
 
 
 def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None = None, scans: int = 6,
@@ -90,14 +83,14 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         {name: int(v) for name, v in zip(head.marker_names, head.marker_vertices)}, indent=1) + "\n")
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
 
-    marker_uv = _marker_uv(head)
+    dots = dot_outlines(head)
     expression_names = ["neutral"] + list(head.expressions)[: scans - 1]
     scan_entries = []
     for index, name in enumerate(expression_names):
         say(f"scan {index + 1}/{len(expression_names)}: {name}")
         weights = {} if name == "neutral" else head.expressions[name]
         offsets = head.expression_offsets(weights)
-        albedo = skin_albedo(head, offsets, texture_size, seed, marker_uv)
+        albedo = skin_albedo(head, offsets, texture_size, seed, dots)
         scan = make_scan(head, offsets, albedo, faces=scan_faces, texture_size=texture_size,
                          rng=np.random.default_rng([seed, index]), noise_mm=noise_mm)
         _write_obj(out / "scans" / f"{name}.obj", scan.vertices, scan.faces, scan.uv, texture=f"{name}.png")
@@ -110,6 +103,8 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         np.savez_compressed(out / "truth" / "scans" / f"{name}.npz", rig_points=rig_points,
                             rig_to_scan=scan.rig_to_scan, marker_names=np.asarray(head.marker_names),
                             markers_rig=markers_rig, markers_scan=markers_scan,
+                            marker_rig_uv=np.asarray([o.mean(0) for o in dots]),
+                            scan_vertex_rig_uv=scan.vertex_rig_uv,
                             shape_names=np.asarray(sorted(weights), dtype=str),
                             shape_weights=np.asarray([weights[k] for k in sorted(weights)]))
         scan_entries.append({"name": name, "mesh": f"scans/{name}.obj", "texture": f"scans/{name}.png",
@@ -122,10 +117,11 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         say(f"take {take + 1}/{takes}")
         take_rng = np.random.default_rng([seed, 1000 + take])
         weights = weight_curves(shape_names, frames, take_rng)
-        positions = marker_trajectories(head, shape_names, weights, take_rng)
+        positions, head_motion = marker_trajectories(head, shape_names, weights, take_rng)
         write_c3d(out / "mocap" / f"take{take + 1:02d}.c3d", head.marker_names, positions, fps)
         np.savez_compressed(out / "truth" / "takes" / f"take{take + 1:02d}.npz", shape_names=np.asarray(shape_names),
-                            weights=weights)
+                            weights=weights, head_to_capture=head_motion,
+                            marker_names=np.asarray(head.marker_names))
         take_entries.append({"name": f"take{take + 1:02d}", "c3d": f"mocap/take{take + 1:02d}.c3d", "fps": fps})
 
     manifest = {

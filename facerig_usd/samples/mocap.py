@@ -33,8 +33,9 @@ def weight_curves(shapes: list[str], frames: int, rng: np.random.Generator) -> n
 
 
 def marker_trajectories(head: SourceHead, shapes: list[str], weights: np.ndarray, rng: np.random.Generator,
-                        noise_mm: float = 0.2, gap_count: int = 4) -> np.ndarray:
-    """(frames, markers, 3) positions in mm: blendshape deformation, rigid head motion, noise, NaN gaps."""
+                        noise_mm: float = 0.2, gap_count: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """(frames, markers, 3) positions in mm (blendshape deformation, rigid head motion, noise, NaN gaps) and
+    the (frames, 4, 4) head motion, rig space to capture space, column-vector convention."""
     frames = len(weights)
     sites = head.vertices[head.marker_vertices]
     deltas = np.stack([head.shapes[name][head.marker_vertices] for name in shapes])   # (S, M, 3)
@@ -43,15 +44,18 @@ def marker_trajectories(head: SourceHead, shapes: list[str], weights: np.ndarray
     yaw = np.radians(6.0) * np.sin(2 * np.pi * 0.15 * t + rng.uniform(0, 6))
     pitch = np.radians(4.0) * np.sin(2 * np.pi * 0.23 * t + rng.uniform(0, 6))
     out = np.empty_like(local)
+    motion = np.tile(np.eye(4), (frames, 1, 1))
     for f in range(frames):
         cy, sy, cp, sp = np.cos(yaw[f]), np.sin(yaw[f]), np.cos(pitch[f]), np.sin(pitch[f])
         rot = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]]) @ np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
-        out[f] = local[f] @ rot.T + [3.0 * np.sin(t[f]), 2.0 * np.sin(0.7 * t[f]), 0.0]
+        shift = [3.0 * np.sin(t[f]), 2.0 * np.sin(0.7 * t[f]), 0.0]
+        out[f] = local[f] @ rot.T + shift
+        motion[f, :3, :3], motion[f, :3, 3] = rot, shift
     out += rng.normal(0, noise_mm, out.shape)
     for _ in range(gap_count):
         marker, start = rng.integers(0, out.shape[1]), rng.integers(0, max(frames - 15, 1))
         out[start:start + rng.integers(3, 15), marker] = np.nan
-    return out
+    return out, motion
 
 
 def write_c3d(path: Path, names: list[str], positions: np.ndarray, fps: float) -> None:

@@ -1,8 +1,8 @@
 """Synthetic photogrammetry scans of a :class:`SourceHead` expression, with their ground truth.
 
-A scan gets a topology of its own: points sampled on the deformed rig surface, triangulated in the rig's UV
-space (Delaunay), triangles across UV charts and in holes (mouth, nostrils, ears) and below a random neck cut
-dropped, its own UV atlas from xatlas on the coarse mesh, then midpoint subdivision to the asked density, noise,
+A scan gets a topology of its own: points on a jittered grid of the rig's (isometrically mapped) UV space,
+placed on the deformed rig surface and triangulated by Delaunay, triangles across UV charts, in holes (mouth,
+nostrils, ears) and below a random neck cut dropped, its own UV atlas from xatlas on the coarse mesh, then midpoint subdivision to the asked density, noise,
 a few degenerate faces as real scans have, and a rigid head pose of its own.
 """
 from __future__ import annotations
@@ -18,9 +18,9 @@ from scipy.spatial import Delaunay
 from facerig_usd.samples.heads import SourceHead
 from facerig_usd.samples.raster import interpolate, rasterize
 
-__all__ = ["Scan", "skin_albedo", "make_scan", "vertex_strain", "COARSE_FACES"]
+__all__ = ["Scan", "dot_outlines", "skin_albedo", "make_scan", "vertex_strain", "COARSE_FACES"]
 
-COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas this, subdivide the rest
+COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas about this many, subdivide the rest
 
 
 @dataclass
@@ -32,6 +32,7 @@ class Scan:
     rig_uv_of_texel: np.ndarray  # (S, S, 3): rig (u, v) of each scan texel, third channel 1 where covered
     rig_to_scan: np.ndarray   # (4, 4) column-vector rigid transform, rig space -> scan frame
     degenerate_faces: int
+    vertex_rig_uv: np.ndarray  # (N, 2) rig UV of each scan vertex: the true scan-to-rig correspondence
 
 
 def _smooth_noise(rng: np.random.Generator, size: int, scale: float) -> np.ndarray:
@@ -54,10 +55,50 @@ def vertex_strain(head: SourceHead, offsets: np.ndarray) -> np.ndarray:
     return acc / np.maximum(cnt, 1) - 1.0
 
 
+def _uv_jacobian(points: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """2x2 map from the triangle's tangent plane (mm, first edge as x) to UV."""
+    e1 = (points[1] - points[0]) / np.linalg.norm(points[1] - points[0])
+    normal = np.cross(points[1] - points[0], points[2] - points[0])
+    normal /= np.linalg.norm(normal)
+    e2 = np.cross(normal, e1)
+    edges = points[1:] - points[0]
+    local = np.array([edges @ e1, edges @ e2])
+    return np.stack([uv[1] - uv[0], uv[2] - uv[0]], axis=1) @ np.linalg.inv(local)
+
+
+def dot_outlines(head: SourceHead, radius_mm: float = 1.5, sides: int = 24) -> list[np.ndarray]:
+    """Each marker dot's outline in rig UVs: a circle of ``radius_mm`` on the skin, mapped through the UV
+    Jacobian at the marker site (an ellipse where the UVs stretch). Of the triangles around the site, the one
+    with the median stretch is used, and a site stretched beyond three times the typical one gets a round dot,
+    so a sliver or a UV seam cannot smear a dot across the map."""
+    outlines = []
+    angles = np.linspace(0, 2 * np.pi, sides, endpoint=False)
+    circle = radius_mm * np.stack([np.cos(angles), np.sin(angles)])
+    for vertex in head.marker_vertices:
+        candidates = []
+        for tri in np.flatnonzero((head.triangles == vertex).any(axis=1)):
+            corner = list(head.triangles[tri]).index(vertex)
+            order = [corner, (corner + 1) % 3, (corner + 2) % 3]
+            jacobian = _uv_jacobian(head.vertices[head.triangles[tri][order]], head.tri_uv[tri][order])
+            candidates.append((np.linalg.norm(jacobian), head.tri_uv[tri][order][0], jacobian))
+        candidates.sort(key=lambda c: c[0])
+        norm, centre, jacobian = candidates[len(candidates) // 2]
+        outlines.append((centre, norm, jacobian))
+    # where every triangle at a site is stretched (inner lip corners), paint a round dot of typical size
+    typical = float(np.median([norm for _, norm, _ in outlines]))
+    result = []
+    for centre, norm, jacobian in outlines:
+        if norm > 3.0 * typical:
+            jacobian = np.eye(2) * typical / np.sqrt(2.0)
+        result.append(centre + (jacobian @ circle).T)  # the tangent frame's rotation does not matter to a circle
+    return result
+
+
 def skin_albedo(head: SourceHead, offsets: np.ndarray, size: int, seed: int,
-                marker_uv: np.ndarray | None = None, dot_radius_uv: float = 0.004) -> np.ndarray:
+                dots: list[np.ndarray] | None = None) -> np.ndarray:
     """The expression's diffuse albedo in rig UVs: skin, melanin, pores, wrinkles and blood flow from strain,
-    painted marker dots. Lighting-free: this is the truth a perfect projection would recover."""
+    painted marker dots (outlines from :func:`dot_outlines`). Lighting-free: the truth a perfect projection
+    would recover."""
     rng = np.random.default_rng(seed)  # the skin itself is the same on every scan: seed by actor, not scan
     base = np.array([0.72, 0.52, 0.42], np.float32)
     melanin = 0.06 * _smooth_noise(rng, size, 0.03)
@@ -74,13 +115,53 @@ def skin_albedo(head: SourceHead, offsets: np.ndarray, size: int, seed: int,
     albedo += compress[..., None] * np.array([0.10, -0.08, -0.06])          # blood pooled where compressed
     albedo += stretch[..., None] * np.array([0.10, 0.10, 0.10])             # paler where stretched
     albedo -= wrinkles[..., None] * np.array([0.20, 0.20, 0.18])
-    if marker_uv is not None:
-        dots = np.zeros((size, size), np.float32)
-        for u, v in marker_uv:
-            cv2.circle(dots, (int(round(u * size * 16)), int(round((1 - v) * size * 16))),
-                       max(int(round(dot_radius_uv * size * 16)), 8), 1.0, -1, cv2.LINE_AA, 4)
-        albedo = albedo * (1 - dots[..., None]) + dots[..., None] * np.array([0.05, 0.08, 0.05])
+    if dots:
+        paint = np.zeros((size, size), np.float32)
+        polygons = [np.round(np.stack([o[:, 0] * size - 0.5, (1 - o[:, 1]) * size - 0.5], 1) * 16).astype(np.int32)
+                    for o in dots]
+        cv2.fillPoly(paint, polygons, 1.0, cv2.LINE_AA, 4)
+        albedo = albedo * (1 - paint[..., None]) + paint[..., None] * np.array([0.05, 0.08, 0.05])
     return np.clip(albedo, 0, 1).astype(np.float32)
+
+
+def uv_charts(head: SourceHead) -> np.ndarray:
+    """Chart id of every rig triangle: triangles sharing an edge with the same UVs on both sides share a chart."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    tris, uv = head.triangles, np.round(head.tri_uv * 1e6).astype(np.int64)
+    rows = []
+    for k in range(3):
+        a, b = tris[:, k], tris[:, (k + 1) % 3]
+        ua, ub = uv[:, k], uv[:, (k + 1) % 3]
+        swap = a > b
+        lo_v, hi_v = np.where(swap, b, a), np.where(swap, a, b)
+        lo_uv, hi_uv = np.where(swap[:, None], ub, ua), np.where(swap[:, None], ua, ub)
+        rows.append(np.column_stack([lo_v, hi_v, lo_uv, hi_uv]))
+    keys = np.concatenate(rows)
+    tri_of_edge = np.tile(np.arange(len(tris)), 3)
+    _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    order = np.argsort(inverse, kind="stable")
+    same = inverse[order][1:] == inverse[order][:-1]
+    a, b = tri_of_edge[order][:-1][same], tri_of_edge[order][1:][same]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(tris), len(tris)))
+    return connected_components(graph, directed=False)[1]
+
+
+def isometric_uv_transform(head: SourceHead) -> np.ndarray:
+    """The 2x2 linear map that makes rig UV lengths proportional to surface lengths on average.
+
+    Fits the metric G (du^T G du = edge length^2) over every rig edge by least squares and returns G^(1/2),
+    so that a Delaunay triangulation in the mapped UVs has triangles that are not stretched on the surface.
+    """
+    du = np.concatenate([head.tri_uv[:, (k + 1) % 3] - head.tri_uv[:, k] for k in range(3)])
+    dp = np.concatenate([head.vertices[head.triangles[:, (k + 1) % 3]] - head.vertices[head.triangles[:, k]]
+                         for k in range(3)])
+    design = np.column_stack([du[:, 0] ** 2, 2 * du[:, 0] * du[:, 1], du[:, 1] ** 2])
+    g11, g12, g22 = np.linalg.lstsq(design, (dp ** 2).sum(1), rcond=None)[0]
+    values, vectors = np.linalg.eigh(np.array([[g11, g12], [g12, g22]]))
+    return vectors @ np.diag(np.sqrt(np.clip(values, 1e-12, None))) @ vectors.T
 
 
 def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
@@ -95,25 +176,11 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
               ) -> Scan:
     """One scan of the rig surface ``head.vertices + offsets`` (see the module doc for what makes it a scan)."""
     deformed = head.vertices + offsets
-    tri_points = deformed[head.triangles]
-    areas = 0.5 * np.linalg.norm(np.cross(tri_points[:, 1] - tri_points[:, 0], tri_points[:, 2] - tri_points[:, 0]),
-                                 axis=1)
-    hole_tri = np.isin(head.triangles, head.hole_vertices).any(axis=1)
-    areas = np.where(hole_tri, 0.0, areas)
-    coarse = min(faces, COARSE_FACES)
-    counts = rng.multinomial(coarse // 2 + 200, areas / areas.sum())
-    tri_index = np.repeat(np.arange(len(counts)), counts)
-    r1, r2 = rng.random(len(tri_index)), rng.random(len(tri_index))
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    points = (tri_points[tri_index] * bary[..., None]).sum(1)
-    rig_uv = (head.tri_uv[tri_index] * bary[..., None]).sum(1)
-    tris = Delaunay(rig_uv).simplices
-    edge = np.stack([np.linalg.norm(points[tris[:, i]] - points[tris[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
-    keep = edge.max(1) < 4.0 * np.median(edge)
+    levels = max(0, int(round(np.log(max(faces, 1) / COARSE_FACES) / np.log(4.0))))
+    coarse = int(np.ceil(faces / 4 ** levels))
+    points, rig_uv, tris = _sample_surface(head, deformed, coarse // 2 + 100, rng)
     neck_cut = np.quantile(deformed[:, 1], 0.03) + rng.uniform(0, 25.0)
-    keep &= points[tris].mean(1)[:, 1] > neck_cut
-    tris = tris[keep]
+    tris = tris[points[tris].mean(1)[:, 1] > neck_cut]
     used = np.unique(tris)
     remap = -np.ones(len(points), np.int64); remap[used] = np.arange(len(used))
     points, rig_uv, tris = points[used], rig_uv[used], remap[tris]
@@ -135,7 +202,7 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     texture = np.clip(colour * shading[..., None], 0, 1) * cover[..., None]
     texture = _dilate(texture.astype(np.float32), cover)
     faces_out = atlas_faces.astype(np.int64)
-    while len(faces_out) < faces:
+    for _ in range(levels):
         verts, faces_out, attrs = _subdivide(verts, faces_out, attrs)
     # noise along the surface normal, the same for the copies of a vertex on a UV seam
     _, first, inverse = np.unique(np.round(verts, 6), axis=0, return_index=True, return_inverse=True)
@@ -150,7 +217,51 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     rig_to_scan = np.eye(4); rig_to_scan[:3, :3] = rotation; rig_to_scan[:3, 3] = translation
     verts = verts @ rotation.T + translation
     rig_uv_of_texel = np.concatenate([rig_uv_tex, cover[..., None]], axis=-1).astype(np.float32)
-    return Scan(verts, faces_out, attrs["uv"], texture, rig_uv_of_texel, rig_to_scan, degenerate)
+    return Scan(verts, faces_out, attrs["uv"], texture, rig_uv_of_texel, rig_to_scan, degenerate, attrs["rig_uv"])
+
+
+def _sample_surface(head: SourceHead, deformed: np.ndarray, count: int, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """About ``count`` points on the deformed rig surface and a triangulation of them that shares nothing with
+    the rig's: a jittered grid in isometric rig UV space (:func:`isometric_uv_transform`), located in the rig
+    triangles by rasterization, triangulated by Delaunay; triangles across UV charts, across gaps of the UV
+    layout, or touching a hole (mouth, nostrils, ears) are dropped."""
+    q_corner = head.tri_uv @ isometric_uv_transform(head).T
+    lo = q_corner.reshape(-1, 2).min(0)
+    extent = (q_corner.reshape(-1, 2).max(0) - lo).max()
+    q_corner = (q_corner - lo) / extent
+    q_area = 0.5 * np.abs(np.cross(np.pad(q_corner[:, 1] - q_corner[:, 0], ((0, 0), (0, 1))),
+                                   np.pad(q_corner[:, 2] - q_corner[:, 0], ((0, 0), (0, 1))))[:, 2])
+    spacing = np.sqrt(q_area.sum() / count)
+    axis = np.arange(0.0, 1.0, spacing)
+    grid = np.stack(np.meshgrid(axis, axis), -1).reshape(-1, 2)
+    grid += rng.uniform(-0.3, 0.3, grid.shape) * spacing
+    resolution = int(np.ceil(4.0 / spacing))
+    ids, _ = rasterize(q_corner, resolution)
+    col = np.clip((grid[:, 0] * resolution).astype(int), 0, resolution - 1)
+    row = np.clip(((1 - grid[:, 1]) * resolution).astype(int), 0, resolution - 1)
+    tri = ids[row, col]
+    hole_tri = np.isin(head.triangles, head.hole_vertices).any(axis=1)
+    inside = tri >= 0
+    inside[inside] &= ~hole_tri[tri[inside]]
+    grid, tri = grid[inside], tri[inside]
+    a, b, c = (q_corner[tri, k] for k in range(3))
+    v0, v1, v2 = b - a, c - a, grid - a
+    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    det = np.where(np.abs(det) < 1e-15, 1e-15, det)
+    w1 = (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / det
+    w2 = (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / det
+    bary = np.clip(np.stack([1 - w1 - w2, w1, w2], 1), 0, 1)
+    bary /= bary.sum(1, keepdims=True)
+    q = (q_corner[tri] * bary[..., None]).sum(1)
+    points = (deformed[head.triangles[tri]] * bary[..., None]).sum(1)
+    rig_uv = (head.tri_uv[tri] * bary[..., None]).sum(1)
+    tris = Delaunay(q).simplices
+    chart = uv_charts(head)[tri]
+    keep = (chart[tris[:, 0]] == chart[tris[:, 1]]) & (chart[tris[:, 1]] == chart[tris[:, 2]])
+    q_edge = np.stack([np.linalg.norm(q[tris[:, i]] - q[tris[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
+    keep &= q_edge.max(1) < 2.5 * spacing
+    return points, rig_uv, tris[keep]
 
 
 def _subdivide(verts, faces, attrs):
