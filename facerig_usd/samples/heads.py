@@ -55,7 +55,7 @@ def _bump(points: np.ndarray, centre, radius: float) -> np.ndarray:
     return np.exp(-((points - np.asarray(centre)) ** 2).sum(-1) / (2.0 * radius ** 2))
 
 
-def procedural_head(resolution: tuple[int, int] = (56, 44)) -> SourceHead:
+def procedural_head(resolution: tuple[int, int] = (112, 88)) -> SourceHead:
     """A head made by code: a squashed ellipsoid with nose, brows and chin, 8 regions and 12 shapes."""
     nu, nv = resolution
     u = np.linspace(0.0, 1.0, nu)
@@ -245,8 +245,15 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
         centres[[5, 6]] = centres[[6, 5]]             # mouthLeft is the actor's left (+X)
     regions = _soft_regions(pts, centres, sigma=22.0)
     tri_uv[..., 0] *= 0.5  # the model's UVs span two tiles (face, head); the rig keeps both in one texture
-    nostrils = np.min(np.linalg.norm(pts[:, None] - lm[[31, 33, 35]][None] - [0, -3.0, -4.0], axis=2), axis=1) < 4.0
-    ears = (np.abs(pts[:, 0]) > 68.0) & (np.abs(pts[:, 1] - lm[36:48, 1].mean()) < 35.0) & (pts[:, 2] < lm[0, 2])
+    # photogrammetry fails inside the nostrils and the ear bowls: small balls around them lose their scan
+    nostril_centres = lm[[31, 35]] + [0.0, 2.0, -5.0]
+    nostrils = np.min(np.linalg.norm(pts[:, None] - nostril_centres[None], axis=2), axis=1) < 5.0
+    band = np.abs(pts[:, 1] - lm[36:48, 1].mean()) < 25.0
+    ears = np.zeros(keep, bool)
+    for side in (1.0, -1.0):
+        rim = np.flatnonzero(band & (side * pts[:, 0] > 0))
+        outer = pts[rim[np.argmax(side * pts[rim, 0])]]
+        ears |= np.linalg.norm(pts - (outer - [side * 8.0, 0.0, 0.0]), axis=1) < 12.0
     holes = np.flatnonzero(nostrils | ears)
     return SourceHead("ict", pts, tris, tri_uv, names, markers, regions, shapes, dict(ICT_COMBINATIONS),
                       dict(ICT_FACS), holes)

@@ -13,7 +13,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.samples.heads import REGION_NAMES, SourceHead, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
-from facerig_usd.samples.scans import dot_outlines, make_scan, skin_albedo
+from facerig_usd.samples.scans import SurfaceLocator, dot_outlines, make_scan, skin_albedo
 
 __all__ = ["make_session", "MANIFEST_NAME", "MANIFEST_VERSION"]
 
@@ -84,6 +84,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
 
     dots = dot_outlines(head)
+    locator = SurfaceLocator(head)
     expression_names = ["neutral"] + list(head.expressions)[: scans - 1]
     scan_entries = []
     for index, name in enumerate(expression_names):
@@ -92,7 +93,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         offsets = head.expression_offsets(weights)
         albedo = skin_albedo(head, offsets, texture_size, seed, dots)
         scan = make_scan(head, offsets, albedo, faces=scan_faces, texture_size=texture_size,
-                         rng=np.random.default_rng([seed, index]), noise_mm=noise_mm)
+                         rng=np.random.default_rng([seed, index]), noise_mm=noise_mm, locator=locator)
         _write_obj(out / "scans" / f"{name}.obj", scan.vertices, scan.faces, scan.uv, texture=f"{name}.png")
         _write_image(out / "scans" / f"{name}.png", scan.texture, srgb=True)
         _write_image(out / "truth" / "scans" / f"{name}_diffuse_rig_uv.exr", albedo, srgb=False)

@@ -7,8 +7,9 @@ import numpy as np
 __all__ = ["rasterize", "interpolate"]
 
 
-def rasterize(tri_uv: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per texel of a ``size`` x ``size`` image: the covering triangle (-1 for none) and its barycentrics.
+def rasterize(tri_uv: np.ndarray, size: int, barycentrics: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per texel of a ``size`` x ``size`` image: the covering triangle (-1 for none) and its barycentrics
+    (None when not asked for).
 
     UV (0, 0) is the bottom-left corner of the image (row 0 is v = 1), as USD and OpenGL read textures.
     """
@@ -20,6 +21,8 @@ def rasterize(tri_uv: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     fixed = np.round(pix * (1 << shift)).astype(np.int32)
     for index, corners in enumerate(fixed):
         cv2.fillConvexPoly(ids, corners, int(index), lineType=cv2.LINE_8, shift=shift)
+    if not barycentrics:
+        return ids, None
     rows, cols = np.nonzero(ids >= 0)
     tri = ids[rows, cols]
     a, b, c = pix[tri, 0], pix[tri, 1], pix[tri, 2]

@@ -18,7 +18,7 @@ from scipy.spatial import Delaunay
 from facerig_usd.samples.heads import SourceHead
 from facerig_usd.samples.raster import interpolate, rasterize
 
-__all__ = ["Scan", "dot_outlines", "skin_albedo", "make_scan", "vertex_strain", "COARSE_FACES"]
+__all__ = ["Scan", "SurfaceLocator", "dot_outlines", "skin_albedo", "make_scan", "vertex_strain", "COARSE_FACES"]
 
 COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas about this many, subdivide the rest
 
@@ -172,13 +172,14 @@ def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
 
 
 def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, faces: int, texture_size: int,
-              rng: np.random.Generator, noise_mm: float = 0.05, pose_mm: float = 4.0, pose_degrees: float = 3.0
-              ) -> Scan:
+              rng: np.random.Generator, noise_mm: float = 0.05, pose_mm: float = 4.0, pose_degrees: float = 3.0,
+              locator: SurfaceLocator | None = None) -> Scan:
     """One scan of the rig surface ``head.vertices + offsets`` (see the module doc for what makes it a scan)."""
+    locator = locator or SurfaceLocator(head)
     deformed = head.vertices + offsets
     levels = max(0, int(round(np.log(max(faces, 1) / COARSE_FACES) / np.log(4.0))))
     coarse = int(np.ceil(faces / 4 ** levels))
-    points, rig_uv, tris = _sample_surface(head, deformed, coarse // 2 + 100, rng)
+    points, rig_uv, tris = _sample_surface(locator, deformed, coarse // 2 + 100, rng)
     neck_cut = np.quantile(deformed[:, 1], 0.03) + rng.uniform(0, 25.0)
     tris = tris[points[tris].mean(1)[:, 1] > neck_cut]
     used = np.unique(tris)
@@ -203,7 +204,12 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     texture = _dilate(texture.astype(np.float32), cover)
     faces_out = atlas_faces.astype(np.int64)
     for _ in range(levels):
-        verts, faces_out, attrs = _subdivide(verts, faces_out, attrs)
+        verts, faces_out, attrs = trimesh.remesh.subdivide(verts, faces_out, vertex_attributes=attrs)
+    if levels:
+        # midpoints back onto the true surface, so the scan's chords do not cut the rig's creases
+        tri, bary = locator.locate_q(locator.to_q(attrs["rig_uv"]))
+        found = tri >= 0
+        verts[found], attrs["rig_uv"][found] = locator.evaluate(deformed, tri[found], bary[found])
     # noise along the surface normal, the same for the copies of a vertex on a UV seam
     _, first, inverse = np.unique(np.round(verts, 6), axis=0, return_index=True, return_inverse=True)
     normals = trimesh.Trimesh(verts, faces_out, process=False).vertex_normals
@@ -220,53 +226,70 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     return Scan(verts, faces_out, attrs["uv"], texture, rig_uv_of_texel, rig_to_scan, degenerate, attrs["rig_uv"])
 
 
-def _sample_surface(head: SourceHead, deformed: np.ndarray, count: int, rng: np.random.Generator
+class SurfaceLocator:
+    """Finds the rig triangle and barycentrics under any rig UV, through a rasterization of the rig's UV layout
+    mapped isometrically (:func:`isometric_uv_transform`); built once per head, shared by its scans."""
+
+    def __init__(self, head: SourceHead, resolution: int = 4096) -> None:
+        self.head = head
+        transform = isometric_uv_transform(head)
+        q_corner = head.tri_uv @ transform.T
+        lo = q_corner.reshape(-1, 2).min(0)
+        extent = (q_corner.reshape(-1, 2).max(0) - lo).max()
+        self.to_q = lambda uv: ((uv @ transform.T) - lo) / extent
+        self.q_corner = (q_corner - lo) / extent
+        self.resolution = resolution
+        self.ids, _ = rasterize(self.q_corner, resolution, barycentrics=False)
+        edges = [self.q_corner[:, (k + 1) % 3] - self.q_corner[:, k] for k in range(2)]
+        self.q_area = 0.5 * np.abs(edges[0][:, 0] * edges[1][:, 1] - edges[0][:, 1] * edges[1][:, 0])
+        self.charts = uv_charts(head)
+
+    def locate_q(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Triangle (-1 where the layout has none) and clipped barycentrics of points in isometric UV space."""
+        r = self.resolution
+        col = np.clip((q[:, 0] * r).astype(int), 0, r - 1)
+        row = np.clip(((1 - q[:, 1]) * r).astype(int), 0, r - 1)
+        tri = self.ids[row, col]
+        safe = np.maximum(tri, 0)
+        a, b, c = (self.q_corner[safe, k] for k in range(3))
+        v0, v1, v2 = b - a, c - a, q - a
+        det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+        det = np.where(np.abs(det) < 1e-15, 1e-15, det)
+        w1 = (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / det
+        w2 = (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / det
+        bary = np.clip(np.stack([1 - w1 - w2, w1, w2], 1), 0, 1)
+        return tri, bary / bary.sum(1, keepdims=True)
+
+    def evaluate(self, deformed: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Surface points and rig UVs at (triangle, barycentrics)."""
+        return ((deformed[self.head.triangles[tri]] * bary[..., None]).sum(1),
+                (self.head.tri_uv[tri] * bary[..., None]).sum(1))
+
+
+def _sample_surface(locator: SurfaceLocator, deformed: np.ndarray, count: int, rng: np.random.Generator
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """About ``count`` points on the deformed rig surface and a triangulation of them that shares nothing with
-    the rig's: a jittered grid in isometric rig UV space (:func:`isometric_uv_transform`), located in the rig
-    triangles by rasterization, triangulated by Delaunay; triangles across UV charts, across gaps of the UV
-    layout, or touching a hole (mouth, nostrils, ears) are dropped."""
-    q_corner = head.tri_uv @ isometric_uv_transform(head).T
-    lo = q_corner.reshape(-1, 2).min(0)
-    extent = (q_corner.reshape(-1, 2).max(0) - lo).max()
-    q_corner = (q_corner - lo) / extent
-    q_area = 0.5 * np.abs(np.cross(np.pad(q_corner[:, 1] - q_corner[:, 0], ((0, 0), (0, 1))),
-                                   np.pad(q_corner[:, 2] - q_corner[:, 0], ((0, 0), (0, 1))))[:, 2])
-    spacing = np.sqrt(q_area.sum() / count)
+    the rig's: a jittered grid in isometric rig UV space, located in the rig triangles, triangulated by
+    Delaunay; triangles across UV charts, across gaps of the UV layout, or touching a hole (mouth, nostrils,
+    ears) are dropped."""
+    head = locator.head
+    spacing = np.sqrt(locator.q_area.sum() / count)
     axis = np.arange(0.0, 1.0, spacing)
     grid = np.stack(np.meshgrid(axis, axis), -1).reshape(-1, 2)
     grid += rng.uniform(-0.3, 0.3, grid.shape) * spacing
-    resolution = int(np.ceil(4.0 / spacing))
-    ids, _ = rasterize(q_corner, resolution)
-    col = np.clip((grid[:, 0] * resolution).astype(int), 0, resolution - 1)
-    row = np.clip(((1 - grid[:, 1]) * resolution).astype(int), 0, resolution - 1)
-    tri = ids[row, col]
+    tri, bary = locator.locate_q(grid)
     hole_tri = np.isin(head.triangles, head.hole_vertices).any(axis=1)
     inside = tri >= 0
     inside[inside] &= ~hole_tri[tri[inside]]
-    grid, tri = grid[inside], tri[inside]
-    a, b, c = (q_corner[tri, k] for k in range(3))
-    v0, v1, v2 = b - a, c - a, grid - a
-    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-    det = np.where(np.abs(det) < 1e-15, 1e-15, det)
-    w1 = (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / det
-    w2 = (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / det
-    bary = np.clip(np.stack([1 - w1 - w2, w1, w2], 1), 0, 1)
-    bary /= bary.sum(1, keepdims=True)
-    q = (q_corner[tri] * bary[..., None]).sum(1)
-    points = (deformed[head.triangles[tri]] * bary[..., None]).sum(1)
-    rig_uv = (head.tri_uv[tri] * bary[..., None]).sum(1)
+    tri, bary = tri[inside], bary[inside]
+    q = (locator.q_corner[tri] * bary[..., None]).sum(1)
+    points, rig_uv = locator.evaluate(deformed, tri, bary)
     tris = Delaunay(q).simplices
-    chart = uv_charts(head)[tri]
+    chart = locator.charts[tri]
     keep = (chart[tris[:, 0]] == chart[tris[:, 1]]) & (chart[tris[:, 1]] == chart[tris[:, 2]])
     q_edge = np.stack([np.linalg.norm(q[tris[:, i]] - q[tris[:, (i + 1) % 3]], axis=1) for i in range(3)], 1)
     keep &= q_edge.max(1) < 2.5 * spacing
     return points, rig_uv, tris[keep]
-
-
-def _subdivide(verts, faces, attrs):
-    new_verts, new_faces, new_attrs = trimesh.remesh.subdivide(verts, faces, vertex_attributes=attrs)
-    return new_verts, new_faces, new_attrs
 
 
 def _dilate(texture: np.ndarray, cover: np.ndarray, texels: int = 4) -> np.ndarray:

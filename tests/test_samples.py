@@ -1,0 +1,156 @@
+"""Synthetic capture sessions: determinism, and the consistency of their ground truth."""
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+import trimesh
+
+from facerig_usd import FaceRigError
+from facerig_usd.capture.ingest import read_mesh
+from facerig_usd.samples.heads import procedural_head
+from facerig_usd.samples.make import make_session
+
+from conftest import ICT_DIR
+
+NOISE_MM = 0.05
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("session") / "s"
+    make_session(out, scans=3, scan_faces=30_000, texture_size=512, takes=1, frames=40, seed=7, noise_mm=NOISE_MM)
+    return out
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_same_bytes(tmp_path):
+    kwargs = dict(scans=2, scan_faces=3000, texture_size=128, frames=20)
+    make_session(tmp_path / "a", seed=3, **kwargs)
+    make_session(tmp_path / "b", seed=3, **kwargs)
+    make_session(tmp_path / "c", seed=4, **kwargs)
+    a, b, c = _files(tmp_path / "a"), _files(tmp_path / "b"), _files(tmp_path / "c")
+    assert a == b
+    assert a.keys() == c.keys() and a["scans/smile.obj"] != c["scans/smile.obj"]
+
+
+def test_manifest_lists_what_was_written(session):
+    manifest = json.loads((session / "session.json").read_text())
+    assert manifest["format"] == "facerig-session" and manifest["version"] == 1
+    assert [s["name"] for s in manifest["scans"]] == ["neutral", "smile", "jawOpen"]
+    assert [s["neutral"] for s in manifest["scans"]] == [True, False, False]
+    for entry in manifest["scans"]:
+        assert (session / entry["mesh"]).exists() and (session / entry["texture"]).exists()
+
+
+def _scan_in_rig_space(session: Path, name: str):
+    truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
+    points, faces, uv, uv_index = read_mesh(session / "scans" / f"{name}.obj")
+    rig_to_scan = truth["rig_to_scan"]
+    rig = (points - rig_to_scan[:3, 3]) @ rig_to_scan[:3, :3]
+    return truth, rig, faces, uv
+
+
+@pytest.mark.parametrize("name", ["neutral", "smile", "jawOpen"])
+def test_true_rig_vertices_lie_on_the_scan(session, name):
+    truth, rig, faces, _ = _scan_in_rig_space(session, name)
+    _, distance, _ = trimesh.proximity.closest_point(trimesh.Trimesh(rig, faces, process=False), truth["rig_points"])
+    covered = distance < 1.0  # the rest fall in holes, below the neck cut or behind the ears
+    assert covered.mean() > 0.85
+    # |N(0, 0.05)| has median 0.034 and 90th percentile 0.082; the scan's chords add a little
+    assert np.median(distance[covered]) < NOISE_MM
+    assert np.percentile(distance[covered], 90) < 2.5 * NOISE_MM
+
+
+def test_scan_shares_no_vertex_with_the_rig(session):
+    truth, rig, faces, _ = _scan_in_rig_space(session, "neutral")
+    head = procedural_head()
+    from scipy.spatial import cKDTree
+
+    nearest, _ = cKDTree(rig).query(head.vertices)
+    assert np.mean(nearest < 1e-3) < 0.01
+    assert len(faces) != len(head.triangles)
+
+
+def _dot_centres(texture: np.ndarray) -> np.ndarray:
+    """Centroids (col, row) of the dark painted dots in a scan texture."""
+    dark = (texture.mean(axis=2) < 0.4).astype(np.uint8)  # dots are ~0.25 in sRGB, skin ~0.8
+    count, _, stats, centroids = cv2.connectedComponentsWithStats(dark)
+    sizes = stats[1:, cv2.CC_STAT_AREA]
+    return centroids[1:][(sizes >= 4) & (sizes <= 200)]
+
+
+def test_true_uv_map_carries_dots_onto_marker_sites(session):
+    texture = cv2.imread(str(session / "scans" / "smile.png"))[..., ::-1] / 255.0
+    texel_map = oiio.ImageBuf(str(session / "truth" / "scans" / "smile_scan_texel_rig_uv.exr")).get_pixels(oiio.FLOAT)
+    truth = np.load(session / "truth" / "scans" / "smile.npz", allow_pickle=False)
+    centres = _dot_centres(texture)
+    assert len(centres) > 0.8 * len(truth["marker_names"])
+    cols, rows = np.round(centres).astype(int).T
+    covered = texel_map[rows, cols, 2] > 0
+    rig_uv = texel_map[rows, cols, :2][covered]
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(truth["marker_rig_uv"]).query(rig_uv)
+    dot_radius_uv = 1.5 / 415.0  # 1.5 mm dots; the procedural UVs span about 415 mm around the head
+    assert np.median(distance) < 0.5 * dot_radius_uv
+    assert np.mean(distance < 2 * dot_radius_uv) > 0.9
+
+
+def test_c3d_reads_back_the_same_with_ezc3d_and_c3d(session):
+    import c3d
+    import ezc3d
+
+    path = session / "mocap" / "take01.c3d"
+    points = np.asarray(ezc3d.c3d(str(path))["data"]["points"])[:3].transpose(2, 1, 0)
+    with open(path, "rb") as handle, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "No analog data found": we write none
+        reader = c3d.Reader(handle)
+        frames = np.stack([p for _, p, _ in reader.read_frames()])
+        labels = [label.strip() for label in reader.point_labels]
+    missing = np.isnan(points).any(axis=2)
+    assert missing.any()  # the takes have occlusion gaps
+    assert np.array_equal(missing, frames[..., 3] < 0)
+    np.testing.assert_allclose(frames[..., :3][~missing], points[~missing], rtol=0, atol=1e-4)
+    assert labels == procedural_head().marker_names
+
+
+def test_take_truth_reproduces_the_markers(session):
+    head = procedural_head()
+    truth = np.load(session / "truth" / "takes" / "take01.npz", allow_pickle=False)
+    import ezc3d
+
+    points = np.asarray(ezc3d.c3d(str(session / "mocap" / "take01.c3d"))["data"]["points"])[:3].transpose(2, 1, 0)
+    deltas = np.stack([head.shapes[str(n)][head.marker_vertices] for n in truth["shape_names"]])
+    local = head.vertices[head.marker_vertices][None] + np.einsum("fs,smk->fmk", truth["weights"], deltas)
+    motion = truth["head_to_capture"]
+    expected = np.einsum("fij,fmj->fmi", motion[:, :3, :3], local) + motion[:, None, :3, 3]
+    error = np.linalg.norm(points - expected, axis=2)[~np.isnan(points).any(axis=2)]
+    assert np.sqrt(np.mean(error ** 2)) == pytest.approx(0.2 * np.sqrt(3), rel=0.15)  # the 0.2 mm marker noise
+    assert truth["weights"].min() >= 0 and truth["weights"].max() <= 1
+
+
+def test_refuses_to_overwrite_a_session(session):
+    with pytest.raises(FaceRigError, match="a session already exists here"):
+        make_session(session)
+
+
+@pytest.mark.heavy
+@pytest.mark.skipif(not ICT_DIR.exists(), reason="ICT-FaceKit not in ../shared")
+def test_ict_session_truth(tmp_path):
+    out = tmp_path / "ict"
+    make_session(out, source="ict", ict_dir=ICT_DIR, scans=2, scan_faces=200_000, texture_size=512, frames=10)
+    truth, rig, faces, _ = _scan_in_rig_space(out, "smile")
+    _, distance, _ = trimesh.proximity.closest_point(trimesh.Trimesh(rig, faces, process=False), truth["rig_points"])
+    covered = distance < 1.0
+    assert covered.mean() > 0.8  # the head-and-neck region loses more to the neck cut, ears and nostrils
+    assert np.median(distance[covered]) < NOISE_MM
+    assert len(truth["marker_names"]) == 150
