@@ -106,6 +106,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
                             markers_rig=markers_rig, markers_scan=markers_scan,
                             marker_rig_uv=np.asarray([o.mean(0) for o in dots]),
                             scan_vertex_rig_uv=scan.vertex_rig_uv,
+                            injected_degenerate_faces=scan.degenerate_faces,
                             shape_names=np.asarray(sorted(weights), dtype=str),
                             shape_weights=np.asarray([weights[k] for k in sorted(weights)]))
         scan_entries.append({"name": name, "mesh": f"scans/{name}.obj", "texture": f"scans/{name}.png",
