@@ -13,7 +13,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.samples.heads import REGION_NAMES, SourceHead, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
-from facerig_usd.samples.scans import SurfaceLocator, dot_outlines, make_scan, skin_albedo
+from facerig_usd.samples.scans import SkinTexture, SurfaceLocator, dot_outlines, make_scan
 
 __all__ = ["make_session", "MANIFEST_NAME", "MANIFEST_VERSION"]
 
@@ -84,6 +84,8 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
 
     dots = dot_outlines(head)
+    marker_rig_uv = np.asarray([outline.mean(0) for outline in dots])
+    skin = SkinTexture(head, texture_size, seed, dots)
     locator = SurfaceLocator(head)
     expression_names = ["neutral"] + list(head.expressions)[: scans - 1]
     scan_entries = []
@@ -91,7 +93,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         say(f"scan {index + 1}/{len(expression_names)}: {name}")
         weights = {} if name == "neutral" else head.expressions[name]
         offsets = head.expression_offsets(weights)
-        albedo = skin_albedo(head, offsets, texture_size, seed, dots)
+        albedo = skin.albedo(offsets)
         scan = make_scan(head, offsets, albedo, faces=scan_faces, texture_size=texture_size,
                          rng=np.random.default_rng([seed, index]), noise_mm=noise_mm, locator=locator)
         _write_obj(out / "scans" / f"{name}.obj", scan.vertices, scan.faces, scan.uv, texture=f"{name}.png")
@@ -104,7 +106,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         np.savez_compressed(out / "truth" / "scans" / f"{name}.npz", rig_points=rig_points,
                             rig_to_scan=scan.rig_to_scan, marker_names=np.asarray(head.marker_names),
                             markers_rig=markers_rig, markers_scan=markers_scan,
-                            marker_rig_uv=np.asarray([o.mean(0) for o in dots]),
+                            marker_rig_uv=marker_rig_uv,
                             scan_vertex_rig_uv=scan.vertex_rig_uv,
                             injected_degenerate_faces=scan.degenerate_faces,
                             shape_names=np.asarray(sorted(weights), dtype=str),

@@ -18,7 +18,7 @@ from scipy.spatial import Delaunay
 from facerig_usd.samples.heads import SourceHead
 from facerig_usd.samples.raster import interpolate, rasterize
 
-__all__ = ["Scan", "SurfaceLocator", "dot_outlines", "skin_albedo", "make_scan", "vertex_strain", "COARSE_FACES"]
+__all__ = ["Scan", "SurfaceLocator", "SkinTexture", "dot_outlines", "make_scan", "vertex_strain", "COARSE_FACES"]
 
 COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas about this many, subdivide the rest
 
@@ -94,34 +94,38 @@ def dot_outlines(head: SourceHead, radius_mm: float = 1.5, sides: int = 24) -> l
     return result
 
 
-def skin_albedo(head: SourceHead, offsets: np.ndarray, size: int, seed: int,
-                dots: list[np.ndarray] | None = None) -> np.ndarray:
-    """The expression's diffuse albedo in rig UVs: skin, melanin, pores, wrinkles and blood flow from strain,
-    painted marker dots (outlines from :func:`dot_outlines`). Lighting-free: the truth a perfect projection
-    would recover."""
-    rng = np.random.default_rng(seed)  # the skin itself is the same on every scan: seed by actor, not scan
-    base = np.array([0.72, 0.52, 0.42], np.float32)
-    melanin = 0.06 * _smooth_noise(rng, size, 0.03)
-    pores = np.clip(_smooth_noise(rng, size, 0.0007), 1.2, None) - 1.2
-    ids, bary = rasterize(head.tri_uv, size)
-    strain = vertex_strain(head, offsets)
-    strain_tex = interpolate(ids, bary, strain[head.triangles][..., None])[..., 0]
-    compress = np.clip(-strain_tex, 0, 0.6)
-    stretch = np.clip(strain_tex, 0, 0.6)
-    rows = np.arange(size, dtype=np.float32)[:, None] / size
-    wrinkle_phase = _smooth_noise(rng, size, 0.02) * 0.6
-    wrinkles = compress * 0.5 * (0.5 + 0.5 * np.sin(2 * np.pi * 90 * rows + wrinkle_phase))
-    albedo = base[None, None] * (1.0 + melanin[..., None]) - 0.25 * pores[..., None] * base
-    albedo += compress[..., None] * np.array([0.10, -0.08, -0.06])          # blood pooled where compressed
-    albedo += stretch[..., None] * np.array([0.10, 0.10, 0.10])             # paler where stretched
-    albedo -= wrinkles[..., None] * np.array([0.20, 0.20, 0.18])
-    if dots:
-        paint = np.zeros((size, size), np.float32)
-        polygons = [np.round(np.stack([o[:, 0] * size - 0.5, (1 - o[:, 1]) * size - 0.5], 1) * 16).astype(np.int32)
-                    for o in dots]
-        cv2.fillPoly(paint, polygons, 1.0, cv2.LINE_AA, 4)
-        albedo = albedo * (1 - paint[..., None]) + paint[..., None] * np.array([0.05, 0.08, 0.05])
-    return np.clip(albedo, 0, 1).astype(np.float32)
+class SkinTexture:
+    """The actor's diffuse albedo in rig UVs, per expression: skin tone, melanin, pores, painted marker dots
+    (outlines from :func:`dot_outlines`), and from each expression's strain against the neutral, wrinkles and
+    blood flow (redder where compressed, paler where stretched). Lighting-free: the truth a perfect projection
+    would recover. What does not depend on the expression is made once per actor."""
+
+    def __init__(self, head: SourceHead, size: int, seed: int, dots: list[np.ndarray] | None = None) -> None:
+        rng = np.random.default_rng(seed)  # the skin is the actor's: seeded by the session, not by the scan
+        self.head, self.size = head, size
+        base = np.array([0.72, 0.52, 0.42], np.float32)
+        melanin = 0.06 * _smooth_noise(rng, size, 0.03)
+        pores = np.clip(_smooth_noise(rng, size, 0.0007), 1.2, None) - 1.2
+        self.skin = base[None, None] * (1.0 + melanin[..., None]) - 0.25 * pores[..., None] * base
+        rows = np.arange(size, dtype=np.float32)[:, None] / size
+        self.wrinkle_pattern = 0.5 + 0.5 * np.sin(2 * np.pi * 90 * rows + _smooth_noise(rng, size, 0.02) * 0.6)
+        self.ids, self.bary = rasterize(head.tri_uv, size)
+        self.paint = np.zeros((size, size), np.float32)
+        if dots:
+            polygons = [np.round(np.stack([o[:, 0] * size - 0.5, (1 - o[:, 1]) * size - 0.5], 1) * 16
+                                 ).astype(np.int32) for o in dots]
+            cv2.fillPoly(self.paint, polygons, 1.0, cv2.LINE_AA, 4)
+
+    def albedo(self, offsets: np.ndarray) -> np.ndarray:
+        strain = vertex_strain(self.head, offsets)
+        strain_tex = interpolate(self.ids, self.bary, strain[self.head.triangles][..., None])[..., 0]
+        compress = np.clip(-strain_tex, 0, 0.6)[..., None]
+        stretch = np.clip(strain_tex, 0, 0.6)[..., None]
+        albedo = self.skin + compress * np.array([0.10, -0.08, -0.06]) + stretch * np.array([0.10, 0.10, 0.10])
+        albedo -= (compress[..., 0] * 0.5 * self.wrinkle_pattern)[..., None] * np.array([0.20, 0.20, 0.18])
+        paint = self.paint[..., None]
+        albedo = albedo * (1 - paint) + paint * np.array([0.05, 0.08, 0.05])
+        return np.clip(albedo, 0, 1).astype(np.float32)
 
 
 def uv_charts(head: SourceHead) -> np.ndarray:
