@@ -52,7 +52,8 @@ def _cmd_samples_make(args: argparse.Namespace) -> int:
 
     path = make_session(args.out, source=args.source, ict_dir=args.ict_dir, scans=args.scans,
                         scan_faces=args.scan_faces, texture_size=args.texture_size, takes=args.takes,
-                        frames=args.frames, seed=args.seed, noise_mm=args.noise_mm, progress=_progress)
+                        frames=args.frames, seed=args.seed, noise_mm=args.noise_mm, overwrite=args.overwrite,
+                        progress=_progress)
     print(path)
     return 0
 
@@ -114,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--noise-mm", type=float, default=0.05, help="scan noise in mm (default 0.05)")
     make.add_argument("--seed", type=int, default=0)
     make.add_argument("--out", type=Path, required=True, help="session folder to create")
+    make.add_argument("--overwrite", action="store_true", help="replace a session made here before")
     make.set_defaults(run=_cmd_samples_make)
     preview = samples_sub.add_parser(
         "preview", help="write a PNG contact sheet of a session's scans",

@@ -99,7 +99,7 @@ def test_true_uv_map_carries_dots_onto_marker_sites(session):
     rig_uv = texel_map[rows, cols, :2][covered]
     from scipy.spatial import cKDTree
 
-    distance, _ = cKDTree(truth["marker_rig_uv"]).query(rig_uv)
+    distance, _ = cKDTree(truth["marker_rig_uv"][truth["marker_painted"]]).query(rig_uv)
     dot_radius_uv = 1.5 / 415.0  # 1.5 mm dots; the procedural UVs span about 415 mm around the head
     assert np.median(distance) < 0.5 * dot_radius_uv
     assert np.mean(distance < 2 * dot_radius_uv) > 0.9
@@ -143,6 +143,15 @@ def test_refuses_to_overwrite_a_session(session):
         make_session(session)
 
 
+def test_overwrite_replaces_only_sessions(tmp_path):
+    folder = tmp_path / "notes"
+    folder.mkdir()
+    (folder / "keep.txt").write_text("mine")
+    with pytest.raises(FaceRigError, match="folder is not empty and holds no session"):
+        make_session(folder, overwrite=True, scans=1, scan_faces=2000, texture_size=64, frames=5)
+    assert (folder / "keep.txt").read_text() == "mine"
+
+
 @pytest.mark.heavy
 @pytest.mark.skipif(not ICT_DIR.exists(), reason="ICT-FaceKit not in ../shared")
 def test_ict_session_truth(tmp_path):
@@ -154,3 +163,15 @@ def test_ict_session_truth(tmp_path):
     assert covered.mean() > 0.8  # the head-and-neck region loses more to the neck cut, ears and nostrils
     assert np.median(distance[covered]) < NOISE_MM
     assert len(truth["marker_names"]) == 150
+
+
+def test_preview_contact_sheet(session, tmp_path):
+    from facerig_usd.samples.preview import contact_sheet
+
+    path = contact_sheet(session, tmp_path / "sheet.png", tile=96)
+    sheet = cv2.imread(str(path))
+    assert sheet.shape == (3 * 96, 3 * 96, 3)  # one row per scan: render, render with markers, texture
+    render = sheet[:96, :96].astype(float)
+    assert (render.std(axis=2) + render.mean(axis=2) > 60).mean() > 0.2  # the head covers the render
+    crosses = sheet[:96, 96:192].astype(int)
+    assert ((crosses[..., 1] > 200) & (crosses[..., 0] < 100)).sum() > 50  # green marker crosses

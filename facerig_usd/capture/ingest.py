@@ -154,6 +154,10 @@ def _write_rig(session: Session, actor_dir: Path, scale: float) -> None:
         locators.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(points[ids].astype(np.float32)))
         locators.GetAttribute("vertexIndices").Set(Vt.IntArray.FromNumpy(ids.astype(np.int32)))
         locators.GetAttribute("source").Set("rig")
+        unknown = sorted(set(session.rigid_markers) - set(markers))
+        if unknown:
+            raise FaceRigError(f"{session.path}: rig.rigid_markers names {unknown}, which are not marker sites")
+        locators.GetAttribute("rigidNames").Set(session.rigid_markers)
 
 
 def _write_scan(session: Session, scan, actor_dir: Path, scale: float):

@@ -41,6 +41,8 @@ class Session:
     rig_mesh: Path
     rig_markers: Path
     rig_regions: Path | None
+    rigid_markers: list[str]
+    dot_radius: float
     scans: list[ScanEntry]
     takes: list[TakeEntry]
 
@@ -102,4 +104,5 @@ def read_manifest(path: Path | str) -> Session:
     return Session(path, str(data.get("actor", root.name)), units, int(capture.get("cameras", 0)),
                    tuple(capture.get("resolution", (0, 0))), _file(root, path, "rig.mesh", rig.get("mesh")),
                    _file(root, path, "rig.markers", rig.get("markers")),
-                   _file(root, path, "rig.regions", rig.get("regions"), required=False), scans, takes)
+                   _file(root, path, "rig.regions", rig.get("regions"), required=False),
+                   [str(n) for n in rig.get("rigid_markers", [])], float(rig.get("dot_radius", 1.5)), scans, takes)

@@ -34,6 +34,15 @@ class SourceHead:
     expressions: dict[str, dict[str, float]] = field(default_factory=dict)  # expression -> shape weights
     facs: dict[str, list[str]] = field(default_factory=dict)
     hole_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # where photogrammetry fails
+    painted: np.ndarray | None = None  # (M,) which marker sites carry a painted dot (default: all)
+    rigid: np.ndarray | None = None    # (M,) marker sites on rigid anatomy (default: those no shape moves)
+
+    def __post_init__(self) -> None:
+        if self.painted is None:
+            self.painted = np.ones(len(self.marker_vertices), bool)
+        if self.rigid is None:
+            motion = np.max([np.linalg.norm(s[self.marker_vertices], axis=1) for s in self.shapes.values()], axis=0)
+            self.rigid = motion < 0.05
 
     def expression_offsets(self, weights: dict[str, float]) -> np.ndarray:
         out = np.zeros_like(self.vertices)
@@ -220,9 +229,19 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
         shapes[name] = _read_positions_gz(shape_path)[:keep] * 10.0 - pts
     landmarks = np.asarray(indices["idx_to_landmark_verts"], dtype=np.int64)
     chosen = list(dict.fromkeys(int(v) for v in landmarks))
-    face = np.arange(9409)
+    # sites on the skull, which no expression moves, for the rigid pre-alignment (the model's rigid vertices)
+    static = np.asarray(indices["idx_to_rigid_verts"], dtype=np.int64)
+    static = static[static < keep]
+    still = np.max([np.linalg.norm(shape[static], axis=1) for shape in shapes.values()], axis=0) < 1e-3
+    static = static[still & (pts[static, 1] > -60.0)]
+    rigid_ids = [int(static[np.argmax(pts[static, 1])])]
+    for _ in range(7):
+        gap = np.min(np.linalg.norm(pts[static][:, None] - pts[rigid_ids][None], axis=2), axis=1)
+        rigid_ids.append(int(static[np.argmax(gap)]))
+    chosen += [v for v in rigid_ids if v not in chosen]
+    face = np.arange(6706)  # the narrow face area of the model's documentation
     # extra sites by farthest-point sampling over the face; below the jaw is sampled twice as densely
-    below = face[pts[face, 1] < pts[landmarks[8], 1] + 10.0]
+    below = np.flatnonzero((pts[:9409, 1] < pts[landmarks[8], 1] + 5.0) & (pts[:9409, 2] > pts[landmarks[8], 2] - 60))
     for pool, count in ((face, marker_count - len(chosen) - 30), (below, 30)):
         dist = np.min(np.linalg.norm(pts[pool][:, None] - pts[chosen][None], axis=2), axis=1)
         for _ in range(max(count, 0)):
@@ -231,6 +250,7 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
             dist = np.minimum(dist, np.linalg.norm(pts[pool] - pts[pool[best]], axis=1))
     markers = np.asarray(chosen)
     names = [f"lm{i:02d}" if i < len(landmarks) else f"m{i:03d}" for i in range(len(markers))]
+    rigid = np.isin(markers, rigid_ids)
     lm = pts[landmarks]
     centres = np.array([
         lm[17:27].mean(0) + [0, 25, 0],              # forehead and brows
@@ -255,5 +275,15 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
         outer = pts[rim[np.argmax(side * pts[rim, 0])]]
         ears |= np.linalg.norm(pts - (outer - [side * 8.0, 0.0, 0.0]), axis=1) < 12.0
     holes = np.flatnonzero(nostrils | ears)
+    # dots are painted where a make-up artist can: not on the eyelid margins or inside the lips (landmarks
+    # 36-47, 60-67), and never closer than 6 mm, so that no two dots run into each other
+    painted = np.zeros(len(markers), bool)
+    unpaintable = set(range(36, 48)) | set(range(60, 68))
+    for i in range(len(markers)):
+        if i in unpaintable:
+            continue
+        placed = markers[painted]
+        if len(placed) == 0 or np.min(np.linalg.norm(pts[placed] - pts[markers[i]], axis=1)) >= 6.0:
+            painted[i] = True
     return SourceHead("ict", pts, tris, tri_uv, names, markers, regions, shapes, dict(ICT_COMBINATIONS),
-                      dict(ICT_FACS), holes)
+                      dict(ICT_FACS), holes, painted, rigid)

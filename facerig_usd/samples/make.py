@@ -5,6 +5,7 @@ Scans are made and written one at a time, so a session of many dense scans never
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -59,12 +60,19 @@ def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarr
 
 def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None = None, scans: int = 6,
                  scan_faces: int = 50_000, texture_size: int = 512, takes: int = 1, frames: int = 120,
-                 seed: int = 0, noise_mm: float = 0.05, fps: float = 30.0,
+                 seed: int = 0, noise_mm: float = 0.05, fps: float = 30.0, overwrite: bool = False,
                  progress: Callable[[str], None] | None = None) -> Path:
-    """Write a session to ``out``; returns the manifest path. Same arguments, same bytes."""
+    """Write a session to ``out``; returns the manifest path. Same arguments, same bytes.
+
+    ``overwrite`` replaces a session folder made before (one holding a session.json), never another folder."""
     out = Path(out)
     if (out / MANIFEST_NAME).exists():
-        raise FaceRigError(f"{out / MANIFEST_NAME}: a session already exists here; choose another --out")
+        if not overwrite:
+            raise FaceRigError(f"{out / MANIFEST_NAME}: a session already exists here; choose another --out "
+                               "or pass --overwrite")
+        shutil.rmtree(out)
+    elif out.exists() and any(out.iterdir()):
+        raise FaceRigError(f"{out}: folder is not empty and holds no session; choose another --out")
     if source not in ("procedural", "ict"):
         raise FaceRigError(f"unknown source '{source}' (procedural or ict)")
     head = procedural_head() if source == "procedural" else ict_head(ict_dir)
@@ -84,7 +92,8 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
 
     dots = dot_outlines(head)
-    marker_rig_uv = np.asarray([outline.mean(0) for outline in dots])
+    marker_rig_uv = np.full((len(head.marker_vertices), 2), np.nan)
+    marker_rig_uv[head.painted] = [outline.mean(0) for outline in dots]
     skin = SkinTexture(head, texture_size, seed, dots)
     locator = SurfaceLocator(head)
     expression_names = ["neutral"] + list(head.expressions)[: scans - 1]
@@ -106,7 +115,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         np.savez_compressed(out / "truth" / "scans" / f"{name}.npz", rig_points=rig_points,
                             rig_to_scan=scan.rig_to_scan, marker_names=np.asarray(head.marker_names),
                             markers_rig=markers_rig, markers_scan=markers_scan,
-                            marker_rig_uv=marker_rig_uv,
+                            marker_rig_uv=marker_rig_uv, marker_painted=head.painted,
                             scan_vertex_rig_uv=scan.vertex_rig_uv,
                             injected_degenerate_faces=scan.degenerate_faces,
                             shape_names=np.asarray(sorted(weights), dtype=str),
@@ -132,7 +141,9 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         "format": "facerig-session", "version": MANIFEST_VERSION,
         "actor": f"synthetic {source} actor (seed {seed})", "units": "mm",
         "capture": {"cameras": 48, "resolution": [5184, 3456]},
-        "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "regions": "rig/regions.npz"},
+        "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "regions": "rig/regions.npz",
+                "rigid_markers": [n for n, r in zip(head.marker_names, head.rigid) if r],
+                "dot_radius": 1.5},
         "scans": scan_entries, "takes": take_entries,
         "generator": {"source": source, "seed": seed, "scan_faces": scan_faces, "texture_size": texture_size,
                       "noise_mm": noise_mm},
