@@ -99,7 +99,7 @@ def test_true_uv_map_carries_dots_onto_marker_sites(session):
     rig_uv = texel_map[rows, cols, :2][covered]
     from scipy.spatial import cKDTree
 
-    distance, _ = cKDTree(truth["marker_rig_uv"][truth["marker_painted"]]).query(rig_uv)
+    distance, _ = cKDTree(truth["marker_rig_uv"]).query(rig_uv)
     dot_radius_uv = 1.5 / 415.0  # 1.5 mm dots; the procedural UVs span about 415 mm around the head
     assert np.median(distance) < 0.5 * dot_radius_uv
     assert np.mean(distance < 2 * dot_radius_uv) > 0.9
@@ -162,7 +162,8 @@ def test_ict_session_truth(tmp_path):
     covered = distance < 1.0
     assert covered.mean() > 0.8  # the head-and-neck region loses more to the neck cut, ears and nostrils
     assert np.median(distance[covered]) < NOISE_MM
-    assert len(truth["marker_names"]) == 150
+    joints = json.loads((out / "rig" / "joints.json").read_text())
+    assert len(truth["marker_names"]) + len(joints) == 150  # dots, and joint sites where no dot can be painted
 
 
 def test_preview_contact_sheet(session, tmp_path):

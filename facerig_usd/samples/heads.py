@@ -34,12 +34,10 @@ class SourceHead:
     expressions: dict[str, dict[str, float]] = field(default_factory=dict)  # expression -> shape weights
     facs: dict[str, list[str]] = field(default_factory=dict)
     hole_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # where photogrammetry fails
-    painted: np.ndarray | None = None  # (M,) which marker sites carry a painted dot (default: all)
     rigid: np.ndarray | None = None    # (M,) marker sites on rigid anatomy (default: those no shape moves)
+    joint_sites: dict[str, int] = field(default_factory=dict)  # extra joint sites without a dot (inner lips)
 
     def __post_init__(self) -> None:
-        if self.painted is None:
-            self.painted = np.ones(len(self.marker_vertices), bool)
         if self.rigid is None:
             motion = np.max([np.linalg.norm(s[self.marker_vertices], axis=1) for s in self.shapes.values()], axis=0)
             self.rigid = motion < 0.05
@@ -276,7 +274,7 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
         ears |= np.linalg.norm(pts - (outer - [side * 8.0, 0.0, 0.0]), axis=1) < 12.0
     holes = np.flatnonzero(nostrils | ears)
     # dots are painted where a make-up artist can: not on the eyelid margins or inside the lips (landmarks
-    # 36-47, 60-67), and never closer than 6 mm, so that no two dots run into each other
+    # 36-47, 60-67: those become extra joint sites without a dot), and never closer than 6 mm
     painted = np.zeros(len(markers), bool)
     unpaintable = set(range(36, 48)) | set(range(60, 68))
     for i in range(len(markers)):
@@ -285,5 +283,8 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
         placed = markers[painted]
         if len(placed) == 0 or np.min(np.linalg.norm(pts[placed] - pts[markers[i]], axis=1)) >= 6.0:
             painted[i] = True
+    joint_sites = {names[i]: int(markers[i]) for i in np.flatnonzero(~painted)}
+    names = [n for n, p in zip(names, painted) if p]
+    markers, rigid = markers[painted], rigid[painted]
     return SourceHead("ict", pts, tris, tri_uv, names, markers, regions, shapes, dict(ICT_COMBINATIONS),
-                      dict(ICT_FACS), holes, painted, rigid)
+                      dict(ICT_FACS), holes, rigid, joint_sites)

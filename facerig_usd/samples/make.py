@@ -89,11 +89,11 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
                np.arange(len(corner_uv)).reshape(-1, 3))
     (out / "rig" / "markers.json").write_text(json.dumps(
         {name: int(v) for name, v in zip(head.marker_names, head.marker_vertices)}, indent=1) + "\n")
+    (out / "rig" / "joints.json").write_text(json.dumps(head.joint_sites, indent=1) + "\n")
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
 
     dots = dot_outlines(head)
-    marker_rig_uv = np.full((len(head.marker_vertices), 2), np.nan)
-    marker_rig_uv[head.painted] = [outline.mean(0) for outline in dots]
+    marker_rig_uv = np.asarray([outline.mean(0) for outline in dots])
     skin = SkinTexture(head, texture_size, seed, dots)
     locator = SurfaceLocator(head)
     expression_names = ["neutral"] + list(head.expressions)[: scans - 1]
@@ -115,7 +115,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         np.savez_compressed(out / "truth" / "scans" / f"{name}.npz", rig_points=rig_points,
                             rig_to_scan=scan.rig_to_scan, marker_names=np.asarray(head.marker_names),
                             markers_rig=markers_rig, markers_scan=markers_scan,
-                            marker_rig_uv=marker_rig_uv, marker_painted=head.painted,
+                            marker_rig_uv=marker_rig_uv,
                             scan_vertex_rig_uv=scan.vertex_rig_uv,
                             injected_degenerate_faces=scan.degenerate_faces,
                             shape_names=np.asarray(sorted(weights), dtype=str),
@@ -141,7 +141,8 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         "format": "facerig-session", "version": MANIFEST_VERSION,
         "actor": f"synthetic {source} actor (seed {seed})", "units": "mm",
         "capture": {"cameras": 48, "resolution": [5184, 3456]},
-        "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "regions": "rig/regions.npz",
+        "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "joints": "rig/joints.json",
+                "regions": "rig/regions.npz",
                 "rigid_markers": [n for n, r in zip(head.marker_names, head.rigid) if r],
                 "dot_radius": 1.5},
         "scans": scan_entries, "takes": take_entries,

@@ -67,14 +67,14 @@ def _uv_jacobian(points: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def dot_outlines(head: SourceHead, radius_mm: float = 1.5, sides: int = 24) -> list[np.ndarray]:
-    """Each painted marker dot's outline in rig UVs (``head.painted`` sites, in order): a circle of ``radius_mm`` on the skin, mapped through the UV
+    """Each marker dot's outline in rig UVs (in marker order): a circle of ``radius_mm`` on the skin, mapped through the UV
     Jacobian at the marker site (an ellipse where the UVs stretch). Of the triangles around the site, the one
     with the median stretch is used, and a site stretched beyond three times the typical one gets a round dot,
     so a sliver or a UV seam cannot smear a dot across the map."""
     outlines = []
     angles = np.linspace(0, 2 * np.pi, sides, endpoint=False)
     circle = radius_mm * np.stack([np.cos(angles), np.sin(angles)])
-    for vertex in head.marker_vertices[head.painted]:
+    for vertex in head.marker_vertices:
         candidates = []
         for tri in np.flatnonzero((head.triangles == vertex).any(axis=1)):
             corner = list(head.triangles[tri]).index(vertex)
