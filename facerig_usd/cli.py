@@ -11,6 +11,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from facerig_usd import __version__
 from facerig_usd.errors import FaceRigError
 
@@ -75,6 +77,31 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     return 1 if problems else 0
 
 
+def _cmd_align(args: argparse.Namespace) -> int:
+    from facerig_usd.align.stage_tool import align_actor
+
+    results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius, progress=_progress)
+    for name, result in results.items():
+        stats = result.result
+        finite = stats.residual[np.isfinite(stats.residual)]
+        print(f"{name}: {int((result.labels >= 0).sum())}/{len(result.labels)} locators ({result.locator_source}), "
+              f"{stats.iterations} iterations, residual mean {finite.mean():.3f} p95 {np.percentile(finite, 95):.3f}, "
+              f"locked {stats.locked.mean():.0%}")
+        for warning in result.warnings:
+            print(f"facerig: warning: {warning}", file=sys.stderr)
+    for problem in problems:
+        print(f"facerig: error: {problem}", file=sys.stderr)
+    return 1 if problems else 0
+
+
+def _cmd_regions(args: argparse.Namespace) -> int:
+    from facerig_usd.align.stage_tool import write_regions
+
+    names = write_regions(args.actor, count=args.count, replace=args.replace)
+    print(f"{len(names)} regions: {', '.join(names)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerig",
@@ -135,6 +162,27 @@ def build_parser() -> argparse.ArgumentParser:
     ingest.add_argument("-o", "--output", type=Path, required=True, help="actor folder to write")
     ingest.add_argument("--overwrite", action="store_true", help="replace an existing actor's layers")
     ingest.set_defaults(run=_cmd_ingest)
+
+    align = sub.add_parser(
+        "align", help="fit the base mesh to every scan and write the aligned shapes and blendshapes",
+        description="Find each scan's locators (its painted dots, or the manifest's marker positions), pre-align "
+                    "it rigidly, then loop SolveForLocators / LockToScan / RelaxMesh. Writes layers/align/<scan>.usda "
+                    "per scan and layers/shapes.usda (joint rig, blendshapes). A scan that fails is reported and "
+                    "the others still aligned; the exit status is then 1.")
+    align.add_argument("actor", type=Path, help="actor folder")
+    align.add_argument("--scans", nargs="+", metavar="SCAN", help="align only these scans (default: all)")
+    align.add_argument("--dot-radius", type=float, default=None,
+                       help="radius of the painted dots in stage units (default: 1.5 mm)")
+    align.set_defaults(run=_cmd_align)
+
+    regions = sub.add_parser(
+        "regions", help="make smooth face regions from the marker sites, for a rig without painted regions",
+        description="Cluster the marker sites into regions and give every vertex smooth weights that sum to one; "
+                    "writes layers/regions.usda.")
+    regions.add_argument("actor", type=Path, help="actor folder")
+    regions.add_argument("--count", type=int, default=8, help="number of regions (default 8, as in the talk)")
+    regions.add_argument("--replace", action="store_true", help="replace the rig's own regions")
+    regions.set_defaults(run=_cmd_regions)
     return parser
 
 

@@ -26,7 +26,7 @@ def summarize(path: str | Path) -> dict:
         "metersPerUnit": UsdGeom.GetStageMetersPerUnit(stage),
         "upAxis": str(UsdGeom.GetStageUpAxis(stage)),
         "timeCodesPerSecond": stage.GetTimeCodesPerSecond(),
-        "layers": [], "scans": [], "blendShapes": {}, "regions": {}, "pcaBases": [], "takes": [],
+        "layers": [], "scans": [], "aligned": [], "blendShapes": {}, "regions": {}, "pcaBases": [], "takes": [],
     }
     for sub in stage.GetRootLayer().subLayerPaths:
         prov = layer_provenance(Path(stage.GetRootLayer().ComputeAbsolutePath(sub))) or {}
@@ -39,6 +39,9 @@ def summarize(path: str | Path) -> dict:
                 "neutral": bool(prim.GetAttribute("faceRig:scan:isNeutral").Get()),
                 "triangles": prim.GetAttribute("faceRig:scan:triangleCount").Get(),
             })
+        if prim.HasAPI("FaceRigAlignmentAPI"):
+            summary["aligned"].append({"path": str(prim.GetPath()),
+                                       "meanResidual": prim.GetAttribute("faceRig:alignment:meanResidual").Get()})
         if prim.IsA(UsdGeom.Mesh):
             names = UsdSkel.BindingAPI(prim).GetBlendShapesAttr().Get()
             if names:
@@ -70,6 +73,9 @@ def _text(s: dict) -> str:
     lines.append(f"  scans: {len(s['scans'])}" + (f" (neutral: {neutral[0]}; " if neutral else " (")
                  + ", ".join(x["expression"] for x in s["scans"] if not x["neutral"]) + ")" if s["scans"]
                  else "  scans: none")
+    if s["aligned"]:
+        lines.append(f"  aligned shapes: {len(s['aligned'])} (" + ", ".join(
+            f"{Path(a['path']).name} {a['meanResidual']:.3f}" for a in s["aligned"]) + " mean residual)")
     for mesh, names in s["blendShapes"].items():
         lines.append(f"  blendshapes on {mesh}: {len(names)} ({', '.join(names)})")
     for mesh, names in s["regions"].items():

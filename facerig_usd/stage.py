@@ -36,7 +36,7 @@ __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "create_actor", "open_acto
 
 ROOT_LAYER = "actor.usda"
 ACTOR_PRIM = "/Actor"
-STAGE_ORDER = ("ingest", "rig", "align", "shapes", "maps", "compress", "solve", "render")
+STAGE_ORDER = ("ingest", "rig", "regions", "align", "shapes", "maps", "compress", "solve", "render")
 """Pipeline order; a later stage's layer is stronger, so it may refine what an earlier one wrote."""
 
 
@@ -57,10 +57,15 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def stage_layer_path(actor_dir: Path, stage_name: str) -> Path:
+def stage_layer_path(actor_dir: Path, stage_name: str, part: str | None = None) -> Path:
+    """``layers/<stage>.usda``, or ``layers/<stage>/<part>.usda`` for one part of a stage (one scan's layer)."""
     if stage_name not in STAGE_ORDER:
         raise FaceRigError(f"unknown pipeline stage '{stage_name}' (known: {', '.join(STAGE_ORDER)})")
-    return resolve_inside(actor_dir, f"layers/{stage_name}.usda")
+    if part is None:
+        return resolve_inside(actor_dir, f"layers/{stage_name}.usda")
+    if not part.isidentifier():
+        raise FaceRigError(f"'{part}' cannot name a layer: use letters, digits and _")
+    return resolve_inside(actor_dir, f"layers/{stage_name}/{part}.usda")
 
 
 def actor_dir_of(stage: Usd.Stage) -> Path:
@@ -211,18 +216,40 @@ def _layer_stage(stage_name: str, template: Sdf.Layer | None) -> Iterator[Usd.St
     yield Usd.Stage.Open(layer, Usd.Stage.LoadNone)
 
 
+def _register_part(actor_dir: Path, stage_name: str, part: str) -> None:
+    """Make ``layers/<stage>.usda`` an index that sublayers ``layers/<stage>/<part>.usda`` (parts sorted)."""
+    index_path = stage_layer_path(actor_dir, stage_name)
+    existing = Sdf.Layer.FindOrOpen(str(index_path)) if index_path.exists() else None
+    entry = f"./{stage_name}/{part}.usda"
+    paths = list(existing.subLayerPaths) if existing is not None else []
+    if entry not in paths or existing is None:
+        template = Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER))
+        index = Sdf.Layer.CreateAnonymous(".usda")
+        _set_stage_metadata(index, template.pseudoRoot.GetInfo(UsdGeom.Tokens.upAxis) or "Y",
+                            template.pseudoRoot.GetInfo(UsdGeom.Tokens.metersPerUnit) or 0.01,
+                            template.timeCodesPerSecond)
+        index.subLayerPaths = sorted(set(paths) | {entry})
+        index.customLayerData = {"faceRig": _provenance(stage_name, {"index": True}, {})}
+        _atomic_export(index, index_path)
+        if existing is not None:
+            existing.Reload()
+    _register_sublayer(actor_dir, stage_name)
+
+
 @contextlib.contextmanager
 def write_layer(actor_dir: Path, stage_name: str, *, parameters: Mapping | None = None,
-                inputs: Mapping[str, Path] | None = None) -> Iterator[Usd.Stage]:
+                inputs: Mapping[str, Path] | None = None, part: str | None = None) -> Iterator[Usd.Stage]:
     """Build the layer of one pipeline stage and replace ``layers/<stage>.usda`` atomically on success.
 
     Yields a stage on an empty in-memory layer with the actor's metadata; author ``over``/``def`` prims under
     ``/Actor`` there. Read inputs from :func:`open_actor`. Nothing is written if the block raises.
     ``inputs`` maps a name to an input file whose hash goes into the provenance (default: every stage layer
     the root composes before this one; not the root itself, whose sublayer list changes as stages run).
+    ``part`` writes ``layers/<stage>/<part>.usda`` instead, composed by the stage's index layer, so that a stage
+    working per scan can rerun one scan without touching the others.
     """
     actor_dir = Path(actor_dir)
-    destination = stage_layer_path(actor_dir, stage_name)
+    destination = stage_layer_path(actor_dir, stage_name, part)
     root_path = actor_dir / ROOT_LAYER
     template = Sdf.Layer.FindOrOpen(str(root_path)) if root_path.exists() else None
     if template is None:
@@ -240,7 +267,10 @@ def write_layer(actor_dir: Path, stage_name: str, *, parameters: Mapping | None 
         data["faceRig"] = _provenance(stage_name, parameters or {}, inputs)
         layer.customLayerData = data
         _atomic_export(layer, destination)
-    _register_sublayer(actor_dir, stage_name)
+    if part is None:
+        _register_sublayer(actor_dir, stage_name)
+    else:
+        _register_part(actor_dir, stage_name, part)
 
 
 @contextlib.contextmanager

@@ -158,6 +158,16 @@ def _write_rig(session: Session, actor_dir: Path, scale: float) -> None:
         if unknown:
             raise FaceRigError(f"{session.path}: rig.rigid_markers names {unknown}, which are not marker sites")
         locators.GetAttribute("rigidNames").Set(session.rigid_markers)
+        if session.rig_joints is not None:
+            joints = json.loads(session.rig_joints.read_text())
+            if any(not 0 <= int(v) < len(points) for v in joints.values()):
+                raise FaceRigError(f"{session.rig_joints}: a joint site names a vertex outside the base mesh")
+            extra = stage.DefinePrim("/Actor/Rig/JointSites", "FaceRigLocatorSet")
+            ids = np.asarray([int(v) for v in joints.values()], dtype=np.int64).reshape(-1)
+            extra.GetAttribute("names").Set(list(joints))
+            extra.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(points[ids].astype(np.float32).reshape(-1, 3)))
+            extra.GetAttribute("vertexIndices").Set(Vt.IntArray.FromNumpy(ids.astype(np.int32)))
+            extra.GetAttribute("source").Set("rig")
 
 
 def _write_scan(session: Session, scan, actor_dir: Path, scale: float):

@@ -41,6 +41,7 @@ class Session:
     rig_mesh: Path
     rig_markers: Path
     rig_regions: Path | None
+    rig_joints: Path | None
     rigid_markers: list[str]
     dot_radius: float
     scans: list[ScanEntry]
@@ -105,4 +106,5 @@ def read_manifest(path: Path | str) -> Session:
                    tuple(capture.get("resolution", (0, 0))), _file(root, path, "rig.mesh", rig.get("mesh")),
                    _file(root, path, "rig.markers", rig.get("markers")),
                    _file(root, path, "rig.regions", rig.get("regions"), required=False),
+                   _file(root, path, "rig.joints", rig.get("joints"), required=False),
                    [str(n) for n in rig.get("rigid_markers", [])], float(rig.get("dot_radius", 1.5)), scans, takes)

@@ -100,7 +100,8 @@ class SkinTexture:
     blood flow (redder where compressed, paler where stretched). Lighting-free: the truth a perfect projection
     would recover. What does not depend on the expression is made once per actor."""
 
-    def __init__(self, head: SourceHead, size: int, seed: int, dots: list[np.ndarray] | None = None) -> None:
+    def __init__(self, head: SourceHead, size: int, seed: int, dots: list[np.ndarray] | None = None,
+                 dot_radius_mm: float = 1.5) -> None:
         rng = np.random.default_rng(seed)  # the skin is the actor's: seeded by the session, not by the scan
         self.head, self.size = head, size
         base = np.array([0.72, 0.52, 0.42], np.float32)
@@ -112,9 +113,27 @@ class SkinTexture:
         self.ids, self.bary = rasterize(head.tri_uv, size)
         self.paint = np.zeros((size, size), np.float32)
         if dots:
-            polygons = [np.round(np.stack([o[:, 0] * size - 0.5, (1 - o[:, 1]) * size - 0.5], 1) * 16
-                                 ).astype(np.int32) for o in dots]
-            cv2.fillPoly(self.paint, polygons, 1.0, cv2.LINE_AA, 4)
+            self._paint_dots(dots, dot_radius_mm)
+
+    def _paint_dots(self, dots: list[np.ndarray], radius: float) -> None:
+        """Paint each dot where the skin is within ``radius`` of its site, measured on the neutral surface, so
+        dots are round on the skin whatever the UVs do; the outlines only bound the texels to look at."""
+        size, head = self.size, self.head
+        for vertex, outline in zip(head.marker_vertices, dots):
+            lo = np.floor(np.stack([outline[:, 0].min(), 1 - outline[:, 1].max()]) * size).astype(int) - 3
+            hi = np.ceil(np.stack([outline[:, 0].max(), 1 - outline[:, 1].min()]) * size).astype(int) + 3
+            (c0, r0), (c1, r1) = np.clip(lo, 0, size - 1), np.clip(hi, 0, size - 1)
+            ids = self.ids[r0:r1 + 1, c0:c1 + 1]
+            bary = self.bary[r0:r1 + 1, c0:c1 + 1]
+            inside = ids >= 0
+            corners = head.vertices[head.triangles[ids[inside]]]
+            points = (corners * bary[inside][..., None]).sum(1)
+            distance = np.linalg.norm(points - head.vertices[vertex], axis=1)
+            texel = np.sqrt(max(np.ptp(outline[:, 0]) * np.ptp(outline[:, 1]), 1e-12)) * size / (2 * radius)
+            coverage = np.zeros(ids.shape, np.float32)
+            coverage[inside] = np.clip((radius - distance) * texel + 0.5, 0, 1)  # antialiased edge
+            window = self.paint[r0:r1 + 1, c0:c1 + 1]
+            np.maximum(window, coverage, out=window)
 
     def albedo(self, offsets: np.ndarray) -> np.ndarray:
         strain = vertex_strain(self.head, offsets)

@@ -1,0 +1,183 @@
+"""Alignment accuracy against the truth, time and memory, with trimesh's non-rigid ICP as the baselines.
+
+    python benchmarks/bench_align.py                  # ICT session, 200k and 2M triangle scans, 2k textures
+    python benchmarks/bench_align.py --faces 200000   # one density
+    python benchmarks/bench_align.py --quick          # a small run (under 2 minutes)
+    python benchmarks/bench_align.py --json           # one JSON object
+
+Error: per scan, the distance in mm from each aligned base-mesh vertex to its true position, over the face
+(ICT's narrow face area, vertices 0-6705, without the eyes and the mouth interior: 10 mm around the eyelid
+joint sites and 6 mm around the inner-lip joint sites, landmarks 36-47 and 60-67; only vertices the scan
+covers). The baselines, trimesh.registration.nricp_sumner and nricp_amberg, get the same scan after
+the same rigid pre-alignment and our labelled locators as landmarks.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+ICT = REPO.parent / "shared" / "data" / "ict-facekit"
+
+
+def _face_mask(session: Path, rig_points: np.ndarray, source: str) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    if source == "ict":
+        joints = json.loads((session / "rig" / "joints.json").read_text())
+        eyes = [v for n, v in joints.items() if n in {f"lm{i}" for i in range(36, 48)}]
+        inner_lips = [v for n, v in joints.items() if n in {f"lm{i}" for i in range(60, 68)}]
+        mask = np.arange(len(rig_points)) < 6706
+        for sites, radius in ((eyes, 10.0), (inner_lips, 6.0)):
+            if sites:
+                mask &= cKDTree(rig_points[sites]).query(rig_points)[0] > radius
+        return mask
+    markers = np.array(list(json.loads((session / "rig" / "markers.json").read_text()).values()))
+    return cKDTree(rig_points[markers]).query(rig_points)[0] < 20.0
+
+
+def _covered(truth_points: np.ndarray, scan_rig: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    from facerig_usd.align.solve import ScanSurface
+
+    return ScanSurface(scan_rig, triangles).closest(truth_points)[2] < 1.0
+
+
+def _errors(points: np.ndarray, truth_points: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    error = np.linalg.norm(points - truth_points, axis=1)[mask]
+    return float(error.mean()), float(np.percentile(error, 95))
+
+
+def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[np.ndarray | None, float, str]]:
+    import trimesh
+    from trimesh import registration
+
+    source = trimesh.Trimesh(rig.points, rig.triangles, process=False)
+    target = trimesh.Trimesh(scan_rig, triangles, process=False)
+    out = {}
+    for name, fn in (("nricp_sumner", registration.nricp_sumner), ("nricp_amberg", registration.nricp_amberg)):
+        start = time.perf_counter()
+        try:
+            result = fn(source, target, source_landmarks=landmarks, target_positions=targets)
+            out[name] = (np.asarray(result), time.perf_counter() - start, "")
+        except Exception as exc:  # noqa: BLE001  (a baseline failing is a result to report)
+            out[name] = (None, time.perf_counter() - start, f"{type(exc).__name__}: {exc}")
+    return out
+
+
+def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path) -> dict:
+    from facerig_usd.align.rigid import apply
+    from facerig_usd.align.stage_tool import align_actor, read_rig
+    from facerig_usd.capture.ingest import clean_faces, ingest, read_mesh
+    from facerig_usd.stage import open_actor
+
+    session, actor = workdir / f"session_{faces}", workdir / f"actor_{faces}"
+    subprocess.run([sys.executable, "-m", "facerig_usd.cli", "samples", "make", "--source", source, "--scans",
+                    str(scans), "--scan-faces", str(faces), "--texture-size", str(texture), "--frames", "5",
+                    "--out", str(session)], check=True, capture_output=True)
+    ingest(session, actor)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    times: dict[str, float] = {}
+    stamps: list[tuple[float, str]] = []
+    start = time.perf_counter()
+    results, problems = align_actor(actor, progress=lambda m: stamps.append((time.perf_counter(), m)))
+    stamps.append((time.perf_counter(), "end"))
+    for (t0, message), (t1, _) in zip(stamps, stamps[1:]):
+        times[message.split()[-1]] = t1 - t0
+    total = time.perf_counter() - start
+    peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
+    rig = read_rig(open_actor(actor, load_payloads=False))
+    mask_face = _face_mask(session, rig.points, source)
+    rows = []
+    for name, result in results.items():
+        truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
+        points, tris, _, _ = read_mesh(session / "scans" / f"{name}.obj")
+        tris = tris[clean_faces(points, tris)]
+        true_rig = apply(np.linalg.inv(truth["rig_to_scan"]), points)
+        mask = mask_face & _covered(truth["rig_points"], true_rig, tris)
+        mean, p95 = _errors(result.points, truth["rig_points"], mask)
+        row = {"scan": name, "triangles": int(len(tris)), "mean_mm": mean, "p95_mm": p95,
+               "seconds": times.get(name, float("nan")),
+               "locators": int((result.labels >= 0).sum()), "sites": int(len(result.labels))}
+        if baselines:
+            good = result.labels >= 0
+            ours_rig = apply(result.scan_to_rig, points)
+            for base, (pts, seconds, error) in _baselines(rig, ours_rig, tris, rig.sites[good],
+                                                          result.locators_rig[result.labels[good]]).items():
+                if pts is None:
+                    row[base] = {"failed": error, "seconds": seconds}
+                else:
+                    b_mean, b_p95 = _errors(pts, truth["rig_points"], mask)
+                    row[base] = {"mean_mm": b_mean, "p95_mm": b_p95, "seconds": seconds}
+        rows.append(row)
+    return {"faces": faces, "texture_size": texture, "source": source, "rows": rows, "problems": problems,
+            "total_seconds": total, "peak_gb": peak}
+
+
+def summarise(run_result: dict) -> dict:
+    rows = run_result["rows"]
+    out = {"faces": run_result["faces"], "mean_mm": max(r["mean_mm"] for r in rows),
+           "p95_mm": max(r["p95_mm"] for r in rows),
+           "seconds_per_scan": float(np.mean([r["seconds"] for r in rows])), "peak_gb": run_result["peak_gb"]}
+    best = None
+    for base in ("nricp_sumner", "nricp_amberg"):
+        ok = [r[base] for r in rows if base in r and "mean_mm" in r[base]]
+        if len(ok) != len(rows):
+            continue
+        candidate = {"baseline": base, "baseline_mean_mm": max(b["mean_mm"] for b in ok),
+                     "baseline_p95_mm": max(b["p95_mm"] for b in ok),
+                     "baseline_seconds_per_scan": float(np.mean([b["seconds"] for b in ok]))}
+        if best is None or candidate["baseline_mean_mm"] < best["baseline_mean_mm"]:
+            best = candidate
+    out.update(best or {"baseline": None})
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--faces", type=int, nargs="+", default=None, help="scan densities (default 200k and 2M)")
+    parser.add_argument("--scans", type=int, default=6, help="scans per session, the neutral included")
+    parser.add_argument("--texture-size", type=int, default=2048)
+    parser.add_argument("--no-baselines", action="store_true", help="skip trimesh's nricp baselines")
+    parser.add_argument("--quick", action="store_true", help="3 scans at 50k triangles, 1k textures")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    source = "ict" if ICT.exists() else "procedural"
+    faces = args.faces or ([50_000] if args.quick else [200_000, 2_000_000])
+    scans, texture = (3, 1024) if args.quick else (args.scans, args.texture_size)
+    report = {"source": source, "runs": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for count in faces:
+            result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp))
+            result["summary"] = summarise(result)
+            report["runs"].append(result)
+            if not args.json:
+                print(f"{source} scans of {count:,} faces, {texture}px textures "
+                      f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s)")
+                print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'mean mm':>8} {'p95 mm':>7} {'s':>6}   "
+                      f"{'sumner mean/p95/s':>20}   {'amberg mean/p95/s':>20}")
+                for r in result["rows"]:
+                    cells = []
+                    for base in ("nricp_sumner", "nricp_amberg"):
+                        b = r.get(base)
+                        cells.append("-" if b is None else ("failed" if "failed" in b else
+                                     f"{b['mean_mm']:.3f}/{b['p95_mm']:.3f}/{b['seconds']:.1f}"))
+                    print(f"  {r['scan']:10} {r['triangles']:>9,} {r['locators']:>3}/{r['sites']:<3} "
+                          f"{r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f}   {cells[0]:>20}   "
+                          f"{cells[1]:>20}")
+                for problem in result["problems"]:
+                    print(f"  problem: {problem}")
+    if args.json:
+        flat = report["runs"][0]["summary"] if len(report["runs"]) == 1 else {}
+        print(json.dumps({**flat, **report}, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""Locators without the tedium: painted dots found in a scan's texture, lifted onto its surface, labelled.
+
+The talk placed them by hand (10-15 minutes a scan). Here: dark blobs against the local skin tone in the scan
+texture (connected components), their centroids lifted to 3D through the scan's UV atlas, duplicates across
+chart borders merged, then labels from the rig's marker sites (:func:`label_by_nearest`).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close", "label_by_nearest"]
+
+
+def expected_dot_texels(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, texture_size: int,
+                        dot_radius: float) -> float:
+    """How many texels a dot of ``dot_radius`` (stage units) covers: from the mesh's surface area per texel."""
+    a, b, c = (points[triangles[:, k]] for k in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    e1, e2 = corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0]
+    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
+    texel_area = area / max(uv_area * texture_size ** 2, 1.0)
+    return float(np.pi * dot_radius ** 2 / texel_area)
+
+
+def detect_dots(texture: np.ndarray, *, dot_texels: float, darkness: float = 0.55
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids (u, v) of the painted dots in a texture (rows from v = 1 down) and their weights (darkness
+    summed over the blob's texels: the share of the dot a fragment holds).
+
+    A texel belongs to a dot when its luminance is below ``darkness`` times the local skin luminance (a wide
+    median of the covered texels), so baked-in lighting gradients do not matter. ``dot_texels`` is the area a
+    whole dot covers in this texture (see :func:`expected_dot_texels`); blobs much smaller (pores, the half of a
+    dot cut by a chart border is kept) or larger (wrinkles, eyebrows) or not round are rejected."""
+    import cv2
+
+    rgb = np.asarray(texture, dtype=np.float32)
+    luminance = rgb[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    covered = luminance > 0.02
+    fill = np.where(covered, luminance, np.median(luminance[covered]) if covered.any() else 0.5)
+    window = int(max(15, 4 * np.sqrt(dot_texels))) | 1
+    background = cv2.medianBlur((np.clip(fill, 0, 1) * 255).astype(np.uint8), min(window, 255)).astype(np.float32)
+    background /= 255
+    dark = covered & (luminance < darkness * np.maximum(background, 1e-3))
+    # the blob keeps a wider margin than its core, so a dot's antialiased rim counts in its centroid
+    dark = cv2.dilate(dark.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & covered
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=8)
+    size = luminance.shape
+    weights = np.where(dark, np.clip(background - luminance, 0, None), 0).astype(np.float64)
+    index = labels.ravel()
+    total = np.bincount(index, weights.ravel(), count)
+    rows, cols = np.indices(size)
+    mean_row = np.bincount(index, (weights * rows).ravel(), count) / np.maximum(total, 1e-12)
+    mean_col = np.bincount(index, (weights * cols).ravel(), count) / np.maximum(total, 1e-12)
+    area = stats[:, cv2.CC_STAT_AREA]
+    box = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]).astype(float)
+    fill_ratio = area / np.maximum(box ** 2, 1)         # a disc fills pi/4 of its box; a line much less
+    keep = np.flatnonzero((area >= max(0.25 * dot_texels, 2)) & (area <= 2.5 * dot_texels + 4) & (fill_ratio > 0.35))
+    keep = keep[keep > 0]
+    uv = np.stack([(mean_col[keep] + 0.5) / size[1], 1.0 - (mean_row[keep] + 0.5) / size[0]], axis=1)
+    return uv, total[keep]
+
+
+def lift_to_surface(uv: np.ndarray, points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray,
+                    k: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """3D points on the mesh at atlas coordinates ``uv`` (corner_uv: (F, 3, 2)); returns points and a mask of
+    the coordinates that fell inside a triangle."""
+    centroids = corner_uv.mean(1)
+    tree = cKDTree(centroids)
+    _, candidates = tree.query(uv, k=min(k, len(centroids)))
+    out = np.zeros((len(uv), 3))
+    found = np.zeros(len(uv), bool)
+    for row, (p, tris) in enumerate(zip(uv, np.atleast_2d(candidates))):
+        a, b, c = corner_uv[tris, 0], corner_uv[tris, 1], corner_uv[tris, 2]
+        v0, v1, v2 = b - a, c - a, p - a
+        det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+        ok = np.abs(det) > 1e-18
+        w1 = np.where(ok, (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / np.where(ok, det, 1), -1)
+        w2 = np.where(ok, (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / np.where(ok, det, 1), -1)
+        w0 = 1 - w1 - w2
+        inside = (w0 >= -1e-6) & (w1 >= -1e-6) & (w2 >= -1e-6)
+        if inside.any():
+            j = int(np.argmax(inside))
+            tri = triangles[tris[j]]
+            out[row] = w0[j] * points[tri[0]] + w1[j] * points[tri[1]] + w2[j] * points[tri[2]]
+            found[row] = True
+    return out, found
+
+
+def merge_close(points: np.ndarray, radius: float, weights: np.ndarray | None = None) -> np.ndarray:
+    """Average detections closer than ``radius``: a dot split across a UV chart border is found once per
+    fragment, and the fragments' centroids weighted by their share of the dot are the dot's centroid."""
+    weights = np.ones(len(points)) if weights is None else np.asarray(weights, float)
+    tree = cKDTree(points)
+    groups = tree.query_ball_point(points, radius)
+    seen = np.zeros(len(points), bool)
+    merged = []
+    for i, group in enumerate(groups):
+        if seen[i]:
+            continue
+        group = [j for j in group if not seen[j]]
+        seen[group] = True
+        merged.append(np.average(points[group], axis=0, weights=weights[group]))
+    return np.asarray(merged).reshape(-1, 3)
+
+
+def label_by_nearest(detected: np.ndarray, predicted_sites: np.ndarray, max_distance: float
+                     ) -> np.ndarray:
+    """For every marker site, the index of its detection (-1 for none): mutual nearest neighbours within
+    ``max_distance``, so a detection is given to at most one site and a lone outlier to none."""
+    if len(detected) == 0:
+        return -np.ones(len(predicted_sites), np.int64)
+    site_tree, dot_tree = cKDTree(predicted_sites), cKDTree(detected)
+    distance, nearest_dot = dot_tree.query(predicted_sites)
+    _, nearest_site = site_tree.query(detected)
+    labels = np.where((distance < max_distance) & (nearest_site[nearest_dot] == np.arange(len(predicted_sites))),
+                      nearest_dot, -1)
+    return labels.astype(np.int64)

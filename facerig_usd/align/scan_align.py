@@ -1,0 +1,211 @@
+"""Align the base mesh to one scan, on numpy arrays: locators, rigid pre-alignment, the solve loop.
+
+Nothing here touches USD: :mod:`facerig_usd.align.stage_tool` reads the actor and writes the layers.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from facerig_usd.align.locators import detect_dots, expected_dot_texels, lift_to_surface, merge_close
+from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
+from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
+from facerig_usd.errors import FaceRigError
+
+__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "align_scan", "ScanAlignment"]
+
+
+@dataclass
+class ScanData:
+    """A cleaned scan in its own frame, as ingest wrote it (stage units)."""
+
+    name: str
+    points: np.ndarray
+    triangles: np.ndarray
+    corner_uv: np.ndarray | None = None     # (F, 3, 2) atlas coordinates
+    texture: np.ndarray | None = None       # (H, W, 3) float
+    given_names: list[str] | None = None    # locators from the manifest, if any
+    given_positions: np.ndarray | None = None
+
+
+@dataclass
+class Locators:
+    positions: np.ndarray                   # (D, 3) in the scan frame
+    source: str                             # "detected" or "manifest"
+    names: list[str] | None = None          # known for manifest locators
+
+
+def find_locators(scan: ScanData, dot_radius: float) -> Locators:
+    """The scan's locators: those of the manifest, else the painted dots found in its texture."""
+    if scan.given_positions is not None:
+        return Locators(np.asarray(scan.given_positions, float), "manifest", list(scan.given_names or []))
+    if scan.texture is None or scan.corner_uv is None:
+        raise FaceRigError(f"scan '{scan.name}': no texture and no marker positions, so no locators")
+    texels = expected_dot_texels(scan.points, scan.triangles, scan.corner_uv, scan.texture.shape[0], dot_radius)
+    uv, weights = detect_dots(scan.texture, dot_texels=texels)
+    if len(uv) == 0:
+        return Locators(np.zeros((0, 3)), "detected")
+    points, found = lift_to_surface(uv, scan.points, scan.triangles, scan.corner_uv)
+    return Locators(merge_close(points[found], dot_radius, weights[found]), "detected")
+
+
+def _field(rest: np.ndarray, moved: np.ndarray):
+    """Thin-plate-spline displacement field through the labelled sites (linear RBF where the sites are
+    coplanar, which the thin-plate spline's affine part cannot take)."""
+    from scipy.interpolate import RBFInterpolator
+
+    try:
+        return RBFInterpolator(rest, moved - rest, kernel="thin_plate_spline", smoothing=1e-3)
+    except np.linalg.LinAlgError:
+        return RBFInterpolator(rest, moved - rest, kernel="linear", degree=0, smoothing=1e-3)
+
+
+def _leave_one_out_outliers(rest: np.ndarray, moved: np.ndarray, limit: float) -> np.ndarray:
+    """Labelled sites whose dot is far (over ``limit``) from what the others' smooth field predicts there."""
+    bad = np.zeros(len(rest), bool)
+    if len(rest) < 8:
+        return bad
+    for i in range(len(rest)):
+        others = np.arange(len(rest)) != i
+        predicted = rest[i] + _field(rest[others], moved[others])(rest[i:i + 1])[0]
+        bad[i] = np.linalg.norm(predicted - moved[i]) > limit
+    return bad
+
+
+def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, ratio: float = 0.5,
+                   rounds: int = 200, share: float = 0.3, passes: int = 4) -> np.ndarray:
+    """Give each marker site its dot (-1 for none), growing from where the prediction is surest.
+
+    Each round predicts every unlabelled site by a thin-plate-spline displacement field through the sites
+    labelled so far, and labels the surest share of the sites whose nearest unused dot is close (under a third
+    of the marker spacing) and clearly nearer than the second nearest (``ratio``), or within one spacing and
+    nearer still by a wide margin. An open jaw moves its markers by about the marker spacing, so that a site's
+    nearest dot is often its neighbour's: labelling from the still parts of the face outwards lets the
+    prediction follow the motion before those sites are decided. Then outlier rejection: a label whose dot the
+    other labels' field does not predict (leave one out) is dropped, that pairing forbidden, and the growth
+    resumed.
+    """
+    rest = solver.neutral[sites]
+    spacing = float(np.median(cKDTree(rest).query(rest, k=2)[0][:, 1]))
+    tight = spacing / 3.0
+    labels = -np.ones(len(sites), np.int64)
+    if len(dots) < 2:
+        return labels
+    tree = cKDTree(dots)
+    forbidden: set[tuple[int, int]] = set()
+    for _ in range(passes):
+        for _ in range(rounds):
+            good = labels >= 0
+            if good.sum() >= 4:
+                predicted = rest + _field(rest[good], dots[labels[good]])(rest)
+            else:
+                predicted = rest + ((dots[labels[good]] - rest[good]).mean(0) if good.any() else 0.0)
+            distance, nearest = tree.query(predicted, k=2)
+            used = np.zeros(len(dots), bool)
+            used[labels[good]] = True
+            near = (distance[:, 0] < tight) & (distance[:, 0] < ratio * distance[:, 1])
+            decisive = (distance[:, 0] < spacing) & (distance[:, 0] < 0.6 * ratio * distance[:, 1])
+            candidate = (labels < 0) & (near | decisive) & ~used[nearest[:, 0]]
+            candidate &= np.array([(i, int(j)) not in forbidden for i, j in enumerate(nearest[:, 0])])
+            claimed = np.bincount(nearest[candidate, 0], minlength=len(dots))
+            candidate &= claimed[nearest[:, 0]] == 1  # a dot claimed by two sites goes to neither this round
+            if not candidate.any():
+                break
+            confidence = distance[:, 0] / np.maximum(distance[:, 1], 1e-9)
+            order = np.flatnonzero(candidate)[np.argsort(confidence[candidate])]
+            take = order[: max(1, int(np.ceil(share * len(order))))]
+            labels[take] = nearest[take, 0]
+        good = np.flatnonzero(labels >= 0)
+        bad = _leave_one_out_outliers(rest[good], dots[labels[good]], limit=0.6 * spacing)
+        if not bad.any():
+            break
+        for i in good[bad]:
+            forbidden.add((int(i), int(labels[i])))
+            labels[i] = -1
+    return labels
+
+
+@dataclass
+class ScanAlignment:
+    """What aligning one scan produced."""
+
+    name: str
+    points: np.ndarray                      # base topology in rig space
+    scan_to_rig: np.ndarray                 # 4x4 column-vector rigid transform
+    result: AlignResult
+    locators_rig: np.ndarray                # (D, 3) locators in rig space
+    labels: np.ndarray                      # (M,) locator index per marker site, -1 where none
+    rigid_fit_sites: np.ndarray             # (M,) sites the rigid fit used
+    locator_source: str
+    warnings: list[str] = field(default_factory=list)
+
+
+def _rigid_fit(source: np.ndarray, target: np.ndarray, rigid: np.ndarray, still: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Procrustes on the sites of rigid anatomy (when at least four are labelled) and the sites within
+    ``still`` of where they were; without rigid sites, trimmed Procrustes on the half the expression moved
+    least."""
+    from facerig_usd.align.rigid import procrustes
+
+    if rigid.sum() < 4:
+        return trimmed_procrustes(source, target, keep=0.4)
+    # start from the skull's sites, then add every site that the expression left where it was: far from the
+    # skull, a fit on a few sites tilts by their noise times the lever arm
+    transform, used = procrustes(source[rigid], target[rigid]), rigid
+    for _ in range(4):
+        residual = np.linalg.norm(apply(transform, source) - target, axis=1)
+        used = rigid | (residual < still)
+        transform = procrustes(source[used], target[used])
+    return transform, used
+
+
+def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan: ScanData, *,
+               rigid_sites: np.ndarray | None = None, dot_radius: float = 1.5, min_locators: int = 12,
+               schedule: Schedule = Schedule(), initial: np.ndarray | None = None) -> ScanAlignment:
+    """Locators, rigid pre-alignment, labels, then the SolveForLocators / LockToScan / RelaxMesh loop.
+
+    ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
+    transform to start the rigid search from (default: identity, scans are taken in about the rig's frame)."""
+    rigid_sites = np.zeros(len(sites), bool) if rigid_sites is None else np.asarray(rigid_sites, bool)
+    locators = find_locators(scan, dot_radius)
+    if len(locators.positions) < min_locators:
+        raise FaceRigError(f"scan '{scan.name}': only {len(locators.positions)} locators found "
+                           f"(at least {min_locators} needed); check its texture or give marker positions")
+    rig_sites = solver.neutral[sites]
+    if locators.names:
+        index = {name: i for i, name in enumerate(site_names)}
+        labels = -np.ones(len(sites), np.int64)
+        for j, name in enumerate(locators.names):
+            if name in index:
+                labels[index[name]] = j
+        good = labels >= 0
+        transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good], rigid_sites[good],
+                                     still=0.2 * dot_radius)
+        fitted = np.zeros(len(sites), bool)
+        fitted[np.flatnonzero(good)[used]] = True
+        dots_rig = apply(transform, locators.positions)
+        start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
+    else:
+        transform = icp_points(locators.positions, rig_sites, initial=initial)
+        labels = label_locators(solver, sites, apply(transform, locators.positions))
+        good = labels >= 0
+        if good.sum() < min_locators:
+            raise FaceRigError(f"scan '{scan.name}': only {good.sum()} of {len(locators.positions)} locators could "
+                               f"be matched to the rig's {len(sites)} marker sites")
+        transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good], rigid_sites[good],
+                                     still=0.2 * dot_radius)
+        fitted = np.zeros(len(sites), bool)
+        fitted[np.flatnonzero(good)[used]] = True
+        dots_rig = apply(transform, locators.positions)
+        labels = label_locators(solver, sites, dots_rig)
+        good = labels >= 0
+        start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
+    surface = ScanSurface(apply(transform, scan.points), scan.triangles)
+    result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
+    warnings = []
+    if good.sum() < 0.8 * len(sites):
+        warnings.append(f"scan '{scan.name}': {good.sum()} of {len(sites)} marker sites have a locator")
+    return ScanAlignment(scan.name, result.points, transform, result, dots_rig, labels, fitted,
+                         locators.source, warnings)

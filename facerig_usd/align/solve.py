@@ -1,0 +1,225 @@
+"""The mesh solve of the talk's "Mesh solving" slides, one function per step, on numpy arrays.
+
+For a bunch of iterations: :func:`solve_for_locators` (the rig's marker sites move to the scan's locators,
+smoothly), :func:`lock_to_scan` (each vertex to the nearest point of the scan, unless too far or facing
+away), :func:`relax_mesh` (Laplacian smoothing of the displacement from the neutral, which keeps the neutral's
+detail); :func:`align_mesh` runs the loop on a schedule and stops on convergence.
+
+The smooth deformation is the bi-Laplacian (thin-plate) energy with soft positional constraints, as in Botsch
+and Sorkine, "On Linear Variational Surface Deformation Methods" (IEEE TVCG 2008); the Laplacian uses
+cotangent weights (Meyer et al., "Discrete Differential-Geometry Operators for Triangulated 2-Manifolds", 2003).
+Factorisations depend only on the rig and the constraint set, so :class:`RigSolver` caches them across
+iterations and scans.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import factorized
+from scipy.spatial import cKDTree
+
+__all__ = ["cotangent_laplacian", "RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan", "relax_mesh",
+           "Schedule", "AlignResult", "align_mesh", "vertex_normals"]
+
+
+def cotangent_laplacian(points: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
+    """The cotangent Laplacian L (V x V, rows sum to zero), negative cotangents clamped to keep it stable."""
+    n = len(points)
+    rows, cols, weights = [], [], []
+    for k in range(3):
+        i, j, o = triangles[:, k], triangles[:, (k + 1) % 3], triangles[:, (k + 2) % 3]
+        u, v = points[i] - points[o], points[j] - points[o]
+        cot = (u * v).sum(1) / np.maximum(np.linalg.norm(np.cross(u, v), axis=1), 1e-12)
+        w = 0.5 * np.clip(cot, 0.0, 1e3)
+        rows += [i, j]; cols += [j, i]; weights += [w, w]
+    rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
+    adjacency = sp.coo_matrix((weights, (rows, cols)), shape=(n, n)).tocsr()
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    isolated = degree <= 0
+    degree[isolated] = 1.0
+    # normalised rows (a weighted mean of the neighbours minus the vertex): scale-free, like the talk's
+    # "offset of a vertex from the average of its neighbours"
+    # Border vertices (neck cut, mouth and eye openings) keep their one-sided rows: tested on ICT scans, the
+    # 1D border Laplacian or no border rows let the lips and eyelids slide (mean error 0.9 -> 1.3-31 mm).
+    return (sp.diags(1.0 / degree) @ adjacency - sp.diags((~isolated).astype(float))).tocsr()
+
+
+def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    a, b, c = (points[triangles[:, k]] for k in range(3))
+    face = np.cross(b - a, c - a)
+    normals = np.zeros_like(points)
+    for k in range(3):
+        np.add.at(normals, triangles[:, k], face)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
+class RigSolver:
+    """The rig's operators and cached factorisations, shared by every scan of an actor."""
+
+    def __init__(self, neutral: np.ndarray, triangles: np.ndarray) -> None:
+        self.neutral = np.asarray(neutral, dtype=np.float64)
+        self.triangles = np.asarray(triangles)
+        self.laplacian = cotangent_laplacian(self.neutral, self.triangles)
+        self.bilaplacian = (self.laplacian.T @ self.laplacian).tocsc()
+        self.n = len(self.neutral)
+        self._cache: dict = {}
+
+    def _factor(self, key, matrix_fn):
+        if key not in self._cache:
+            self._cache[key] = factorized(matrix_fn().tocsc())
+        return self._cache[key]
+
+    def deform(self, current: np.ndarray, sites: np.ndarray, targets: np.ndarray, weight: float) -> np.ndarray:
+        """argmin_x |L (x - current)|^2 + weight^2 sum_i |x_site_i - target_i|^2 (+ a tiny pull to ``current``
+        that keeps parts without constraints where they are)."""
+        sites = np.asarray(sites, dtype=np.int64)
+        eps = 1e-9
+
+        def matrix():
+            select = sp.coo_matrix((np.full(len(sites), weight ** 2), (sites, sites)), shape=(self.n, self.n))
+            return self.bilaplacian + select + eps * sp.identity(self.n)
+
+        solve = self._factor(("deform", weight, sites.tobytes()), matrix)
+        # solve for the increment, not the points: the same minimiser without the cancellation of
+        # bilaplacian @ current, which is large next to the change a locator asks for
+        rhs = np.zeros_like(current)
+        rhs[sites] = weight ** 2 * (targets - current[sites])
+        return current + np.column_stack([solve(rhs[:, k]) for k in range(3)])
+
+    def smooth_displacement(self, displacement: np.ndarray, strength: float) -> np.ndarray:
+        """(I + strength L^T L)^-1 displacement: the implicit Laplacian relaxation of a displacement field."""
+        solve = self._factor(("relax", strength), lambda: sp.identity(self.n) + strength * self.bilaplacian)
+        return np.column_stack([solve(displacement[:, k]) for k in range(3)])
+
+
+@dataclass
+class ScanSurface:
+    """A scan for closest-point queries: a KD-tree over its vertices with their normals.
+
+    The closest point is the projection onto the tangent plane of the nearest scan vertex, which is within
+    (spacing^2 x curvature) of the true closest point: a fraction of the noise at scan densities."""
+
+    points: np.ndarray
+    triangles: np.ndarray
+    normals: np.ndarray = field(init=False)
+    tree: cKDTree = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.normals = vertex_normals(self.points, self.triangles)
+        used = np.zeros(len(self.points), bool)
+        used[self.triangles.ravel()] = True
+        self._index = np.flatnonzero(used)
+        self.tree = cKDTree(self.points[self._index])
+
+    def closest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest points, their normals and distances for (Q, 3) queries."""
+        _, nearest = self.tree.query(queries, k=1, workers=-1)
+        nearest = self._index[nearest]
+        q, n = self.points[nearest], self.normals[nearest]
+        projected = queries - ((queries - q) * n).sum(1, keepdims=True) * n
+        return projected, n, np.linalg.norm(projected - queries, axis=1)
+
+
+def solve_for_locators(solver: RigSolver, current: np.ndarray, sites: np.ndarray, locators: np.ndarray,
+                       weight: float = 10.0, normals: np.ndarray | None = None) -> np.ndarray:
+    """SolveForLocators(): deform the mesh smoothly so that its marker-site vertices reach the locators.
+
+    With ``normals`` (of the current mesh) only the tangential part of each site's way to its locator is asked
+    for: once the mesh is locked to the scan, the scan owns the normal direction, and interpolating the
+    locators' own noise along differently oriented normals would push the skin sideways."""
+    targets = locators
+    if normals is not None:
+        step = locators - current[sites]
+        n = normals[sites]
+        targets = current[sites] + step - (step * n).sum(1, keepdims=True) * n
+    return solver.deform(current, sites, targets, weight)
+
+
+def lock_to_scan(current: np.ndarray, normals: np.ndarray, scan: ScanSurface, *, max_distance: float,
+                 max_angle_degrees: float = 60.0, candidates: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """LockToScan(): move each vertex to the nearest point on the scan. Pairs farther than ``max_distance`` or
+    whose normals differ by more than ``max_angle_degrees`` (holes, the mouth interior) are left alone.
+    Returns the new points and the mask of locked vertices."""
+    ids = np.arange(len(current)) if candidates is None else np.asarray(candidates)
+    closest, scan_normals, distance = scan.closest(current[ids])
+    agree = (normals[ids] * scan_normals).sum(1) > np.cos(np.radians(max_angle_degrees))
+    ok = (distance < max_distance) & agree
+    out = current.copy()
+    # along the vertex normal only, to where that line meets the scan's tangent plane: the nearest point of a
+    # noisy scan also slides sideways, and where a vertex sits on the skin is what the locators and the smooth
+    # deformation say, not the noise
+    facing = np.maximum((normals[ids] * scan_normals).sum(1, keepdims=True), 1e-3)
+    offset = ((closest - current[ids]) * scan_normals).sum(1, keepdims=True) / facing * normals[ids]
+    out[ids[ok]] = current[ids[ok]] + offset[ok]
+    mask = np.zeros(len(current), bool)
+    mask[ids[ok]] = True
+    return out, mask
+
+
+def relax_mesh(solver: RigSolver, current: np.ndarray, strength: float = 0.5) -> np.ndarray:
+    """RelaxMesh(): Laplacian smoothing of the displacement from the neutral, so the neutral's own detail (its
+    Laplacian coordinates) is kept: a mesh equal to the neutral is left unchanged."""
+    return solver.neutral + solver.smooth_displacement(current - solver.neutral, strength)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Iteration schedule of :func:`align_mesh`: per iteration, locator weight, lock distance and relax strength
+    (the last values repeat until convergence or ``max_iterations``)."""
+
+    locator_weight: tuple[float, ...] = (3.0, 5.0, 10.0, 10.0)
+    lock_distance: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
+    relax_strength: tuple[float, ...] = (2.0, 1.0, 0.5, 0.2)
+    tangential_after: int = 2  # from this iteration on, locators pull along the surface only
+    max_iterations: int = 12
+    tolerance: float = 1e-3  # stop when no vertex moved more than this (stage units) in an iteration
+
+    def at(self, iteration: int) -> tuple[float, float, float]:
+        pick = lambda values: values[min(iteration, len(values) - 1)]  # noqa: E731
+        return pick(self.locator_weight), pick(self.lock_distance), pick(self.relax_strength)
+
+
+@dataclass
+class AlignResult:
+    points: np.ndarray
+    iterations: int
+    converged: bool
+    residual: np.ndarray        # distance of every vertex to the scan before the last lock (inf: not locked)
+    locked: np.ndarray          # vertices locked in the last iteration
+    locator_residual: float     # mean distance of the marker sites to their locators
+
+
+def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators: np.ndarray,
+               schedule: Schedule = Schedule(), start: np.ndarray | None = None,
+               lockable: np.ndarray | None = None) -> AlignResult:
+    """The talk's loop: SolveForLocators, LockToScan, RelaxMesh, iterated on ``schedule``; then a last lock so
+    the result lies on the scan. ``lockable`` limits which vertices may lock (default: all)."""
+    current = solver.neutral.copy() if start is None else start.copy()
+    # The directions to lock along: normals of the smooth deformation the locators alone ask for. The current
+    # mesh's own normals tilt with every bump the lock finds, and moving along them slides the skin sideways.
+    carrier = solver.deform(solver.neutral, sites, locators, 10.0) if len(sites) else solver.neutral
+    directions = vertex_normals(carrier, solver.triangles)
+    converged = False
+    iteration = 0
+    locked = np.zeros(len(current), bool)
+    for iteration in range(schedule.max_iterations):
+        weight, distance, strength = schedule.at(iteration)
+        before = current
+        tangential = directions if iteration >= schedule.tangential_after else None
+        current = solve_for_locators(solver, current, sites, locators, weight, tangential)
+        current, locked = lock_to_scan(current, directions, scan, max_distance=distance, candidates=lockable)
+        current = relax_mesh(solver, current, strength)
+        if iteration >= len(schedule.lock_distance) - 1 and np.abs(current - before).max() < schedule.tolerance:
+            converged = True
+            break
+    weight, distance, _ = schedule.at(iteration)
+    current = solve_for_locators(solver, current, sites, locators, weight, directions)
+    # the residual: how far the smooth solution is from the scan, before the last lock puts it there
+    _, _, residual = scan.closest(current)
+    current, locked = lock_to_scan(current, directions, scan, max_distance=distance, candidates=lockable)
+    residual = np.where(locked, residual, np.inf)
+    locator_residual = float(np.linalg.norm(current[sites] - locators, axis=1).mean()) if len(sites) else 0.0
+    return AlignResult(current, iteration + 1, converged, residual, locked, locator_residual)

@@ -1,0 +1,233 @@
+"""Alignment: each step's contract, exact recovery of a smooth deformation, error against the truth."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom, UsdSkel
+
+from facerig_usd.align.regions import make_regions
+from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
+from facerig_usd.align.scan_align import label_locators
+from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to_scan, relax_mesh,
+                                     solve_for_locators, vertex_normals)
+from facerig_usd.capture.ingest import ingest
+from facerig_usd.cli import main
+from facerig_usd.samples.make import make_session
+from facerig_usd.validators import validate_stage
+
+
+def _sheet(n: int = 31, size: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
+    """A flat square sheet in the XY plane, triangulated."""
+    xs = np.linspace(-size / 2, size / 2, n)
+    gx, gy = np.meshgrid(xs, xs)
+    points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    tris = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            i = r * n + c
+            tris += [(i, i + 1, i + n + 1), (i, i + n + 1, i + n)]
+    return points, np.asarray(tris)
+
+
+def _bump(points: np.ndarray) -> np.ndarray:
+    return 3.0 * np.exp(-(points[:, 0] ** 2 + points[:, 1] ** 2) / (2 * 15.0 ** 2))
+
+
+class TestSteps:
+    def test_solve_for_locators_reaches_the_locators(self):
+        points, tris = _sheet()
+        solver = RigSolver(points, tris)
+        sites = np.array([0, 480, 960, 200, 700])
+        targets = points[sites] + np.array([1.0, -2.0, 0.5])
+        moved = solve_for_locators(solver, points, sites, targets, weight=100.0)
+        assert np.abs(moved[sites] - targets).max() < 1e-2
+        # smooth: a vertex next to a site moves almost as the site does
+        assert np.linalg.norm(moved[481] - points[481] - [1.0, -2.0, 0.5]) < 0.2
+
+    def test_lock_to_scan_puts_vertices_on_the_surface(self):
+        points, tris = _sheet()
+        scan_points, scan_tris = _sheet(61)
+        scan_points[:, 2] = 0.7  # a parallel plane 0.7 above
+        scan = ScanSurface(scan_points, scan_tris)
+        locked_points, locked = lock_to_scan(points, vertex_normals(points, tris), scan, max_distance=1.0)
+        assert locked.all()
+        np.testing.assert_allclose(locked_points[:, 2], 0.7, atol=1e-9)
+        np.testing.assert_allclose(locked_points[:, :2], points[:, :2], atol=1e-9)  # no sliding
+
+    def test_lock_to_scan_rejects_far_and_facing_away(self):
+        points, tris = _sheet()
+        scan_points, scan_tris = _sheet(61)
+        scan_points[:, 2] = np.where(scan_points[:, 0] > 0, 5.0, 0.3)
+        far = ScanSurface(scan_points, scan_tris)
+        _, locked = lock_to_scan(points, vertex_normals(points, tris), far, max_distance=1.0)
+        assert locked[points[:, 0] < -5].all() and not locked[points[:, 0] > 5].any()
+        flipped = ScanSurface(np.c_[scan_points[:, :2], np.full(len(scan_points), 0.3)], scan_tris[:, ::-1])
+        _, locked = lock_to_scan(points, vertex_normals(points, tris), flipped, max_distance=1.0)
+        assert not locked.any()
+
+    def test_relax_keeps_the_neutral_and_smooths_a_displacement(self):
+        points, tris = _sheet()
+        points[:, 2] = _bump(points)  # detail of the neutral's own
+        solver = RigSolver(points, tris)
+        np.testing.assert_array_equal(relax_mesh(solver, points.copy(), 1.0), points)
+        noisy = points + np.random.default_rng(0).normal(0, 0.2, points.shape)
+        relaxed = relax_mesh(solver, noisy, 5.0)
+        assert np.abs(relaxed - points).mean() < 0.5 * np.abs(noisy - points).mean()
+
+
+def test_recovery_of_a_known_smooth_deformation():
+    """A translation of a sheet plus a 3 mm bump, from 60 locators and the moved surface. The linear
+    bi-Laplacian reproduces the translation exactly; what is left comes from locking along the normals of the
+    smooth locator deformation, which the bump tilts: under 1% of the bump."""
+    points, tris = _sheet(41, 80.0)
+    solver = RigSolver(points, tris)
+    move = lambda q: np.c_[q[:, :2] + [1.5, -0.8], _bump(q) + 2.0]  # noqa: E731
+    truth = move(points)
+    fine, fine_tris = _sheet(321, 100.0)
+    sites = np.random.default_rng(1).choice(len(points), 60, replace=False)
+    result = align_mesh(solver, ScanSurface(move(fine), fine_tris), sites, truth[sites])
+    assert result.converged
+    error = np.linalg.norm(result.points - truth, axis=1)
+    assert error.max() < 0.03 and error.mean() < 0.005  # mm
+
+
+def test_recovery_of_a_shear_and_bump():
+    """An in-plane shear and stretch plus the bump: away from the sheet's free border (whose one-sided
+    Laplacian rows resist affine maps), within 0.1 mm."""
+    points, tris = _sheet(41, 80.0)
+    solver = RigSolver(points, tris)
+    move = lambda q: np.c_[q[:, :2] @ np.array([[1.04, 0.03], [-0.02, 0.97]]).T, _bump(q)]  # noqa: E731
+    truth = move(points)
+    fine, fine_tris = _sheet(321, 100.0)
+    sites = np.random.default_rng(1).choice(len(points), 60, replace=False)
+    result = align_mesh(solver, ScanSurface(move(fine), fine_tris), sites, truth[sites])
+    inside = np.abs(points[:, :2]).max(1) < 25
+    error = np.linalg.norm(result.points - truth, axis=1)[inside]
+    assert error.max() < 0.1 and error.mean() < 0.015
+
+
+class TestRigid:
+    def test_procrustes_recovers_a_transform(self):
+        rng = np.random.default_rng(2)
+        source = rng.normal(size=(30, 3)) * 50
+        angle = np.radians(7)
+        rotation = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+        target = source @ rotation.T + [3.0, -2.0, 1.0]
+        transform = procrustes(source, target)
+        np.testing.assert_allclose(apply(transform, source), target, atol=1e-9)
+
+    def test_trimmed_procrustes_ignores_moved_markers(self):
+        rng = np.random.default_rng(3)
+        source = rng.normal(size=(40, 3)) * 50
+        target = source + [2.0, 0.0, 0.0]
+        target[:12] += rng.normal(size=(12, 3)) * 10  # the expression moved these
+        transform, kept = trimmed_procrustes(source, target, keep=0.5)
+        np.testing.assert_allclose(transform[:3, 3], [2.0, 0.0, 0.0], atol=1e-9)
+        assert not kept[:12].any()
+
+
+def test_labels_follow_a_large_motion():
+    """Dots shifted by about the marker spacing in the lower half (an open jaw) still get their own sites."""
+    points, tris = _sheet(41, 100.0)
+    solver = RigSolver(points, tris)
+    sites = np.flatnonzero((np.round(points[:, 0]) % 10 == 0) & (np.round(points[:, 1]) % 10 == 0))
+    rest = points[sites]
+    drop = np.clip(-rest[:, 1] / 50.0, 0, 1) * 9.0  # up to 9 mm on a 10 mm grid
+    dots = rest - np.c_[np.zeros(len(rest)), drop, np.zeros(len(rest))]
+    order = np.random.default_rng(4).permutation(len(dots))
+    labels = label_locators(solver, sites, dots[order])
+    found = labels >= 0
+    assert found.mean() > 0.9
+    np.testing.assert_array_equal(order[labels[found]], np.flatnonzero(found))
+
+
+def test_regions_are_a_partition_of_unity():
+    points, _ = _sheet(41, 100.0)
+    sites = np.arange(0, len(points), 37)
+    weights, assignment = make_regions(points, points[sites], 8)
+    np.testing.assert_allclose(weights.sum(1), 1.0, atol=1e-12)
+    assert weights.shape == (len(points), 8) and set(assignment) == set(range(8))
+
+
+@pytest.fixture(scope="module")
+def aligned_actor(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("align")
+    make_session(root / "session", scans=3, scan_faces=40_000, texture_size=1024, frames=5, seed=5)
+    ingest(root / "session", root / "actor")
+    assert main(["align", str(root / "actor")]) == 0
+    return root / "session", root / "actor"
+
+
+def test_error_against_truth_on_a_procedural_session(aligned_actor):
+    from scipy.spatial import cKDTree
+
+    session, actor = aligned_actor
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    rig = np.asarray(stage.GetPrimAtPath("/Actor/Rig/Head").GetAttribute("points").Get())
+    markers = np.array(list(json.loads((session / "rig" / "markers.json").read_text()).values()))
+    face = cKDTree(rig[markers]).query(rig)[0] < 15.0  # where the dots are
+    for name in ("neutral", "smile", "jawOpen"):
+        truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
+        aligned = np.asarray(stage.GetPrimAtPath(f"/Actor/Aligned/{name}").GetAttribute("points").Get())
+        error = np.linalg.norm(aligned - truth["rig_points"], axis=1)[face]
+        assert error.mean() < 0.3, name
+        assert np.percentile(error, 95) < 1.0, name
+
+
+def test_aligned_stage_layers(aligned_actor):
+    session, actor = aligned_actor
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    assert validate_stage(stage) == []
+    assert sorted(p.name for p in (actor / "layers" / "align").iterdir()) == ["jawOpen.usda", "neutral.usda",
+                                                                               "smile.usda"]
+    smile = stage.GetPrimAtPath("/Actor/Aligned/smile")
+    assert smile.HasAPI("FaceRigAlignmentAPI")
+    assert smile.GetRelationship("faceRig:alignment:sourceScan").GetTargets() == ["/Actor/Capture/smile"]
+    assert UsdGeom.PrimvarsAPI(smile).GetPrimvar("residual").GetInterpolation() == UsdGeom.Tokens.vertex
+    head = stage.GetPrimAtPath("/Actor/Rig/Head")
+    binding = UsdSkel.BindingAPI(head)
+    assert list(binding.GetBlendShapesAttr().Get()) == ["jawOpen", "smile"]
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath("/Actor/Rig/Skeleton"))
+    markers = json.loads((session / "rig" / "markers.json").read_text())
+    assert len(skeleton.GetJointsAttr().Get()) == 1 + len(markers)
+    shape = stage.GetPrimAtPath("/Actor/Rig/Head/jawOpen")
+    offsets = np.asarray(shape.GetAttribute("faceRig:shape:jointOffsets").Get())
+    assert offsets.shape == (1 + len(markers), 3)
+    assert np.linalg.norm(offsets, axis=1).max() > 10.0  # the jaw joints move
+
+
+def _copy(aligned_actor, tmp_path: Path) -> Path:
+    """A copy of the session and the actor side by side (the actor names the session's files relatively)."""
+    session, actor = aligned_actor
+    shutil.copytree(session, tmp_path / "session")
+    shutil.copytree(actor, tmp_path / "actor")
+    return tmp_path / "actor"
+
+
+def test_bad_scans_are_reported_and_the_others_aligned(aligned_actor, tmp_path, capsys):
+    copy = _copy(aligned_actor, tmp_path)
+    from pxr import Sdf
+
+    layer = Sdf.Layer.FindOrOpen(str(copy / "scans" / "smile.usdc"))
+    points = np.asarray(layer.GetAttributeAtPath("/Scan.points").default) * 10.0  # as if in centimetres
+    layer.GetAttributeAtPath("/Scan.points").default = points.tolist()
+    layer.Save()
+    assert main(["align", str(copy)]) == 1
+    err = capsys.readouterr().err
+    assert "scan 'smile': " in err and "is it in other units?" in err
+    assert "error: scan 'jawOpen'" not in err and "error: scan 'neutral'" not in err
+
+
+def test_regions_command(aligned_actor, tmp_path):
+    copy = _copy(aligned_actor, tmp_path)
+    assert main(["regions", str(copy)]) == 2  # the rig has painted regions
+    assert main(["regions", str(copy), "--replace"]) == 0
+    stage = Usd.Stage.Open(str(copy / "actor.usda"))
+    assert validate_stage(stage) == []
+    head = stage.GetPrimAtPath("/Actor/Rig/Head")
+    names = [n for n in head.GetAppliedSchemas() if n.startswith("FaceRigRegionAPI:")]
+    assert names == [f"FaceRigRegionAPI:region{k}" for k in range(8)]
