@@ -175,8 +175,9 @@ def main() -> None:
                 for problem in result["problems"]:
                     print(f"  problem: {problem}")
     if args.json:
-        flat = report["runs"][0]["summary"] if len(report["runs"]) == 1 else {}
-        print(json.dumps({**flat, **report}, indent=2, default=str))
+        # the first density's summary at the top level (mean_mm, p95_mm, seconds_per_scan, peak_gb,
+        # baseline_mean_mm, baseline_p95_mm, baseline_seconds_per_scan), every run in "runs"
+        print(json.dumps({**report["runs"][0]["summary"], **report}, indent=2, default=str))
 
 
 if __name__ == "__main__":
