@@ -41,21 +41,29 @@ def _write_image(path: Path, pixels: np.ndarray, srgb: bool) -> None:
 
 def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None,
                corner_uv_index: np.ndarray | None = None, texture: str | None = None) -> None:
-    lines = []
+    """Write an OBJ in chunks: building the text of a million faces at once left a fragmented Python heap
+    behind, and a session's peak memory grew with every scan written."""
+    chunk = 65536
+
+    def write_rows(handle, template: str, rows: np.ndarray) -> None:
+        for start in range(0, len(rows), chunk):
+            handle.write("".join(template % tuple(row) for row in rows[start:start + chunk].tolist()))
+
+    with open(path, "w") as handle:
+        if texture:
+            handle.write(f"mtllib {path.stem}.mtl\n")
+        write_rows(handle, "v %.5f %.5f %.5f\n", vertices)
+        if uv is not None:
+            write_rows(handle, "vt %.6f %.6f\n", uv)
+        if texture:
+            handle.write("usemtl scan\n")
+        if uv is not None:
+            tex_index = corner_uv_index if corner_uv_index is not None else faces
+            write_rows(handle, "f %d/%d %d/%d %d/%d\n", np.stack([faces + 1, tex_index + 1], axis=2).reshape(-1, 6))
+        else:
+            write_rows(handle, "f %d %d %d\n", faces + 1)
     if texture:
-        lines.append(f"mtllib {path.stem}.mtl")
-    lines += [f"v {x:.5f} {y:.5f} {z:.5f}" for x, y, z in vertices]
-    if uv is not None:
-        lines += [f"vt {u:.6f} {v:.6f}" for u, v in uv]
-    if texture:
-        lines.append("usemtl scan")
-    tex_index = corner_uv_index if corner_uv_index is not None else faces
-    for f, t in zip(faces + 1, tex_index + 1):
-        lines.append("f " + " ".join(f"{a}/{b}" for a, b in zip(f, t)) if uv is not None
-                     else "f " + " ".join(map(str, f)))
-    path.write_text("\n".join(lines) + "\n")
-    if texture:
-        (path.with_suffix(".mtl")).write_text(f"newmtl scan\nmap_Kd {texture}\n")
+        path.with_suffix(".mtl").write_text(f"newmtl scan\nmap_Kd {texture}\n")
 
 
 def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None = None, scans: int = 6,
