@@ -14,7 +14,7 @@ from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
 from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "align_scan", "ScanAlignment"]
+__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "grow_labels", "coherent_point_drift", "align_scan", "ScanAlignment"]
 
 
 @dataclass
@@ -74,12 +74,66 @@ def _leave_one_out_outliers(rest: np.ndarray, moved: np.ndarray, limit: float) -
     return bad
 
 
-def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, ratio: float = 0.5,
-                   rounds: int = 200, share: float = 0.3, passes: int = 4) -> np.ndarray:
-    """Give each marker site its dot (-1 for none), growing from where the prediction is surest.
+def coherent_point_drift(moving: np.ndarray, fixed: np.ndarray, *, beta: float, smoothness: float = 2.0,
+                         outliers: float = 0.2, iterations: int = 150, tolerance: float = 1e-6) -> np.ndarray:
+    """Non-rigid Coherent Point Drift (Myronenko and Song, "Point Set Registration: Coherent Point Drift",
+    IEEE PAMI 2010): moves ``moving`` onto ``fixed`` by a smooth Gaussian-kernel displacement field (width
+    ``beta``, in the points' units) fitted by EM to a Gaussian mixture, with a uniform outlier term. It follows
+    large coherent motions (an open jaw) that nearest-neighbour matching cannot. Returns the moved points."""
+    scale = float(np.sqrt(((moving - moving.mean(0)) ** 2).sum(1).mean()))
+    shift = moving.mean(0)
+    y, x = (moving - shift) / scale, (fixed - shift) / scale
+    m, n, d = len(y), len(x), y.shape[1]
+    kernel = np.exp(-((y[:, None] - y[None]) ** 2).sum(-1) / (2.0 * (beta / scale) ** 2))
+    w = np.zeros_like(y)
+    moved = y.copy()
+    sigma2 = ((x[None] - y[:, None]) ** 2).sum() / (d * m * n)
+    for _ in range(iterations):
+        d2 = ((x[None] - moved[:, None]) ** 2).sum(-1)
+        p = np.exp(-d2 / (2.0 * sigma2))
+        c = (2.0 * np.pi * sigma2) ** (d / 2) * outliers / (1 - outliers) * m / n
+        p /= p.sum(0, keepdims=True) + c
+        p1, pt1 = p.sum(1), p.sum(0)
+        np_ = p1.sum()
+        px = p @ x
+        w = np.linalg.solve(p1[:, None] * kernel + smoothness * sigma2 * np.eye(m), px - p1[:, None] * y)
+        moved = y + kernel @ w
+        previous = sigma2
+        sigma2 = max((pt1 @ (x ** 2).sum(1) - 2 * (px * moved).sum() + p1 @ (moved ** 2).sum(1)) / (np_ * d), 1e-10)
+        if abs(previous - sigma2) < tolerance:
+            break
+    return moved * scale + shift
 
-    Each round predicts every unlabelled site by a thin-plate-spline displacement field through the sites
-    labelled so far, and labels the surest share of the sites whose nearest unused dot is close (under a third
+
+def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, **options) -> np.ndarray:
+    """Labels from two first guesses, the rig's own site positions and their coherent drift onto the dots
+    (see :func:`grow_labels`), merged: where they agree or only one labels a site, it keeps that dot; where they
+    disagree, neither. Drift follows an open jaw that the rest positions cannot; on a smile, where most sites
+    barely move, the rest positions label more."""
+    rest = solver.neutral[sites]
+    spacing = float(np.median(cKDTree(rest).query(rest, k=2)[0][:, 1]))
+    guesses = [rest]
+    if len(dots) >= 8:
+        guesses.append(coherent_point_drift(rest, dots, beta=4.0 * spacing, smoothness=3.0))
+    results = [grow_labels(rest, dots, guess, **options) for guess in guesses]
+    merged = results[0].copy()
+    for other in results[1:]:
+        conflict = (merged >= 0) & (other >= 0) & (merged != other)
+        merged[conflict] = -1
+        add = (merged < 0) & (other >= 0) & ~conflict
+        merged[add] = other[add]
+        dots_used = merged[merged >= 0]
+        twice = np.flatnonzero(np.bincount(dots_used, minlength=len(dots)) > 1)
+        merged[np.isin(merged, twice)] = -1  # one dot given to two sites by the two guesses: to neither
+    return merged
+
+
+def grow_labels(rest: np.ndarray, dots: np.ndarray, guess: np.ndarray, ratio: float = 0.5,
+                rounds: int = 200, share: float = 0.3, passes: int = 4) -> np.ndarray:
+    """Give each marker site (at ``rest``) its dot (-1 for none), growing from where the prediction is surest.
+
+    The first prediction is ``guess``; each round corrects it by a
+    thin-plate-spline field through what the sites labelled so far say, and labels the surest share of the sites whose nearest unused dot is close (under a third
     of the marker spacing) and clearly nearer than the second nearest (``ratio``), or within one spacing and
     nearer still by a wide margin. An open jaw moves its markers by about the marker spacing, so that a site's
     nearest dot is often its neighbour's: labelling from the still parts of the face outwards lets the
@@ -87,21 +141,21 @@ def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, ratio
     other labels' field does not predict (leave one out) is dropped, that pairing forbidden, and the growth
     resumed.
     """
-    rest = solver.neutral[sites]
     spacing = float(np.median(cKDTree(rest).query(rest, k=2)[0][:, 1]))
     tight = spacing / 3.0
-    labels = -np.ones(len(sites), np.int64)
+    labels = -np.ones(len(rest), np.int64)
     if len(dots) < 2:
         return labels
     tree = cKDTree(dots)
     forbidden: set[tuple[int, int]] = set()
+    drifted = guess
     for _ in range(passes):
         for _ in range(rounds):
             good = labels >= 0
             if good.sum() >= 4:
-                predicted = rest + _field(rest[good], dots[labels[good]])(rest)
+                predicted = drifted + _field(rest[good], dots[labels[good]] - drifted[good] + rest[good])(rest)
             else:
-                predicted = rest + ((dots[labels[good]] - rest[good]).mean(0) if good.any() else 0.0)
+                predicted = drifted.copy()
             distance, nearest = tree.query(predicted, k=2)
             used = np.zeros(len(dots), bool)
             used[labels[good]] = True
