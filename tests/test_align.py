@@ -231,3 +231,34 @@ def test_regions_command(aligned_actor, tmp_path):
     head = stage.GetPrimAtPath("/Actor/Rig/Head")
     names = [n for n in head.GetAppliedSchemas() if n.startswith("FaceRigRegionAPI:")]
     assert names == [f"FaceRigRegionAPI:region{k}" for k in range(8)]
+
+
+def test_scan_without_dots_is_reported(aligned_actor, tmp_path, capsys):
+    import OpenImageIO as oiio
+
+    copy = _copy(aligned_actor, tmp_path)
+    texture = copy.parent / "session" / "scans" / "jawOpen.png"
+    skin = np.full((64, 64, 3), 0.7, np.float32)
+    out = oiio.ImageOutput.create(str(texture))
+    out.open(str(texture), oiio.ImageSpec(64, 64, 3, oiio.UINT8))
+    out.write_image(skin)
+    out.close()
+    assert main(["align", str(copy), "--scans", "jawOpen", "smile"]) == 1
+    err = capsys.readouterr().err
+    assert "facerig: error: scan 'jawOpen': only 0 locators found (at least 12 needed)" in err
+    assert "error: scan 'smile'" not in err
+
+
+def test_non_manifold_scan_is_reported(aligned_actor, tmp_path, capsys):
+    from pxr import Sdf
+
+    copy = _copy(aligned_actor, tmp_path)
+    layer = Sdf.Layer.FindOrOpen(str(copy / "scans" / "smile.usdc"))
+    faces = np.asarray(layer.GetAttributeAtPath("/Scan.faceVertexIndices").default).reshape(-1, 3)
+    extra = faces[::20].copy()
+    extra[:, 2] = faces[1::20][: len(extra), 2]  # a third face on every 20th face's first edge
+    layer.GetAttributeAtPath("/Scan.faceVertexIndices").default = np.concatenate([faces, extra]).ravel().tolist()
+    layer.GetAttributeAtPath("/Scan.faceVertexCounts").default = [3] * (len(faces) + len(extra))
+    layer.Save()
+    assert main(["align", str(copy), "--scans", "smile"]) == 1
+    assert "facerig: error: scan 'smile': non-manifold, " in capsys.readouterr().err
