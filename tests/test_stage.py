@@ -6,11 +6,10 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Sdf, Usd, UsdGeom
 
 from facerig_usd import FaceRigError
 from facerig_usd.stage import (ROOT_LAYER, create_actor, is_current, layer_provenance, open_actor, resolve_inside,

@@ -131,7 +131,7 @@ def check_scan(scan: ScanData, rig: RigData) -> None:
                            f"other units? (set the session's units and ingest again)")
 
 
-def _write_aligned(actor_dir: Path, stage: Usd.Stage, rig: RigData, alignment: ScanAlignment,
+def _write_aligned(actor_dir: Path, rig: RigData, alignment: ScanAlignment,
                    scan_path: Sdf.Path, parameters: dict) -> None:
     with write_layer(actor_dir, "align", part=alignment.name, parameters=parameters) as out:
         UsdGeom.Scope.Define(out, "/Actor/Aligned")
@@ -241,7 +241,7 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, dot_ra
             check_scan(data, rig)
             result = align_scan(solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid,
                                 dot_radius=dot_radius)
-            _write_aligned(actor_dir, stage, rig, result, prim.GetPath(), parameters)
+            _write_aligned(actor_dir, rig, result, prim.GetPath(), parameters)
             results[prim.GetName()] = result
         except FaceRigError as exc:
             problems.append(str(exc))

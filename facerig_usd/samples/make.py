@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from facerig_usd.errors import FaceRigError
-from facerig_usd.samples.heads import REGION_NAMES, SourceHead, ict_head, procedural_head
+from facerig_usd.samples.heads import REGION_NAMES, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
 from facerig_usd.samples.scans import SkinTexture, SurfaceLocator, dot_outlines, make_scan
 
@@ -87,7 +87,6 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
     if scans < 1 or scans > len(head.expressions) + 1:
         raise FaceRigError(f"--scans must be between 1 and {len(head.expressions) + 1} for source {source}")
     say = progress or (lambda message: None)
-    rng = np.random.default_rng(seed)
     for folder in ("rig", "scans", "mocap", "truth/scans", "truth/takes"):
         (out / folder).mkdir(parents=True, exist_ok=True)
 
