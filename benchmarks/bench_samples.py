@@ -4,6 +4,9 @@ atlasing the full-density scan with xatlas instead of a coarse one that is then 
     python benchmarks/bench_samples.py                 # procedural and ICT at 50k, 200k, 1M triangles
     python benchmarks/bench_samples.py --quick         # a small run (under 2 minutes)
     python benchmarks/bench_samples.py --json          # one JSON object
+    python benchmarks/bench_samples.py --scan-counts 3 10 20 --source ict --faces 1000000
+                                                       # peak memory and time by the number of scans
+    python benchmarks/bench_samples.py --default       # the embedded default session (the demo's)
 
 Each density runs in a fresh process, so its peak RSS is its own.
 """
@@ -20,18 +23,19 @@ CHILD = textwrap.dedent("""
     import json, resource, sys, tempfile, time
     from pathlib import Path
     from facerig_usd.samples.make import make_session
-    source, faces, size, scans = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+    source, faces, size, scans, frames = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
     stamps = []
     def progress(message):
         stamps.append((time.perf_counter(), message))
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         make_session(Path(tmp) / "s", source=source, scans=scans, scan_faces=faces, texture_size=size,
-                     frames=30, progress=progress)
+                     frames=frames, progress=progress)
         triangles = sum(1 for line in open(Path(tmp) / "s" / "scans" / "smile.obj") if line.startswith("f "))
     scan_times = [b[0] - a[0] for a, b in zip(stamps, stamps[1:]) if a[1].startswith("scan")]
     print(json.dumps({"setup_s": stamps[0][0] - start, "seconds_per_scan": sum(scan_times) / len(scan_times),
-                      "triangles": triangles, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}))
+                      "total_s": time.perf_counter() - start, "triangles": triangles,
+                      "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}))
 """)
 
 BASELINE = textwrap.dedent("""
@@ -64,7 +68,28 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--texture-size", type=int, default=2048)
     parser.add_argument("--scans", type=int, default=3, help="scans per run, the neutral included")
+    parser.add_argument("--scan-counts", type=int, nargs="+", help="instead: one session per scan count")
+    parser.add_argument("--source", choices=("procedural", "ict"), default="ict", help="with --scan-counts")
+    parser.add_argument("--faces", type=int, default=1_000_000, help="with --scan-counts")
+    parser.add_argument("--default", action="store_true", help="instead: time the embedded default session")
     args = parser.parse_args()
+    if args.default:
+        row = _run(CHILD, "procedural", 50_000, 512, 6, 120)
+        print(json.dumps(row) if args.json else
+              f"default procedural session (6 scans of 50k faces, 512 px, one take of 120 frames): "
+              f"{row['total_s']:.1f} s, peak {row['peak_gb']:.2f} GB")
+        return
+    if args.scan_counts:
+        rows = []
+        for count in args.scan_counts:
+            row = {"scans": count, **_run(CHILD, args.source, args.faces, args.texture_size, count, 300)}
+            rows.append(row)
+            if not args.json:
+                print(f"{args.source} {count:3} scans of {args.faces:,} faces {args.texture_size}px: "
+                      f"{row['total_s']:6.1f} s, peak {row['peak_gb']:.2f} GB", flush=True)
+        if args.json:
+            print(json.dumps(rows, indent=2))
+        return
     densities = [20_000, 50_000] if args.quick else [50_000, 200_000, 1_000_000]
     size = 512 if args.quick else args.texture_size
     ict = (Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ict-facekit").exists()
@@ -72,7 +97,7 @@ def main() -> None:
     for source in ["procedural"] + (["ict"] if ict else []):
         for faces in densities:
             row = {"source": source, "scan_faces": faces, "texture_size": size,
-                   **_run(CHILD, source, faces, size, args.scans)}
+                   **_run(CHILD, source, faces, size, args.scans, 30)}
             rows.append(row)
             if not args.json:
                 print(f"{source:10} {faces:>9,} faces {size:>5}px  {row['triangles']:>9,} triangles  "
