@@ -262,3 +262,27 @@ def test_non_manifold_scan_is_reported(aligned_actor, tmp_path, capsys):
     layer.Save()
     assert main(["align", str(copy), "--scans", "smile"]) == 1
     assert "facerig: error: scan 'smile': non-manifold, " in capsys.readouterr().err
+
+
+def test_given_marker_positions_are_used(aligned_actor):
+    """A scan without painted dots aligns on the manifest's marker positions, labelled by name."""
+    from facerig_usd.align.scan_align import ScanData, align_scan
+    from facerig_usd.capture.ingest import clean_faces, read_mesh
+
+    session, _ = aligned_actor
+    rig_points, rig_tris, _, _ = read_mesh(session / "rig" / "base.obj")
+    markers = json.loads((session / "rig" / "markers.json").read_text())
+    truth = np.load(session / "truth" / "scans" / "smile.npz", allow_pickle=False)
+    points, tris, _, _ = read_mesh(session / "scans" / "smile.obj")
+    tris = tris[clean_faces(points, tris)]
+    order = np.random.default_rng(6).permutation(len(markers))[:100]  # a subset, in another order
+    names = [str(truth["marker_names"][i]) for i in order]
+    scan = ScanData("smile", points, tris, given_names=names, given_positions=truth["markers_scan"][order])
+    result = align_scan(RigSolver(rig_points, rig_tris), np.array(list(markers.values())), list(markers), scan)
+    assert result.locator_source == "manifest" and (result.labels >= 0).sum() == 100
+    from scipy.spatial import cKDTree
+
+    given_sites = np.array(list(markers.values()))[[list(markers).index(n) for n in names]]
+    near = cKDTree(rig_points[given_sites]).query(rig_points)[0] < 10.0  # where the given markers are
+    error = np.linalg.norm(result.points - truth["rig_points"], axis=1)[near]
+    assert error.mean() < 0.2

@@ -234,28 +234,23 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         for j, name in enumerate(locators.names):
             if name in index:
                 labels[index[name]] = j
-        good = labels >= 0
-        transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good], rigid_sites[good],
-                                     still=0.2 * dot_radius)
-        fitted = np.zeros(len(sites), bool)
-        fitted[np.flatnonzero(good)[used]] = True
-        dots_rig = apply(transform, locators.positions)
-        start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
     else:
-        transform = icp_points(locators.positions, rig_sites, initial=initial)
-        labels = label_locators(solver, sites, apply(transform, locators.positions))
-        good = labels >= 0
-        if good.sum() < min_locators:
-            raise FaceRigError(f"scan '{scan.name}': only {good.sum()} of {len(locators.positions)} locators could "
-                               f"be matched to the rig's {len(sites)} marker sites")
-        transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good], rigid_sites[good],
-                                     still=0.2 * dot_radius)
-        fitted = np.zeros(len(sites), bool)
-        fitted[np.flatnonzero(good)[used]] = True
-        dots_rig = apply(transform, locators.positions)
+        # unlabelled dots: a rigid ICP onto the sites, labels in that frame, refined after the rigid fit
+        labels = label_locators(solver, sites, apply(icp_points(locators.positions, rig_sites, initial=initial),
+                                                     locators.positions))
+        if (labels >= 0).sum() < min_locators:
+            raise FaceRigError(f"scan '{scan.name}': only {(labels >= 0).sum()} of {len(locators.positions)} "
+                               f"locators could be matched to the rig's {len(sites)} marker sites")
+    good = labels >= 0
+    transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good], rigid_sites[good],
+                                 still=0.2 * dot_radius)
+    fitted = np.zeros(len(sites), bool)
+    fitted[np.flatnonzero(good)[used]] = True
+    dots_rig = apply(transform, locators.positions)
+    if not locators.names:
         labels = label_locators(solver, sites, dots_rig)
         good = labels >= 0
-        start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
+    start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
     surface = ScanSurface(apply(transform, scan.points), scan.triangles)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
     warnings = []
