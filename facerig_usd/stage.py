@@ -205,13 +205,27 @@ def _provenance(tool: str, parameters: Mapping, inputs: Mapping[str, Path]) -> d
     }
 
 
-@contextlib.contextmanager
-def _layer_stage(stage_name: str, template: Sdf.Layer | None) -> Iterator[Usd.Stage]:
-    layer = Sdf.Layer.CreateAnonymous(f"{stage_name}.usda")
+def _layer_like(template: Sdf.Layer | None, name: str) -> Sdf.Layer:
+    """An empty in-memory layer with the stage metadata of the actor's root ``template``."""
+    layer = Sdf.Layer.CreateAnonymous(f"{name}.usda")
     if template is not None:
         _set_stage_metadata(layer, template.pseudoRoot.GetInfo(UsdGeom.Tokens.upAxis) or "Y",
                             template.pseudoRoot.GetInfo(UsdGeom.Tokens.metersPerUnit) or 0.01,
                             template.timeCodesPerSecond)
+    return layer
+
+
+def _export_with_provenance(layer: Sdf.Layer, destination: Path, tool: str, parameters: Mapping | None,
+                            inputs: Mapping[str, Path] | None) -> None:
+    data = dict(layer.customLayerData)
+    data["faceRig"] = _provenance(tool, parameters or {}, inputs or {})
+    layer.customLayerData = data
+    _atomic_export(layer, destination)
+
+
+@contextlib.contextmanager
+def _layer_stage(stage_name: str, template: Sdf.Layer | None) -> Iterator[Usd.Stage]:
+    layer = _layer_like(template, stage_name)
     # LoadNone: payloads authored here point at files relative to the destination, not to this anonymous layer.
     yield Usd.Stage.Open(layer, Usd.Stage.LoadNone)
 
@@ -223,14 +237,9 @@ def _register_part(actor_dir: Path, stage_name: str, part: str) -> None:
     entry = f"./{stage_name}/{part}.usda"
     paths = list(existing.subLayerPaths) if existing is not None else []
     if entry not in paths or existing is None:
-        template = Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER))
-        index = Sdf.Layer.CreateAnonymous(".usda")
-        _set_stage_metadata(index, template.pseudoRoot.GetInfo(UsdGeom.Tokens.upAxis) or "Y",
-                            template.pseudoRoot.GetInfo(UsdGeom.Tokens.metersPerUnit) or 0.01,
-                            template.timeCodesPerSecond)
+        index = _layer_like(Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER)), stage_name)
         index.subLayerPaths = sorted(set(paths) | {entry})
-        index.customLayerData = {"faceRig": _provenance(stage_name, {"index": True}, {})}
-        _atomic_export(index, index_path)
+        _export_with_provenance(index, index_path, stage_name, {"index": True}, {})
         if existing is not None:
             existing.Reload()
     _register_sublayer(actor_dir, stage_name)
@@ -263,10 +272,7 @@ def write_layer(actor_dir: Path, stage_name: str, *, parameters: Mapping | None 
         actor_spec = layer.GetPrimAtPath(ACTOR_PRIM)
         if actor_spec and not actor_spec.typeName:
             actor_spec.specifier = Sdf.SpecifierOver  # the root defines /Actor; a stage layer only adds to it
-        data = dict(layer.customLayerData)
-        data["faceRig"] = _provenance(stage_name, parameters or {}, inputs)
-        layer.customLayerData = data
-        _atomic_export(layer, destination)
+        _export_with_provenance(layer, destination, stage_name, parameters, inputs)
     if part is None:
         _register_sublayer(actor_dir, stage_name)
     else:
@@ -282,11 +288,7 @@ def write_asset_layer(actor_dir: Path, relative: str, *, parameters: Mapping | N
     template = Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER))
     with _layer_stage(destination.stem, template) as stage:
         yield stage
-        layer = stage.GetRootLayer()
-        data = dict(layer.customLayerData)
-        data["faceRig"] = _provenance(destination.stem, parameters or {}, inputs or {})
-        layer.customLayerData = data
-        _atomic_export(layer, destination)
+        _export_with_provenance(stage.GetRootLayer(), destination, destination.stem, parameters, inputs)
 
 
 def _upstream_layers(actor_dir: Path, stage_name: str) -> dict[str, Path]:

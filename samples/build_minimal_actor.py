@@ -17,6 +17,7 @@ import numpy as np
 import facerig_usd  # noqa: F401  (registers the schema before pxr opens a stage)
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
+from facerig_usd.samples.make import write_image
 from facerig_usd.stage import create_actor, write_asset_layer, write_layer
 
 GRID = (4, 3)  # a 4 x 3 vertex patch of "skin", 10 mm apart
@@ -58,8 +59,6 @@ def _define_mesh(stage: Usd.Stage, path: str, points: np.ndarray) -> UsdGeom.Mes
 
 
 def _write_textures(actor: Path) -> None:
-    import OpenImageIO as oiio
-
     (actor / "textures").mkdir(parents=True, exist_ok=True)
     ramp = np.linspace(0.0, 1.0, TEXTURE_SIZE, dtype=np.float32)
     images = {
@@ -72,12 +71,7 @@ def _write_textures(actor: Path) -> None:
         "mask_lower.png": np.broadcast_to((ramp > 0.5)[:, None, None], (TEXTURE_SIZE, TEXTURE_SIZE, 1)),
     }
     for name, pixels in images.items():
-        pixels = np.ascontiguousarray(pixels, dtype=np.float32)
-        spec = oiio.ImageSpec(TEXTURE_SIZE, TEXTURE_SIZE, pixels.shape[2], oiio.UINT8)
-        out = oiio.ImageOutput.create(str(actor / "textures" / name))
-        out.open(str(actor / "textures" / name), spec)
-        out.write_image(pixels)
-        out.close()
+        write_image(actor / "textures" / name, pixels)
 
 
 def build(actor: Path) -> Path:

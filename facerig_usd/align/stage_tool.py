@@ -21,6 +21,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 from facerig_usd.align.regions import DEFAULT_REGION_COUNT, make_regions
 from facerig_usd.align.scan_align import ScanAlignment, ScanData, align_scan
 from facerig_usd.align.solve import RigSolver, vertex_normals
+from facerig_usd.capture.ingest import set_mesh
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import open_actor, write_layer
 from facerig_usd.validators.rules import region_instances
@@ -136,12 +137,7 @@ def _write_aligned(actor_dir: Path, rig: RigData, alignment: ScanAlignment,
     with write_layer(actor_dir, "align", part=alignment.name, parameters=parameters) as out:
         UsdGeom.Scope.Define(out, "/Actor/Aligned")
         mesh = UsdGeom.Mesh.Define(out, f"/Actor/Aligned/{alignment.name}")
-        points = alignment.points.astype(np.float32)
-        mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points))
-        mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(rig.counts.astype(np.int32)))
-        mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(rig.indices.astype(np.int32)))
-        mesh.GetSubdivisionSchemeAttr().Set(UsdGeom.Tokens.none)
-        mesh.GetExtentAttr().Set([Gf.Vec3f(*map(float, points.min(0))), Gf.Vec3f(*map(float, points.max(0)))])
+        set_mesh(mesh, alignment.points, rig.indices, counts=rig.counts)
         residual = np.where(np.isfinite(alignment.result.residual), alignment.result.residual, -1.0)
         primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("residual", Sdf.ValueTypeNames.FloatArray,
                                                             UsdGeom.Tokens.vertex)

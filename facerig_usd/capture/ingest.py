@@ -14,7 +14,7 @@ from facerig_usd.capture.manifest import UNITS_TO_MM, Session, read_manifest
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import create_actor, write_asset_layer, write_layer
 
-__all__ = ["read_mesh", "clean_faces", "ingest"]
+__all__ = ["read_mesh", "clean_faces", "set_mesh", "ingest"]
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -67,10 +67,14 @@ def _merge_seams(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.
     return points[first], inverse.ravel()[faces]
 
 
-def _set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None) -> None:
+def set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None,
+             counts: np.ndarray | None = None) -> None:
+    """Author a polygon mesh: points, topology (triangles, or ``counts`` per face with flat ``faces``),
+    extent, no subdivision, and a face-varying ``st`` primvar when UVs are given."""
     mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
-    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
-    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(faces.astype(np.int32).ravel()))
+    counts = np.full(len(faces), 3, np.int32) if counts is None else np.asarray(counts, np.int32)
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(counts))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(np.asarray(faces).astype(np.int32).ravel()))
     mesh.GetSubdivisionSchemeAttr().Set(UsdGeom.Tokens.none)
     lo, hi = points.min(0), points.max(0)
     mesh.GetExtentAttr().Set([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])
@@ -142,7 +146,7 @@ def _write_rig(session: Session, actor_dir: Path, scale: float) -> None:
     with write_layer(actor_dir, "rig", parameters={"mesh": str(session.rig_mesh)}) as stage:
         UsdSkel.Root.Define(stage, "/Actor/Rig")
         mesh = UsdGeom.Mesh.Define(stage, "/Actor/Rig/Head")
-        _set_mesh(mesh, points, faces, uv, uv_index)
+        set_mesh(mesh, points, faces, uv, uv_index)
         prim = mesh.GetPrim()
         for name, weight in (regions or {}).items():
             prim.ApplyAPI("FaceRigRegionAPI", name)
@@ -187,7 +191,7 @@ def _write_scan(session: Session, scan, actor_dir: Path, scale: float):
     with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
         mesh = UsdGeom.Mesh.Define(stage, "/Scan")
         stage.SetDefaultPrim(mesh.GetPrim())
-        _set_mesh(mesh, points, faces, uv, uv_index)
+        set_mesh(mesh, points, faces, uv, uv_index)
         if scan.markers is not None:
             given = json.loads(scan.markers.read_text())
             locators = stage.DefinePrim("/Scan/Locators", "FaceRigLocatorSet")

@@ -16,13 +16,14 @@ from facerig_usd.samples.heads import REGION_NAMES, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
 from facerig_usd.samples.scans import SkinTexture, SurfaceLocator, dot_outlines, make_scan
 
-__all__ = ["make_session", "MANIFEST_NAME", "MANIFEST_VERSION"]
+__all__ = ["make_session", "write_image", "MANIFEST_NAME", "MANIFEST_VERSION"]
 
 MANIFEST_NAME = "session.json"
 MANIFEST_VERSION = 1
 
 
-def _write_image(path: Path, pixels: np.ndarray, srgb: bool) -> None:
+def write_image(path: Path, pixels: np.ndarray, srgb: bool = False) -> None:
+    """Write float pixels as an 8-bit PNG (sRGB-encoded if ``srgb``) or a float EXR with a fixed DateTime."""
     import OpenImageIO as oiio
 
     pixels = np.ascontiguousarray(pixels, dtype=np.float32)
@@ -113,9 +114,9 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         scan = make_scan(head, offsets, albedo, faces=scan_faces, texture_size=texture_size,
                          rng=np.random.default_rng([seed, index]), noise_mm=noise_mm, locator=locator)
         _write_obj(out / "scans" / f"{name}.obj", scan.vertices, scan.faces, scan.uv, texture=f"{name}.png")
-        _write_image(out / "scans" / f"{name}.png", scan.texture, srgb=True)
-        _write_image(out / "truth" / "scans" / f"{name}_diffuse_rig_uv.exr", albedo, srgb=False)
-        _write_image(out / "truth" / "scans" / f"{name}_scan_texel_rig_uv.exr", scan.rig_uv_of_texel, srgb=False)
+        write_image(out / "scans" / f"{name}.png", scan.texture, srgb=True)
+        write_image(out / "truth" / "scans" / f"{name}_diffuse_rig_uv.exr", albedo, srgb=False)
+        write_image(out / "truth" / "scans" / f"{name}_scan_texel_rig_uv.exr", scan.rig_uv_of_texel, srgb=False)
         rig_points = head.vertices + offsets
         markers_rig = rig_points[head.marker_vertices]
         markers_scan = markers_rig @ scan.rig_to_scan[:3, :3].T + scan.rig_to_scan[:3, 3]
