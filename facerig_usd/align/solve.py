@@ -66,26 +66,33 @@ class RigSolver:
         self.n = len(self.neutral)
         self._cache: dict = {}
 
-    def _factor(self, key, matrix_fn):
-        if key not in self._cache:
-            self._cache[key] = factorized(matrix_fn().tocsc())
-        return self._cache[key]
+    def _factor(self, key, matrix_fn, keep: bool = True):
+        if key in self._cache:
+            return self._cache[key]
+        solve = factorized(matrix_fn().tocsc())
+        if keep:
+            self._cache[key] = solve
+        return solve
 
-    def deform(self, current: np.ndarray, sites: np.ndarray, targets: np.ndarray, weight: float) -> np.ndarray:
-        """argmin_x |L (x - current)|^2 + weight^2 sum_i |x_site_i - target_i|^2 (+ a tiny pull to ``current``
-        that keeps parts without constraints where they are)."""
+    def deform(self, current: np.ndarray, sites: np.ndarray, targets: np.ndarray, weight: float | np.ndarray,
+               keep: bool = True) -> np.ndarray:
+        """argmin_x |L (x - current)|^2 + sum_i weight_i^2 |x_site_i - target_i|^2 (+ a tiny pull to
+        ``current`` that keeps parts without constraints where they are); ``weight`` is one for all sites or
+        one per site. ``keep``: cache the factorisation for this constraint set (the locators' sets recur
+        across iterations; a one-off set need not stay)."""
         sites = np.asarray(sites, dtype=np.int64)
+        squared = np.broadcast_to(np.asarray(weight, dtype=np.float64) ** 2, (len(sites),))
         eps = 1e-9
 
         def matrix():
-            select = sp.coo_matrix((np.full(len(sites), weight ** 2), (sites, sites)), shape=(self.n, self.n))
+            select = sp.coo_matrix((squared, (sites, sites)), shape=(self.n, self.n))
             return self.bilaplacian + select + eps * sp.identity(self.n)
 
-        solve = self._factor(("deform", weight, sites.tobytes()), matrix)
+        solve = self._factor(("deform", squared.tobytes(), sites.tobytes()), matrix, keep)
         # solve for the increment, not the points: the same minimiser without the cancellation of
         # bilaplacian @ current, which is large next to the change a locator asks for
         rhs = np.zeros_like(current)
-        rhs[sites] = weight ** 2 * (targets - current[sites])
+        rhs[sites] = squared[:, None] * (targets - current[sites])
         return current + np.column_stack([solve(rhs[:, k]) for k in range(3)])
 
     def smooth_displacement(self, displacement: np.ndarray, strength: float) -> np.ndarray:
