@@ -72,25 +72,30 @@ def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[
     return out
 
 
-def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path) -> dict:
+def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path,
+        session: Path | None = None, use_texture: bool = True) -> dict:
     from facerig_usd.align.rigid import apply
     from facerig_usd.align.stage_tool import align_actor, read_rig
     from facerig_usd.capture.ingest import clean_faces, ingest, read_mesh
     from facerig_usd.stage import open_actor
 
-    session, actor = workdir / f"session_{faces}", workdir / f"actor_{faces}"
-    subprocess.run([sys.executable, "-m", "facerig_usd.cli", "samples", "make", "--source", source, "--scans",
-                    str(scans), "--scan-faces", str(faces), "--texture-size", str(texture), "--frames", "5",
-                    "--out", str(session)], check=True, capture_output=True)
+    actor = workdir / f"actor_{faces}"
+    if session is None:
+        session = workdir / f"session_{faces}"
+        subprocess.run([sys.executable, "-m", "facerig_usd.cli", "samples", "make", "--source", source, "--scans",
+                        str(scans), "--scan-faces", str(faces), "--texture-size", str(texture), "--frames", "5",
+                        "--out", str(session)], check=True, capture_output=True)
     ingest(session, actor)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     times: dict[str, float] = {}
     stamps: list[tuple[float, str]] = []
     start = time.perf_counter()
-    results, problems = align_actor(actor, progress=lambda m: stamps.append((time.perf_counter(), m)))
+    results, problems = align_actor(actor, texture=use_texture,
+                                    progress=lambda m: stamps.append((time.perf_counter(), m)))
     stamps.append((time.perf_counter(), "end"))
     for (t0, message), (t1, _) in zip(stamps, stamps[1:]):
-        times[message.split()[-1]] = t1 - t0
+        if message.startswith("align "):
+            times[message.split()[-1]] = t1 - t0
     total = time.perf_counter() - start
     peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
     rig = read_rig(open_actor(actor, load_payloads=False))
@@ -148,14 +153,21 @@ def main() -> None:
     parser.add_argument("--no-baselines", action="store_true", help="skip trimesh's nricp baselines")
     parser.add_argument("--quick", action="store_true", help="3 scans at 50k triangles, 1k textures")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--session", type=Path, default=None,
+                        help="an existing session folder to align (its truth/ is the ground truth) instead of making one")
+    parser.add_argument("--no-texture", action="store_true", help="align without the texture-flow refinement")
     args = parser.parse_args()
     source = "ict" if ICT.exists() else "procedural"
     faces = args.faces or ([50_000] if args.quick else [200_000, 2_000_000])
+    if args.session is not None:
+        generator = json.loads((args.session / "session.json").read_text()).get("generator", {})
+        faces, source = [int(generator.get("scan_faces", 0))], generator.get("source", source)
     scans, texture = (3, 1024) if args.quick else (args.scans, args.texture_size)
     report = {"source": source, "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
         for count in faces:
-            result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp))
+            result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp),
+                         args.session, not args.no_texture)
             result["summary"] = summarise(result)
             report["runs"].append(result)
             if not args.json:

@@ -80,13 +80,16 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 def _cmd_align(args: argparse.Namespace) -> int:
     from facerig_usd.align.stage_tool import align_actor
 
-    results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius, progress=_progress)
+    results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
+                                    texture=not args.no_texture, progress=_progress)
     for name, result in results.items():
         stats = result.result
         finite = stats.residual[np.isfinite(stats.residual)]
         print(f"{name}: {int((result.labels >= 0).sum())}/{len(result.labels)} locators ({result.locator_source}), "
               f"{stats.iterations} iterations, residual mean {finite.mean():.3f} p95 {np.percentile(finite, 95):.3f}, "
-              f"locked {stats.locked.mean():.0%}")
+              f"locked {stats.locked.mean():.0%}" + (
+                  f", texture flow {result.texture.rounds} rounds (left {result.texture.flow_texels:.2f} texels, "
+                  f"{result.texture.valid_fraction:.0%} of the face)" if result.texture else ""))
         for warning in result.warnings:
             print(f"facerig: warning: {warning}", file=sys.stderr)
     for problem in problems:
@@ -166,13 +169,17 @@ def build_parser() -> argparse.ArgumentParser:
     align = sub.add_parser(
         "align", help="fit the base mesh to every scan and write the aligned shapes and blendshapes",
         description="Find each scan's locators (its painted dots, or the manifest's marker positions), pre-align "
-                    "it rigidly, then loop SolveForLocators / LockToScan / RelaxMesh. Writes layers/align/<scan>.usda "
+                    "it rigidly, then loop SolveForLocators / LockToScan / RelaxMesh; the neutral first, then every "
+                    "other scan refined by the optical flow of its texture (projected into the rig's UVs) to the "
+                    "neutral's, and its rigid pose re-fitted on the skull. Writes layers/align/<scan>.usda "
                     "per scan and layers/shapes.usda (joint rig, blendshapes). A scan that fails is reported and "
                     "the others still aligned; the exit status is then 1.")
     align.add_argument("actor", type=Path, help="actor folder")
     align.add_argument("--scans", nargs="+", metavar="SCAN", help="align only these scans (default: all)")
     align.add_argument("--dot-radius", type=float, default=None,
                        help="radius of the painted dots in stage units (default: 1.5 mm)")
+    align.add_argument("--no-texture", action="store_true",
+                       help="geometry and dots only: skip the texture-flow refinement (faster, less accurate)")
     align.set_defaults(run=_cmd_align)
 
     regions = sub.add_parser(

@@ -162,20 +162,44 @@ def aligned_actor(tmp_path_factory) -> tuple[Path, Path]:
     return root / "session", root / "actor"
 
 
-def test_error_against_truth_on_a_procedural_session(aligned_actor):
+def _errors_against_truth(session: Path, actor: Path) -> dict[str, tuple[float, float]]:
     from scipy.spatial import cKDTree
 
-    session, actor = aligned_actor
     stage = Usd.Stage.Open(str(actor / "actor.usda"))
     rig = np.asarray(stage.GetPrimAtPath("/Actor/Rig/Head").GetAttribute("points").Get())
     markers = np.array(list(json.loads((session / "rig" / "markers.json").read_text()).values()))
     face = cKDTree(rig[markers]).query(rig)[0] < 15.0  # where the dots are
+    out = {}
     for name in ("neutral", "smile", "jawOpen"):
         truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
         aligned = np.asarray(stage.GetPrimAtPath(f"/Actor/Aligned/{name}").GetAttribute("points").Get())
         error = np.linalg.norm(aligned - truth["rig_points"], axis=1)[face]
-        assert error.mean() < 0.3, name
-        assert np.percentile(error, 95) < 1.0, name
+        out[name] = (float(error.mean()), float(np.percentile(error, 95)))
+    return out
+
+
+def test_error_against_truth_on_a_procedural_session(aligned_actor):
+    for name, (mean, p95) in _errors_against_truth(*aligned_actor).items():
+        assert mean < 0.2, name
+        assert p95 < 0.5, name
+
+
+def test_texture_refinement_beats_geometry_alone(aligned_actor, tmp_path):
+    """The flow of each expression's texture to the neutral's corrects where the skin slid between dots."""
+    session, actor = aligned_actor
+    copy = _copy(aligned_actor, tmp_path)
+    assert main(["align", str(copy), "--no-texture"]) == 0
+    refined, geometric = _errors_against_truth(session, actor), _errors_against_truth(session, copy)
+    assert refined["neutral"] == geometric["neutral"]  # the neutral is the reference, not refined
+    for name in ("smile", "jawOpen"):
+        assert refined[name][0] < 0.95 * geometric[name][0], name
+        assert refined[name][1] < 0.95 * geometric[name][1], name
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    smile = stage.GetPrimAtPath("/Actor/Aligned/smile")
+    assert smile.GetAttribute("faceRig:alignment:flowApplied").Get() is True
+    assert 0.5 < smile.GetAttribute("faceRig:alignment:flowCoverage").Get() <= 1.0
+    assert smile.GetAttribute("faceRig:alignment:flowResidual").Get() < 0.5
+    assert stage.GetPrimAtPath("/Actor/Aligned/neutral").GetAttribute("faceRig:alignment:flowApplied").Get() is False
 
 
 def test_aligned_stage_layers(aligned_actor):
@@ -259,9 +283,25 @@ def test_non_manifold_scan_is_reported(aligned_actor, tmp_path, capsys):
     extra[:, 2] = faces[1::20][: len(extra), 2]  # a third face on every 20th face's first edge
     layer.GetAttributeAtPath("/Scan.faceVertexIndices").default = np.concatenate([faces, extra]).ravel().tolist()
     layer.GetAttributeAtPath("/Scan.faceVertexCounts").default = [3] * (len(faces) + len(extra))
+    uv_index = np.asarray(layer.GetAttributeAtPath("/Scan.primvars:st:indices").default).reshape(-1, 3)
+    layer.GetAttributeAtPath("/Scan.primvars:st:indices").default = np.concatenate(
+        [uv_index, uv_index[::20]]).ravel().tolist()
     layer.Save()
     assert main(["align", str(copy), "--scans", "smile"]) == 1
     assert "facerig: error: scan 'smile': non-manifold, " in capsys.readouterr().err
+
+
+def test_scan_uvs_that_do_not_match_its_faces_are_reported(aligned_actor, tmp_path, capsys):
+    from pxr import Sdf
+
+    copy = _copy(aligned_actor, tmp_path)
+    layer = Sdf.Layer.FindOrOpen(str(copy / "scans" / "smile.usdc"))
+    uv_index = list(layer.GetAttributeAtPath("/Scan.primvars:st:indices").default)
+    layer.GetAttributeAtPath("/Scan.primvars:st:indices").default = uv_index[:-30]
+    layer.Save()
+    assert main(["align", str(copy), "--scans", "smile"]) == 1
+    assert (f"facerig: error: scan 'smile': primvars:st has {len(uv_index) - 30} faceVarying values for "
+            f"{len(uv_index)} face-vertices") in capsys.readouterr().err
 
 
 def test_given_marker_positions_are_used(aligned_actor):

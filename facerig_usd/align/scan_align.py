@@ -12,6 +12,8 @@ from scipy.spatial import cKDTree
 from facerig_usd.align.locators import detect_dots, expected_dot_texels, lift_to_surface, merge_close
 from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
 from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
+from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, project_features,
+                                       refine_with_texture, refit_rigid)
 from facerig_usd.errors import FaceRigError
 
 __all__ = ["ScanData", "Locators", "find_locators", "label_locators", "grow_labels", "coherent_point_drift", "align_scan", "ScanAlignment"]
@@ -194,6 +196,16 @@ class ScanAlignment:
     rigid_fit_sites: np.ndarray             # (M,) sites the rigid fit used
     locator_source: str
     warnings: list[str] = field(default_factory=list)
+    texture: TextureRefinement | None = None  # None: not refined by the texture (the neutral, or no texture)
+
+    def reference(self, layout: TextureLayout, scan: ScanData, max_distance: float) -> TextureReference:
+        """This alignment's projected texture as the reference the other scans flow to (for the neutral)."""
+        from facerig_usd.maps.projection import ScanPoints
+
+        surface = ScanPoints(apply(self.scan_to_rig, scan.points), scan.triangles)
+        features, valid = project_features(layout, self.points, layout.triangles, surface,
+                                           scan.corner_uv, scan.texture, max_distance)
+        return TextureReference(features, valid, self.points)
 
 
 def _rigid_fit(source: np.ndarray, target: np.ndarray, rigid: np.ndarray, still: float
@@ -217,8 +229,11 @@ def _rigid_fit(source: np.ndarray, target: np.ndarray, rigid: np.ndarray, still:
 
 def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan: ScanData, *,
                rigid_sites: np.ndarray | None = None, dot_radius: float = 1.5, min_locators: int = 12,
-               schedule: Schedule = Schedule(), initial: np.ndarray | None = None) -> ScanAlignment:
-    """Locators, rigid pre-alignment, labels, then the SolveForLocators / LockToScan / RelaxMesh loop.
+               schedule: Schedule = Schedule(), initial: np.ndarray | None = None,
+               layout: TextureLayout | None = None, reference: TextureReference | None = None) -> ScanAlignment:
+    """Locators, rigid pre-alignment, labels, then the SolveForLocators / LockToScan / RelaxMesh loop, then
+    (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
+    refinement and the rigid re-fit of :mod:`facerig_usd.align.texture`.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
     transform to start the rigid search from (default: identity, scans are taken in about the rig's frame)."""
@@ -256,5 +271,17 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     warnings = []
     if good.sum() < 0.8 * len(sites):
         warnings.append(f"scan '{scan.name}': {good.sum()} of {len(sites)} marker sites have a locator")
-    return ScanAlignment(scan.name, result.points, transform, result, dots_rig, labels, fitted,
-                         locators.source, warnings)
+    points, refinement = result.points, None
+    if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
+        from facerig_usd.maps.projection import ScanPoints
+
+        points, refinement = refine_with_texture(
+            solver, layout, reference, surface, ScanPoints(surface.points, scan.triangles), scan.corner_uv,
+            scan.texture, points, sites[good], dots_rig[labels[good]], max_distance=schedule.lock_distance[-1])
+        correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
+        if correction is not None:
+            corrected = apply(correction, points)
+            refinement.rigid_correction_mm = float(np.linalg.norm(corrected - points, axis=1).max())
+            points, transform, dots_rig = corrected, correction @ transform, apply(correction, dots_rig)
+    return ScanAlignment(scan.name, points, transform, result, dots_rig, labels, fitted,
+                         locators.source, warnings, refinement)

@@ -20,7 +20,8 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
 from facerig_usd.align.regions import DEFAULT_REGION_COUNT, make_regions
 from facerig_usd.align.scan_align import ScanAlignment, ScanData, align_scan
-from facerig_usd.align.solve import RigSolver, vertex_normals
+from facerig_usd.align.solve import RigSolver, Schedule, vertex_normals
+from facerig_usd.align.texture import TextureLayout, TextureReference
 from facerig_usd.capture.ingest import set_mesh
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import open_actor, write_layer
@@ -43,15 +44,41 @@ class RigData:
     rigid: np.ndarray
     joint_names: list[str]
     joint_vertices: np.ndarray
+    corner_uv: np.ndarray | None = None     # (T, 3, 2) rig UVs of the triangles' corners
+
+
+def _fan_corners(counts: np.ndarray) -> np.ndarray:
+    """(T, 3) face-vertex positions of the triangles that fan each polygon."""
+    counts = np.asarray(counts, dtype=np.int64)
+    per_face = np.maximum(counts - 2, 0)
+    start = np.repeat(np.cumsum(counts) - counts, per_face)
+    k = np.arange(per_face.sum()) - np.repeat(np.cumsum(per_face) - per_face, per_face) + 1
+    return np.stack([start, start + k, start + k + 1], axis=1)
 
 
 def _triangulate(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    tris, start = [], 0
-    for count in counts:
-        face = indices[start:start + count]
-        tris += [(face[0], face[k], face[k + 1]) for k in range(1, count - 1)]
-        start += count
-    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    return indices[_fan_corners(counts)]
+
+
+def _corner_uv(prim: Usd.Prim, counts: np.ndarray, indices: np.ndarray, what: str) -> np.ndarray | None:
+    """(T, 3, 2) UVs of the fanned triangles' corners from the ``st`` primvar (face-varying or per vertex)."""
+    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
+    if not primvar or not primvar.HasValue():
+        return None
+    uv = np.asarray(primvar.Get(), dtype=np.float64)
+    index = np.asarray(primvar.GetIndices()) if primvar.IsIndexed() else np.arange(len(uv))
+    interpolation = primvar.GetInterpolation()
+    if interpolation == UsdGeom.Tokens.faceVarying:
+        expected, per = len(indices), "face-vertices"
+    elif interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        expected, per = int(indices.max()) + 1 if len(indices) else 0, "vertices"
+    else:
+        return None
+    if len(index) < expected or (len(index) and (index.max() >= len(uv) or index.min() < 0)):
+        raise FaceRigError(f"{what}: primvars:st has {len(index)} {interpolation} values for {expected} {per}"
+                           + (" or indexes past its values" if len(index) >= expected else ""))
+    positions = _fan_corners(counts)
+    return uv[index[positions if per == "face-vertices" else indices[positions]]]
 
 
 def read_rig(stage: Usd.Stage) -> RigData:
@@ -59,7 +86,11 @@ def read_rig(stage: Usd.Stage) -> RigData:
     if not mesh or not mesh.IsA(UsdGeom.Mesh):
         raise FaceRigError(f"{stage.GetRootLayer().identifier}: no rig mesh at {RIG_MESH} (run facerig ingest)")
     geom = UsdGeom.Mesh(mesh)
-    points = np.asarray(geom.GetPointsAttr().Get(), dtype=np.float64)
+    # the rig as ingest made it: the shapes layer (stronger) puts the aligned neutral on the same mesh as the
+    # blendshapes' base, and aligning again must start from the rig, not from the last result
+    specs = geom.GetPointsAttr().GetPropertyStack(Usd.TimeCode.Default())
+    authored = [spec.default for spec in specs if spec.HasDefaultValue()]
+    points = np.asarray(authored[-1] if authored else geom.GetPointsAttr().Get(), dtype=np.float64)
     counts = np.asarray(geom.GetFaceVertexCountsAttr().Get())
     indices = np.asarray(geom.GetFaceVertexIndicesAttr().Get())
     markers = stage.GetPrimAtPath("/Actor/Rig/Markers")
@@ -73,7 +104,8 @@ def read_rig(stage: Usd.Stage) -> RigData:
     joint_vertices = np.asarray(joints.GetAttribute("vertexIndices").Get() or [], np.int64) if joints else \
         np.zeros(0, np.int64)
     return RigData(points, _triangulate(counts, indices), counts, indices, names, sites,
-                   np.array([n in rigid_names for n in names]), joint_names, joint_vertices)
+                   np.array([n in rigid_names for n in names]), joint_names, joint_vertices,
+                   _corner_uv(mesh, counts, indices, RIG_MESH))
 
 
 def _read_texture(path: str) -> np.ndarray:
@@ -96,12 +128,7 @@ def read_scan(prim: Usd.Prim) -> ScanData:
     if (counts != 3).any():
         raise FaceRigError(f"scan '{name}': faces must be triangles (ingest triangulates them)")
     triangles = indices.reshape(-1, 3).astype(np.int64)
-    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
-    corner_uv = None
-    if primvar and primvar.HasValue():
-        uv = np.asarray(primvar.Get(), dtype=np.float64)
-        uv_index = np.asarray(primvar.GetIndices()) if primvar.IsIndexed() else np.arange(len(indices))
-        corner_uv = uv[uv_index].reshape(-1, 3, 2)
+    corner_uv = _corner_uv(prim, counts, indices, f"scan '{name}'")
     texture = None
     asset = prim.GetAttribute("faceRig:scan:sourceTexture").Get()
     if asset is not None and asset.path:
@@ -152,7 +179,11 @@ def _write_aligned(actor_dir: Path, rig: RigData, alignment: ScanAlignment,
             "maxResidual": float(finite.max()) if len(finite) else 0.0,
             "locatorResidual": alignment.result.locator_residual,
             "lockedFraction": float(alignment.result.locked.mean()),
+            "flowApplied": alignment.texture is not None,
         }
+        if alignment.texture is not None:
+            stats.update(flowResidual=alignment.texture.flow_texels, flowCoverage=alignment.texture.valid_fraction,
+                         rigidCorrection=alignment.texture.rigid_correction_mm)
         for key, value in stats.items():
             prim.GetAttribute(f"faceRig:alignment:{key}").Set(value)
         prim.GetRelationship("faceRig:alignment:sourceScan").SetTargets([scan_path])
@@ -205,9 +236,13 @@ def _write_shapes(actor_dir: Path, rig: RigData, aligned: dict[str, np.ndarray],
 
 
 def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, dot_radius: float | None = None,
-                progress: Callable[[str], None] | None = None) -> tuple[dict[str, ScanAlignment], list[str]]:
+                texture: bool = True, progress: Callable[[str], None] | None = None
+                ) -> tuple[dict[str, ScanAlignment], list[str]]:
     """Align the actor's scans (all, or ``scans``); returns the alignments and the problems of those that
-    failed. The shapes layer is rewritten from every aligned scan on disk once the neutral is aligned."""
+    failed. The neutral is aligned first; with ``texture`` (and rig UVs) every other scan is then refined by
+    the optical flow of its texture to the neutral's (the neutral's alignment on disk is used when it is not
+    among ``scans``). The shapes layer is rewritten from every aligned scan on disk once the neutral is
+    aligned."""
     actor_dir = Path(actor_dir)
     say = progress or (lambda message: None)
     stage = open_actor(actor_dir, load_payloads=False)
@@ -224,19 +259,30 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, dot_ra
         dot_radius = 1.5 * (0.001 / UsdGeom.GetStageMetersPerUnit(stage))  # 1.5 mm in stage units
     neutral = next((p.GetName() for p in prims if p.GetAttribute("faceRig:scan:isNeutral").Get()), None)
     solver = RigSolver(rig.points, rig.triangles)
-    parameters = {"dotRadius": dot_radius}
+    layout = None
+    if texture and rig.corner_uv is not None:
+        layout = TextureLayout.build(rig.points, rig.triangles, rig.corner_uv, rig.sites, rig.rigid)
+    parameters = {"dotRadius": dot_radius, "textureRefinement": layout is not None}
     results: dict[str, ScanAlignment] = {}
     problems: list[str] = []
+    reference = None
+    # the neutral first: its projected texture is what the other scans' textures flow to
+    prims.sort(key=lambda p: p.GetName() != neutral)
     for prim in prims:
         if scans and prim.GetName() not in scans:
             continue
+        is_neutral = prim.GetName() == neutral
+        if layout is not None and not is_neutral and reference is None:
+            reference = _stored_reference(stage, layout, neutral, say)
         say(f"align {prim.GetName()}")
         try:
             prim.Load()
             data = read_scan(prim)
             check_scan(data, rig)
             result = align_scan(solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid,
-                                dot_radius=dot_radius)
+                                dot_radius=dot_radius, layout=layout, reference=None if is_neutral else reference)
+            if is_neutral and layout is not None and data.texture is not None and data.corner_uv is not None:
+                reference = result.reference(layout, data, Schedule().lock_distance[-1])
             _write_aligned(actor_dir, rig, result, prim.GetPath(), parameters)
             results[prim.GetName()] = result
         except FaceRigError as exc:
@@ -249,6 +295,32 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, dot_ra
     elif neutral is not None:
         problems.append(f"scan '{neutral}': the neutral is not aligned, so no blendshapes were written")
     return results, problems
+
+
+def _stored_reference(stage: Usd.Stage, layout: TextureLayout, neutral: str | None,
+                      say: Callable[[str], None]) -> TextureReference | None:
+    """The neutral's texture reference from its alignment on disk (when this run does not align it)."""
+    if neutral is None:
+        say("no neutral scan: the alignment is not refined by the texture")
+        return None
+    aligned = stage.GetPrimAtPath(f"/Actor/Aligned/{neutral}")
+    prim = stage.GetPrimAtPath(f"/Actor/Capture/{neutral}")
+    transform = prim.GetAttribute("faceRig:scan:rigTransform").Get() if prim else None
+    if not aligned or transform is None:
+        say(f"the neutral '{neutral}' is not aligned yet: the alignment is not refined by the texture")
+        return None
+    say(f"texture reference from the aligned {neutral}")
+    prim.Load()
+    try:
+        data = read_scan(prim)
+        if data.texture is None or data.corner_uv is None:
+            return None
+        points = np.asarray(UsdGeom.Mesh(aligned).GetPointsAttr().Get(), dtype=np.float64)
+        alignment = ScanAlignment(neutral, points, np.asarray(transform, dtype=np.float64).T, None, None, None,
+                                  None, "stored")
+        return alignment.reference(layout, data, Schedule().lock_distance[-1])
+    finally:
+        prim.Unload()
 
 
 def _read_aligned(actor_dir: Path) -> dict[str, np.ndarray]:

@@ -1,0 +1,136 @@
+"""Alignment refined by the skin's texture: where no dot is, the pores say where the skin slid.
+
+Geometry and dots fix a vertex only up to where the skin slid between dots (lip corners, lower eyelids, a
+squinting cheek). The talk's maps stage answers with optical flow on the projected textures and "reapply optical
+flow results to mesh"; here the same flow, from each expression's projection to the neutral's, corrects the
+aligned mesh while it is made (:func:`refine_with_texture`), and the corrected correspondences of the skull
+refine the scan's rigid pose (:func:`refit_rigid`), which eight dots fix only to about 0.1 mm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from facerig_usd.align.rigid import apply, procrustes
+from facerig_usd.align.solve import RigSolver, ScanSurface, lock_to_scan, vertex_normals
+from facerig_usd.maps.flow import dense_flow, flow_targets, high_pass
+from facerig_usd.maps.projection import RigTexels, ScanPoints, UVLocator, project_texture
+
+__all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_features", "refine_with_texture",
+           "refit_rigid"]
+
+DEFAULT_TEXELS = 1024  # 0.4 mm texels on ICT's face: 2048 found fewer consistent flows (smile 0.34 -> 0.36 mm)
+
+
+@dataclass
+class TextureLayout:
+    """The rig's UV layout where the face is (triangles within 1.5 marker spacings of a marker site), rasterized
+    once per rig; each vertex's UV; the vertices of the skull's area (within ``rigid_radius`` spacings of a
+    rigid site) for :func:`refit_rigid`."""
+
+    texels: RigTexels
+    locator: UVLocator
+    vertex_uv: np.ndarray
+    rigid_area: np.ndarray
+    spacing: float
+    triangles: np.ndarray         # the rig's triangles (all of them, the texels index into these)
+
+    @classmethod
+    def build(cls, points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, sites: np.ndarray,
+              rigid_sites: np.ndarray, size: int = DEFAULT_TEXELS, rigid_radius: float = 0.75) -> TextureLayout:
+        site_points = points[sites]
+        spacing = float(np.median(cKDTree(site_points).query(site_points, k=2)[0][:, 1]))
+        near = cKDTree(site_points).query(points[triangles].mean(1))[0] < 1.5 * spacing
+        chosen = np.flatnonzero(near)
+        vertex_uv = np.zeros((len(points), 2))
+        vertex_uv[triangles[chosen].ravel()] = corner_uv[chosen].reshape(-1, 2)
+        rigid_area = np.zeros(len(points), bool)
+        if np.any(rigid_sites):
+            rigid_area = cKDTree(points[sites[rigid_sites]]).query(points)[0] < rigid_radius * spacing
+        return cls(RigTexels(corner_uv, size, chosen), UVLocator(corner_uv, size, chosen), vertex_uv,
+                   rigid_area, spacing, triangles)
+
+
+@dataclass
+class TextureReference:
+    """The neutral's skin detail in the rig's UVs (:func:`high_pass` of its projection) and its aligned mesh."""
+
+    features: np.ndarray
+    valid: np.ndarray
+    points: np.ndarray
+
+
+@dataclass
+class TextureRefinement:
+    rounds: int
+    flow_texels: float            # median flow of the last round, in texels
+    valid_fraction: float         # of the face's vertices with a valid flow in the last round
+    rigid_correction_mm: float    # largest move of a vertex by the rigid re-fit
+    valid: np.ndarray             # (V,) vertices the last round's flow moved
+
+
+def project_features(layout: TextureLayout, aligned: np.ndarray, triangles: np.ndarray, scan: ScanPoints,
+                     corner_uv: np.ndarray, texture: np.ndarray, max_distance: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The scan's skin detail in the rig's UVs through ``aligned``: 8-bit high-pass features and their mask."""
+    colours, hit = project_texture(layout.texels, aligned, triangles, scan, corner_uv, texture, max_distance)
+    valid = layout.texels.image(hit, False)
+    return high_pass(layout.texels.image(colours.astype(np.float32)), valid), valid
+
+
+def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: TextureReference,
+                        surface: ScanSurface, scan: ScanPoints, corner_uv: np.ndarray, texture: np.ndarray,
+                        points: np.ndarray, sites: np.ndarray, locators: np.ndarray, *, max_distance: float,
+                        weight: float = 3.0, rounds: int = 2, tolerance: float = 0.15
+                        ) -> tuple[np.ndarray, TextureRefinement]:
+    """Flow from this scan's projection to the neutral's, each vertex moved to where the flow says its skin is
+    (soft constraints, with the locators, in the bi-Laplacian deformation; vertices without a valid flow
+    follow smoothly), then locked back onto the scan; ``rounds`` times or until the median flow is under
+    ``tolerance`` texels. ``points`` and ``surface``/``scan`` are in rig space. Two rounds: on ICT each further
+    round added about 0.01 mm of drift where the flow is valid and did not win back the rest."""
+    erode = np.ones((5, 5), np.uint8)
+    valid_vertices = np.zeros(len(points), bool)
+    median_flow = 0.0
+    done = 0
+    for done in range(1, rounds + 1):
+        features, valid = project_features(layout, points, solver.triangles, scan, corner_uv, texture,
+                                           max_distance)
+        flow, consistent = dense_flow(reference.features, features)
+        usable = cv2.erode((consistent & valid & reference.valid).astype(np.uint8), erode).astype(bool)
+        targets, valid_vertices = flow_targets(flow, usable, layout.vertex_uv, layout.locator, points,
+                                               solver.triangles)
+        median_flow = float(np.median(np.linalg.norm(flow[usable], axis=1))) if usable.any() else 0.0
+        moved = np.flatnonzero(valid_vertices)
+        constrained = np.concatenate([moved, sites])
+        goals = np.concatenate([targets[moved], locators])
+        constrained, first = np.unique(constrained[::-1], return_index=True)  # a site's locator wins
+        goals = goals[::-1][first]
+        directions = vertex_normals(points, solver.triangles)
+        # vertices without a valid flow (no skin detail there, or a flow that does not come back) follow
+        # their neighbours' corrections smoothly: measured on ICT, holding them where the geometry put them
+        # is worse (smile mean 0.34 -> 0.41 mm)
+        points = solver.deform(points, constrained, goals, weight, keep=False)
+        points, _ = lock_to_scan(points, directions, surface, max_distance=max_distance)
+        if median_flow < tolerance:
+            break
+    face = layout.texels.triangle
+    face_vertices = np.unique(solver.triangles[face])
+    return points, TextureRefinement(done, median_flow, float(valid_vertices[face_vertices].mean()), 0.0,
+                                     valid_vertices)
+
+
+def refit_rigid(points: np.ndarray, reference: np.ndarray, area: np.ndarray, *, min_vertices: int = 30
+                ) -> np.ndarray | None:
+    """The rigid correction (4x4) that puts the skull's vertices of an aligned expression (``area``, those
+    with texture-refined correspondences) onto the aligned neutral's; None with too few of them. Procrustes
+    on hundreds of vertices, where the pre-alignment had eight dots."""
+    if area.sum() < min_vertices:
+        return None
+    correction = procrustes(points[area], reference[area])
+    # a vertex whose flow went wrong should not tilt the skull: drop the worst and fit again
+    residual = np.linalg.norm(apply(correction, points[area]) - reference[area], axis=1)
+    keep = residual <= np.percentile(residual, 80)
+    return procrustes(points[area][keep], reference[area][keep])
