@@ -9,7 +9,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close", "label_by_nearest"]
+__all__ = ["detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close", "label_by_nearest",
+           "marker_spacing"]
+
+
+def marker_spacing(sites: np.ndarray) -> float:
+    """The typical distance between marker sites: the median distance of a site to its nearest other site."""
+    return float(np.median(cKDTree(sites).query(sites, k=2)[0][:, 1]))
 
 
 def expected_dot_texels(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, texture_size: int,

@@ -9,14 +9,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from facerig_usd.align.locators import detect_dots, expected_dot_texels, lift_to_surface, merge_close
+from facerig_usd.align.locators import (detect_dots, expected_dot_texels, lift_to_surface, marker_spacing,
+                                        merge_close)
 from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
 from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
-from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, project_features,
-                                       refine_with_texture, refit_rigid)
+from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
+                                       refit_rigid)
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "grow_labels", "coherent_point_drift", "align_scan", "ScanAlignment"]
+__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "grow_labels", "coherent_point_drift",
+           "align_scan", "ScanAlignment"]
 
 
 @dataclass
@@ -113,7 +115,7 @@ def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, **opt
     disagree, neither. Drift follows an open jaw that the rest positions cannot; on a smile, where most sites
     barely move, the rest positions label more."""
     rest = solver.neutral[sites]
-    spacing = float(np.median(cKDTree(rest).query(rest, k=2)[0][:, 1]))
+    spacing = marker_spacing(rest)
     guesses = [rest]
     if len(dots) >= 8:
         guesses.append(coherent_point_drift(rest, dots, beta=4.0 * spacing, smoothness=3.0))
@@ -134,16 +136,16 @@ def grow_labels(rest: np.ndarray, dots: np.ndarray, guess: np.ndarray, ratio: fl
                 rounds: int = 200, share: float = 0.3, passes: int = 4) -> np.ndarray:
     """Give each marker site (at ``rest``) its dot (-1 for none), growing from where the prediction is surest.
 
-    The first prediction is ``guess``; each round corrects it by a
-    thin-plate-spline field through what the sites labelled so far say, and labels the surest share of the sites whose nearest unused dot is close (under a third
-    of the marker spacing) and clearly nearer than the second nearest (``ratio``), or within one spacing and
-    nearer still by a wide margin. An open jaw moves its markers by about the marker spacing, so that a site's
+    The first prediction is ``guess``; each round corrects it by a thin-plate-spline field through what the
+    sites labelled so far say, and labels the surest share of the sites whose nearest unused dot is close
+    (under a third of the marker spacing) and clearly nearer than the second nearest (``ratio``), or within one
+    spacing and nearer still by a wide margin. An open jaw moves its markers by about the marker spacing, so that a site's
     nearest dot is often its neighbour's: labelling from the still parts of the face outwards lets the
     prediction follow the motion before those sites are decided. Then outlier rejection: a label whose dot the
     other labels' field does not predict (leave one out) is dropped, that pairing forbidden, and the growth
     resumed.
     """
-    spacing = float(np.median(cKDTree(rest).query(rest, k=2)[0][:, 1]))
+    spacing = marker_spacing(rest)
     tight = spacing / 3.0
     labels = -np.ones(len(rest), np.int64)
     if len(dots) < 2:
@@ -197,15 +199,6 @@ class ScanAlignment:
     locator_source: str
     warnings: list[str] = field(default_factory=list)
     texture: TextureRefinement | None = None  # None: not refined by the texture (the neutral, or no texture)
-
-    def reference(self, layout: TextureLayout, scan: ScanData, max_distance: float) -> TextureReference:
-        """This alignment's projected texture as the reference the other scans flow to (for the neutral)."""
-        from facerig_usd.maps.projection import ScanPoints
-
-        surface = ScanPoints(apply(self.scan_to_rig, scan.points), scan.triangles)
-        features, valid = project_features(layout, self.points, layout.triangles, surface,
-                                           scan.corner_uv, scan.texture, max_distance)
-        return TextureReference(features, valid, self.points)
 
 
 def _rigid_fit(source: np.ndarray, target: np.ndarray, rigid: np.ndarray, still: float
@@ -273,11 +266,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         warnings.append(f"scan '{scan.name}': {good.sum()} of {len(sites)} marker sites have a locator")
     points, refinement = result.points, None
     if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
-        from facerig_usd.maps.projection import ScanPoints
-
         points, refinement = refine_with_texture(
-            solver, layout, reference, surface, ScanPoints(surface.points, scan.triangles), scan.corner_uv,
-            scan.texture, points, sites[good], dots_rig[labels[good]], max_distance=schedule.lock_distance[-1])
+            solver, layout, reference, surface, scan.corner_uv, scan.texture, points, sites[good],
+            dots_rig[labels[good]], max_distance=schedule.lock_distance[-1])
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)

@@ -117,13 +117,13 @@ class ScanSurface:
         self.normals = vertex_normals(self.points, self.triangles)
         used = np.zeros(len(self.points), bool)
         used[self.triangles.ravel()] = True
-        self._index = np.flatnonzero(used)
-        self.tree = cKDTree(self.points[self._index])
+        self.tree_vertices = np.flatnonzero(used)  # the scan vertices in the tree (those of a triangle)
+        self.tree = cKDTree(self.points[self.tree_vertices])
 
     def closest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Closest points, their normals and distances for (Q, 3) queries."""
         _, nearest = self.tree.query(queries, k=1, workers=-1)
-        nearest = self._index[nearest]
+        nearest = self.tree_vertices[nearest]
         q, n = self.points[nearest], self.normals[nearest]
         projected = queries - ((queries - q) * n).sum(1, keepdims=True) * n
         return projected, n, np.linalg.norm(projected - queries, axis=1)

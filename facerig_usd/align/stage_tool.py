@@ -20,8 +20,9 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
 from facerig_usd.align.regions import DEFAULT_REGION_COUNT, make_regions
 from facerig_usd.align.scan_align import ScanAlignment, ScanData, align_scan
-from facerig_usd.align.solve import RigSolver, Schedule, vertex_normals
-from facerig_usd.align.texture import TextureLayout, TextureReference
+from facerig_usd.align.rigid import apply
+from facerig_usd.align.solve import RigSolver, ScanSurface, Schedule, vertex_normals
+from facerig_usd.align.texture import TextureLayout, TextureReference, texture_reference
 from facerig_usd.capture.ingest import set_mesh
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import open_actor, write_layer
@@ -265,15 +266,16 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, dot_ra
     parameters = {"dotRadius": dot_radius, "textureRefinement": layout is not None}
     results: dict[str, ScanAlignment] = {}
     problems: list[str] = []
-    reference = None
-    # the neutral first: its projected texture is what the other scans' textures flow to
+    # the neutral first: its projected texture is what the other scans' textures flow to; when this run does
+    # not align it, its alignment on disk is the reference
     prims.sort(key=lambda p: p.GetName() != neutral)
+    aligning_neutral = neutral is not None and (not scans or neutral in scans)
+    reference = _stored_reference(stage, layout, neutral, say) if layout is not None and not aligning_neutral \
+        else None
     for prim in prims:
         if scans and prim.GetName() not in scans:
             continue
         is_neutral = prim.GetName() == neutral
-        if layout is not None and not is_neutral and reference is None:
-            reference = _stored_reference(stage, layout, neutral, say)
         say(f"align {prim.GetName()}")
         try:
             prim.Load()
@@ -282,11 +284,13 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, dot_ra
             result = align_scan(solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid,
                                 dot_radius=dot_radius, layout=layout, reference=None if is_neutral else reference)
             if is_neutral and layout is not None and data.texture is not None and data.corner_uv is not None:
-                reference = result.reference(layout, data, Schedule().lock_distance[-1])
+                reference = _reference(layout, result.points, result.scan_to_rig, data)
             _write_aligned(actor_dir, rig, result, prim.GetPath(), parameters)
             results[prim.GetName()] = result
         except FaceRigError as exc:
             problems.append(str(exc))
+            if is_neutral and layout is not None:
+                say("the neutral failed: the other scans are not refined by the texture")
         finally:
             prim.Unload()
     aligned = _read_aligned(actor_dir)
@@ -316,11 +320,15 @@ def _stored_reference(stage: Usd.Stage, layout: TextureLayout, neutral: str | No
         if data.texture is None or data.corner_uv is None:
             return None
         points = np.asarray(UsdGeom.Mesh(aligned).GetPointsAttr().Get(), dtype=np.float64)
-        alignment = ScanAlignment(neutral, points, np.asarray(transform, dtype=np.float64).T, None, None, None,
-                                  None, "stored")
-        return alignment.reference(layout, data, Schedule().lock_distance[-1])
+        return _reference(layout, points, np.asarray(transform, dtype=np.float64).T, data)
     finally:
         prim.Unload()
+
+
+def _reference(layout: TextureLayout, aligned: np.ndarray, scan_to_rig: np.ndarray, scan: ScanData
+               ) -> TextureReference:
+    surface = ScanSurface(apply(scan_to_rig, scan.points), scan.triangles)
+    return texture_reference(layout, aligned, surface, scan.corner_uv, scan.texture, Schedule().lock_distance[-1])
 
 
 def _read_aligned(actor_dir: Path) -> dict[str, np.ndarray]:

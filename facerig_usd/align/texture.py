@@ -4,7 +4,8 @@ Geometry and dots fix a vertex only up to where the skin slid between dots (lip 
 squinting cheek). The talk's maps stage answers with optical flow on the projected textures and "reapply optical
 flow results to mesh"; here the same flow, from each expression's projection to the neutral's, corrects the
 aligned mesh while it is made (:func:`refine_with_texture`), and the corrected correspondences of the skull
-refine the scan's rigid pose (:func:`refit_rigid`), which eight dots fix only to about 0.1 mm.
+refine the scan's rigid pose (:func:`refit_rigid`), which a few skull dots fix less well (bench_align.py's
+pose error column).
 """
 from __future__ import annotations
 
@@ -14,15 +15,21 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from facerig_usd.align.locators import marker_spacing
 from facerig_usd.align.rigid import apply, procrustes
 from facerig_usd.align.solve import RigSolver, ScanSurface, lock_to_scan, vertex_normals
 from facerig_usd.maps.flow import dense_flow, flow_targets, high_pass
-from facerig_usd.maps.projection import RigTexels, ScanPoints, UVLocator, project_texture
+from facerig_usd.maps.projection import RigTexels, ScanPoints, project_texture
 
-__all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_features", "refine_with_texture",
-           "refit_rigid"]
+__all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_features", "texture_reference",
+           "refine_with_texture", "refit_rigid"]
 
-DEFAULT_TEXELS = 1024  # 0.4 mm texels on ICT's face: 2048 found fewer consistent flows (smile 0.34 -> 0.36 mm)
+DEFAULT_TEXELS = 1024  # in tuning runs on ICT, 2048 found fewer consistent flows and a worse result
+
+
+def _scan_points(surface: ScanSurface) -> ScanPoints:
+    """Closest points with their triangles on the scan of ``surface``, sharing its KD-tree."""
+    return ScanPoints(surface.points, surface.triangles, surface.tree, surface.tree_vertices)
 
 
 @dataclass
@@ -32,17 +39,16 @@ class TextureLayout:
     rigid site) for :func:`refit_rigid`."""
 
     texels: RigTexels
-    locator: UVLocator
     vertex_uv: np.ndarray
     rigid_area: np.ndarray
-    spacing: float
     triangles: np.ndarray         # the rig's triangles (all of them, the texels index into these)
+    face_vertices: np.ndarray     # the vertices of the rasterized triangles
 
     @classmethod
     def build(cls, points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, sites: np.ndarray,
               rigid_sites: np.ndarray, size: int = DEFAULT_TEXELS, rigid_radius: float = 0.75) -> TextureLayout:
         site_points = points[sites]
-        spacing = float(np.median(cKDTree(site_points).query(site_points, k=2)[0][:, 1]))
+        spacing = marker_spacing(site_points)
         near = cKDTree(site_points).query(points[triangles].mean(1))[0] < 1.5 * spacing
         chosen = np.flatnonzero(near)
         vertex_uv = np.zeros((len(points), 2))
@@ -50,8 +56,8 @@ class TextureLayout:
         rigid_area = np.zeros(len(points), bool)
         if np.any(rigid_sites):
             rigid_area = cKDTree(points[sites[rigid_sites]]).query(points)[0] < rigid_radius * spacing
-        return cls(RigTexels(corner_uv, size, chosen), UVLocator(corner_uv, size, chosen), vertex_uv,
-                   rigid_area, spacing, triangles)
+        return cls(RigTexels(corner_uv, size, chosen), vertex_uv, rigid_area, triangles,
+                   np.unique(triangles[chosen]))
 
 
 @dataclass
@@ -72,35 +78,43 @@ class TextureRefinement:
     valid: np.ndarray             # (V,) vertices the last round's flow moved
 
 
-def project_features(layout: TextureLayout, aligned: np.ndarray, triangles: np.ndarray, scan: ScanPoints,
-                     corner_uv: np.ndarray, texture: np.ndarray, max_distance: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def project_features(layout: TextureLayout, aligned: np.ndarray, scan: ScanPoints, corner_uv: np.ndarray,
+                     texture: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
     """The scan's skin detail in the rig's UVs through ``aligned``: 8-bit high-pass features and their mask."""
-    colours, hit = project_texture(layout.texels, aligned, triangles, scan, corner_uv, texture, max_distance)
+    colours, hit = project_texture(layout.texels, aligned, layout.triangles, scan, corner_uv, texture,
+                                   max_distance)
     valid = layout.texels.image(hit, False)
     return high_pass(layout.texels.image(colours.astype(np.float32)), valid), valid
 
 
+def texture_reference(layout: TextureLayout, aligned: np.ndarray, surface: ScanSurface, corner_uv: np.ndarray,
+                      texture: np.ndarray, max_distance: float) -> TextureReference:
+    """The neutral's projected texture through its ``aligned`` mesh (``surface``: its scan in rig space), the
+    reference the other scans flow to."""
+    features, valid = project_features(layout, aligned, _scan_points(surface), corner_uv, texture, max_distance)
+    return TextureReference(features, valid, aligned)
+
+
 def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: TextureReference,
-                        surface: ScanSurface, scan: ScanPoints, corner_uv: np.ndarray, texture: np.ndarray,
+                        surface: ScanSurface, corner_uv: np.ndarray, texture: np.ndarray,
                         points: np.ndarray, sites: np.ndarray, locators: np.ndarray, *, max_distance: float,
                         weight: float = 3.0, rounds: int = 2, tolerance: float = 0.15
                         ) -> tuple[np.ndarray, TextureRefinement]:
     """Flow from this scan's projection to the neutral's, each vertex moved to where the flow says its skin is
     (soft constraints, with the locators, in the bi-Laplacian deformation; vertices without a valid flow
     follow smoothly), then locked back onto the scan; ``rounds`` times or until the median flow is under
-    ``tolerance`` texels. ``points`` and ``surface``/``scan`` are in rig space. Two rounds: on ICT each further
-    round added about 0.01 mm of drift where the flow is valid and did not win back the rest."""
+    ``tolerance`` texels. ``points`` and ``surface`` are in rig space. Two rounds: in tuning runs on ICT,
+    further rounds let the vertices with a valid flow drift and did not win back the rest."""
+    scan = _scan_points(surface)
     erode = np.ones((5, 5), np.uint8)
     valid_vertices = np.zeros(len(points), bool)
     median_flow = 0.0
     done = 0
     for done in range(1, rounds + 1):
-        features, valid = project_features(layout, points, solver.triangles, scan, corner_uv, texture,
-                                           max_distance)
+        features, valid = project_features(layout, points, scan, corner_uv, texture, max_distance)
         flow, consistent = dense_flow(reference.features, features)
         usable = cv2.erode((consistent & valid & reference.valid).astype(np.uint8), erode).astype(bool)
-        targets, valid_vertices = flow_targets(flow, usable, layout.vertex_uv, layout.locator, points,
+        targets, valid_vertices = flow_targets(flow, usable, layout.vertex_uv, layout.texels.locator, points,
                                                solver.triangles)
         median_flow = float(np.median(np.linalg.norm(flow[usable], axis=1))) if usable.any() else 0.0
         moved = np.flatnonzero(valid_vertices)
@@ -110,15 +124,13 @@ def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: Tex
         goals = goals[::-1][first]
         directions = vertex_normals(points, solver.triangles)
         # vertices without a valid flow (no skin detail there, or a flow that does not come back) follow
-        # their neighbours' corrections smoothly: measured on ICT, holding them where the geometry put them
-        # is worse (smile mean 0.34 -> 0.41 mm)
+        # their neighbours' corrections smoothly: in tuning runs on ICT, holding them where the geometry put
+        # them was worse
         points = solver.deform(points, constrained, goals, weight, keep=False)
         points, _ = lock_to_scan(points, directions, surface, max_distance=max_distance)
         if median_flow < tolerance:
             break
-    face = layout.texels.triangle
-    face_vertices = np.unique(solver.triangles[face])
-    return points, TextureRefinement(done, median_flow, float(valid_vertices[face_vertices].mean()), 0.0,
+    return points, TextureRefinement(done, median_flow, float(valid_vertices[layout.face_vertices].mean()), 0.0,
                                      valid_vertices)
 
 

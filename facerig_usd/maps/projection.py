@@ -18,16 +18,16 @@ __all__ = ["RigTexels", "ScanPoints", "project_texture", "sample_image", "UVLoca
 
 class RigTexels:
     """The texels of a ``size`` x ``size`` rig texture that the layout covers, each with its rig triangle and
-    barycentrics at the texel's centre. ``triangles``: the rig triangles to rasterize (default all), e.g. the
-    face only."""
+    barycentrics at the texel's centre, and the :class:`UVLocator` of that layout. ``triangles``: the rig
+    triangles to rasterize (default all), e.g. the face only."""
 
     def __init__(self, corner_uv: np.ndarray, size: int, triangles: np.ndarray | None = None) -> None:
         self.size = size
-        locator = UVLocator(corner_uv, size, triangles)
-        self.rows, self.cols = np.nonzero(locator.ids >= 0)
+        self.locator = UVLocator(corner_uv, size, triangles)
+        self.rows, self.cols = np.nonzero(self.locator.ids >= 0)
         centres = np.stack([(self.cols + 0.5) / size, 1.0 - (self.rows + 0.5) / size], axis=1)
-        self.triangle, self.bary = locator.locate(centres, strict=False)
-        self.mask = locator.ids >= 0
+        self.triangle, self.bary = self.locator.locate(centres, strict=False)
+        self.mask = self.locator.ids >= 0
 
     def positions(self, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         """The 3D point of every covered texel on a mesh with the rig's triangles."""
@@ -81,13 +81,18 @@ class UVLocator:
 
 class ScanPoints:
     """Closest points on a triangle mesh with the triangle they lie in: the nearest vertex (a KD-tree), then
-    the best of the triangles around it. At scan densities the nearest vertex's fan holds the closest point."""
+    the best of the triangles around it. At scan densities the nearest vertex's fan holds the closest point.
 
-    def __init__(self, points: np.ndarray, triangles: np.ndarray) -> None:
+    ``tree`` and ``tree_vertices``: a KD-tree over ``points[tree_vertices]`` built already (the alignment's
+    :class:`~facerig_usd.align.solve.ScanSurface` has one of the same scan)."""
+
+    def __init__(self, points: np.ndarray, triangles: np.ndarray, tree: cKDTree | None = None,
+                 tree_vertices: np.ndarray | None = None) -> None:
         self.points, self.triangles = points, triangles
-        used = np.unique(triangles.ravel())
-        self._index = used
-        self.tree = cKDTree(points[used])
+        if tree is None:
+            tree_vertices = np.unique(triangles.ravel())
+            tree = cKDTree(points[tree_vertices])
+        self.tree, self.tree_vertices = tree, tree_vertices
         corner_vertex = triangles.ravel()
         order = np.argsort(corner_vertex, kind="stable")
         counts = np.bincount(corner_vertex, minlength=len(points))
@@ -98,7 +103,7 @@ class ScanPoints:
     def closest(self, queries: np.ndarray, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Triangle, barycentrics and distance of the closest point to each query."""
         _, nearest = self.tree.query(queries, k=1, workers=-1)
-        vertex = self._index[nearest]
+        vertex = self.tree_vertices[nearest]
         tri = np.empty(len(queries), np.int64)
         bary = np.empty((len(queries), 3))
         distance = np.empty(len(queries))
