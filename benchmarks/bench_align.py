@@ -8,8 +8,13 @@
 Error: per scan, the distance in mm from each aligned base-mesh vertex to its true position, over the face
 (ICT's narrow face area, vertices 0-6705, without the eyes and the mouth interior: 10 mm around the eyelid
 joint sites and 6 mm around the inner-lip joint sites, landmarks 36-47 and 60-67; only vertices the scan
-covers). The baselines, trimesh.registration.nricp_sumner and nricp_amberg, get the same scan after
-the same rigid pre-alignment and our labelled locators as landmarks.
+covers). Also per scan: the pose error (median distance between the scan's points placed by our rigid
+transform and by the true one) and the share of the face's vertices that the texture flow moved. The
+baselines, trimesh.registration.nricp_sumner and nricp_amberg, get the same scan after the same rigid
+pre-alignment and our labelled locators as landmarks.
+
+    python benchmarks/bench_align.py --session DIR    # an existing session (its truth/), not a new one
+    python benchmarks/bench_align.py --no-texture     # geometry and dots only
 """
 from __future__ import annotations
 
@@ -108,9 +113,12 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
         true_rig = apply(np.linalg.inv(truth["rig_to_scan"]), points)
         mask = mask_face & _covered(truth["rig_points"], true_rig, tris)
         mean, p95 = _errors(result.points, truth["rig_points"], mask)
+        pose = np.linalg.norm(apply(result.scan_to_rig, points) - true_rig, axis=1)
         row = {"scan": name, "triangles": int(len(tris)), "mean_mm": mean, "p95_mm": p95,
                "seconds": times.get(name, float("nan")),
-               "locators": int((result.labels >= 0).sum()), "sites": int(len(result.labels))}
+               "locators": int((result.labels >= 0).sum()), "sites": int(len(result.labels)),
+               "pose_error_mm": float(np.median(pose)),
+               "flow_coverage": result.texture.valid_fraction if result.texture else None}
         if baselines:
             good = result.labels >= 0
             ours_rig = apply(result.scan_to_rig, points)
@@ -154,7 +162,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="3 scans at 50k triangles, 1k textures")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--session", type=Path, default=None,
-                        help="an existing session folder to align (its truth/ is the ground truth) instead of making one")
+                        help="an existing session folder to align (its truth/ is the ground truth) instead of "
+                             "making one")
     parser.add_argument("--no-texture", action="store_true", help="align without the texture-flow refinement")
     args = parser.parse_args()
     source = "ict" if ICT.exists() else "procedural"
@@ -173,8 +182,8 @@ def main() -> None:
             if not args.json:
                 print(f"{source} scans of {count:,} faces, {texture}px textures "
                       f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s)")
-                print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'mean mm':>8} {'p95 mm':>7} {'s':>6}   "
-                      f"{'sumner mean/p95/s':>20}   {'amberg mean/p95/s':>20}")
+                print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'mean mm':>8} {'p95 mm':>7} {'s':>6} {'pose mm':>7} "
+                      f"{'flow':>5}   {'sumner mean/p95/s':>20}   {'amberg mean/p95/s':>20}")
                 for r in result["rows"]:
                     cells = []
                     for base in ("nricp_sumner", "nricp_amberg"):
@@ -182,7 +191,9 @@ def main() -> None:
                         cells.append("-" if b is None else ("failed" if "failed" in b else
                                      f"{b['mean_mm']:.3f}/{b['p95_mm']:.3f}/{b['seconds']:.1f}"))
                     print(f"  {r['scan']:10} {r['triangles']:>9,} {r['locators']:>3}/{r['sites']:<3} "
-                          f"{r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f}   {cells[0]:>20}   "
+                          f"{r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f} {r['pose_error_mm']:7.3f} "
+                          f"{'-' if r['flow_coverage'] is None else format(r['flow_coverage'], '5.0%'):>5}   "
+                          f"{cells[0]:>20}   "
                           f"{cells[1]:>20}")
                 for problem in result["problems"]:
                     print(f"  problem: {problem}")
