@@ -176,3 +176,34 @@ def test_preview_contact_sheet(session, tmp_path):
     assert (render.std(axis=2) + render.mean(axis=2) > 60).mean() > 0.2  # the head covers the render
     crosses = sheet[:96, 96:192].astype(int)
     assert ((crosses[..., 1] > 200) & (crosses[..., 0] < 100)).sum() > 50  # green marker crosses
+
+
+def test_pores_are_round_on_the_skin_where_the_uvs_squash_it():
+    """A 20 mm square whose UVs squash v four times against u: the pores, made on the surface, come out four
+    times wider in u than in v in the texture (so round on the skin), one per square millimetre."""
+    from types import SimpleNamespace
+
+    from facerig_usd.samples.raster import rasterize
+    from facerig_usd.samples.scans import surface_pores
+
+    vertices = np.array([[0, 0, 0], [20, 0, 0], [20, 20, 0], [0, 20, 0]], float)
+    triangles = np.array([[0, 1, 2], [0, 2, 3]])
+    uv = vertices[:, :2] / 20.0 * [1.0, 0.25]
+    head = SimpleNamespace(vertices=vertices, triangles=triangles, tri_uv=uv[triangles])
+    ids, bary = rasterize(head.tri_uv, 512)
+    pores = surface_pores(head, ids, bary, np.random.default_rng(0), per_mm2=1.0, radius_mm=0.2)
+    patch = pores[ids.shape[0] - 120:, 8:-8].astype(np.float64)  # inside the square, away from its edges
+    patch -= patch.mean()
+    spectrum = np.abs(np.fft.fft2(patch)) ** 2
+    autocorrelation = np.fft.ifft2(spectrum).real
+    autocorrelation /= autocorrelation[0, 0]
+
+    def half_width(profile):  # where the autocorrelation falls to one half, between texels
+        k = int(np.argmax(profile < 0.5))
+        return k - 1 + (profile[k - 1] - 0.5) / (profile[k - 1] - profile[k])
+
+    along_u, along_v = half_width(autocorrelation[0, :]), half_width(autocorrelation[:, 0])
+    assert 3.0 < along_u / along_v < 5.0
+    # one pore per mm^2 of strength 0.7 on average, each a Gaussian of 2 pi (0.2 mm)^2: 0.176 of darkness on
+    # average, a little less where overlapping pores clip at 1
+    assert 0.15 < pores[ids >= 0].mean() < 0.18

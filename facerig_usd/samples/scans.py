@@ -13,12 +13,12 @@ import cv2
 import numpy as np
 import trimesh
 import xatlas
-from scipy.spatial import Delaunay
+from scipy.spatial import Delaunay, cKDTree
 
 from facerig_usd.samples.heads import SourceHead
 from facerig_usd.samples.raster import interpolate, rasterize
 
-__all__ = ["Scan", "SurfaceLocator", "SkinTexture", "dot_outlines", "make_scan", "vertex_strain", "COARSE_FACES"]
+__all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain", "COARSE_FACES"]
 
 COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas about this many, subdivide the rest
 
@@ -94,6 +94,41 @@ def dot_outlines(head: SourceHead, radius_mm: float = 1.5, sides: int = 24) -> l
     return result
 
 
+def surface_pores(head: SourceHead, ids: np.ndarray, bary: np.ndarray, rng: np.random.Generator, *,
+                  per_mm2: float = 1.0, radius_mm: float = 0.2) -> np.ndarray:
+    """Pore darkness (0 to about 1) per texel of a rasterization of the head's UVs: round pores of
+    ``radius_mm`` (Gaussian sigma) scattered uniformly over the neutral surface, ``per_mm2`` of them, each
+    summed where it lies on the skin. Made on the surface, not in the UVs, so a pore is the same size and
+    round wherever the UV layout stretches or squashes the skin (ICT's lips: squashed across, and a UV-space
+    noise there became streaks no flow could follow). Each texel sees the pores blurred by its own footprint,
+    which keeps them from aliasing on small textures."""
+    points, triangles = head.vertices, head.triangles
+    corners = points[triangles]
+    areas = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    count = int(rng.poisson(per_mm2 * areas.sum()))
+    chosen = rng.choice(len(triangles), count, p=areas / areas.sum())
+    r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
+    weights = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+    centres = (corners[chosen] * weights[..., None]).sum(1)
+    strength = rng.uniform(0.4, 1.0, count)
+    inside = ids >= 0
+    tri = ids[inside]
+    texel_points = (corners[tri] * bary[inside][..., None]).sum(1)
+    e1, e2 = head.tri_uv[:, 1] - head.tri_uv[:, 0], head.tri_uv[:, 2] - head.tri_uv[:, 0]
+    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    texel_mm = np.sqrt(areas / np.maximum(uv_area, 1e-12)) / ids.shape[0]  # one texel's width on the skin
+    sigma2 = radius_mm ** 2 + (0.5 * np.minimum(texel_mm[tri], 10 * radius_mm)) ** 2
+    distance, index = cKDTree(centres).query(texel_points, k=4, distance_upper_bound=4 * radius_mm + 1.0,
+                                             workers=-1)
+    found = np.isfinite(distance)
+    index = np.where(found, index, 0)
+    darkness = (np.where(found, strength[index] * np.exp(-distance ** 2 / (2 * sigma2[:, None])), 0).sum(1)
+                * radius_mm ** 2 / sigma2)
+    out = np.zeros(ids.shape, np.float32)
+    out[inside] = np.clip(darkness, 0, 1)
+    return out
+
+
 class SkinTexture:
     """The actor's diffuse albedo in rig UVs, per expression: skin tone, melanin, pores, painted marker dots
     (outlines from :func:`dot_outlines`), and from each expression's strain against the neutral, wrinkles and
@@ -106,11 +141,11 @@ class SkinTexture:
         self.head, self.size = head, size
         base = np.array([0.72, 0.52, 0.42], np.float32)
         melanin = 0.06 * _smooth_noise(rng, size, 0.03)
-        pores = np.clip(_smooth_noise(rng, size, 0.0007), 1.2, None) - 1.2
-        self.skin = base[None, None] * (1.0 + melanin[..., None]) - 0.25 * pores[..., None] * base
+        self.ids, self.bary = rasterize(head.tri_uv, size)
+        pores = surface_pores(head, self.ids, self.bary, rng)
+        self.skin = base[None, None] * (1.0 + melanin[..., None]) - 0.5 * pores[..., None] * base
         rows = np.arange(size, dtype=np.float32)[:, None] / size
         self.wrinkle_pattern = 0.5 + 0.5 * np.sin(2 * np.pi * 90 * rows + _smooth_noise(rng, size, 0.02) * 0.6)
-        self.ids, self.bary = rasterize(head.tri_uv, size)
         self.paint = np.zeros((size, size), np.float32)
         if dots:
             self._paint_dots(dots, dot_radius_mm)
