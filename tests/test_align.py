@@ -11,7 +11,7 @@ from pxr import Usd, UsdGeom, UsdSkel
 
 from facerig_usd.align.regions import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
-from facerig_usd.align.scan_align import label_locators
+from facerig_usd.align.scan_align import choose_labels, label_locators, unexplained_surface
 from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to_scan, relax_mesh,
                                      solve_for_locators, vertex_normals)
 from facerig_usd.capture.ingest import ingest
@@ -143,6 +143,38 @@ def test_labels_follow_a_large_motion():
     found = labels >= 0
     assert found.mean() > 0.9
     np.testing.assert_array_equal(order[labels[found]], np.flatnonzero(found))
+
+
+def _mouth_sheet(n: int, size: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
+    """The sheet with a mouth: no triangles where -5 < y < 0 and |x| < 30."""
+    points, tris = _sheet(n, size)
+    centre = points[tris].mean(1)
+    mouth = (centre[:, 1] > -5) & (centre[:, 1] < 0) & (np.abs(centre[:, 0]) < 30)
+    return points, tris[~mouth]
+
+
+def test_labels_that_leave_skin_in_the_open_mouth_explain_the_scan_worse():
+    """An open jaw (the sheet below the mouth dropped by 9 mm, on a 10 mm marker grid). The true labels explain
+    the scan to within 0.05 mm on average; labels shifted by one row below the mouth (each lower site
+    given the dot of the site above it, the classic open-jaw mistake) keep the lower lip where the mouth now
+    is, and choose_labels takes the true ones."""
+    points, tris = _mouth_sheet(41)
+    solver = RigSolver(points, tris)
+    drop = lambda q: np.c_[q[:, 0], q[:, 1] - 9.0 * np.clip(-q[:, 1] / 10.0, 0, 1), q[:, 2]]  # noqa: E731
+    fine, fine_tris = _mouth_sheet(321)
+    scan = ScanSurface(drop(fine), fine_tris)
+    sites = np.flatnonzero((np.round(points[:, 0]) % 10 == 0) & (np.round(points[:, 1]) % 10 == 0))
+    dots = drop(points[sites])
+    true_labels = np.arange(len(sites))
+    index = {tuple(np.round(points[s, :2]).astype(int)): i for i, s in enumerate(sites)}
+    shifted = true_labels.copy()
+    for i, (x, y) in enumerate(np.round(points[sites, :2]).astype(int)):
+        if y < 0:
+            shifted[i] = index[(x, y + 10)] if y < -10 else -1
+    good = unexplained_surface(solver, sites, dots, true_labels, scan)
+    bad = unexplained_surface(solver, sites, dots, shifted, scan)
+    assert good < 0.05 and bad > 3 * good
+    np.testing.assert_array_equal(choose_labels(solver, sites, dots, scan, [shifted, true_labels]), true_labels)
 
 
 def test_regions_are_a_partition_of_unity():

@@ -17,7 +17,8 @@ from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureR
                                        refit_rigid)
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "grow_labels", "coherent_point_drift",
+__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
+           "unexplained_surface", "grow_labels", "coherent_point_drift",
            "align_scan", "ScanAlignment"]
 
 
@@ -120,6 +121,10 @@ def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, **opt
     if len(dots) >= 8:
         guesses.append(coherent_point_drift(rest, dots, beta=4.0 * spacing, smoothness=3.0))
     results = [grow_labels(rest, dots, guess, **options) for guess in guesses]
+    return _merge_labels(results, len(dots))
+
+
+def _merge_labels(results: list[np.ndarray], dot_count: int) -> np.ndarray:
     merged = results[0].copy()
     for other in results[1:]:
         conflict = (merged >= 0) & (other >= 0) & (merged != other)
@@ -127,9 +132,50 @@ def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, **opt
         add = (merged < 0) & (other >= 0) & ~conflict
         merged[add] = other[add]
         dots_used = merged[merged >= 0]
-        twice = np.flatnonzero(np.bincount(dots_used, minlength=len(dots)) > 1)
+        twice = np.flatnonzero(np.bincount(dots_used, minlength=dot_count) > 1)
         merged[np.isin(merged, twice)] = -1  # one dot given to two sites by the two guesses: to neither
     return merged
+
+
+DRIFT_WIDTHS = (4.0, 6.0, 8.0)  # coherent drift kernel widths tried, in marker spacings
+
+
+def label_candidates(solver: RigSolver, sites: np.ndarray, dots: np.ndarray) -> list[np.ndarray]:
+    """Labellings from several first guesses: the rest positions, the coherent drift at each of
+    ``DRIFT_WIDTHS``, and :func:`label_locators`' merge of the rest and the narrowest drift. Which drift width
+    follows a motion depends on the motion (an open jaw: on ICT, 6 spacings labelled 113 dots with one wrong
+    where 4 labelled 103 with 8 wrong), so :func:`choose_labels` picks by how well each explains the scan."""
+    rest = solver.neutral[sites]
+    spacing = marker_spacing(rest)
+    results = [grow_labels(rest, dots, rest)]
+    if len(dots) >= 8:
+        results += [grow_labels(rest, dots, coherent_point_drift(rest, dots, beta=width * spacing, smoothness=3.0))
+                    for width in DRIFT_WIDTHS]
+        results.append(_merge_labels(results[:2], len(dots)))
+    return results
+
+
+def unexplained_surface(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels: np.ndarray,
+                        surface: ScanSurface) -> float:
+    """How far the neutral, deformed smoothly so that the labelled sites reach their dots, stays from the
+    scan: the mean distance of its face vertices (within 1.5 spacings of a site) to the scan surface, each
+    capped at half a spacing. A dot given to the wrong site folds the skin between them away from the scan."""
+    rest = solver.neutral[sites]
+    spacing = marker_spacing(rest)
+    good = labels >= 0
+    deformed = solver.deform(solver.neutral, sites[good], dots[labels[good]], weight=3.0)
+    face = cKDTree(rest).query(solver.neutral)[0] < 1.5 * spacing
+    distance = surface.exact().closest(deformed[face])[2]
+    return float(np.minimum(distance, 0.5 * spacing).mean())
+
+
+def choose_labels(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, surface: ScanSurface,
+                  candidates: list[np.ndarray]) -> np.ndarray:
+    """The candidate labelling whose smooth deformation of the neutral best explains the scan
+    (:func:`unexplained_surface`)."""
+    scores = [unexplained_surface(solver, sites, dots, labels, surface) if (labels >= 0).sum() >= 4 else np.inf
+              for labels in candidates]
+    return candidates[int(np.argmin(scores))]
 
 
 def grow_labels(rest: np.ndarray, dots: np.ndarray, guess: np.ndarray, ratio: float = 0.5,
@@ -255,11 +301,13 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     fitted = np.zeros(len(sites), bool)
     fitted[np.flatnonzero(good)[used]] = True
     dots_rig = apply(transform, locators.positions)
+    surface = ScanSurface(apply(transform, scan.points), scan.triangles)
     if not locators.names:
-        labels = label_locators(solver, sites, dots_rig)
+        # relabelled in the rigid frame from several first guesses; the labels of the ICP frame compete too
+        labels = choose_labels(solver, sites, dots_rig, surface,
+                               [labels] + label_candidates(solver, sites, dots_rig))
         good = labels >= 0
     start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
-    surface = ScanSurface(apply(transform, scan.points), scan.triangles)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
     warnings = []
     if good.sum() < 0.8 * len(sites):

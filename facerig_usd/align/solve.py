@@ -20,6 +20,8 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import factorized
 from scipy.spatial import cKDTree
 
+from facerig_usd.maps.projection import ScanPoints
+
 __all__ = ["cotangent_laplacian", "RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan", "relax_mesh",
            "Schedule", "AlignResult", "align_mesh", "vertex_normals"]
 
@@ -112,6 +114,7 @@ class ScanSurface:
     triangles: np.ndarray
     normals: np.ndarray = field(init=False)
     tree: cKDTree = field(init=False)
+    _exact: ScanPoints | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.normals = vertex_normals(self.points, self.triangles)
@@ -127,6 +130,13 @@ class ScanSurface:
         q, n = self.points[nearest], self.normals[nearest]
         projected = queries - ((queries - q) * n).sum(1, keepdims=True) * n
         return projected, n, np.linalg.norm(projected - queries, axis=1)
+
+    def exact(self) -> ScanPoints:
+        """True closest points with their scan triangles (built on first use, sharing the KD-tree): the
+        tangent plane of :meth:`closest` does not see a hole in the scan beside its nearest vertex."""
+        if self._exact is None:
+            self._exact = ScanPoints(self.points, self.triangles, self.tree, self.tree_vertices)
+        return self._exact
 
 
 def solve_for_locators(solver: RigSolver, current: np.ndarray, sites: np.ndarray, locators: np.ndarray,

@@ -27,11 +27,6 @@ __all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_fe
 DEFAULT_TEXELS = 1024  # in tuning runs on ICT, 2048 found fewer consistent flows and a worse result
 
 
-def _scan_points(surface: ScanSurface) -> ScanPoints:
-    """Closest points with their triangles on the scan of ``surface``, sharing its KD-tree."""
-    return ScanPoints(surface.points, surface.triangles, surface.tree, surface.tree_vertices)
-
-
 @dataclass
 class TextureLayout:
     """The rig's UV layout where the face is (triangles within 1.5 marker spacings of a marker site), rasterized
@@ -91,7 +86,7 @@ def texture_reference(layout: TextureLayout, aligned: np.ndarray, surface: ScanS
                       texture: np.ndarray, max_distance: float) -> TextureReference:
     """The neutral's projected texture through its ``aligned`` mesh (``surface``: its scan in rig space), the
     reference the other scans flow to."""
-    features, valid = project_features(layout, aligned, _scan_points(surface), corner_uv, texture, max_distance)
+    features, valid = project_features(layout, aligned, surface.exact(), corner_uv, texture, max_distance)
     return TextureReference(features, valid, aligned)
 
 
@@ -105,7 +100,7 @@ def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: Tex
     follow smoothly), then locked back onto the scan; ``rounds`` times or until the median flow is under
     ``tolerance`` texels. ``points`` and ``surface`` are in rig space. Two rounds: in tuning runs on ICT,
     further rounds let the vertices with a valid flow drift and did not win back the rest."""
-    scan = _scan_points(surface)
+    scan = surface.exact()
     erode = np.ones((5, 5), np.uint8)
     valid_vertices = np.zeros(len(points), bool)
     median_flow = 0.0
