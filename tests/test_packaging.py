@@ -1,0 +1,18 @@
+"""The package as a wheel would ship it: every subpackage listed, so a non-editable install is whole."""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_every_subpackage_is_in_the_wheel():
+    settings = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(settings["packages"])
+    mapped = settings["package-dir"]
+    on_disk = {".".join(init.parent.relative_to(REPO).parts) for init in (REPO / "facerig_usd").rglob("__init__.py")}
+    for package, folder in mapped.items():
+        assert (REPO / folder / "__init__.py").exists(), f"{package} maps to {folder}/, which is no package"
+        on_disk.add(package)
+    assert on_disk - listed == set(), "not in pyproject.toml's [tool.setuptools] packages"
