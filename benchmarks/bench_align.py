@@ -50,9 +50,11 @@ def _face_mask(session: Path, rig_points: np.ndarray, source: str) -> np.ndarray
 
 
 def _covered(truth_points: np.ndarray, scan_rig: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Vertices whose true position is within 1 mm of the scan's surface (the true point-to-triangle distance:
+    the tangent plane of the nearest scan vertex reaches over a hole, and counted the nostrils' insides)."""
     from facerig_usd.align.solve import ScanSurface
 
-    return ScanSurface(scan_rig, triangles).closest(truth_points)[2] < 1.0
+    return ScanSurface(scan_rig, triangles).exact().closest(truth_points)[2] < 1.0
 
 
 def _errors(points: np.ndarray, truth_points: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
