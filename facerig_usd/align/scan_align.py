@@ -170,12 +170,18 @@ def unexplained_surface(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, 
 
 
 def choose_labels(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, surface: ScanSurface,
-                  candidates: list[np.ndarray]) -> np.ndarray:
-    """The candidate labelling whose smooth deformation of the neutral best explains the scan
-    (:func:`unexplained_surface`)."""
-    scores = [unexplained_surface(solver, sites, dots, labels, surface) if (labels >= 0).sum() >= 4 else np.inf
-              for labels in candidates]
-    return candidates[int(np.argmin(scores))]
+                  candidates: list[np.ndarray], margin: float = 0.1) -> np.ndarray:
+    """Of the candidate labellings whose smooth deformation of the neutral explains the scan about as well as
+    the best (:func:`unexplained_surface` within ``margin`` of it), the one that labels the most sites (then
+    the best explaining). The score is no count of right labels: a site whose dot moved far, labelled while its
+    neighbours are not, bends the smooth deformation off the scan between them (on the ICT browsUp, 123 right
+    labels scored 7% worse than 120), and the solve is better off with every right label."""
+    scores = np.array([unexplained_surface(solver, sites, dots, labels, surface) if (labels >= 0).sum() >= 4
+                       else np.inf for labels in candidates])
+    near_best = np.flatnonzero(scores <= (1.0 + margin) * scores.min())
+    counts = np.array([(candidates[i] >= 0).sum() for i in near_best])
+    best = near_best[counts == counts.max()]
+    return candidates[int(best[np.argmin(scores[best])])]
 
 
 def grow_labels(rest: np.ndarray, dots: np.ndarray, guess: np.ndarray, ratio: float = 0.5,
