@@ -109,3 +109,28 @@ def test_varying_constraint_weights_pull_in_proportion():
     targets = points[sites] + [0, 0, 1.0]
     strong = solver.deform(points, sites, targets, np.array([10.0, 0.01]), keep=False)
     assert strong[0, 2] > 0.95 and strong[120, 2] < strong[0, 2]
+
+
+def test_flow_trust_falls_where_the_layout_squashes_the_skin():
+    """A 40 x 40 mm sheet whose right half the UVs squash four times across: a texel there spans twice the
+    skin (the square root of the area ratio), and its flow targets weigh the sixth power less."""
+    from facerig_usd.align.texture import TextureLayout
+
+    xs = np.linspace(0.0, 40.0, 41)
+    gx, gy = np.meshgrid(xs, xs)
+    points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    u = np.where(gx <= 20.0, gx / 20.0 * 0.5, 0.5 + (gx - 20.0) / 20.0 * 0.125).ravel()
+    uv = np.stack([u * 0.9 + 0.05, (gy / 40.0 * 0.5 + 0.25).ravel()], 1)
+    cells = [(r * 41 + c, r * 41 + c + 1, (r + 1) * 41 + c + 1, (r + 1) * 41 + c) for r in range(40) for c in range(40)]
+    triangles = np.array([(a, b, c) for a, b, c, _ in cells] + [(a, c, d) for a, _, c, d in cells])
+    sites = np.flatnonzero((gx.ravel() % 10 == 0) & (gy.ravel() % 10 == 0))
+    layout = TextureLayout.build(points, triangles, uv[triangles], sites, np.zeros(len(sites), bool), size=256)
+    left, right = (gx.ravel() < 18) & (gx.ravel() > 2), gx.ravel() > 22
+    # u: 0.45 of the texture over 20 mm on the left; v: 0.5 over 40 mm
+    np.testing.assert_allclose(layout.texel_mm[left], np.sqrt(20 / (0.45 * 256) * 40 / (0.5 * 256)), rtol=1e-6)
+    np.testing.assert_allclose(layout.texel_mm[right] / layout.texel_mm[left].mean(), 2.0, rtol=1e-6)
+    trust = layout.flow_trust()
+    assert trust[left].min() == 1.0
+    median = np.median(layout.texel_mm[layout.face_vertices])
+    np.testing.assert_allclose(trust[right], (median / layout.texel_mm[right]) ** 6, rtol=1e-9)
+    assert trust[right].max() < 0.2  # the median lies between the halves (1.5 left texels): 0.75^6

@@ -38,6 +38,7 @@ class TextureLayout:
     rigid_area: np.ndarray
     triangles: np.ndarray         # the rig's triangles (all of them, the texels index into these)
     face_vertices: np.ndarray     # the vertices of the rasterized triangles
+    texel_mm: np.ndarray          # (V,) the skin one texel spans around each vertex, on the neutral (inf off the face)
 
     @classmethod
     def build(cls, points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, sites: np.ndarray,
@@ -51,8 +52,26 @@ class TextureLayout:
         rigid_area = np.zeros(len(points), bool)
         if np.any(rigid_sites):
             rigid_area = cKDTree(points[sites[rigid_sites]]).query(points)[0] < rigid_radius * spacing
+        corners = points[triangles[chosen]]
+        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+        e1, e2 = corner_uv[chosen, 1] - corner_uv[chosen, 0], corner_uv[chosen, 2] - corner_uv[chosen, 0]
+        uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        footprint = np.sqrt(area / np.maximum(uv_area, 1e-15)) / size
+        total, count = np.zeros(len(points)), np.zeros(len(points))
+        for k in range(3):
+            np.add.at(total, triangles[chosen, k], footprint)
+            np.add.at(count, triangles[chosen, k], 1)
+        texel_mm = np.where(count > 0, total / np.maximum(count, 1), np.inf)
         return cls(RigTexels(corner_uv, size, chosen), vertex_uv, rigid_area, triangles,
-                   np.unique(triangles[chosen]))
+                   np.unique(triangles[chosen]), texel_mm)
+
+    def flow_trust(self, power: float = 6.0) -> np.ndarray:
+        """(V,) weight of each vertex's flow target, 1 where a texel spans no more skin than the face's median
+        and falling with the ``power`` of the excess: a flow is only as sharp as a texel, and where the layout
+        squashes the skin (ICT's nostrils and inner lips) a fraction of a texel is millimetres. The inverse
+        variance would be power 2; on the ICT sessions power 6 was better (benchmarks/RESULTS.md)."""
+        median = float(np.median(self.texel_mm[self.face_vertices]))
+        return np.minimum(1.0, (median / self.texel_mm) ** power)
 
 
 @dataclass
@@ -96,12 +115,14 @@ def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: Tex
                         weight: float = 3.0, rounds: int = 2, tolerance: float = 0.15
                         ) -> tuple[np.ndarray, TextureRefinement]:
     """Flow from this scan's projection to the neutral's, each vertex moved to where the flow says its skin is
-    (soft constraints, with the locators, in the bi-Laplacian deformation; vertices without a valid flow
-    follow smoothly), then locked back onto the scan; ``rounds`` times or until the median flow is under
-    ``tolerance`` texels. ``points`` and ``surface`` are in rig space. Two rounds: in tuning runs on ICT,
+    (soft constraints weighted by :meth:`TextureLayout.flow_trust`, with the locators, in the bi-Laplacian
+    deformation; vertices without a valid flow follow smoothly), then locked back onto the scan; ``rounds``
+    times or until the median flow is under ``tolerance`` texels. ``points`` and ``surface`` are in rig space. Two rounds: in tuning runs on ICT,
     further rounds let the vertices with a valid flow drift and did not win back the rest."""
     scan = surface.exact()
     erode = np.ones((5, 5), np.uint8)
+    trust = layout.flow_trust()
+    trust[sites] = 1.0  # a locator is a locator
     valid_vertices = np.zeros(len(points), bool)
     median_flow = 0.0
     done = 0
@@ -121,7 +142,7 @@ def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: Tex
         # vertices without a valid flow (no skin detail there, or a flow that does not come back) follow
         # their neighbours' corrections smoothly: in tuning runs on ICT, holding them where the geometry put
         # them was worse
-        points = solver.deform(points, constrained, goals, weight, keep=False)
+        points = solver.deform(points, constrained, goals, weight * trust[constrained], keep=False)
         points, _ = lock_to_scan(points, directions, surface, max_distance=max_distance)
         if median_flow < tolerance:
             break
