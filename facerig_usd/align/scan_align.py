@@ -138,19 +138,23 @@ def _merge_labels(results: list[np.ndarray], dot_count: int) -> np.ndarray:
 
 
 DRIFT_WIDTHS = (4.0, 6.0, 8.0)  # coherent drift kernel widths tried, in marker spacings
+DRIFT_SMOOTHNESS = (3.0, 1.0)   # and the weights of its smoothness prior (CPD's lambda)
 
 
 def label_candidates(solver: RigSolver, sites: np.ndarray, dots: np.ndarray) -> list[np.ndarray]:
     """Labellings from several first guesses: the rest positions, the coherent drift at each of
-    ``DRIFT_WIDTHS``, and :func:`label_locators`' merge of the rest and the narrowest drift. Which drift width
-    follows a motion depends on the motion (an open jaw: on ICT, 6 spacings labelled 113 dots with one wrong
-    where 4 labelled 103 with 8 wrong), so :func:`choose_labels` picks by how well each explains the scan."""
+    ``DRIFT_WIDTHS`` and ``DRIFT_SMOOTHNESS``, and :func:`label_locators`' merge of the rest and the first
+    drift. Which drift follows a motion depends on the motion (an open jaw: on an ICT 200k scan, 6 spacings
+    labelled 113 dots with one wrong where 4 labelled 103 with 8 wrong; on a 2M scan of it only the weaker
+    prior, smoothness 1, labelled without a wrong one), so :func:`choose_labels` picks by how well each
+    explains the scan."""
     rest = solver.neutral[sites]
     spacing = marker_spacing(rest)
     results = [grow_labels(rest, dots, rest)]
     if len(dots) >= 8:
-        results += [grow_labels(rest, dots, coherent_point_drift(rest, dots, beta=width * spacing, smoothness=3.0))
-                    for width in DRIFT_WIDTHS]
+        results += [grow_labels(rest, dots, coherent_point_drift(rest, dots, beta=width * spacing,
+                                                                 smoothness=smoothness))
+                    for smoothness in DRIFT_SMOOTHNESS for width in DRIFT_WIDTHS]
         results.append(_merge_labels(results[:2], len(dots)))
     return results
 
