@@ -153,18 +153,22 @@ def _mouth_sheet(n: int, size: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
     return points, tris[~mouth]
 
 
+def _open_jaw():
+    """The mouth sheet with the part below the mouth dropped by 9 mm (an open jaw), as a fine scan, and the dots
+    of a 10 mm marker grid on it: points, solver, scan, sites, dots."""
+    points, tris = _mouth_sheet(41)
+    drop = lambda q: np.c_[q[:, 0], q[:, 1] - 9.0 * np.clip(-q[:, 1] / 10.0, 0, 1), q[:, 2]]  # noqa: E731
+    fine, fine_tris = _mouth_sheet(321)
+    sites = np.flatnonzero((np.round(points[:, 0]) % 10 == 0) & (np.round(points[:, 1]) % 10 == 0))
+    return points, RigSolver(points, tris), ScanSurface(drop(fine), fine_tris), sites, drop(points[sites])
+
+
 def test_labels_that_leave_skin_in_the_open_mouth_explain_the_scan_worse():
     """An open jaw (the sheet below the mouth dropped by 9 mm, on a 10 mm marker grid). The true labels explain
     the scan to within 0.05 mm on average; labels shifted by one row below the mouth (each lower site
     given the dot of the site above it, the classic open-jaw mistake) keep the lower lip where the mouth now
     is, and choose_labels takes the true ones."""
-    points, tris = _mouth_sheet(41)
-    solver = RigSolver(points, tris)
-    drop = lambda q: np.c_[q[:, 0], q[:, 1] - 9.0 * np.clip(-q[:, 1] / 10.0, 0, 1), q[:, 2]]  # noqa: E731
-    fine, fine_tris = _mouth_sheet(321)
-    scan = ScanSurface(drop(fine), fine_tris)
-    sites = np.flatnonzero((np.round(points[:, 0]) % 10 == 0) & (np.round(points[:, 1]) % 10 == 0))
-    dots = drop(points[sites])
+    points, solver, scan, sites, dots = _open_jaw()
     true_labels = np.arange(len(sites))
     index = {tuple(np.round(points[s, :2]).astype(int)): i for i, s in enumerate(sites)}
     shifted = true_labels.copy()
@@ -175,6 +179,18 @@ def test_labels_that_leave_skin_in_the_open_mouth_explain_the_scan_worse():
     bad = unexplained_surface(solver, sites, dots, shifted, scan)
     assert good < 0.05 and bad > 3 * good
     np.testing.assert_array_equal(choose_labels(solver, sites, dots, scan, [shifted, true_labels]), true_labels)
+
+
+def test_of_labellings_that_explain_the_scan_alike_the_one_with_more_labels_wins():
+    """The open jaw again: the true labels, and the true labels without the lowest row. Both explain the scan to
+    within 10% of each other, and the one that labels more sites is chosen, whichever scores lower."""
+    points, solver, scan, sites, dots = _open_jaw()
+    full = np.arange(len(sites))
+    fewer = np.where(np.round(points[sites, 1]) <= -50, -1, full)
+    scores = [unexplained_surface(solver, sites, dots, labels, scan) for labels in (fewer, full)]
+    assert max(scores) <= 1.1 * min(scores)
+    for candidates in ([fewer, full], [full, fewer]):
+        np.testing.assert_array_equal(choose_labels(solver, sites, dots, scan, candidates), full)
 
 
 def test_regions_are_a_partition_of_unity():
