@@ -110,7 +110,7 @@ def coherent_point_drift(moving: np.ndarray, fixed: np.ndarray, *, beta: float, 
     return moved * scale + shift
 
 
-def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, **options) -> np.ndarray:
+def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray) -> np.ndarray:
     """Labels from two first guesses, the rig's own site positions and their coherent drift onto the dots
     (see :func:`grow_labels`), merged: where they agree or only one labels a site, it keeps that dot; where they
     disagree, neither. Drift follows an open jaw that the rest positions cannot; on a smile, where most sites
@@ -120,7 +120,7 @@ def label_locators(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, **opt
     guesses = [rest]
     if len(dots) >= 8:
         guesses.append(coherent_point_drift(rest, dots, beta=4.0 * spacing, smoothness=3.0))
-    results = [grow_labels(rest, dots, guess, **options) for guess in guesses]
+    results = [grow_labels(rest, dots, guess) for guess in guesses]
     return _merge_labels(results, len(dots))
 
 
@@ -164,13 +164,24 @@ def unexplained_surface(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, 
     """How far the neutral, deformed smoothly so that the labelled sites reach their dots, stays from the
     scan: the mean distance of its face vertices (within 1.5 spacings of a site) to the scan surface, each
     capped at half a spacing. A dot given to the wrong site folds the skin between them away from the scan."""
-    rest = solver.neutral[sites]
-    spacing = marker_spacing(rest)
-    good = labels >= 0
-    deformed = solver.deform(solver.neutral, sites[good], dots[labels[good]], weight=3.0)
-    face = cKDTree(rest).query(solver.neutral)[0] < 1.5 * spacing
-    distance = surface.exact().closest(deformed[face])[2]
-    return float(np.minimum(distance, 0.5 * spacing).mean())
+    return _Explained(solver, sites, surface).score(dots, labels)
+
+
+class _Explained:
+    """:func:`unexplained_surface` for many labellings of one scan: the face and the spacing found once."""
+
+    def __init__(self, solver: RigSolver, sites: np.ndarray, surface: ScanSurface) -> None:
+        rest = solver.neutral[sites]
+        self.solver, self.sites, self.surface = solver, sites, surface
+        spacing = marker_spacing(rest)
+        self.cap = 0.5 * spacing
+        self.face = cKDTree(rest).query(solver.neutral)[0] < 1.5 * spacing
+
+    def score(self, dots: np.ndarray, labels: np.ndarray) -> float:
+        good = labels >= 0
+        deformed = self.solver.deform(self.solver.neutral, self.sites[good], dots[labels[good]], weight=3.0)
+        distance = self.surface.exact().closest(deformed[self.face])[2]
+        return float(np.minimum(distance, self.cap).mean())
 
 
 def choose_labels(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, surface: ScanSurface,
@@ -180,8 +191,9 @@ def choose_labels(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, surfac
     the best explaining). The score is no count of right labels: a site whose dot moved far, labelled while its
     neighbours are not, bends the smooth deformation off the scan between them (on the ICT browsUp, 123 right
     labels scored 7% worse than 120), and the solve is better off with every right label."""
-    scores = np.array([unexplained_surface(solver, sites, dots, labels, surface) if (labels >= 0).sum() >= 4
-                       else np.inf for labels in candidates])
+    explained = _Explained(solver, sites, surface)
+    scores = np.array([explained.score(dots, labels) if (labels >= 0).sum() >= 4 else np.inf
+                       for labels in candidates])
     near_best = np.flatnonzero(scores <= (1.0 + margin) * scores.min())
     counts = np.array([(candidates[i] >= 0).sum() for i in near_best])
     best = near_best[counts == counts.max()]

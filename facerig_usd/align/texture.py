@@ -20,6 +20,7 @@ from facerig_usd.align.rigid import apply, procrustes
 from facerig_usd.align.solve import RigSolver, ScanSurface, lock_to_scan, vertex_normals
 from facerig_usd.maps.flow import dense_flow, flow_targets, high_pass
 from facerig_usd.maps.projection import RigTexels, ScanPoints, project_texture
+from facerig_usd.samples.raster import texel_footprint
 
 __all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_features", "texture_reference",
            "refine_with_texture", "refit_rigid"]
@@ -52,11 +53,7 @@ class TextureLayout:
         rigid_area = np.zeros(len(points), bool)
         if np.any(rigid_sites):
             rigid_area = cKDTree(points[sites[rigid_sites]]).query(points)[0] < rigid_radius * spacing
-        corners = points[triangles[chosen]]
-        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-        e1, e2 = corner_uv[chosen, 1] - corner_uv[chosen, 0], corner_uv[chosen, 2] - corner_uv[chosen, 0]
-        uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-        footprint = np.sqrt(area / np.maximum(uv_area, 1e-15)) / size
+        footprint = texel_footprint(points[triangles[chosen]], corner_uv[chosen], size)
         total, count = np.zeros(len(points)), np.zeros(len(points))
         for k in range(3):
             np.add.at(total, triangles[chosen, k], footprint)

@@ -16,7 +16,7 @@ import xatlas
 from scipy.spatial import Delaunay, cKDTree
 
 from facerig_usd.samples.heads import SourceHead
-from facerig_usd.samples.raster import interpolate, rasterize
+from facerig_usd.samples.raster import interpolate, rasterize, texel_footprint
 
 __all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain", "COARSE_FACES"]
 
@@ -114,9 +114,7 @@ def surface_pores(head: SourceHead, ids: np.ndarray, bary: np.ndarray, rng: np.r
     inside = ids >= 0
     tri = ids[inside]
     texel_points = (corners[tri] * bary[inside][..., None]).sum(1)
-    e1, e2 = head.tri_uv[:, 1] - head.tri_uv[:, 0], head.tri_uv[:, 2] - head.tri_uv[:, 0]
-    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    texel_mm = np.sqrt(areas / np.maximum(uv_area, 1e-12)) / ids.shape[0]  # one texel's width on the skin
+    texel_mm = texel_footprint(corners, head.tri_uv, ids.shape[0])
     sigma2 = radius_mm ** 2 + (0.5 * np.minimum(texel_mm[tri], 10 * radius_mm)) ** 2
     distance, index = cKDTree(centres).query(texel_points, k=4, distance_upper_bound=4 * radius_mm + 1.0,
                                              workers=-1)
