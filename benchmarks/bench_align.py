@@ -8,8 +8,9 @@
 Error: per scan, the distance in mm from each aligned base-mesh vertex to its true position, over the face
 (ICT's narrow face area, vertices 0-6705, without the eyes and the mouth interior: 10 mm around the eyelid
 joint sites and 6 mm around the inner-lip joint sites, landmarks 36-47 and 60-67; only vertices the scan
-covers). Also per scan: the pose error (median distance between the scan's points placed by our rigid
-transform and by the true one) and the share of the face's vertices that the texture flow moved. The
+covers). Also per scan: the labels a marker spacing off (a locator over 1 mm from its site's true marker),
+the pose error (median distance between the scan's points placed by our rigid transform and by the true one),
+the share of the face's vertices that the texture flow moved, and the error of those it did not move. The
 baselines, trimesh.registration.nricp_sumner and nricp_amberg, get the same scan after the same rigid
 pre-alignment and our labelled locators as landmarks.
 
@@ -116,13 +117,18 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
         mask = mask_face & _covered(truth["rig_points"], true_rig, tris)
         mean, p95 = _errors(result.points, truth["rig_points"], mask)
         pose = np.linalg.norm(apply(result.scan_to_rig, points) - true_rig, axis=1)
+        good = result.labels >= 0
+        wrong = np.linalg.norm(result.locators_rig[result.labels[good]] - truth["markers_rig"][good], axis=1) > 1.0
         row = {"scan": name, "triangles": int(len(tris)), "mean_mm": mean, "p95_mm": p95,
                "seconds": times.get(name, float("nan")),
-               "locators": int((result.labels >= 0).sum()), "sites": int(len(result.labels)),
-               "pose_error_mm": float(np.median(pose)),
+               "locators": int(good.sum()), "sites": int(len(result.labels)), "wrong_labels": int(wrong.sum()),
+               "face_vertices": int(mask.sum()), "pose_error_mm": float(np.median(pose)),
                "flow_coverage": result.texture.valid_fraction if result.texture else None}
+        if result.texture is not None:
+            no_flow = mask & ~result.texture.valid
+            row["no_flow_vertices"] = int(no_flow.sum())
+            row["no_flow_mean_mm"] = float(np.linalg.norm(result.points - truth["rig_points"], axis=1)[no_flow].mean())
         if baselines:
-            good = result.labels >= 0
             ours_rig = apply(result.scan_to_rig, points)
             for base, (pts, seconds, error) in _baselines(rig, ours_rig, tris, rig.sites[good],
                                                           result.locators_rig[result.labels[good]]).items():
@@ -184,8 +190,9 @@ def main() -> None:
             if not args.json:
                 print(f"{source} scans of {count:,} faces, {texture}px textures "
                       f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s)")
-                print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'mean mm':>8} {'p95 mm':>7} {'s':>6} {'pose mm':>7} "
-                      f"{'flow':>5}   {'sumner mean/p95/s':>20}   {'amberg mean/p95/s':>20}")
+                print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'wrong':>5} {'mean mm':>8} {'p95 mm':>7} {'s':>6} "
+                      f"{'pose mm':>7} {'flow':>5} {'no-flow mm':>10}   {'sumner mean/p95/s':>20}   "
+                      f"{'amberg mean/p95/s':>20}")
                 for r in result["rows"]:
                     cells = []
                     for base in ("nricp_sumner", "nricp_amberg"):
@@ -193,8 +200,10 @@ def main() -> None:
                         cells.append("-" if b is None else ("failed" if "failed" in b else
                                      f"{b['mean_mm']:.3f}/{b['p95_mm']:.3f}/{b['seconds']:.1f}"))
                     print(f"  {r['scan']:10} {r['triangles']:>9,} {r['locators']:>3}/{r['sites']:<3} "
-                          f"{r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f} {r['pose_error_mm']:7.3f} "
-                          f"{'-' if r['flow_coverage'] is None else format(r['flow_coverage'], '5.0%'):>5}   "
+                          f"{r['wrong_labels']:>5} {r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f} "
+                          f"{r['pose_error_mm']:7.3f} "
+                          f"{'-' if r['flow_coverage'] is None else format(r['flow_coverage'], '5.0%'):>5} "
+                          f"{format(r['no_flow_mean_mm'], '10.3f') if 'no_flow_mean_mm' in r else '-':>10}   "
                           f"{cells[0]:>20}   "
                           f"{cells[1]:>20}")
                 for problem in result["problems"]:
