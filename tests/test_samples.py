@@ -207,3 +207,20 @@ def test_pores_are_round_on_the_skin_where_the_uvs_squash_it():
     # one pore per mm^2 of strength 0.7 on average, each a Gaussian of 2 pi (0.2 mm)^2: 0.176 of darkness on
     # average, a little less where overlapping pores clip at 1
     assert 0.15 < pores[ids >= 0].mean() < 0.18
+
+
+def test_surface_locator_finds_points_beside_shared_edges():
+    """A point just inside a triangle, beside the edge it shares, is found in that triangle, exactly: the
+    rasterizer gives the texels along an edge to either triangle, and clipping the barycentrics of the wrong
+    one would move the point onto the edge."""
+    from facerig_usd.samples.scans import SurfaceLocator
+
+    head = procedural_head()
+    locator = SurfaceLocator(head, resolution=1024)
+    q = locator.q_corner
+    midpoints = 0.5 * (q[:, 0] + q[:, 1])
+    beside = midpoints + 0.01 * (q[:, 2] - midpoints)
+    tri, bary = locator.locate_q(beside, strict=False)
+    assert (tri >= 0).all()
+    found = (q[tri] * bary[..., None]).sum(1)
+    assert np.abs(found - beside).max() < 1e-9

@@ -53,9 +53,13 @@ class UVLocator:
         ids, _ = rasterize(corner_uv[chosen], size, barycentrics=False)
         self.ids = np.where(ids >= 0, chosen[np.maximum(ids, 0)], -1)
 
-    def locate(self, uv: np.ndarray, strict: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def locate(self, uv: np.ndarray, strict: bool = True, chunk: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
         """(triangle, barycentrics) of each UV; triangle -1 outside the layout (``strict``) or, when not
-        strict, the nearest triangle of the texels around it with clipped barycentrics."""
+        strict, the nearest triangle of the texels around it with clipped barycentrics. In chunks of ``chunk``
+        queries: the nine candidates per query would take gigabytes for a 7.5M-triangle scan's points."""
+        if len(uv) > chunk:
+            parts = [self.locate(uv[lo:lo + chunk], strict, chunk) for lo in range(0, len(uv), chunk)]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         s = self.size
         col = np.floor(uv[:, 0] * s).astype(int)
         row = np.floor((1.0 - uv[:, 1]) * s).astype(int)

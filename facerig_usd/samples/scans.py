@@ -15,6 +15,7 @@ import trimesh
 import xatlas
 from scipy.spatial import Delaunay, cKDTree
 
+from facerig_usd.maps.projection import UVLocator
 from facerig_usd.samples.heads import SourceHead
 from facerig_usd.samples.raster import interpolate, rasterize, texel_footprint
 
@@ -263,7 +264,7 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
         verts, faces_out, attrs = trimesh.remesh.subdivide(verts, faces_out, vertex_attributes=attrs)
     if levels:
         # midpoints back onto the true surface, so the scan's chords do not cut the rig's creases
-        tri, bary = locator.locate_q(locator.to_q(attrs["rig_uv"]))
+        tri, bary = locator.locate_q(locator.to_q(attrs["rig_uv"]), strict=False)
         found = tri >= 0
         verts[found], attrs["rig_uv"][found] = locator.evaluate(deformed, tri[found], bary[found])
     # noise along the surface normal, the same for the copies of a vertex on a UV seam
@@ -294,27 +295,15 @@ class SurfaceLocator:
         extent = (q_corner.reshape(-1, 2).max(0) - lo).max()
         self.to_q = lambda uv: ((uv @ transform.T) - lo) / extent
         self.q_corner = (q_corner - lo) / extent
-        self.resolution = resolution
-        self.ids, _ = rasterize(self.q_corner, resolution, barycentrics=False)
+        self.uv_locator = UVLocator(self.q_corner, resolution)
         edges = [self.q_corner[:, (k + 1) % 3] - self.q_corner[:, k] for k in range(2)]
         self.q_area = 0.5 * np.abs(edges[0][:, 0] * edges[1][:, 1] - edges[0][:, 1] * edges[1][:, 0])
         self.charts = uv_charts(head)
 
-    def locate_q(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Triangle (-1 where the layout has none) and clipped barycentrics of points in isometric UV space."""
-        r = self.resolution
-        col = np.clip((q[:, 0] * r).astype(int), 0, r - 1)
-        row = np.clip(((1 - q[:, 1]) * r).astype(int), 0, r - 1)
-        tri = self.ids[row, col]
-        safe = np.maximum(tri, 0)
-        a, b, c = (self.q_corner[safe, k] for k in range(3))
-        v0, v1, v2 = b - a, c - a, q - a
-        det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-        det = np.where(np.abs(det) < 1e-15, 1e-15, det)
-        w1 = (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / det
-        w2 = (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / det
-        bary = np.clip(np.stack([1 - w1 - w2, w1, w2], 1), 0, 1)
-        return tri, bary / bary.sum(1, keepdims=True)
+    def locate_q(self, q: np.ndarray, strict: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Triangle and barycentrics of points in isometric UV space (:meth:`UVLocator.locate`): -1 outside
+        the layout when ``strict``, else the nearest triangle around the point."""
+        return self.uv_locator.locate(q, strict)
 
     def evaluate(self, deformed: np.ndarray, tri: np.ndarray, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Surface points and rig UVs at (triangle, barycentrics)."""
