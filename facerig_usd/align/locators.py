@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from facerig_usd.samples.raster import surface_areas, uv_areas
+
 __all__ = ["detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close", "label_by_nearest",
            "marker_spacing"]
 
@@ -20,12 +22,10 @@ def marker_spacing(sites: np.ndarray) -> float:
 
 def expected_dot_texels(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, texture_size: int,
                         dot_radius: float) -> float:
-    """How many texels a dot of ``dot_radius`` (stage units) covers: from the mesh's surface area per texel."""
-    a, b, c = (points[triangles[:, k]] for k in range(3))
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
-    e1, e2 = corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0]
-    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum()
-    texel_area = area / max(uv_area * texture_size ** 2, 1.0)
+    """How many texels a dot of ``dot_radius`` (stage units) covers, on average over the mesh: the whole
+    surface's area over the texels its atlas covers (per triangle, :func:`~facerig_usd.samples.raster.texel_footprint` squared)."""
+    area = surface_areas(points[triangles]).sum()
+    texel_area = area / max(uv_areas(corner_uv).sum() * texture_size ** 2, 1.0)
     return float(np.pi * dot_radius ** 2 / texel_area)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["rasterize", "interpolate", "texel_footprint"]
+__all__ = ["rasterize", "interpolate", "surface_areas", "uv_areas", "texel_footprint"]
 
 
 def rasterize(tri_uv: np.ndarray, size: int, barycentrics: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -49,10 +49,18 @@ def interpolate(ids: np.ndarray, bary: np.ndarray, corner_values: np.ndarray) ->
     return out
 
 
+def surface_areas(corners: np.ndarray) -> np.ndarray:
+    """Area of each triangle from its (T, 3, 3) corner positions."""
+    return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+
+
+def uv_areas(corner_uv: np.ndarray) -> np.ndarray:
+    """Area of each triangle in UV space (the unit square) from its (T, 3, 2) corner UVs."""
+    e1, e2 = corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0]
+    return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
 def texel_footprint(corners: np.ndarray, corner_uv: np.ndarray, size: int) -> np.ndarray:
     """Per triangle, the width of skin one texel of a ``size`` x ``size`` texture spans (the square root of the
     surface area over the texture area): (T, 3, 3) corner positions, (T, 3, 2) corner UVs."""
-    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
-    e1, e2 = corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0]
-    uv_area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    return np.sqrt(area / np.maximum(uv_area, 1e-15)) / size
+    return np.sqrt(surface_areas(corners) / np.maximum(uv_areas(corner_uv), 1e-15)) / size

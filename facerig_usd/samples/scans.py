@@ -17,7 +17,7 @@ from scipy.spatial import Delaunay, cKDTree
 
 from facerig_usd.maps.projection import UVLocator
 from facerig_usd.samples.heads import SourceHead
-from facerig_usd.samples.raster import interpolate, rasterize, texel_footprint
+from facerig_usd.samples.raster import interpolate, rasterize, surface_areas, texel_footprint, uv_areas
 
 __all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain", "COARSE_FACES"]
 
@@ -45,10 +45,8 @@ def _smooth_noise(rng: np.random.Generator, size: int, scale: float) -> np.ndarr
 
 def vertex_strain(head: SourceHead, offsets: np.ndarray) -> np.ndarray:
     """Per-vertex area ratio - 1 of the expression against the neutral (<0 compressed, >0 stretched)."""
-    def areas(points):
-        a, b, c = (points[head.triangles[:, k]] for k in range(3))
-        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    ratio = areas(head.vertices + offsets) / np.maximum(areas(head.vertices), 1e-9)
+    ratio = (surface_areas((head.vertices + offsets)[head.triangles])
+             / np.maximum(surface_areas(head.vertices[head.triangles]), 1e-9))
     acc = np.zeros(len(head.vertices)); cnt = np.zeros(len(head.vertices))
     for k in range(3):
         np.add.at(acc, head.triangles[:, k], ratio)
@@ -105,7 +103,7 @@ def surface_pores(head: SourceHead, ids: np.ndarray, bary: np.ndarray, rng: np.r
     which keeps them from aliasing on small textures."""
     points, triangles = head.vertices, head.triangles
     corners = points[triangles]
-    areas = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    areas = surface_areas(corners)
     count = int(rng.poisson(per_mm2 * areas.sum()))
     chosen = rng.choice(len(triangles), count, p=areas / areas.sum())
     r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
@@ -296,8 +294,7 @@ class SurfaceLocator:
         self.to_q = lambda uv: ((uv @ transform.T) - lo) / extent
         self.q_corner = (q_corner - lo) / extent
         self.uv_locator = UVLocator(self.q_corner, resolution)
-        edges = [self.q_corner[:, (k + 1) % 3] - self.q_corner[:, k] for k in range(2)]
-        self.q_area = 0.5 * np.abs(edges[0][:, 0] * edges[1][:, 1] - edges[0][:, 1] * edges[1][:, 0])
+        self.q_area = uv_areas(self.q_corner)
         self.charts = uv_charts(head)
 
     def locate_q(self, q: np.ndarray, strict: bool = True) -> tuple[np.ndarray, np.ndarray]:
