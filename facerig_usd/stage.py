@@ -292,11 +292,20 @@ def write_asset_layer(actor_dir: Path, relative: str, *, parameters: Mapping | N
 
 
 def _upstream_layers(actor_dir: Path, stage_name: str) -> dict[str, Path]:
+    """Every stage layer before ``stage_name``, and the parts an index layer composes: rewriting one scan's
+    part leaves its stage's index unchanged, so the index's hash alone would not see it."""
     inputs = {}
     for name in STAGE_ORDER[:STAGE_ORDER.index(stage_name)]:
         path = actor_dir / "layers" / f"{name}.usda"
-        if path.exists():
-            inputs[f"layers/{name}.usda"] = path
+        if not path.exists():
+            continue
+        inputs[f"layers/{name}.usda"] = path
+        layer = Sdf.Layer.FindOrOpen(str(path))
+        for entry in layer.subLayerPaths if layer is not None else []:
+            if entry.startswith(f"./{name}/"):
+                part = path.parent / entry
+                if part.exists():
+                    inputs[f"layers/{entry[2:]}"] = part
     return inputs
 
 
@@ -315,10 +324,11 @@ def layer_provenance(path: Path) -> dict | None:
 
 
 def is_current(actor_dir: Path, stage_name: str, *, parameters: Mapping | None = None,
-               inputs: Mapping[str, Path] | None = None) -> bool:
-    """True when ``layers/<stage>.usda`` exists and was made from these parameters and unchanged inputs."""
+               inputs: Mapping[str, Path] | None = None, part: str | None = None) -> bool:
+    """True when ``layers/<stage>.usda`` (``layers/<stage>/<part>.usda`` for one ``part``) exists and was made
+    from these parameters and unchanged inputs."""
     actor_dir = Path(actor_dir)
-    destination = stage_layer_path(actor_dir, stage_name)
+    destination = stage_layer_path(actor_dir, stage_name, part)
     if not destination.exists():
         return False
     recorded = layer_provenance(destination)

@@ -95,6 +95,26 @@ class TestWriteLayer:
             stage.DefinePrim("/Actor/Capture/extra", "Scope")
         assert not is_current(tmp_path, "align", parameters={"iterations": 5})
 
+    def test_parts_are_inputs_and_have_provenance(self, tmp_path):
+        create_actor(tmp_path, "Ada")
+        with write_layer(tmp_path, "ingest") as stage:
+            stage.DefinePrim("/Actor/Capture", "Scope")
+        for scan in ("neutral", "smile"):
+            with write_layer(tmp_path, "align", parameters={"iterations": 5}, part=scan) as stage:
+                stage.DefinePrim(f"/Actor/Aligned/{scan}", "Mesh")
+        assert is_current(tmp_path, "align", parameters={"iterations": 5}, part="smile")
+        assert not is_current(tmp_path, "align", parameters={"iterations": 6}, part="smile")
+        with write_layer(tmp_path, "shapes") as stage:
+            stage.DefinePrim("/Actor/Shapes", "Scope")
+        prov = layer_provenance(tmp_path / "layers" / "shapes.usda")
+        assert set(prov["inputs"]) == {"layers/ingest.usda", "layers/align.usda", "layers/align/neutral.usda",
+                                       "layers/align/smile.usda"}
+        assert is_current(tmp_path, "shapes")
+        # one scan realigned: its stage's index layer is unchanged, the shapes made from it are stale
+        with write_layer(tmp_path, "align", parameters={"iterations": 5}, part="smile") as stage:
+            stage.DefinePrim("/Actor/Aligned/smile", "Mesh").CreateAttribute("note", Sdf.ValueTypeNames.String)
+        assert not is_current(tmp_path, "shapes")
+
     def test_unknown_stage_name(self, tmp_path):
         create_actor(tmp_path, "Ada")
         with pytest.raises(FaceRigError, match="unknown pipeline stage 'polish'"):
