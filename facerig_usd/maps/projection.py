@@ -63,10 +63,28 @@ class UVLocator:
         s = self.size
         col = np.floor(uv[:, 0] * s).astype(int)
         row = np.floor((1.0 - uv[:, 1]) * s).astype(int)
-        offsets = np.array([(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)])
-        r = np.clip(row[:, None] + offsets[None, :, 0], 0, s - 1)
-        c = np.clip(col[:, None] + offsets[None, :, 1], 0, s - 1)
-        candidates = self.ids[r, c]                                            # (Q, 9)
+        # most points lie in their own texel's triangle: only the others try the 3 x 3 texels around
+        own = self.ids[np.clip(row, 0, s - 1), np.clip(col, 0, s - 1)][:, None]
+        bary, miss = self._barycentrics(uv, own)
+        tri, bary = own[:, 0].copy(), bary[:, 0]
+        elsewhere = np.flatnonzero(miss[:, 0] > 0)
+        if len(elsewhere):
+            offsets = np.array([(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)])
+            r = np.clip(row[elsewhere, None] + offsets[None, :, 0], 0, s - 1)
+            c = np.clip(col[elsewhere, None] + offsets[None, :, 1], 0, s - 1)
+            candidates = self.ids[r, c]                                        # (Q, 9)
+            around, around_miss = self._barycentrics(uv[elsewhere], candidates)
+            best = np.argmin(around_miss, axis=1)
+            rows = np.arange(len(elsewhere))
+            limit = 1e-9 if strict else np.inf
+            tri[elsewhere] = np.where(around_miss[rows, best] <= limit, candidates[rows, best], -1)
+            bary[elsewhere] = around[rows, best]
+        bary = np.clip(bary, 0, 1)
+        return tri, bary / np.maximum(bary.sum(1, keepdims=True), 1e-12)
+
+    def _barycentrics(self, uv: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Barycentrics (Q, K, 3) of each UV in each of its (Q, K) candidate triangles, and how far outside
+        each it is (the sum of the negative barycentrics; inf for no triangle)."""
         a, b, cc = (self.corner_uv[np.maximum(candidates, 0), k] for k in range(3))
         v0, v1, v2 = b - a, cc - a, uv[:, None] - a
         det = v0[..., 0] * v1[..., 1] - v0[..., 1] * v1[..., 0]
@@ -74,13 +92,10 @@ class UVLocator:
         w1 = (v2[..., 0] * v1[..., 1] - v2[..., 1] * v1[..., 0]) / det
         w2 = (v0[..., 0] * v2[..., 1] - v0[..., 1] * v2[..., 0]) / det
         bary = np.stack([1 - w1 - w2, w1, w2], -1)
-        miss = np.where(candidates >= 0, np.clip(-bary, 0, None).sum(-1), np.inf)
-        best = np.argmin(miss, axis=1)
-        rows = np.arange(len(uv))
-        limit = 1e-9 if strict else np.inf
-        tri = np.where(miss[rows, best] <= limit, candidates[rows, best], -1)
-        bary = np.clip(bary[rows, best], 0, 1)
-        return tri, bary / np.maximum(bary.sum(1, keepdims=True), 1e-12)
+        return bary, np.where(candidates >= 0, np.clip(-bary, 0, None).sum(-1), np.inf)
+
+
+FAN_SIZES = np.array([4, 6, 8, 12])  # the fan sizes queries are grouped by (valences over 12 are cut at 12)
 
 
 class ScanPoints:
@@ -103,6 +118,7 @@ class ScanPoints:
         self._start = np.concatenate([[0], np.cumsum(counts)])
         self._fan_faces = order // 3
         self._valence = counts
+        self._frames: tuple[np.ndarray, ...] | None = None  # per-triangle origin, edges and Gram terms, on first use
 
     def closest(self, queries: np.ndarray, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Triangle, barycentrics and distance of the closest point to each query."""
@@ -111,30 +127,37 @@ class ScanPoints:
         tri = np.empty(len(queries), np.int64)
         bary = np.empty((len(queries), 3))
         distance = np.empty(len(queries))
-        fan = int(min(self._valence.max(), 12))
-        for lo in range(0, len(queries), chunk):  # in chunks: the (Q, fan, 3) temporaries stay in cache
-            hi = min(lo + chunk, len(queries))
-            tri[lo:hi], bary[lo:hi], distance[lo:hi] = self._closest_in_fans(queries[lo:hi], vertex[lo:hi], fan)
+        if self._frames is None:
+            corners = self.points[self.triangles]
+            origin, e0, e1 = corners[:, 0], corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+            d00, d01, d11 = (e0 * e0).sum(-1), (e0 * e1).sum(-1), (e1 * e1).sum(-1)
+            det = d00 * d11 - d01 * d01
+            det[np.abs(det) < 1e-18] = 1e-18
+            self._frames = (origin, e0, e1, d00, d01, d11, det)
+        # queries grouped by the size of their vertex's fan (most have six faces, a few up to twelve): a
+        # padded fan of the largest size for all would test twice the triangles
+        valence = np.minimum(self._valence[vertex], 12)
+        for fan in np.unique(FAN_SIZES[np.searchsorted(FAN_SIZES, valence)]):
+            group = np.flatnonzero(FAN_SIZES[np.searchsorted(FAN_SIZES, valence)] == fan)
+            for lo in range(0, len(group), chunk):  # in chunks: the (Q, fan, 3) temporaries stay in cache
+                ids = group[lo:lo + chunk]
+                tri[ids], bary[ids], distance[ids] = self._closest_in_fans(queries[ids], vertex[ids], int(fan))
         return tri, bary, distance
 
     def _closest_in_fans(self, queries: np.ndarray, vertex: np.ndarray, fan: int):
         slot = np.minimum(np.arange(fan)[None], np.maximum(self._valence[vertex], 1)[:, None] - 1)
         faces = self._fan_faces[self._start[vertex][:, None] + slot]           # (Q, fan)
-        corners = self.points[self.triangles[faces]]                            # (Q, fan, 3, 3)
-        a = corners[:, :, 0]
-        e0, e1, p = corners[:, :, 1] - a, corners[:, :, 2] - a, queries[:, None] - a
-        d00, d01, d11 = (e0 * e0).sum(-1), (e0 * e1).sum(-1), (e1 * e1).sum(-1)
-        d20, d21 = (p * e0).sum(-1), (p * e1).sum(-1)
-        det = d00 * d11 - d01 * d01
-        det[np.abs(det) < 1e-18] = 1e-18
+        origin, e0, e1, d00, d01, d11, det = (term[faces] for term in self._frames)
+        p = queries[:, None] - origin
+        d20, d21 = np.einsum("qfd,qfd->qf", p, e0), np.einsum("qfd,qfd->qf", p, e1)
         w1 = (d11 * d20 - d01 * d21) / det
         w2 = (d00 * d21 - d01 * d20) / det
         bary = np.stack([1 - w1 - w2, w1, w2], -1)
         outside = np.clip(-bary, 0, None).sum(-1)
         np.clip(bary, 0, None, out=bary)
         bary /= np.maximum(bary.sum(-1, keepdims=True), 1e-12)
-        offset = a + e0 * bary[..., 1:2] + e1 * bary[..., 2:] - queries[:, None]
-        distance = np.sqrt((offset * offset).sum(-1)) + 1e-6 * outside
+        offset = e0 * bary[..., 1:2] + e1 * bary[..., 2:] - p
+        distance = np.sqrt(np.einsum("qfd,qfd->qf", offset, offset)) + 1e-6 * outside
         best = np.argmin(distance, axis=1)
         rows = np.arange(len(queries))
         return faces[rows, best], bary[rows, best], distance[rows, best]
