@@ -11,7 +11,7 @@ from pxr import Usd, UsdGeom, UsdSkel
 
 from facerig_usd.align.regions import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
-from facerig_usd.align.scan_align import choose_labels, label_locators, unexplained_surface
+from facerig_usd.align.scan_align import choose_labels, label_locators, label_near_aligned, unexplained_surface
 from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to_scan, relax_mesh,
                                      solve_for_locators, vertex_normals)
 from facerig_usd.capture.ingest import ingest
@@ -191,6 +191,37 @@ def test_of_labellings_that_explain_the_scan_alike_the_one_with_more_labels_wins
     assert max(scores) <= 1.1 * min(scores)
     for candidates in ([fewer, full], [full, fewer]):
         np.testing.assert_array_equal(choose_labels(solver, sites, dots, scan, candidates), full)
+
+
+def test_labels_from_the_aligned_mesh_take_only_plain_unused_dots():
+    """After the refinement a site's dot is where the aligned mesh has the site: an unlabelled site gets the
+    dot at its place, never a dot another site holds, nor one of two dots alike near, nor one two sites claim."""
+    rng = np.random.default_rng(3)
+    sites = np.stack(np.meshgrid(np.arange(6.0), np.arange(6.0)), -1).reshape(-1, 2) * 14.0
+    sites = np.column_stack([sites, np.zeros(len(sites))])
+    order = rng.permutation(len(sites))
+    dots = sites[order] + rng.normal(0.0, 0.1, sites.shape)
+    truth = np.argsort(order)                                   # the dot of each site
+    labels = truth.copy()
+    labels[[0, 7, 20]] = -1                                     # plain: their dots are free and alone
+    labels[[1, 2]] = -1
+    dots[truth[2]] = dots[truth[1]] + [0.2, 0.0, 0.0]           # two sites, one place: the dots sit together
+    labels[14] = -1
+    labels[15] = truth[14]                                      # site 14's dot is held by site 15
+    got = label_near_aligned(sites, dots, labels, limit=1.5)
+    np.testing.assert_array_equal(got[[0, 7, 20]], truth[[0, 7, 20]])
+    assert got[1] == got[2] == -1
+    assert got[14] == -1 and got[15] == truth[14]
+    keep = np.setdiff1d(np.arange(len(sites)), [0, 1, 2, 7, 14, 20])
+    np.testing.assert_array_equal(got[keep], labels[keep])
+    # a site far from every dot (its dot was not detected) stays unlabelled; two sites at one dot get none
+    moved = sites.copy()
+    moved[7] += [0.0, 0.0, 5.0]
+    moved[31] = moved[30] + [0.3, 0.0, 0.0]
+    labels[[30, 31]] = -1
+    got = label_near_aligned(moved, dots, labels, limit=1.5)
+    assert got[7] == got[30] == got[31] == -1
+    np.testing.assert_array_equal(got[[0, 20]], truth[[0, 20]])
 
 
 def test_regions_are_a_partition_of_unity():

@@ -18,7 +18,7 @@ from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureR
 from facerig_usd.errors import FaceRigError
 
 __all__ = ["ScanData", "Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
-           "unexplained_surface", "grow_labels", "coherent_point_drift",
+           "unexplained_surface", "grow_labels", "coherent_point_drift", "label_near_aligned",
            "align_scan", "ScanAlignment"]
 
 
@@ -252,6 +252,33 @@ def grow_labels(rest: np.ndarray, dots: np.ndarray, guess: np.ndarray, ratio: fl
     return labels
 
 
+def label_near_aligned(site_points: np.ndarray, dots: np.ndarray, labels: np.ndarray, *, limit: float,
+                       ratio: float = 0.25) -> np.ndarray:
+    """``labels`` with each unlabelled site given the unused dot at its place on an aligned mesh
+    (``site_points``): within ``limit`` of it and nearer than ``ratio`` times the second nearest dot, and
+    claimed by no other site. After the texture refinement the mesh is within a fraction of a millimetre of
+    the skin, so a dot that no first guess could give a site (an open jaw's chin, two spacings from where the
+    rest positions and the drift put it) is plain to see."""
+    out = labels.copy()
+    free = np.flatnonzero(labels < 0)
+    if len(free) == 0 or len(dots) < 2:
+        return out
+    used = np.zeros(len(dots), bool)
+    used[labels[labels >= 0]] = True
+    distance, nearest = cKDTree(dots).query(site_points[free], k=2)
+    ok = (distance[:, 0] < limit) & (distance[:, 0] < ratio * distance[:, 1]) & ~used[nearest[:, 0]]
+    claimed = np.bincount(nearest[ok, 0], minlength=len(dots))
+    ok &= claimed[nearest[:, 0]] == 1
+    out[free[ok]] = nearest[ok, 0]
+    return out
+
+
+# the solve loop and the texture refinement, run twice: the second loop starts from where the texture moved the
+# skin, so the lock finds the right surface where the first had none in reach (a pucker's rolled-out lower lip:
+# on the ICT pucker, 0.224 -> 0.193 mm mean), and the sites the first pass could not label get their dots
+TEXTURE_PASSES = 2
+
+
 @dataclass
 class ScanAlignment:
     """What aligning one scan produced."""
@@ -293,7 +320,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                layout: TextureLayout | None = None, reference: TextureReference | None = None) -> ScanAlignment:
     """Locators, rigid pre-alignment, labels, then the SolveForLocators / LockToScan / RelaxMesh loop, then
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
-    refinement and the rigid re-fit of :mod:`facerig_usd.align.texture`.
+    refinement of :mod:`facerig_usd.align.texture`, the sites still unlabelled labelled from the refined
+    mesh (:func:`label_near_aligned`), the loop and the refinement again from there (``TEXTURE_PASSES``), and
+    the rigid re-fit.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
     transform to start the rigid search from (default: identity, scans are taken in about the rig's frame)."""
@@ -330,18 +359,24 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         good = labels >= 0
     start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
-    warnings = []
-    if good.sum() < 0.8 * len(sites):
-        warnings.append(f"scan '{scan.name}': {good.sum()} of {len(sites)} marker sites have a locator")
     points, refinement = result.points, None
     if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
-        points, refinement = refine_with_texture(
-            solver, layout, reference, surface, scan.corner_uv, scan.texture, points, sites[good],
-            dots_rig[labels[good]], max_distance=schedule.lock_distance[-1])
+        for texture_pass in range(TEXTURE_PASSES):
+            if texture_pass:
+                if not locators.names:
+                    labels = label_near_aligned(points[sites], dots_rig, labels, limit=dot_radius)
+                    good = labels >= 0
+                result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=points)
+            points, refinement = refine_with_texture(
+                solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
+                dots_rig[labels[good]], max_distance=schedule.lock_distance[-1])
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)
             refinement.rigid_correction_mm = float(np.linalg.norm(corrected - points, axis=1).max())
             points, transform, dots_rig = corrected, correction @ transform, apply(correction, dots_rig)
+    warnings = []
+    if good.sum() < 0.8 * len(sites):
+        warnings.append(f"scan '{scan.name}': {good.sum()} of {len(sites)} marker sites have a locator")
     return ScanAlignment(scan.name, points, transform, result, dots_rig, labels, fitted,
                          locators.source, warnings, refinement)

@@ -25,7 +25,8 @@ from facerig_usd.samples.raster import texel_footprint
 __all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_features", "texture_reference",
            "refine_with_texture", "refit_rigid"]
 
-DEFAULT_TEXELS = 1024  # in tuning runs on ICT, 2048 found fewer consistent flows and a worse result
+DEFAULT_TEXELS = 1024  # on the ICT sessions 2048 is a little better (pucker 0.224 -> 0.203 mm with one pass) at
+# twice the time per scan; with two passes of the solve loop and the refinement (scan_align) 1024 meets the targets
 
 
 @dataclass
