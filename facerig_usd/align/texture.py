@@ -25,8 +25,8 @@ from facerig_usd.samples.raster import texel_footprint
 __all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_features", "texture_reference",
            "refine_with_texture", "refit_rigid"]
 
-DEFAULT_TEXELS = 1024  # on the ICT sessions 2048 is a little better (pucker 0.224 -> 0.203 mm with one pass) at
-# twice the time per scan; with two passes of the solve loop and the refinement (scan_align) 1024 meets the targets
+DEFAULT_TEXELS = 1024  # on the ICT sessions 2048 is a little better at twice the time per scan; with the two
+# passes of the solve loop and the refinement (scan_align.TEXTURE_PASSES), 1024 meets the 200k targets
 
 
 @dataclass
