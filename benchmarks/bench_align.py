@@ -84,7 +84,7 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
         session: Path | None = None, use_texture: bool = True) -> dict:
     from facerig_usd.align.rigid import apply
     from facerig_usd.align.stage_tool import align_actor, read_rig
-    from facerig_usd.capture.ingest import clean_faces, ingest, read_mesh
+    from facerig_usd.capture.ingest import clean_faces, ingest, merge_seams, read_mesh
     from facerig_usd.stage import open_actor
 
     actor = workdir / f"actor_{faces}"
@@ -111,7 +111,9 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     rows = []
     for name, result in results.items():
         truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
-        points, tris, _, _ = read_mesh(session / "scans" / f"{name}.obj")
+        # welded at the UV seams as ingest does: the closest point is searched in the nearest vertex's fan, and
+        # a seam cuts the fan in two (bench_projection on an unwelded scan: p99 0.38 mm too far)
+        points, tris = merge_seams(*read_mesh(session / "scans" / f"{name}.obj")[:2])
         tris = tris[clean_faces(points, tris)]
         true_rig = apply(np.linalg.inv(truth["rig_to_scan"]), points)
         mask = mask_face & _covered(truth["rig_points"], true_rig, tris)

@@ -386,13 +386,13 @@ def test_scan_uvs_that_do_not_match_its_faces_are_reported(aligned_actor, tmp_pa
 def test_given_marker_positions_are_used(aligned_actor):
     """A scan without painted dots aligns on the manifest's marker positions, labelled by name."""
     from facerig_usd.align.scan_align import ScanData, align_scan
-    from facerig_usd.capture.ingest import clean_faces, read_mesh
+    from facerig_usd.capture.ingest import clean_faces, merge_seams, read_mesh
 
     session, _ = aligned_actor
     rig_points, rig_tris, _, _ = read_mesh(session / "rig" / "base.obj")
     markers = json.loads((session / "rig" / "markers.json").read_text())
     truth = np.load(session / "truth" / "scans" / "smile.npz", allow_pickle=False)
-    points, tris, _, _ = read_mesh(session / "scans" / "smile.obj")
+    points, tris = merge_seams(*read_mesh(session / "scans" / "smile.obj")[:2])
     tris = tris[clean_faces(points, tris)]
     order = np.random.default_rng(6).permutation(len(markers))[:100]  # a subset, in another order
     names = [str(truth["marker_names"][i]) for i in order]

@@ -9,7 +9,7 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from facerig_usd import FaceRigError
-from facerig_usd.capture.ingest import clean_faces, ingest
+from facerig_usd.capture.ingest import clean_faces, ingest, merge_seams
 from facerig_usd.capture.manifest import read_manifest
 from facerig_usd.cli import main
 from facerig_usd.samples.make import make_session
@@ -135,3 +135,32 @@ def test_manifest_errors(session, tmp_path, edit, message):
     assert str(error.value) == f"{copy / 'session.json'}: {message}"
     assert main(["ingest", str(copy), "-o", str(tmp_path / "actor")]) == 2
     assert not (tmp_path / "actor").exists()
+
+
+def test_seam_copies_a_little_apart_are_welded_and_near_vertices_are_not():
+    """A grid split along a UV seam, the copies up to 2% of an edge apart (as each side's normal moves them):
+    one surface again, every copy at the mean of its pair; vertices 30% of an edge apart stay two."""
+    rng = np.random.default_rng(0)
+    n = 8
+    xs, ys = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    grid = np.stack([xs.ravel(), ys.ravel(), np.zeros(n * n)], 1)
+    faces = np.array([(r * n + c, r * n + c + 1, (r + 1) * n + c + 1) for r in range(n - 1) for c in range(n - 1)]
+                     + [(r * n + c, (r + 1) * n + c + 1, (r + 1) * n + c) for r in range(n - 1) for c in range(n - 1)])
+    seam = np.flatnonzero(grid[:, 0] == 3)                  # the column the two charts share
+    copies = grid[seam] + rng.uniform(-0.01, 0.01, (len(seam), 3))
+    points = np.concatenate([grid, copies])
+    split = faces.copy()
+    right = (grid[faces].mean(1)[:, 0] > 3)                 # the right chart uses the copies
+    remap = np.arange(len(grid))
+    remap[seam] = len(grid) + np.arange(len(seam))
+    split[right] = remap[faces[right]]
+    welded, welded_faces = merge_seams(points, split)
+    assert len(welded) == n * n
+    index = dict(zip(split.ravel().tolist(), welded_faces.ravel().tolist()))  # old vertex -> welded vertex
+    for k, vertex in enumerate(seam):
+        assert index[vertex] == index[len(grid) + k]
+        np.testing.assert_allclose(welded[index[vertex]], 0.5 * (grid[vertex] + copies[k]), atol=1e-12)
+    others = np.setdiff1d(np.arange(len(grid)), seam)
+    np.testing.assert_array_equal(welded[[index[v] for v in others]], grid[others])
+    near = np.concatenate([grid, grid[:1] + [0.3, 0.0, 0.0]])
+    assert len(merge_seams(near, faces)[0]) == n * n + 1

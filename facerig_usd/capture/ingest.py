@@ -14,7 +14,7 @@ from facerig_usd.capture.manifest import UNITS_TO_MM, Session, read_manifest
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import create_actor, write_asset_layer, write_layer
 
-__all__ = ["read_mesh", "clean_faces", "set_mesh", "ingest"]
+__all__ = ["read_mesh", "clean_faces", "merge_seams", "set_mesh", "ingest"]
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -61,10 +61,30 @@ def clean_faces(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.flatnonzero(keep & unique)
 
 
-def _merge_seams(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weld vertices that an exporter split at UV seams, so the USD mesh is one connected surface."""
-    _, first, inverse = np.unique(np.round(points, 6), axis=0, return_index=True, return_inverse=True)
-    return points[first], inverse.ravel()[faces]
+def merge_seams(points: np.ndarray, faces: np.ndarray, tolerance: float = 0.1
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Weld the vertices that an exporter split at UV seams, so the mesh is one connected surface: vertices
+    closer than ``tolerance`` times the median edge length become one, at their mean. Copies are not always
+    bit-identical (a float path of their own, or, in sessions made before the generator kept them together,
+    each side's normal moved them: up to 3% of an edge apart, where the next vertex is 30% or more away). An
+    exact match left a crack along every chart seam of those scans, where the nearest vertex's fan missed the
+    closest point by up to a millimetre."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    if len(faces) == 0:
+        return points, faces
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    radius = tolerance * float(np.median(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)))
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray") if radius > 0 else np.zeros((0, 2), int)
+    n = len(points)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    count, group = connected_components(graph, directed=False)
+    welded = np.zeros((count, points.shape[1]))
+    np.add.at(welded, group, points)
+    welded /= np.bincount(group, minlength=count)[:, None]
+    return welded, group[faces]
 
 
 def set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None,
@@ -185,7 +205,11 @@ def _write_scan(session: Session, scan, actor_dir: Path, scale: float):
     removed = len(faces) - len(keep)
     faces = faces[keep]
     uv_index = uv_index[keep] if uv_index is not None else None
-    points, faces = _merge_seams(points * scale, faces)
+    points, faces = merge_seams(points * scale, faces)
+    keep = clean_faces(points, faces)  # a sliver whose corners the welding joined
+    removed += len(faces) - len(keep)
+    faces = faces[keep]
+    uv_index = uv_index[keep] if uv_index is not None else None
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     mean_edge = float(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1).mean())
     with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
