@@ -265,10 +265,14 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
         tri, bary = locator.locate_q(locator.to_q(attrs["rig_uv"]), strict=False)
         found = tri >= 0
         verts[found], attrs["rig_uv"][found] = locator.evaluate(deformed, tri[found], bary[found])
-    # noise along the surface normal, the same for the copies of a vertex on a UV seam
+    # noise along the surface normal, the same for the copies of a vertex on a UV seam: the same offset along
+    # the same normal (each copy's own normal sees only its side of the seam, and would split them)
     _, first, inverse = np.unique(np.round(verts, 6), axis=0, return_index=True, return_inverse=True)
-    normals = trimesh.Trimesh(verts, faces_out, process=False).vertex_normals
-    verts = verts + (rng.normal(0.0, noise_mm, len(first))[inverse.ravel()])[:, None] * normals
+    inverse = inverse.ravel()
+    normals = np.zeros((len(first), 3))
+    np.add.at(normals, inverse, trimesh.Trimesh(verts, faces_out, process=False).vertex_normals)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    verts = verts + (rng.normal(0.0, noise_mm, len(first))[:, None] * normals)[inverse]
     degenerate = max(3, len(faces_out) // 2000)
     pick = rng.integers(0, len(faces_out), degenerate)
     faces_out = np.concatenate([faces_out, faces_out[pick[: degenerate // 2]],
