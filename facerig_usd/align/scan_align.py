@@ -275,7 +275,8 @@ def label_near_aligned(site_points: np.ndarray, dots: np.ndarray, labels: np.nda
 
 # the solve loop and the texture refinement, run twice: the second loop starts from where the texture moved the
 # skin, so the lock finds the right surface where the first had none in reach (a pucker's rolled-out lower lip:
-# on the ICT pucker, 0.224 -> 0.193 mm mean), and the sites the first pass could not label get their dots
+# on the ICT pucker, 0.236 / 0.654 -> 0.214 / 0.489 mm, benchmarks/RESULTS.md), and the sites the first pass
+# could not label get their dots
 TEXTURE_PASSES = 2
 
 
