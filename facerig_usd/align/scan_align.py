@@ -278,6 +278,10 @@ def label_near_aligned(site_points: np.ndarray, dots: np.ndarray, labels: np.nda
 # on the ICT pucker, 0.236 / 0.654 -> 0.214 / 0.489 mm, benchmarks/RESULTS.md), and the sites the first pass
 # could not label get their dots
 TEXTURE_PASSES = 2
+# and more, up to MAX_TEXTURE_PASSES, while each labels more sites: an open jaw's chin, whose dots moved two
+# spacings, is labelled from the mouth outwards as the refined mesh reaches it
+MAX_TEXTURE_PASSES = 4
+RELABEL_LIMIT = 0.2  # how near a site's place on the refined mesh its dot must be, in marker spacings
 
 
 @dataclass
@@ -322,8 +326,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     """Locators, rigid pre-alignment, labels, then the SolveForLocators / LockToScan / RelaxMesh loop, then
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
     refinement of :mod:`facerig_usd.align.texture`, the sites still unlabelled labelled from the refined
-    mesh (:func:`label_near_aligned`), the loop and the refinement again from there (``TEXTURE_PASSES``), and
-    the rigid re-fit.
+    mesh (:func:`label_near_aligned`), the loop and the refinement again from there (``TEXTURE_PASSES``, and
+    more while each pass labels more sites), and the rigid re-fit.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
     transform to start the rigid search from (default: identity, scans are taken in about the rig's frame)."""
@@ -362,11 +366,17 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
     points, refinement = result.points, None
     if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
-        for texture_pass in range(TEXTURE_PASSES):
+        limit = RELABEL_LIMIT * marker_spacing(rig_sites)
+        for texture_pass in range(MAX_TEXTURE_PASSES):
             if texture_pass:
+                added = 0
                 if not locators.names:
-                    labels = label_near_aligned(points[sites], dots_rig, labels, limit=dot_radius)
+                    before = good.sum()
+                    labels = label_near_aligned(points[sites], dots_rig, labels, limit=limit)
                     good = labels >= 0
+                    added = int(good.sum() - before)
+                if texture_pass >= TEXTURE_PASSES and added == 0:
+                    break
                 result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=points)
             points, refinement = refine_with_texture(
                 solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
