@@ -148,8 +148,9 @@ def read_scan(prim: Usd.Prim) -> ScanData:
 def check_scan(scan: ScanData, rig: RigData) -> None:
     """Refuse scans the solve cannot mean anything on: non-manifold, or in other units than the rig."""
     edges = np.sort(np.concatenate([scan.triangles[:, [0, 1]], scan.triangles[:, [1, 2]],
-                                    scan.triangles[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+                                    scan.triangles[:, [2, 0]]]), axis=1).astype(np.int64)
+    # one integer per edge: np.unique over rows sorts 5M edges of a 2M-face scan several times slower
+    _, counts = np.unique(edges[:, 0] * len(scan.points) + edges[:, 1], return_counts=True)
     shared = int((counts > 2).sum())
     if shared > 0.005 * len(counts):
         raise FaceRigError(f"scan '{scan.name}': non-manifold, {shared} edges are shared by more than two faces")
