@@ -136,9 +136,9 @@ class ScanPoints:
             self._frames = (origin, e0, e1, d00, d01, d11, det)
         # queries grouped by the size of their vertex's fan (most have six faces, a few up to twelve): a
         # padded fan of the largest size for all would test twice the triangles
-        valence = np.minimum(self._valence[vertex], 12)
-        for fan in np.unique(FAN_SIZES[np.searchsorted(FAN_SIZES, valence)]):
-            group = np.flatnonzero(FAN_SIZES[np.searchsorted(FAN_SIZES, valence)] == fan)
+        fan_size = FAN_SIZES[np.searchsorted(FAN_SIZES, np.minimum(self._valence[vertex], 12))]
+        for fan in np.unique(fan_size):
+            group = np.flatnonzero(fan_size == fan)
             for lo in range(0, len(group), chunk):  # in chunks: the (Q, fan, 3) temporaries stay in cache
                 ids = group[lo:lo + chunk]
                 tri[ids], bary[ids], distance[ids] = self._closest_in_fans(queries[ids], vertex[ids], int(fan))
