@@ -201,13 +201,9 @@ def _write_scan(session: Session, scan, actor_dir: Path, scale: float):
     points, faces, uv, uv_index = read_mesh(scan.mesh)
     if len(faces) == 0:
         raise FaceRigError(f"{where}: mesh is empty")
-    keep = clean_faces(points, faces)
-    removed = len(faces) - len(keep)
-    faces = faces[keep]
-    uv_index = uv_index[keep] if uv_index is not None else None
     points, faces = merge_seams(points * scale, faces)
-    keep = clean_faces(points, faces)  # a sliver whose corners the welding joined
-    removed += len(faces) - len(keep)
+    keep = clean_faces(points, faces)  # after the weld: it may join the corners of a sliver too
+    removed = len(faces) - len(keep)
     faces = faces[keep]
     uv_index = uv_index[keep] if uv_index is not None else None
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
