@@ -112,7 +112,7 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     for name, result in results.items():
         truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
         # welded at the UV seams as ingest does: the closest point is searched in the nearest vertex's fan, and
-        # a seam cuts the fan in two (bench_projection on an unwelded scan: p99 0.38 mm too far)
+        # a seam cuts the fan in two (bench_projection.py --no-weld: p99 0.29 mm too far)
         points, tris = merge_seams(*read_mesh(session / "scans" / f"{name}.obj")[:2])
         tris = tris[clean_faces(points, tris)]
         true_rig = apply(np.linalg.inv(truth["rig_to_scan"]), points)

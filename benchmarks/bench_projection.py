@@ -6,6 +6,7 @@ table gives queries per second, the ratio, and how far our distances are from tr
 
     python benchmarks/bench_projection.py                    # an icosphere of 327k faces, noisy like a scan
     python benchmarks/bench_projection.py --mesh SCAN.obj    # a real scan (OBJ or PLY), welded as ingest does
+    python benchmarks/bench_projection.py --mesh SCAN.obj --no-weld   # as exported, split at its UV seams
     python benchmarks/bench_projection.py --json             # one JSON object
 
 trimesh gets a sample of the queries (``--baseline-queries``): it takes seconds per ten thousand.
@@ -28,10 +29,12 @@ from facerig_usd.capture.ingest import clean_faces, merge_seams, read_mesh  # no
 from facerig_usd.maps.projection import ScanPoints  # noqa: E402
 
 
-def _mesh(path: Path | None, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, str]:
+def _mesh(path: Path | None, rng: np.random.Generator, weld: bool = True) -> tuple[np.ndarray, np.ndarray, str]:
     if path is not None:
-        points, triangles = merge_seams(*read_mesh(path)[:2])  # as ingest welds them
-        return points, triangles[clean_faces(points, triangles)], path.name
+        points, triangles = read_mesh(path)[:2]
+        if weld:  # as ingest welds them
+            points, triangles = merge_seams(points, triangles)
+        return points, triangles[clean_faces(points, triangles)], path.name + ("" if weld else " (not welded)")
     sphere = trimesh.creation.icosphere(subdivisions=7, radius=100.0)
     points = sphere.vertices + rng.normal(0.0, 0.05, sphere.vertices.shape)
     return points, np.asarray(sphere.faces), f"icosphere r=100 mm, {len(sphere.faces)} faces, 0.05 mm noise"
@@ -42,10 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mesh", type=Path, help="a scan mesh (default: a noisy icosphere)")
     parser.add_argument("--queries", type=int, default=1_500_000, help="closest-point queries (default 1.5M)")
     parser.add_argument("--baseline-queries", type=int, default=20_000, help="of them, for trimesh")
+    parser.add_argument("--no-weld", action="store_true", help="keep --mesh split at its UV seams")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
-    points, triangles, name = _mesh(args.mesh, rng)
+    points, triangles, name = _mesh(args.mesh, rng, weld=not args.no_weld)
     used = np.unique(triangles)
     queries = points[rng.choice(used, args.queries)] + rng.normal(0.0, 0.5, (args.queries, 3))
 

@@ -66,9 +66,9 @@ def merge_seams(points: np.ndarray, faces: np.ndarray, tolerance: float = 0.1
     """Weld the vertices that an exporter split at UV seams, so the mesh is one connected surface: vertices
     closer than ``tolerance`` times the median edge length become one, at their mean. Copies are not always
     bit-identical (a float path of their own, or, in sessions made before the generator kept them together,
-    each side's normal moved them: up to 3% of an edge apart, where the next vertex is 30% or more away). An
-    exact match left a crack along every chart seam of those scans, where the nearest vertex's fan missed the
-    closest point by up to a millimetre."""
+    each side's normal moved them a few hundredths of an edge apart, where the next vertex is a third of an
+    edge or more away). An exact match left a crack along every chart seam of those scans, where the nearest
+    vertex's fan misses the closest point by up to 1.7 mm (``benchmarks/bench_projection.py --no-weld``)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
