@@ -172,7 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "it rigidly, then loop SolveForLocators / LockToScan / RelaxMesh; the neutral first, then every "
                     "other scan refined by the optical flow of its texture (projected into the rig's UVs) to the "
                     "neutral's, its unlabelled sites given the dots at their refined places, the loop and the "
-                    "refinement run once more from there, and its rigid pose re-fitted on the skull. Writes layers/align/<scan>.usda "
+                    "refinement run again from there (twice in all, up to four times while each pass labels more "
+                    "sites), and its rigid pose re-fitted on the skull. Writes layers/align/<scan>.usda "
                     "per scan and layers/shapes.usda (joint rig, blendshapes). A scan that fails is reported and "
                     "the others still aligned; the exit status is then 1.")
     align.add_argument("actor", type=Path, help="actor folder")
