@@ -11,7 +11,8 @@ from pxr import Usd, UsdGeom, UsdSkel
 
 from facerig_usd.align.regions import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
-from facerig_usd.align.scan_align import choose_labels, label_locators, label_near_aligned, unexplained_surface
+from facerig_usd.align.scan_align import (assign_free_dots, choose_labels, grow_labels, label_locators,
+                                         label_near_aligned, unexplained_surface)
 from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to_scan, relax_mesh,
                                      solve_for_locators, vertex_normals)
 from facerig_usd.capture.ingest import ingest
@@ -222,6 +223,53 @@ def test_labels_from_the_aligned_mesh_take_only_plain_unused_dots():
     got = label_near_aligned(moved, dots, labels, limit=1.5)
     assert got[7] == got[30] == got[31] == -1
     np.testing.assert_array_equal(got[[0, 20]], truth[[0, 20]])
+
+
+def _slit_sheet() -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_sheet` (2 mm a vertex) cut along y = 0 for |x| < 15: two lips that touch at rest, joined at the
+    corners. The lower side's copies of the cut's vertices are appended."""
+    points, tris = _sheet()
+    cut = np.flatnonzero((np.abs(points[:, 1]) < 1e-9) & (np.abs(points[:, 0]) < 15.0 - 1e-9))
+    copies = len(points) + np.arange(len(cut))
+    lower = points[tris].mean(1)[:, 1] < 0
+    remap = np.arange(len(points))
+    remap[cut] = copies
+    tris = tris.copy()
+    tris[lower] = remap[tris[lower]]
+    return np.vstack([points, points[cut]]), tris
+
+
+def test_free_dots_go_to_the_lower_lip_across_the_mouth():
+    """An open jaw: the lower side of a slit moves down 2.5 marker spacings while the upper lip, touching it at
+    rest, stays. The lower lip's nearest labelled sites in space are the upper lip's, so neither growing labels
+    from the rest positions nor a smooth field over them finds its dots; the assignment by the mesh's
+    deformation, which follows the chin across the slit, gives each its own, and a site whose dot is missing
+    none, even with a stray dot farther than the limit from it."""
+    points, tris = _slit_sheet()
+    solver = RigSolver(points, tris)
+    x, y = points[:, 0], points[:, 1]
+    lips = (np.abs(x % 6.0) < 1e-9) & (np.abs(x) < 13.0)
+    upper_lip, lower_lip = lips & (np.abs(y - 2.0) < 1e-9), lips & (np.abs(y + 2.0) < 1e-9)
+    on_grid = (np.abs(x % 6.0) < 1e-9) & (np.abs(y % 6.0) < 1e-9) & (np.abs(y) > 1.0)
+    on_grid &= ~((np.abs(y) < 7.0) & (np.abs(x) < 15.0))  # the chin's first row 1.7 spacings below the lip
+    sites = np.flatnonzero(on_grid | upper_lip | lower_lip)
+    spacing = 6.0
+    jaw = np.clip((15.0 - np.abs(x)) / 5.0, 0.0, 1.0) * (y < 0)
+    moved = points - np.outer(jaw, [0.0, 2.5 * spacing, 0.0])
+    dots = moved[sites] + np.random.default_rng(4).normal(0.0, 0.1, (len(sites), 3))
+    truth = np.arange(len(sites))
+    free = np.flatnonzero(lower_lip[sites])
+    assert len(free) == 5
+    grown = grow_labels(points[sites], dots, points[sites])
+    assert np.all(grown[free] != truth[free])
+    labels = truth.copy()
+    labels[free] = -1
+    np.testing.assert_array_equal(assign_free_dots(solver, sites, dots, labels, limit=spacing), truth)
+    missing, others = free[2], free[[0, 1, 3, 4]]
+    dots[missing] += [0.0, 0.0, 2.0 * spacing]  # its dot not detected, a stray two limits away
+    got = assign_free_dots(solver, sites, dots, labels, limit=spacing)
+    assert got[missing] == -1
+    np.testing.assert_array_equal(got[others], truth[others])
 
 
 def test_regions_are_a_partition_of_unity():

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from facerig_usd.align.locators import (detect_dots, expected_dot_texels, lift_to_surface, marker_spacing,
@@ -18,7 +19,7 @@ from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureR
 from facerig_usd.errors import FaceRigError
 
 __all__ = ["ScanData", "Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
-           "unexplained_surface", "grow_labels", "coherent_point_drift", "label_near_aligned",
+           "unexplained_surface", "grow_labels", "coherent_point_drift", "assign_free_dots", "label_near_aligned",
            "align_scan", "ScanAlignment"]
 
 
@@ -252,6 +253,34 @@ def grow_labels(rest: np.ndarray, dots: np.ndarray, guess: np.ndarray, ratio: fl
     return labels
 
 
+def assign_free_dots(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels: np.ndarray, *,
+                     limit: float) -> np.ndarray:
+    """``labels`` with the dots no site holds given to the sites without one: a minimum-cost assignment
+    (scipy's ``linear_sum_assignment``) between those dots and where the neutral, deformed smoothly through the
+    labelled sites, puts those sites; pairs farther apart than ``limit`` are left out.
+
+    Growing labels (:func:`grow_labels`) needs a site's dot to be plainly the nearest to its prediction, and
+    its field is over the rest positions, where the lips touch: on an open jaw the lower lip moves three
+    spacings while the upper lip beside it stays, and no prediction from its neighbours in space is near. The
+    deformation follows the mesh, across the mouth's corners and not through its slit, so it puts the lower
+    lip's sites a fraction of a spacing from their dots, and the assignment decides between neighbouring sites
+    by all the free dots at once, not by one ratio test each. :func:`choose_labels` keeps it only where it
+    explains the scan about as well."""
+    out = labels.copy()
+    good = labels >= 0
+    free_sites = np.flatnonzero(~good)
+    free_dots = np.setdiff1d(np.arange(len(dots)), labels[good])
+    if len(free_sites) == 0 or len(free_dots) == 0 or good.sum() < 4:
+        return out
+    predicted = solver.deform(solver.neutral, sites[good], dots[labels[good]], weight=3.0, keep=False)[
+        sites[free_sites]]
+    cost = np.linalg.norm(predicted[:, None] - dots[free_dots][None], axis=2)
+    rows, cols = linear_sum_assignment(np.minimum(cost, 2.0 * limit))
+    near = cost[rows, cols] < limit
+    out[free_sites[rows[near]]] = free_dots[cols[near]]
+    return out
+
+
 def label_near_aligned(site_points: np.ndarray, dots: np.ndarray, labels: np.ndarray, *, limit: float,
                        ratio: float = 0.25) -> np.ndarray:
     """``labels`` with each unlabelled site given the unused dot at its place on an aligned mesh
@@ -281,6 +310,7 @@ TEXTURE_PASSES = 2
 # and more, up to MAX_TEXTURE_PASSES, while each labels more sites: an open jaw's chin, whose dots moved two
 # spacings, is labelled from the mouth outwards as the refined mesh reaches it
 MAX_TEXTURE_PASSES = 4
+FREE_DOT_LIMIT = 1.0  # how near a free dot must be to a free site's predicted place, in marker spacings
 RELABEL_LIMIT = 0.2  # how near a site's place on the refined mesh its dot must be, in marker spacings
 
 
@@ -323,7 +353,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                rigid_sites: np.ndarray | None = None, dot_radius: float = 1.5, min_locators: int = 12,
                schedule: Schedule = Schedule(), initial: np.ndarray | None = None,
                layout: TextureLayout | None = None, reference: TextureReference | None = None) -> ScanAlignment:
-    """Locators, rigid pre-alignment, labels, then the SolveForLocators / LockToScan / RelaxMesh loop, then
+    """Locators, rigid pre-alignment, labels (the free dots then assigned to the free sites,
+    :func:`assign_free_dots`), then the SolveForLocators / LockToScan / RelaxMesh loop, then
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
     refinement of :mod:`facerig_usd.align.texture`, the sites still unlabelled labelled from the refined
     mesh (:func:`label_near_aligned`), the loop and the refinement again from there (``TEXTURE_PASSES``, and
@@ -361,6 +392,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         # relabelled in the rigid frame from several first guesses; the labels of the ICP frame compete too
         labels = choose_labels(solver, sites, dots_rig, surface,
                                [labels] + label_candidates(solver, sites, dots_rig))
+        labels = choose_labels(solver, sites, dots_rig, surface,
+                               [labels, assign_free_dots(solver, sites, dots_rig, labels,
+                                                         limit=FREE_DOT_LIMIT * marker_spacing(rig_sites))])
         good = labels >= 0
     start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
