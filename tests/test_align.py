@@ -13,8 +13,8 @@ from facerig_usd.align.regions import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
 from facerig_usd.align.scan_align import (assign_free_dots, choose_labels, grow_labels, label_locators,
                                          label_near_aligned, unexplained_surface)
-from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to_scan, relax_mesh,
-                                     solve_for_locators, vertex_normals)
+from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to_scan, pull_to_unexplained,
+                                     relax_mesh, solve_for_locators, vertex_normals)
 from facerig_usd.capture.ingest import ingest
 from facerig_usd.cli import main
 from facerig_usd.samples.make import make_session
@@ -69,6 +69,26 @@ class TestSteps:
         flipped = ScanSurface(np.c_[scan_points[:, :2], np.full(len(scan_points), 0.3)], scan_tris[:, ::-1])
         _, locked = lock_to_scan(points, vertex_normals(points, tris), flipped, max_distance=1.0)
         assert not locked.any()
+
+    def test_unexplained_scan_pulls_only_the_mesh_that_did_not_lock(self):
+        """Scan 2 mm in front of the sheet, beyond the lock's reach: it pulls the unlocked half up onto itself,
+        along the normal only, and leaves the locked half; scan nearer than ``min_distance``, facing away, or
+        behind the sheet pulls nothing."""
+        points, tris = _sheet()
+        normals = vertex_normals(points, tris)
+        scan_points, scan_tris = _sheet(61)
+        scan_points[:, 2] = 2.0
+        scan = ScanSurface(scan_points, scan_tris)
+        locked = points[:, 0] < 0
+        pulled = pull_to_unexplained(points, normals, scan, locked, tris, min_distance=1.0, max_distance=4.0)
+        free = points[:, 0] > 2.5  # every triangle around them is unlocked
+        np.testing.assert_allclose(pulled[free, 2], 2.0, atol=1e-9)
+        np.testing.assert_allclose(pulled[:, :2], points[:, :2], atol=1e-9)
+        np.testing.assert_array_equal(pulled[locked], points[locked])
+        behind = ScanSurface(scan_points * [1.0, 1.0, -1.0], scan_tris)  # 2 mm below, facing up as well
+        for near, other in ((3.0, scan), (1.0, ScanSurface(scan_points, scan_tris[:, ::-1])), (1.0, behind)):
+            np.testing.assert_array_equal(pull_to_unexplained(points, normals, other, locked, tris,
+                                                              min_distance=near, max_distance=4.0), points)
 
     def test_relax_keeps_the_neutral_and_smooths_a_displacement(self):
         points, tris = _sheet()

@@ -2,8 +2,9 @@
 
 For a bunch of iterations: :func:`solve_for_locators` (the rig's marker sites move to the scan's locators,
 smoothly), :func:`lock_to_scan` (each vertex to the nearest point of the scan, unless too far or facing
-away), :func:`relax_mesh` (Laplacian smoothing of the displacement from the neutral, which keeps the neutral's
-detail); :func:`align_mesh` runs the loop on a schedule and stops on convergence.
+away), :func:`pull_to_unexplained` (the other direction: scan the mesh does not reach pulls the mesh that
+did not lock), :func:`relax_mesh` (Laplacian smoothing of the displacement from the neutral, which keeps the
+neutral's detail); :func:`align_mesh` runs the loop on a schedule and stops on convergence.
 
 The smooth deformation is the bi-Laplacian (thin-plate) energy with soft positional constraints, as in Botsch
 and Sorkine, "On Linear Variational Surface Deformation Methods" (IEEE TVCG 2008); the Laplacian uses
@@ -22,8 +23,8 @@ from scipy.spatial import cKDTree
 
 from facerig_usd.maps.projection import ScanPoints
 
-__all__ = ["cotangent_laplacian", "RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan", "relax_mesh",
-           "Schedule", "AlignResult", "align_mesh", "vertex_normals"]
+__all__ = ["cotangent_laplacian", "RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan",
+           "pull_to_unexplained", "relax_mesh", "Schedule", "AlignResult", "align_mesh", "vertex_normals"]
 
 
 def cotangent_laplacian(points: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
@@ -106,6 +107,10 @@ class RigSolver:
         return solve(np.ascontiguousarray(displacement))
 
 
+UNEXPLAINED_SAMPLES = 100_000  # scan vertices, at most, that pull_to_unexplained tests: on a 2M-triangle scan
+# every ninth, still 0.8 mm apart against the rig's 1-2 mm edges
+
+
 @dataclass
 class ScanSurface:
     """A scan for closest-point queries: a KD-tree over its vertices with their normals.
@@ -125,6 +130,8 @@ class ScanSurface:
         used[self.triangles.ravel()] = True
         self.tree_vertices = np.flatnonzero(used)  # the scan vertices in the tree (those of a triangle)
         self.tree = cKDTree(self.points[self.tree_vertices])
+        stride = max(1, int(np.ceil(len(self.tree_vertices) / UNEXPLAINED_SAMPLES)))
+        self.samples = self.tree_vertices[::stride]  # the scan vertices pull_to_unexplained looks at
 
     def closest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Closest points, their normals and distances for (Q, 3) queries."""
@@ -179,6 +186,47 @@ def lock_to_scan(current: np.ndarray, normals: np.ndarray, scan: ScanSurface, *,
     return out, mask
 
 
+def pull_to_unexplained(current: np.ndarray, normals: np.ndarray, scan: ScanSurface, locked: np.ndarray,
+                        triangles: np.ndarray, *, min_distance: float, max_distance: float,
+                        max_angle_degrees: float = 60.0) -> np.ndarray:
+    """The scan-to-mesh half of a two-sided correspondence, which LockToScan (mesh to scan) lacks: a scan point
+    (of ``scan.samples``) in front of the mesh (along its normal), farther than ``min_distance`` from it but
+    within ``max_distance``, whose normal agrees with the mesh's there, and whose closest mesh point lies in a
+    triangle none of whose vertices locked, moves that triangle's vertices towards it (each vertex by the mean
+    of the offsets, weighted by its barycentric coordinate, where those weights sum to at least a half).
+
+    LockToScan alone cannot find skin the mesh is not near: a pucker rolls the lower lip's inner band out of
+    the mouth, the mesh's band stays tucked behind the outer lip, too far and facing away to lock, and the scan
+    of the rolled-out band has no vertex to claim it (on the ICT pucker, band vertices 4 mm off). Only scan in
+    front pulls: unlocked mesh in front of the scan is mostly skin over a hole of it (lips over the open mouth),
+    and the scan behind is the mouth's inside (pulled both ways, the ICT smiles lost 0.015-0.02 mm of mean)."""
+    # only scan points whose nearest mesh vertex did not lock can have their closest point in a triangle that
+    # did not: a KD-tree query leaves the exact closest points to those few (a tenth of the face, or less)
+    samples = scan.samples[~locked[cKDTree(current).query(scan.points[scan.samples], workers=-1)[1]]]
+    if not len(samples):
+        return current
+    points, scan_normals = scan.points[samples], scan.normals[samples]
+    tri, bary, distance = ScanPoints(current, triangles).closest(points)
+    corners = triangles[tri]
+    on_mesh = (bary[:, :, None] * current[corners]).sum(1)
+    mesh_normals = (bary[:, :, None] * normals[corners]).sum(1)
+    mesh_normals /= np.maximum(np.linalg.norm(mesh_normals, axis=1, keepdims=True), 1e-12)
+    agree = (mesh_normals * scan_normals).sum(1) > np.cos(np.radians(max_angle_degrees))
+    outward = ((points - on_mesh) * mesh_normals).sum(1) > 0
+    use = (distance > min_distance) & (distance < max_distance) & agree & outward & ~locked[corners].any(1)
+    out = current.copy()
+    if not use.any():
+        return out
+    offset = points[use] - on_mesh[use]
+    total, weight = np.zeros_like(current), np.zeros(len(current))
+    for k in range(3):
+        np.add.at(total, corners[use, k], bary[use, k:k + 1] * offset)
+        np.add.at(weight, corners[use, k], bary[use, k])
+    pulled = weight >= 0.5
+    out[pulled] += total[pulled] / weight[pulled, None]
+    return out
+
+
 def relax_mesh(solver: RigSolver, current: np.ndarray, strength: float = 0.5) -> np.ndarray:
     """RelaxMesh(): Laplacian smoothing of the displacement from the neutral, so the neutral's own detail (its
     Laplacian coordinates) is kept: a mesh equal to the neutral is left unchanged."""
@@ -194,6 +242,7 @@ class Schedule:
     lock_distance: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
     relax_strength: tuple[float, ...] = (2.0, 1.0, 0.5, 0.2)
     tangential_after: int = 2  # from this iteration on, locators pull along the surface only
+    unexplained_distance: float = 1.0  # scan this far from the mesh pulls unlocked mesh (0: no pull)
     max_iterations: int = 12
     tolerance: float = 1e-3  # stop when no vertex moved more than this (stage units) in an iteration
 
@@ -215,8 +264,9 @@ class AlignResult:
 def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators: np.ndarray,
                schedule: Schedule = Schedule(), start: np.ndarray | None = None,
                lockable: np.ndarray | None = None) -> AlignResult:
-    """The talk's loop: SolveForLocators, LockToScan, RelaxMesh, iterated on ``schedule``; then a last lock so
-    the result lies on the scan. ``lockable`` limits which vertices may lock (default: all)."""
+    """The talk's loop: SolveForLocators, LockToScan (with :func:`pull_to_unexplained`, unless the schedule
+    turns it off), RelaxMesh, iterated on ``schedule``; then a last lock so the result lies on the scan.
+    ``lockable`` limits which vertices may lock (default: all)."""
     current = solver.neutral.copy() if start is None else start.copy()
     # The directions to lock along: normals of the smooth deformation the locators alone ask for. The current
     # mesh's own normals tilt with every bump the lock finds, and moving along them slides the skin sideways.
@@ -231,6 +281,9 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
         tangential = directions if iteration >= schedule.tangential_after else None
         current = solve_for_locators(solver, current, sites, locators, weight, tangential)
         current, locked = lock_to_scan(current, directions, scan, max_distance=distance, candidates=lockable)
+        if schedule.unexplained_distance > 0:
+            current = pull_to_unexplained(current, directions, scan, locked, solver.triangles,
+                                          min_distance=schedule.unexplained_distance, max_distance=distance)
         current = relax_mesh(solver, current, strength)
         if iteration >= len(schedule.lock_distance) - 1 and np.abs(current - before).max() < schedule.tolerance:
             converged = True
