@@ -82,6 +82,8 @@ def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[
 
 def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path,
         session: Path | None = None, use_texture: bool = True) -> dict:
+    from scipy.spatial import cKDTree
+
     from facerig_usd.align.rigid import apply
     from facerig_usd.align.stage_tool import align_actor, read_rig
     from facerig_usd.capture.ingest import clean_faces, ingest, merge_seams, read_mesh
@@ -120,10 +122,16 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
         mean, p95 = _errors(result.points, truth["rig_points"], mask)
         pose = np.linalg.norm(apply(result.scan_to_rig, points) - true_rig, axis=1)
         good = result.labels >= 0
-        wrong = np.linalg.norm(result.locators_rig[result.labels[good]] - truth["markers_rig"][good], axis=1) > 1.0
+        # wrong: a site given a dot other than the one nearest its true marker, or one over 3 mm (two dot radii)
+        # from it. A right dot can sit a millimetre or two off (a mouth corner's, half hidden in the crease)
+        dot_distance, true_dot = cKDTree(result.locators_rig).query(truth["markers_rig"][good])
+        wrong = (result.labels[good] != true_dot) | (dot_distance > 3.0)
+        dot_error = dot_distance[~wrong]
         row = {"scan": name, "triangles": int(len(tris)), "mean_mm": mean, "p95_mm": p95,
                "seconds": times.get(name, float("nan")),
                "locators": int(good.sum()), "sites": int(len(result.labels)), "wrong_labels": int(wrong.sum()),
+               "dot_error_mm": float(dot_error.mean()) if len(dot_error) else None,
+               "dot_error_p90_mm": float(np.percentile(dot_error, 90)) if len(dot_error) else None,
                "face_vertices": int(mask.sum()), "pose_error_mm": float(np.median(pose)),
                "flow_coverage": result.texture.valid_fraction if result.texture else None}
         if result.texture is not None:
@@ -192,7 +200,8 @@ def main() -> None:
             if not args.json:
                 print(f"{source} scans of {count:,} faces, {texture}px textures "
                       f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s)")
-                print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'wrong':>5} {'mean mm':>8} {'p95 mm':>7} {'s':>6} "
+                print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'wrong':>5} {'dot mm':>6} {'mean mm':>8} {'p95 mm':>7} "
+                      f"{'s':>6} "
                       f"{'pose mm':>7} {'flow':>5} {'no-flow mm':>10}   {'sumner mean/p95/s':>20}   "
                       f"{'amberg mean/p95/s':>20}")
                 for r in result["rows"]:
@@ -202,7 +211,9 @@ def main() -> None:
                         cells.append("-" if b is None else ("failed" if "failed" in b else
                                      f"{b['mean_mm']:.3f}/{b['p95_mm']:.3f}/{b['seconds']:.1f}"))
                     print(f"  {r['scan']:10} {r['triangles']:>9,} {r['locators']:>3}/{r['sites']:<3} "
-                          f"{r['wrong_labels']:>5} {r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f} "
+                          f"{r['wrong_labels']:>5} "
+                          f"{'-' if r['dot_error_mm'] is None else format(r['dot_error_mm'], '6.3f'):>6} "
+                          f"{r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f} "
                           f"{r['pose_error_mm']:7.3f} "
                           f"{'-' if r['flow_coverage'] is None else format(r['flow_coverage'], '5.0%'):>5} "
                           f"{format(r['no_flow_mean_mm'], '10.3f') if 'no_flow_mean_mm' in r else '-':>10}   "

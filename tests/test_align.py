@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, UsdSkel
 
+from facerig_usd.align.locators import (centre_on_surface, detect_dots, expected_dot_texels, lift_to_surface,
+                                        merge_close)
 from facerig_usd.align.regions import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
 from facerig_usd.align.scan_align import (assign_free_dots, choose_labels, grow_labels, label_locators,
@@ -17,6 +19,7 @@ from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to
                                      relax_mesh, solve_for_locators, vertex_normals)
 from facerig_usd.capture.ingest import ingest
 from facerig_usd.cli import main
+from facerig_usd.maps.projection import UVLocator
 from facerig_usd.samples.make import make_session
 from facerig_usd.validators import validate_stage
 
@@ -290,6 +293,33 @@ def test_free_dots_go_to_the_lower_lip_across_the_mouth():
     got = assign_free_dots(solver, sites, dots, labels, limit=spacing)
     assert got[missing] == -1
     np.testing.assert_array_equal(got[others], truth[others])
+
+
+def test_dot_centres_on_the_surface_undo_the_atlas_stretch():
+    """Four dots of 1.5 mm painted on a sheet whose atlas stretches along x (u = t^2): the texture's centroids,
+    lifted, are off by a few hundredths of a millimetre where the texel density changes across a dot; the
+    centres found from the dots' texels in 3D are within 0.02 mm, a fraction of a texel."""
+    points, tris = _sheet(61, 60.0)
+    corner_uv = np.c_[((points[:, 0] + 30.0) / 60.0) ** 2, (points[:, 1] + 30.0) / 60.0][tris]
+    size = 512
+    rows, cols = np.indices((size, size))
+    texel_uv = np.stack([(cols.ravel() + 0.5) / size, 1.0 - (rows.ravel() + 0.5) / size], 1)
+    tri, bary = UVLocator(corner_uv, size).locate(texel_uv)
+    texel_points = np.where((tri >= 0)[:, None], (points[tris[np.maximum(tri, 0)]] * bary[..., None]).sum(1), np.nan)
+    centres = np.array([[-5.0, 0.0, 0.0], [0.0, 12.0, 0.0], [8.0, -8.0, 0.0], [18.0, 14.0, 0.0]])
+    luminance = np.full(len(texel_uv), 0.8)
+    for centre in centres:
+        luminance[np.linalg.norm(texel_points - centre, axis=1) < 1.5] = 0.1
+    texture = np.repeat(luminance.reshape(size, size, 1), 3, 2).astype(np.float32)
+    texels = expected_dot_texels(points, tris, corner_uv, size, 1.5)
+    uv, weights = detect_dots(texture, dot_texels=texels)
+    lifted, found = lift_to_surface(uv, points, tris, corner_uv)
+    from_texture = merge_close(lifted[found], 1.5, weights[found])
+    assert len(from_texture) == 4
+    error = lambda found: np.linalg.norm(found[:, None] - centres[None], axis=2).min(1)  # noqa: E731
+    assert error(from_texture).max() > 0.03
+    on_surface = centre_on_surface(from_texture, texture, points, tris, corner_uv, 1.5, dot_texels=texels)
+    assert error(on_surface).max() < min(0.02, error(from_texture).max() / 3)  # a texel: 0.07-0.15 mm
 
 
 def test_regions_are_a_partition_of_unity():

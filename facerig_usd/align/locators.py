@@ -2,7 +2,8 @@
 
 The talk placed them by hand (10-15 minutes a scan). Here: dark blobs against the local skin tone in the scan
 texture (connected components), their centroids lifted to 3D through the scan's UV atlas, duplicates across
-chart borders merged, then labels from the rig's marker sites (:func:`label_by_nearest`).
+chart borders merged, each centroid found again on the surface from the dot's texels in 3D
+(:func:`centre_on_surface`), then labels from the rig's marker sites (:func:`label_by_nearest`).
 """
 from __future__ import annotations
 
@@ -11,8 +12,8 @@ from scipy.spatial import cKDTree
 
 from facerig_usd.samples.raster import surface_areas, uv_areas
 
-__all__ = ["detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close", "label_by_nearest",
-           "marker_spacing"]
+__all__ = ["detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close", "centre_on_surface",
+           "label_by_nearest", "marker_spacing"]
 
 
 def marker_spacing(sites: np.ndarray) -> float:
@@ -40,19 +41,9 @@ def detect_dots(texture: np.ndarray, *, dot_texels: float, darkness: float = 0.5
     dot cut by a chart border is kept) or larger (wrinkles, eyebrows) or not round are rejected."""
     import cv2
 
-    rgb = np.asarray(texture, dtype=np.float32)
-    luminance = rgb[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
-    covered = luminance > 0.02
-    fill = np.where(covered, luminance, np.median(luminance[covered]) if covered.any() else 0.5)
-    window = int(max(15, 4 * np.sqrt(dot_texels))) | 1
-    background = cv2.medianBlur((np.clip(fill, 0, 1) * 255).astype(np.uint8), min(window, 255)).astype(np.float32)
-    background /= 255
-    dark = covered & (luminance < darkness * np.maximum(background, 1e-3))
-    # the blob keeps a wider margin than its core, so a dot's antialiased rim counts in its centroid
-    dark = cv2.dilate(dark.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & covered
+    dark, weights = _dark_texels(texture, dot_texels, darkness)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=8)
-    size = luminance.shape
-    weights = np.where(dark, np.clip(background - luminance, 0, None), 0).astype(np.float64)
+    size = dark.shape
     index = labels.ravel()
     total = np.bincount(index, weights.ravel(), count)
     rows, cols = np.indices(size)
@@ -65,6 +56,77 @@ def detect_dots(texture: np.ndarray, *, dot_texels: float, darkness: float = 0.5
     keep = keep[keep > 0]
     uv = np.stack([(mean_col[keep] + 0.5) / size[1], 1.0 - (mean_row[keep] + 0.5) / size[0]], axis=1)
     return uv, total[keep]
+
+
+def _dark_texels(texture: np.ndarray, dot_texels: float, darkness: float) -> tuple[np.ndarray, np.ndarray]:
+    """The texels of painted dots (luminance under ``darkness`` times a wide median of the skin around, then
+    grown by one texel) and their weights (how much darker than that skin they are)."""
+    import cv2
+
+    rgb = np.asarray(texture, dtype=np.float32)
+    luminance = rgb[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    covered = luminance > 0.02
+    fill = np.where(covered, luminance, np.median(luminance[covered]) if covered.any() else 0.5)
+    window = int(max(15, 4 * np.sqrt(dot_texels))) | 1
+    background = cv2.medianBlur((np.clip(fill, 0, 1) * 255).astype(np.uint8), min(window, 255)).astype(np.float32)
+    background /= 255
+    dark = covered & (luminance < darkness * np.maximum(background, 1e-3))
+    # the blob keeps a wider margin than its core, so a dot's antialiased rim counts in its centroid
+    dark = cv2.dilate(dark.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & covered
+    return dark, np.where(dark, np.clip(background - luminance, 0, None), 0).astype(np.float64)
+
+
+def centre_on_surface(positions: np.ndarray, texture: np.ndarray, points: np.ndarray, triangles: np.ndarray,
+                      corner_uv: np.ndarray, dot_radius: float, *, dot_texels: float, darkness: float = 0.55,
+                      reach: float = 4.0 / 3.0, rounds: int = 2) -> np.ndarray:
+    """Each dot's centre found again in 3D: the dark texels (as :func:`detect_dots` finds them) lifted onto the
+    scan's surface, and each dot at the mean of those within ``reach`` dot radii of it, each weighted by its
+    darkness times the skin its texel covers, put back on the surface (onto the plane of the nearest texel's
+    triangle); ``rounds`` times, from where the last round put it.
+
+    A centroid taken in the texture is off where the scan's atlas stretches across a dot, and a dot that a
+    chart border cuts is merged from fragments weighted by texels, not by skin (bench_align.py's dot error
+    column, in benchmarks/RESULTS.md)."""
+    from facerig_usd.maps.projection import UVLocator
+
+    dark, weights = _dark_texels(texture, dot_texels, darkness)
+    size = dark.shape[0]
+    # only the triangles whose texel box holds a dark texel are rasterized (a summed-area table counts them):
+    # all of a 2M-triangle atlas at 2048 texels takes 3 s
+    table = np.pad(dark.astype(np.int64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    col = corner_uv[..., 0] * size
+    row = (1.0 - corner_uv[..., 1]) * size
+    low = lambda t: np.clip(np.floor(t.min(1)).astype(int) - 1, 0, size)  # noqa: E731
+    high = lambda t: np.clip(np.ceil(t.max(1)).astype(int) + 1, 0, size)  # noqa: E731
+    c0, c1, r0, r1 = low(col), high(col), low(row), high(row)
+    under = np.flatnonzero(table[r1, c1] - table[r0, c1] - table[r1, c0] + table[r0, c0] > 0)
+    rows, cols = np.nonzero(dark)
+    uv = np.stack([(cols + 0.5) / size, 1.0 - (rows + 0.5) / size], axis=1)
+    # not strict: a triangle smaller than a texel may be under no texel's centre, so the 3 x 3 texels' own
+    # triangles can all miss it (on a 2M-triangle scan, half a dot's texels, and its centroid 0.2 mm off); the
+    # nearest of them is taken unless it is half a texel away (a texel of the dilated margin beyond a chart)
+    tri, bary = UVLocator(corner_uv, size, under).locate(uv, strict=False)
+    inside = (tri >= 0) & (np.linalg.norm((corner_uv[np.maximum(tri, 0)] * bary[..., None]).sum(1) - uv, axis=1)
+                           * size < 0.5)
+    tri, bary, texel_weight = tri[inside], bary[inside], weights[rows[inside], cols[inside]]
+    corners = points[triangles[tri]]
+    lifted = (corners * bary[..., None]).sum(1)
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    skin = np.linalg.norm(normal, axis=1) / 2.0 / np.maximum(uv_areas(corner_uv[tri]) * size * size, 1e-12)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    texel_weight = texel_weight * skin
+    out = np.array(positions, dtype=np.float64, copy=True)
+    if not len(lifted):
+        return out
+    tree = cKDTree(lifted)
+    for _ in range(rounds):
+        for i, group in enumerate(tree.query_ball_point(out, reach * dot_radius)):
+            if not group or texel_weight[group].sum() <= 0:
+                continue
+            mean = np.average(lifted[group], axis=0, weights=texel_weight[group])
+            nearest = group[int(np.argmin(np.linalg.norm(lifted[group] - mean, axis=1)))]
+            out[i] = mean - ((mean - lifted[nearest]) @ normal[nearest]) * normal[nearest]
+    return out
 
 
 def lift_to_surface(uv: np.ndarray, points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray,
