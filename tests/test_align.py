@@ -267,7 +267,7 @@ def test_free_dots_go_to_the_lower_lip_across_the_mouth():
     rest, stays. The lower lip's nearest labelled sites in space are the upper lip's, so neither growing labels
     from the rest positions nor a smooth field over them finds its dots; the assignment by the mesh's
     deformation, which follows the chin across the slit, gives each its own, and a site whose dot is missing
-    none, even with a stray dot farther than the limit from it."""
+    none, even with a stray dot farther than the limit from it; a dot as near two free sites goes to neither."""
     points, tris = _slit_sheet()
     solver = RigSolver(points, tris)
     x, y = points[:, 0], points[:, 1]
@@ -293,6 +293,11 @@ def test_free_dots_go_to_the_lower_lip_across_the_mouth():
     got = assign_free_dots(solver, sites, dots, labels, limit=spacing)
     assert got[missing] == -1
     np.testing.assert_array_equal(got[others], truth[others])
+    # a dot halfway between two free sites, one of whose dots is missing: as near either, so neither gets it
+    dots[others[1]] = 0.5 * (moved[sites[others[1]]] + moved[sites[missing]])
+    got = assign_free_dots(solver, sites, dots, labels, limit=spacing)
+    assert got[others[1]] == got[missing] == -1
+    np.testing.assert_array_equal(got[others[[0, 2, 3]]], truth[others[[0, 2, 3]]])
 
 
 def test_dot_centres_on_the_surface_undo_the_atlas_stretch():

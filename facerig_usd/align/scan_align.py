@@ -256,10 +256,12 @@ def grow_labels(rest: np.ndarray, dots: np.ndarray, guess: np.ndarray, ratio: fl
 
 
 def assign_free_dots(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels: np.ndarray, *,
-                     limit: float) -> np.ndarray:
+                     limit: float, margin: float = 0.2) -> np.ndarray:
     """``labels`` with the dots no site holds given to the sites without one: a minimum-cost assignment
     (scipy's ``linear_sum_assignment``) between those dots and where the neutral, deformed smoothly through the
-    labelled sites, puts those sites; pairs farther apart than ``limit`` are left out.
+    labelled sites, puts those sites; pairs farther apart than ``limit`` are left out, and so is a pair the
+    best assignment without it costs less than ``margin`` times the limit more than (a site whose own dot was
+    not found, its neighbour's dot as near as the neighbour: on an open jaw's chin, two sites 3.6 mm apart).
 
     Growing labels (:func:`grow_labels`) needs a site's dot to be plainly the nearest to its prediction, and
     its field is over the rest positions, where the lips touch: on an open jaw the lower lip moves three
@@ -276,10 +278,18 @@ def assign_free_dots(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, lab
         return out
     predicted = solver.deform(solver.neutral, sites[good], dots[labels[good]], weight=3.0, keep=False)[
         sites[free_sites]]
-    cost = np.linalg.norm(predicted[:, None] - dots[free_dots][None], axis=2)
-    rows, cols = linear_sum_assignment(np.minimum(cost, 2.0 * limit))
-    near = cost[rows, cols] < limit
-    out[free_sites[rows[near]]] = free_dots[cols[near]]
+    # a pair at the limit or beyond costs the limit: leaving a site without a dot
+    cost = np.minimum(np.linalg.norm(predicted[:, None] - dots[free_dots][None], axis=2), limit)
+    rows, cols = linear_sum_assignment(cost)
+    best = cost[rows, cols].sum()
+    for row, col in zip(rows, cols):
+        if cost[row, col] >= limit:
+            continue
+        without = cost.copy()
+        without[row, col] = limit
+        others = linear_sum_assignment(without)
+        if without[others].sum() - best >= margin * limit:
+            out[free_sites[row]] = free_dots[col]
     return out
 
 
