@@ -168,8 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     align = sub.add_parser(
         "align", help="fit the base mesh to every scan and write the aligned shapes and blendshapes",
-        description="Find each scan's locators (its painted dots, or the manifest's marker positions), pre-align "
-                    "it rigidly, then loop SolveForLocators / LockToScan / RelaxMesh; the neutral first, then every "
+        description="Find each scan's locators (its painted dots, centred on its surface, or the manifest's "
+                    "marker positions) and label them, pre-align it rigidly, then loop SolveForLocators / "
+                    "LockToScan (and scan the mesh does not reach pulling the mesh that did not lock) / "
+                    "RelaxMesh; the neutral first, then every "
                     "other scan refined by the optical flow of its texture (projected into the rig's UVs) to the "
                     "neutral's, its unlabelled sites given the dots at their refined places, the loop and the "
                     "refinement run again from there (twice in all, up to four times while each pass labels more "
