@@ -177,7 +177,8 @@ def main() -> None:
     parser.add_argument("--scans", type=int, default=6, help="scans per session, the neutral included")
     parser.add_argument("--texture-size", type=int, default=2048)
     parser.add_argument("--no-baselines", action="store_true", help="skip trimesh's nricp baselines")
-    parser.add_argument("--quick", action="store_true", help="3 scans at 50k triangles, 1k textures")
+    parser.add_argument("--quick", action="store_true",
+                        help="2 scans (the neutral and a smile) at 50k triangles, 1k textures: under 2 minutes")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--session", type=Path, default=None,
                         help="an existing session folder to align (its truth/ is the ground truth) instead of "
@@ -189,7 +190,7 @@ def main() -> None:
     if args.session is not None:
         generator = json.loads((args.session / "session.json").read_text()).get("generator", {})
         faces, source = [int(generator.get("scan_faces", 0))], generator.get("source", source)
-    scans, texture = (3, 1024) if args.quick else (args.scans, args.texture_size)
+    scans, texture = (2, 1024) if args.quick else (args.scans, args.texture_size)
     report = {"source": source, "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
         for count in faces:
