@@ -165,25 +165,21 @@ def solve_for_locators(solver: RigSolver, current: np.ndarray, sites: np.ndarray
 
 
 def lock_to_scan(current: np.ndarray, normals: np.ndarray, scan: ScanSurface, *, max_distance: float,
-                 max_angle_degrees: float = 60.0, candidates: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 max_angle_degrees: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
     """LockToScan(): move each vertex to the nearest point on the scan. Pairs farther than ``max_distance`` or
     whose normals differ by more than ``max_angle_degrees`` (holes, the mouth interior) are left alone.
     Returns the new points and the mask of locked vertices."""
-    ids = np.arange(len(current)) if candidates is None else np.asarray(candidates)
-    closest, scan_normals, distance = scan.closest(current[ids])
-    agree = (normals[ids] * scan_normals).sum(1) > np.cos(np.radians(max_angle_degrees))
+    closest, scan_normals, distance = scan.closest(current)
+    agree = (normals * scan_normals).sum(1) > np.cos(np.radians(max_angle_degrees))
     ok = (distance < max_distance) & agree
     out = current.copy()
     # along the vertex normal only, to where that line meets the scan's tangent plane: the nearest point of a
     # noisy scan also slides sideways, and where a vertex sits on the skin is what the locators and the smooth
     # deformation say, not the noise
-    facing = np.maximum((normals[ids] * scan_normals).sum(1, keepdims=True), 1e-3)
-    offset = ((closest - current[ids]) * scan_normals).sum(1, keepdims=True) / facing * normals[ids]
-    out[ids[ok]] = current[ids[ok]] + offset[ok]
-    mask = np.zeros(len(current), bool)
-    mask[ids[ok]] = True
-    return out, mask
+    facing = np.maximum((normals * scan_normals).sum(1, keepdims=True), 1e-3)
+    offset = ((closest - current) * scan_normals).sum(1, keepdims=True) / facing * normals
+    out[ok] = current[ok] + offset[ok]
+    return out, ok
 
 
 def pull_to_unexplained(current: np.ndarray, normals: np.ndarray, scan: ScanSurface, locked: np.ndarray,
@@ -262,11 +258,9 @@ class AlignResult:
 
 
 def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators: np.ndarray,
-               schedule: Schedule = Schedule(), start: np.ndarray | None = None,
-               lockable: np.ndarray | None = None) -> AlignResult:
+               schedule: Schedule = Schedule(), start: np.ndarray | None = None) -> AlignResult:
     """The talk's loop: SolveForLocators, LockToScan (with :func:`pull_to_unexplained`, unless the schedule
-    turns it off), RelaxMesh, iterated on ``schedule``; then a last lock so the result lies on the scan.
-    ``lockable`` limits which vertices may lock (default: all)."""
+    turns it off), RelaxMesh, iterated on ``schedule``; then a last lock so the result lies on the scan."""
     current = solver.neutral.copy() if start is None else start.copy()
     # The directions to lock along: normals of the smooth deformation the locators alone ask for. The current
     # mesh's own normals tilt with every bump the lock finds, and moving along them slides the skin sideways.
@@ -280,7 +274,7 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
         before = current
         tangential = directions if iteration >= schedule.tangential_after else None
         current = solve_for_locators(solver, current, sites, locators, weight, tangential)
-        current, locked = lock_to_scan(current, directions, scan, max_distance=distance, candidates=lockable)
+        current, locked = lock_to_scan(current, directions, scan, max_distance=distance)
         if schedule.unexplained_distance > 0:
             current = pull_to_unexplained(current, directions, scan, locked, solver.triangles,
                                           min_distance=schedule.unexplained_distance, max_distance=distance)
@@ -292,7 +286,7 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
     current = solve_for_locators(solver, current, sites, locators, weight, directions)
     # the residual: how far the smooth solution is from the scan, before the last lock puts it there
     _, _, residual = scan.closest(current)
-    current, locked = lock_to_scan(current, directions, scan, max_distance=distance, candidates=lockable)
+    current, locked = lock_to_scan(current, directions, scan, max_distance=distance)
     residual = np.where(locked, residual, np.inf)
     locator_residual = float(np.linalg.norm(current[sites] - locators, axis=1).mean()) if len(sites) else 0.0
     return AlignResult(current, iteration + 1, converged, residual, locked, locator_residual)
