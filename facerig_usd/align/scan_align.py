@@ -267,9 +267,9 @@ def assign_free_dots(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, lab
     its field is over the rest positions, where the lips touch: on an open jaw the lower lip moves three
     spacings while the upper lip beside it stays, and no prediction from its neighbours in space is near. The
     deformation follows the mesh, across the mouth's corners and not through its slit, so it puts the lower
-    lip's sites a fraction of a spacing from their dots, and the assignment decides between neighbouring sites
-    by all the free dots at once, not by one ratio test each. :func:`choose_labels` keeps it only where it
-    explains the scan about as well."""
+    lip's sites within a spacing of their dots (7-10 mm, a spacing being 14, on ICT's open jaws), and the
+    assignment decides between neighbouring sites by all the free dots at once, not by one ratio test each.
+    :func:`choose_labels` keeps it only where it explains the scan about as well."""
     out = labels.copy()
     good = labels >= 0
     free_sites = np.flatnonzero(~good)
