@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, UsdSkel
 
-from facerig_usd.align.locators import (centre_on_surface, detect_dots, expected_dot_texels, lift_to_surface,
-                                        merge_close)
+from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, expected_dot_texels,
+                                        lift_to_surface, merge_close)
 from facerig_usd.align.regions import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
 from facerig_usd.align.scan_align import (assign_free_dots, choose_labels, grow_labels, label_locators,
@@ -317,13 +317,14 @@ def test_dot_centres_on_the_surface_undo_the_atlas_stretch():
         luminance[np.linalg.norm(texel_points - centre, axis=1) < 1.5] = 0.1
     texture = np.repeat(luminance.reshape(size, size, 1), 3, 2).astype(np.float32)
     texels = expected_dot_texels(points, tris, corner_uv, size, 1.5)
-    uv, weights = detect_dots(texture, dot_texels=texels)
+    dark = dark_texels(texture, dot_texels=texels)
+    uv, weights = detect_dots(dark, dot_texels=texels)
     lifted, found = lift_to_surface(uv, points, tris, corner_uv)
     from_texture = merge_close(lifted[found], 1.5, weights[found])
     assert len(from_texture) == 4
     error = lambda found: np.linalg.norm(found[:, None] - centres[None], axis=2).min(1)  # noqa: E731
     assert error(from_texture).max() > 0.03
-    on_surface = centre_on_surface(from_texture, texture, points, tris, corner_uv, 1.5, dot_texels=texels)
+    on_surface = centre_on_surface(from_texture, dark, points, tris, corner_uv, 1.5)
     assert error(on_surface).max() < min(0.02, error(from_texture).max() / 3)  # a texel: 0.07-0.15 mm
 
 

@@ -7,13 +7,15 @@ chart borders merged, each centroid found again on the surface from the dot's te
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from facerig_usd.samples.raster import surface_areas, uv_areas
 
-__all__ = ["detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close", "centre_on_surface",
-           "label_by_nearest", "marker_spacing"]
+__all__ = ["DarkTexels", "dark_texels", "detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close",
+           "centre_on_surface", "label_by_nearest", "marker_spacing"]
 
 
 def marker_spacing(sites: np.ndarray) -> float:
@@ -30,20 +32,26 @@ def expected_dot_texels(points: np.ndarray, triangles: np.ndarray, corner_uv: np
     return float(np.pi * dot_radius ** 2 / texel_area)
 
 
-def detect_dots(texture: np.ndarray, *, dot_texels: float, darkness: float = 0.55
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Centroids (u, v) of the painted dots in a texture (rows from v = 1 down) and their weights (darkness
-    summed over the blob's texels: the share of the dot a fragment holds).
+@dataclass
+class DarkTexels:
+    """The texels of a texture's painted dots (:func:`dark_texels`), for :func:`detect_dots` and
+    :func:`centre_on_surface`."""
 
-    A texel belongs to a dot when its luminance is below ``darkness`` times the local skin luminance (a wide
-    median of the covered texels), so baked-in lighting gradients do not matter. ``dot_texels`` is the area a
-    whole dot covers in this texture (see :func:`expected_dot_texels`); blobs much smaller (pores, the half of a
-    dot cut by a chart border is kept) or larger (wrinkles, eyebrows) or not round are rejected."""
+    mask: np.ndarray      # (H, W) bool
+    weights: np.ndarray   # (H, W) how much darker than the skin around each texel is (0 off the mask)
+
+
+def detect_dots(dark: DarkTexels, *, dot_texels: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids (u, v) of the painted dots (rows from v = 1 down) and their weights (darkness summed over the
+    blob's texels: the share of the dot a fragment holds): the connected blobs of ``dark``. ``dot_texels`` is
+    the area a whole dot covers in this texture (see :func:`expected_dot_texels`); blobs much smaller (pores,
+    the half of a dot cut by a chart border is kept) or larger (wrinkles, eyebrows) or not round are
+    rejected."""
     import cv2
 
-    dark, weights = _dark_texels(texture, dot_texels, darkness)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=8)
-    size = dark.shape
+    weights = dark.weights
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(dark.mask.astype(np.uint8), connectivity=8)
+    size = dark.mask.shape
     index = labels.ravel()
     total = np.bincount(index, weights.ravel(), count)
     rows, cols = np.indices(size)
@@ -58,9 +66,10 @@ def detect_dots(texture: np.ndarray, *, dot_texels: float, darkness: float = 0.5
     return uv, total[keep]
 
 
-def _dark_texels(texture: np.ndarray, dot_texels: float, darkness: float) -> tuple[np.ndarray, np.ndarray]:
-    """The texels of painted dots (luminance under ``darkness`` times a wide median of the skin around, then
-    grown by one texel) and their weights (how much darker than that skin they are)."""
+def dark_texels(texture: np.ndarray, *, dot_texels: float, darkness: float = 0.55) -> DarkTexels:
+    """The texels of painted dots: luminance below ``darkness`` times the local skin luminance (a median of the
+    covered texels over a window a few dots wide, so baked-in lighting gradients do not matter), grown by one
+    texel; each weighted by how much darker than that skin it is. ``dot_texels``: as for :func:`detect_dots`."""
     import cv2
 
     rgb = np.asarray(texture, dtype=np.float32)
@@ -73,14 +82,14 @@ def _dark_texels(texture: np.ndarray, dot_texels: float, darkness: float) -> tup
     dark = covered & (luminance < darkness * np.maximum(background, 1e-3))
     # the blob keeps a wider margin than its core, so a dot's antialiased rim counts in its centroid
     dark = cv2.dilate(dark.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & covered
-    return dark, np.where(dark, np.clip(background - luminance, 0, None), 0).astype(np.float64)
+    return DarkTexels(dark, np.where(dark, np.clip(background - luminance, 0, None), 0).astype(np.float64))
 
 
-def centre_on_surface(positions: np.ndarray, texture: np.ndarray, points: np.ndarray, triangles: np.ndarray,
-                      corner_uv: np.ndarray, dot_radius: float, *, dot_texels: float, darkness: float = 0.55,
-                      reach: float = 4.0 / 3.0, rounds: int = 2) -> np.ndarray:
-    """Each dot's centre found again in 3D: the dark texels (as :func:`detect_dots` finds them) lifted onto the
-    scan's surface, and each dot at the mean of those within ``reach`` dot radii of it, each weighted by its
+def centre_on_surface(positions: np.ndarray, dark: DarkTexels, points: np.ndarray, triangles: np.ndarray,
+                      corner_uv: np.ndarray, dot_radius: float, *, reach: float = 4.0 / 3.0, rounds: int = 2
+                      ) -> np.ndarray:
+    """Each dot's centre found again in 3D: the texels of ``dark`` (:func:`dark_texels`) lifted onto the scan's
+    surface, and each dot at the mean of those within ``reach`` dot radii of it, each weighted by its
     darkness times the skin its texel covers, put back on the surface (onto the plane of the nearest texel's
     triangle); ``rounds`` times, from where the last round put it.
 
@@ -89,18 +98,18 @@ def centre_on_surface(positions: np.ndarray, texture: np.ndarray, points: np.nda
     column, in benchmarks/RESULTS.md)."""
     from facerig_usd.maps.projection import UVLocator
 
-    dark, weights = _dark_texels(texture, dot_texels, darkness)
-    size = dark.shape[0]
+    mask, weights = dark.mask, dark.weights
+    size = mask.shape[0]
     # only the triangles whose texel box holds a dark texel are rasterized (a summed-area table counts them):
     # all of a 2M-triangle atlas at 2048 texels takes 3 s
-    table = np.pad(dark.astype(np.int64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+    table = np.pad(mask.astype(np.int64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
     col = corner_uv[..., 0] * size
     row = (1.0 - corner_uv[..., 1]) * size
     low = lambda t: np.clip(np.floor(t.min(1)).astype(int) - 1, 0, size)  # noqa: E731
     high = lambda t: np.clip(np.ceil(t.max(1)).astype(int) + 1, 0, size)  # noqa: E731
     c0, c1, r0, r1 = low(col), high(col), low(row), high(row)
     under = np.flatnonzero(table[r1, c1] - table[r0, c1] - table[r1, c0] + table[r0, c0] > 0)
-    rows, cols = np.nonzero(dark)
+    rows, cols = np.nonzero(mask)
     uv = np.stack([(cols + 0.5) / size, 1.0 - (rows + 0.5) / size], axis=1)
     # not strict: a triangle smaller than a texel may be under no texel's centre, so the 3 x 3 texels' own
     # triangles can all miss it (on a 2M-triangle scan, half a dot's texels, and its centroid 0.2 mm off); the

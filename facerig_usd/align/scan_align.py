@@ -10,8 +10,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from facerig_usd.align.locators import (centre_on_surface, detect_dots, expected_dot_texels, lift_to_surface,
-                                        marker_spacing, merge_close)
+from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, expected_dot_texels,
+                                        lift_to_surface, marker_spacing, merge_close)
 from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
 from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
@@ -50,13 +50,14 @@ def find_locators(scan: ScanData, dot_radius: float) -> Locators:
     if scan.texture is None or scan.corner_uv is None:
         raise FaceRigError(f"scan '{scan.name}': no texture and no marker positions, so no locators")
     texels = expected_dot_texels(scan.points, scan.triangles, scan.corner_uv, scan.texture.shape[0], dot_radius)
-    uv, weights = detect_dots(scan.texture, dot_texels=texels)
+    dark = dark_texels(scan.texture, dot_texels=texels)
+    uv, weights = detect_dots(dark, dot_texels=texels)
     if len(uv) == 0:
         return Locators(np.zeros((0, 3)), "detected")
     points, found = lift_to_surface(uv, scan.points, scan.triangles, scan.corner_uv)
     merged = merge_close(points[found], dot_radius, weights[found])
-    return Locators(centre_on_surface(merged, scan.texture, scan.points, scan.triangles, scan.corner_uv, dot_radius,
-                                      dot_texels=texels), "detected")
+    return Locators(centre_on_surface(merged, dark, scan.points, scan.triangles, scan.corner_uv, dot_radius),
+                    "detected")
 
 
 def _field(rest: np.ndarray, moved: np.ndarray):
