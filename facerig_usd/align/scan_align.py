@@ -405,9 +405,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         # relabelled in the rigid frame from several first guesses; the labels of the ICP frame compete too
         labels = choose_labels(solver, sites, dots_rig, surface,
                                [labels] + label_candidates(solver, sites, dots_rig))
-        labels = choose_labels(solver, sites, dots_rig, surface,
-                               [labels, assign_free_dots(solver, sites, dots_rig, labels,
-                                                         limit=FREE_DOT_LIMIT * marker_spacing(rig_sites))])
+        assigned = assign_free_dots(solver, sites, dots_rig, labels, limit=FREE_DOT_LIMIT * marker_spacing(rig_sites))
+        if (assigned != labels).any():  # most scans have no free dot near a free site: nothing to score
+            labels = choose_labels(solver, sites, dots_rig, surface, [labels, assigned])
         good = labels >= 0
     start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
