@@ -23,7 +23,7 @@ from facerig_usd.align.scan_align import ScanAlignment, ScanData, align_scan
 from facerig_usd.align.rigid import apply
 from facerig_usd.align.solve import RigSolver, ScanSurface, Schedule, vertex_normals
 from facerig_usd.align.texture import TextureLayout, TextureReference, texture_reference
-from facerig_usd.capture.ingest import set_mesh
+from facerig_usd.capture.ingest import set_mesh, triangle_edges
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import open_actor, write_layer
 from facerig_usd.validators.rules import region_instances
@@ -147,8 +147,7 @@ def read_scan(prim: Usd.Prim) -> ScanData:
 
 def check_scan(scan: ScanData, rig: RigData) -> None:
     """Refuse scans the solve cannot mean anything on: non-manifold, or in other units than the rig."""
-    edges = np.sort(np.concatenate([scan.triangles[:, [0, 1]], scan.triangles[:, [1, 2]],
-                                    scan.triangles[:, [2, 0]]]), axis=1).astype(np.int64)
+    edges = np.sort(triangle_edges(scan.triangles), axis=1).astype(np.int64)
     # one integer per edge: np.unique over rows sorts 5M edges of a 2M-face scan several times slower
     _, counts = np.unique(edges[:, 0] * len(scan.points) + edges[:, 1], return_counts=True)
     shared = int((counts > 2).sum())

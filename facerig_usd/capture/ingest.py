@@ -14,7 +14,7 @@ from facerig_usd.capture.manifest import UNITS_TO_MM, Session, read_manifest
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import create_actor, write_asset_layer, write_layer
 
-__all__ = ["read_mesh", "clean_faces", "merge_seams", "set_mesh", "ingest"]
+__all__ = ["read_mesh", "clean_faces", "triangle_edges", "merge_seams", "set_mesh", "ingest"]
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -61,6 +61,11 @@ def clean_faces(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.flatnonzero(keep & unique)
 
 
+def triangle_edges(faces: np.ndarray) -> np.ndarray:
+    """(3F, 2) the three edges of every triangle, each once per triangle that has it."""
+    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+
+
 def merge_seams(points: np.ndarray, faces: np.ndarray, tolerance: float = 0.1
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Weld the vertices that an exporter split at UV seams, so the mesh is one connected surface: vertices
@@ -75,7 +80,7 @@ def merge_seams(points: np.ndarray, faces: np.ndarray, tolerance: float = 0.1
 
     if len(faces) == 0:
         return points, faces
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = triangle_edges(faces)
     radius = tolerance * float(np.median(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)))
     pairs = cKDTree(points).query_pairs(radius, output_type="ndarray") if radius > 0 else np.zeros((0, 2), int)
     n = len(points)
@@ -206,7 +211,7 @@ def _write_scan(session: Session, scan, actor_dir: Path, scale: float):
     removed = len(faces) - len(keep)
     faces = faces[keep]
     uv_index = uv_index[keep] if uv_index is not None else None
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    edges = triangle_edges(faces)
     mean_edge = float(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1).mean())
     with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
         mesh = UsdGeom.Mesh.Define(stage, "/Scan")
