@@ -107,8 +107,8 @@ class RigSolver:
         return solve(np.ascontiguousarray(displacement))
 
 
-UNEXPLAINED_SAMPLES = 100_000  # scan vertices, at most, that pull_to_unexplained tests: on a 2M-triangle scan
-# every ninth, still 0.8 mm apart against the rig's 1-2 mm edges
+UNEXPLAINED_SAMPLES = 100_000  # scan vertices, at most, that pull_to_unexplained tests: of a 2M-triangle ICT
+# scan's 0.9M vertices (0.46 mm median edge) every tenth, about 1.4 mm apart, against the rig's 3.2 mm median edge
 
 
 @dataclass
@@ -197,7 +197,8 @@ def pull_to_unexplained(current: np.ndarray, normals: np.ndarray, scan: ScanSurf
     front pulls: unlocked mesh in front of the scan is mostly skin over a hole of it (lips over the open mouth),
     and the scan behind is the mouth's inside (pulled both ways, the ICT smiles lost 0.015-0.02 mm of mean)."""
     # only scan points whose nearest mesh vertex did not lock can have their closest point in a triangle that
-    # did not: a KD-tree query leaves the exact closest points to those few (a tenth of the face, or less)
+    # did not: a KD-tree query leaves the exact closest points to those few (6-11% of an ICT rig's vertices
+    # did not lock)
     samples = scan.samples[~locked[cKDTree(current).query(scan.points[scan.samples], workers=-1)[1]]]
     if not len(samples):
         return current
