@@ -86,7 +86,7 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
 
     from facerig_usd.align.rigid import apply
     from facerig_usd.align.stage_tool import align_actor, read_rig
-    from facerig_usd.capture.ingest import clean_faces, ingest, merge_seams, read_mesh
+    from facerig_usd.capture.ingest import ingest, read_mesh, weld_and_clean
     from facerig_usd.stage import open_actor
 
     actor = workdir / f"actor_{faces}"
@@ -115,8 +115,7 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
         truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
         # welded at the UV seams as ingest does: the closest point is searched in the nearest vertex's fan, and
         # a seam cuts the fan in two (bench_projection.py --no-weld: p99 0.29 mm too far)
-        points, tris = merge_seams(*read_mesh(session / "scans" / f"{name}.obj")[:2])
-        tris = tris[clean_faces(points, tris)]
+        points, tris, _ = weld_and_clean(*read_mesh(session / "scans" / f"{name}.obj")[:2])
         true_rig = apply(np.linalg.inv(truth["rig_to_scan"]), points)
         mask = mask_face & _covered(truth["rig_points"], true_rig, tris)
         mean, p95 = _errors(result.points, truth["rig_points"], mask)

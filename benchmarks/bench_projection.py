@@ -25,16 +25,16 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facerig_usd.capture.ingest import clean_faces, merge_seams, read_mesh  # noqa: E402
+from facerig_usd.capture.ingest import clean_faces, read_mesh, weld_and_clean  # noqa: E402
 from facerig_usd.maps.projection import ScanPoints  # noqa: E402
 
 
 def _mesh(path: Path | None, rng: np.random.Generator, weld: bool = True) -> tuple[np.ndarray, np.ndarray, str]:
     if path is not None:
         points, triangles = read_mesh(path)[:2]
-        if weld:  # as ingest welds them
-            points, triangles = merge_seams(points, triangles)
-        return points, triangles[clean_faces(points, triangles)], path.name + ("" if weld else " (not welded)")
+        if weld:  # as ingest stores them
+            return *weld_and_clean(points, triangles)[:2], path.name
+        return points, triangles[clean_faces(points, triangles)], path.name + " (not welded)"
     sphere = trimesh.creation.icosphere(subdivisions=7, radius=100.0)
     points = sphere.vertices + rng.normal(0.0, 0.05, sphere.vertices.shape)
     return points, np.asarray(sphere.faces), f"icosphere r=100 mm, {len(sphere.faces)} faces, 0.05 mm noise"

@@ -14,7 +14,7 @@ from facerig_usd.capture.manifest import UNITS_TO_MM, Session, read_manifest
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import create_actor, write_asset_layer, write_layer
 
-__all__ = ["read_mesh", "clean_faces", "triangle_edges", "merge_seams", "set_mesh", "ingest"]
+__all__ = ["read_mesh", "clean_faces", "triangle_edges", "merge_seams", "weld_and_clean", "set_mesh", "ingest"]
 
 
 def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -90,6 +90,15 @@ def merge_seams(points: np.ndarray, faces: np.ndarray, tolerance: float = 0.1
     np.add.at(welded, group, points)
     welded /= np.bincount(group, minlength=count)[:, None]
     return welded, group[faces]
+
+
+def weld_and_clean(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A scan's surface as ingest stores it: the seams welded (:func:`merge_seams`), then the faces
+    :func:`clean_faces` keeps (after the weld: it may join the corners of a sliver too). Returns the points,
+    the kept faces and their indices into ``faces``."""
+    points, faces = merge_seams(points, faces)
+    keep = clean_faces(points, faces)
+    return points, faces[keep], keep
 
 
 def set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None,
@@ -206,10 +215,9 @@ def _write_scan(session: Session, scan, actor_dir: Path, scale: float):
     points, faces, uv, uv_index = read_mesh(scan.mesh)
     if len(faces) == 0:
         raise FaceRigError(f"{where}: mesh is empty")
-    points, faces = merge_seams(points * scale, faces)
-    keep = clean_faces(points, faces)  # after the weld: it may join the corners of a sliver too
-    removed = len(faces) - len(keep)
-    faces = faces[keep]
+    count = len(faces)
+    points, faces, keep = weld_and_clean(points * scale, faces)
+    removed = count - len(keep)
     uv_index = uv_index[keep] if uv_index is not None else None
     edges = triangle_edges(faces)
     mean_edge = float(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1).mean())
