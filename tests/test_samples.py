@@ -224,3 +224,18 @@ def test_surface_locator_finds_points_beside_shared_edges():
     assert (tri >= 0).all()
     found = (q[tri] * bary[..., None]).sum(1)
     assert np.abs(found - beside).max() < 1e-9
+
+
+def test_scans_drop_what_no_two_cameras_see():
+    """A triangle shut inside a box is seen by no camera, and every face of the box by at least two; a triangle
+    facing the cameras from behind the box's front face is hidden by it."""
+    from facerig_usd.samples.scans import capture_cameras, seen_by_cameras
+
+    box = trimesh.creation.box(extents=(40.0, 40.0, 40.0))
+    inner = np.array([[-5.0, -5.0, 0.0], [5.0, -5.0, 0.0], [0.0, 5.0, 0.0]])
+    points = np.concatenate([box.vertices, inner])
+    triangles = np.concatenate([box.faces, [[8, 9, 10]]])
+    cameras = capture_cameras(points)
+    seen = seen_by_cameras(points, triangles, cameras)
+    assert seen[:-1].all() and not seen[-1]
+    assert seen_by_cameras(inner, np.array([[0, 1, 2]]), cameras)[0]  # alone, the same triangle is seen

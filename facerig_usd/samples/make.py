@@ -14,7 +14,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.samples.heads import REGION_NAMES, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
-from facerig_usd.samples.scans import SkinTexture, SurfaceLocator, dot_outlines, make_scan
+from facerig_usd.samples.scans import SkinTexture, SurfaceLocator, capture_cameras, dot_outlines, make_scan
 
 __all__ = ["make_session", "write_image", "MANIFEST_NAME", "MANIFEST_VERSION"]
 
@@ -148,7 +148,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
     manifest = {
         "format": "facerig-session", "version": MANIFEST_VERSION,
         "actor": f"synthetic {source} actor (seed {seed})", "units": "mm",
-        "capture": {"cameras": 48, "resolution": [5184, 3456]},
+        "capture": {"cameras": len(capture_cameras(head.vertices)), "resolution": [5184, 3456]},
         "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "joints": "rig/joints.json",
                 "regions": "rig/regions.npz",
                 "rigid_markers": [n for n, r in zip(head.marker_names, head.rigid) if r],

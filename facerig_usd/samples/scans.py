@@ -2,7 +2,8 @@
 
 A scan gets a topology of its own: points on a jittered grid of the rig's (isometrically mapped) UV space,
 placed on the deformed rig surface and triangulated by Delaunay, triangles across UV charts, in holes (mouth,
-nostrils, ears) and below a random neck cut dropped, its own UV atlas from xatlas on the coarse mesh, then midpoint subdivision to the asked density, noise,
+nostrils, ears), below a random neck cut and out of sight of the capture rig's cameras (:func:`seen_by_cameras`)
+dropped, its own UV atlas from xatlas on the coarse mesh, then midpoint subdivision to the asked density, noise,
 a few degenerate faces as real scans have, and a rigid head pose of its own.
 """
 from __future__ import annotations
@@ -19,7 +20,8 @@ from facerig_usd.maps.projection import UVLocator
 from facerig_usd.samples.heads import SourceHead
 from facerig_usd.samples.raster import interpolate, rasterize, surface_areas, texel_footprint, uv_areas
 
-__all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain", "COARSE_FACES"]
+__all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain",
+           "capture_cameras", "seen_by_cameras", "COARSE_FACES"]
 
 COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas about this many, subdivide the rest
 
@@ -237,6 +239,7 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     points, rig_uv, tris = _sample_surface(locator, deformed, coarse // 2 + 100, rng)
     neck_cut = np.quantile(deformed[:, 1], 0.03) + rng.uniform(0, 25.0)
     tris = tris[points[tris].mean(1)[:, 1] > neck_cut]
+    tris = tris[seen_by_cameras(points, tris, capture_cameras(deformed))]
     used = np.unique(tris)
     remap = -np.ones(len(points), np.int64); remap[used] = np.arange(len(used))
     points, rig_uv, tris = points[used], rig_uv[used], remap[tris]
@@ -283,6 +286,37 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     verts = verts @ rotation.T + translation
     rig_uv_of_texel = np.concatenate([rig_uv_tex, cover[..., None]], axis=-1).astype(np.float32)
     return Scan(verts, faces_out, attrs["uv"], texture, rig_uv_of_texel, rig_to_scan, degenerate, attrs["rig_uv"])
+
+
+def capture_cameras(points: np.ndarray, rings: tuple[float, ...] = (-45.0, -15.0, 15.0, 45.0), per_ring: int = 12,
+                    distance: float = 3.0) -> np.ndarray:
+    """Camera positions of a capture rig around a head (``points``): ``per_ring`` cameras on each ring, at the
+    ``rings``' elevations in degrees, ``distance`` head sizes from the centre of its bounding box (48 cameras,
+    as the session manifests say)."""
+    low, high = points.min(0), points.max(0)
+    centre, radius = 0.5 * (low + high), distance * float((high - low).max())
+    azimuth = np.radians(np.arange(per_ring) * 360.0 / per_ring)
+    out = [centre + radius * np.stack([np.sin(azimuth) * np.cos(e), np.full(per_ring, np.sin(e)),
+                                       np.cos(azimuth) * np.cos(e)], 1) for e in np.radians(rings)]
+    return np.concatenate(out)
+
+
+def seen_by_cameras(points: np.ndarray, triangles: np.ndarray, cameras: np.ndarray, *, min_views: int = 2,
+                    min_cosine: float = 0.2) -> np.ndarray:
+    """Triangles whose centre at least ``min_views`` cameras see (photogrammetry needs two views): facing the
+    camera at under arccos(``min_cosine``), the first thing on the ray from the camera (trimesh's ray queries,
+    embree where installed). The inside of the lips, the nostrils and the deep folds are not, and a real scan
+    has no surface there."""
+    mesh = trimesh.Trimesh(points, triangles, process=False)
+    centres, normals = mesh.triangles_center, mesh.face_normals
+    views = np.zeros(len(triangles), np.int64)
+    for camera in cameras:
+        rays = centres - camera
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        facing = np.flatnonzero(-(rays * normals).sum(1) > min_cosine)
+        first = mesh.ray.intersects_first(np.broadcast_to(camera, (len(facing), 3)), rays[facing])
+        views[facing[first == facing]] += 1
+    return views >= min_views
 
 
 class SurfaceLocator:
