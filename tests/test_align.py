@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, UsdSkel
 
-from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, expected_dot_texels,
-                                        lift_to_surface, merge_close)
+from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, dot_texel_map,
+                                        expected_dot_texels, lift_to_surface, merge_close)
 from facerig_usd.align.regions import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
 from facerig_usd.align.scan_align import (assign_free_dots, choose_labels, grow_labels, label_locators,
@@ -326,6 +326,50 @@ def test_dot_centres_on_the_surface_undo_the_atlas_stretch():
     assert error(from_texture).max() > 0.03
     on_surface = centre_on_surface(from_texture, dark, points, tris, corner_uv, 1.5)
     assert error(on_surface).max() < min(0.02, error(from_texture).max() / 3)  # a texel: 0.07-0.15 mm
+
+
+def test_lift_takes_a_dot_centre_in_the_padding_from_its_chart():
+    """A centroid just past a chart's border (the padding of a baked texture) is lifted from the nearest point
+    of the chart, within ``max_gap``; beyond it, or without it, it is not found."""
+    points, tris = _sheet(11, 10.0)
+    corner_uv = (0.25 + 0.5 * (points[:, :2] + 5.0) / 10.0)[tris]  # the chart covers u, v in [0.25, 0.75]
+    outside = np.array([[0.76, 0.5], [0.5, 0.24], [0.80, 0.5]])
+    lifted, found = lift_to_surface(outside, points, tris, corner_uv, max_gap=0.02)
+    assert found.tolist() == [True, True, False]
+    np.testing.assert_allclose(lifted[:2], [[5.0, 0.0, 0.0], [0.0, -5.0, 0.0]], atol=1e-9)
+    assert not lift_to_surface(outside, points, tris, corner_uv)[1].any()
+
+
+def test_dots_found_where_the_atlas_squeezes_the_skin():
+    """A sheet in two charts, the right half's at a quarter of the left's scale (a sixteenth of the texels per
+    mm^2): its dots cover under a quarter of the atlas's mean dot, and only the per-block figure
+    (:func:`dot_texel_map`) keeps them."""
+    points, tris = _sheet(61, 60.0)
+    right = points[tris].mean(1)[:, 0] > 0
+    corner = points[tris][..., :2] + [0.0, 30.0]
+    corner_uv = np.where(right[:, None, None], [0.5, 0.0] + (corner - [0.0, 0.0]) * 0.00375,
+                         (corner + [30.0, 0.0]) * 0.015)
+    size = 512
+    rows, cols = np.indices((size, size))
+    texel_uv = np.stack([(cols.ravel() + 0.5) / size, 1.0 - (rows.ravel() + 0.5) / size], 1)
+    tri, bary = UVLocator(corner_uv, size).locate(texel_uv)
+    texel_points = np.where((tri >= 0)[:, None], (points[tris[np.maximum(tri, 0)]] * bary[..., None]).sum(1), np.nan)
+    centres = np.array([[-15.0, -10.0, 0.0], [-15.0, 12.0, 0.0], [15.0, -10.0, 0.0], [15.0, 12.0, 0.0]])
+    luminance = np.where(tri >= 0, 0.8, 0.0)
+    for centre in centres:
+        luminance[np.linalg.norm(texel_points - centre, axis=1) < 2.5] = 0.1
+    texture = np.repeat(luminance.reshape(size, size, 1), 3, 2).astype(np.float32)
+    texels = expected_dot_texels(points, tris, corner_uv, size, 2.5)
+    local = dot_texel_map(points, tris, corner_uv, size, 2.5)
+    block = lambda uv: local[int((1 - uv[1]) * size) // 32, int(uv[0] * size) // 32]  # noqa: E731
+    assert block([0.53, 0.1]) / block([0.2, 0.4]) == pytest.approx(1 / 16, rel=1e-6)
+    dark = dark_texels(texture, dot_texels=texels)
+    found = lambda uv: lift_to_surface(uv, points, tris, corner_uv)[0]  # noqa: E731
+    with_atlas_mean = found(detect_dots(dark, dot_texels=texels)[0])
+    with_blocks = found(detect_dots(dark, dot_texels=texels, local_dot_texels=local)[0])
+    assert len(with_atlas_mean) == 2 and (with_atlas_mean[:, 0] < 0).all()
+    assert len(with_blocks) == 4
+    assert np.linalg.norm(with_blocks[:, None] - centres[None], axis=2).min(1).max() < 0.5
 
 
 def test_regions_are_a_partition_of_unity():

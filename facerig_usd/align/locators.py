@@ -1,8 +1,8 @@
 """Locators without the tedium: painted dots found in a scan's texture, lifted onto its surface, labelled.
 
 The talk placed them by hand (10-15 minutes a scan). Here: dark blobs against the local skin tone in the scan
-texture (connected components), their centroids lifted to 3D through the scan's UV atlas, duplicates across
-chart borders merged, each centroid found again on the surface from the dot's texels in 3D
+texture (connected components of about a dot's size where they are in the atlas, :func:`dot_texel_map`), their
+centroids lifted to 3D through the scan's UV atlas, duplicates across chart borders merged, each centroid found again on the surface from the dot's texels in 3D
 (:func:`centre_on_surface`), then labels from the rig's marker sites (:func:`label_by_nearest`).
 """
 from __future__ import annotations
@@ -14,7 +14,8 @@ from scipy.spatial import cKDTree
 
 from facerig_usd.samples.raster import surface_areas, uv_areas
 
-__all__ = ["DarkTexels", "dark_texels", "detect_dots", "expected_dot_texels", "lift_to_surface", "merge_close",
+__all__ = ["DarkTexels", "dark_texels", "detect_dots", "expected_dot_texels", "dot_texel_map", "lift_to_surface",
+           "merge_close",
            "centre_on_surface", "label_by_nearest", "marker_spacing"]
 
 
@@ -32,6 +33,25 @@ def expected_dot_texels(points: np.ndarray, triangles: np.ndarray, corner_uv: np
     return float(np.pi * dot_radius ** 2 / texel_area)
 
 
+def dot_texel_map(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, texture_size: int,
+                  dot_radius: float, cell: int = 32) -> np.ndarray:
+    """:func:`expected_dot_texels` where each part of the atlas is: per ``cell`` x ``cell`` block of texels
+    (rows from v = 1 down), the texels a dot covers there, from the triangles whose UV centre is in it (the
+    whole atlas's figure in blocks without one). xatlas does not give every chart the same texel density: on a
+    2M-triangle ICT scan a texel spans 0.16-0.9 mm of skin against a median of 0.25, so a dot covers 9-270
+    texels where the atlas's mean says 110."""
+    blocks = -(-texture_size // cell)
+    centre = corner_uv.mean(1)
+    col = np.clip((centre[:, 0] * texture_size // cell).astype(np.int64), 0, blocks - 1)
+    row = np.clip(((1.0 - centre[:, 1]) * texture_size // cell).astype(np.int64), 0, blocks - 1)
+    block = row * blocks + col
+    skin = np.bincount(block, surface_areas(points[triangles]), blocks * blocks)
+    texels = np.bincount(block, uv_areas(corner_uv) * texture_size ** 2, blocks * blocks)
+    overall = expected_dot_texels(points, triangles, corner_uv, texture_size, dot_radius)
+    local = np.where(skin > 0, np.pi * dot_radius ** 2 * texels / np.maximum(skin, 1e-30), overall)
+    return local.reshape(blocks, blocks)
+
+
 @dataclass
 class DarkTexels:
     """The texels of a texture's painted dots (:func:`dark_texels`), for :func:`detect_dots` and
@@ -41,12 +61,14 @@ class DarkTexels:
     weights: np.ndarray   # (H, W) how much darker than the skin around each texel is (0 off the mask)
 
 
-def detect_dots(dark: DarkTexels, *, dot_texels: float) -> tuple[np.ndarray, np.ndarray]:
+def detect_dots(dark: DarkTexels, *, dot_texels: float, local_dot_texels: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Centroids (u, v) of the painted dots (rows from v = 1 down) and their weights (darkness summed over the
     blob's texels: the share of the dot a fragment holds): the connected blobs of ``dark``. ``dot_texels`` is
-    the area a whole dot covers in this texture (see :func:`expected_dot_texels`); blobs much smaller (pores,
-    the half of a dot cut by a chart border is kept) or larger (wrinkles, eyebrows) or not round are
-    rejected."""
+    the area a whole dot covers in this texture (see :func:`expected_dot_texels`), and ``local_dot_texels``
+    the same per block of texels (:func:`dot_texel_map`, looked up at each blob's centroid); blobs much
+    smaller than both (pores; the half of a dot cut by a chart border is kept) or larger than both (wrinkles,
+    eyebrows) or not round are rejected."""
     import cv2
 
     weights = dark.weights
@@ -60,7 +82,15 @@ def detect_dots(dark: DarkTexels, *, dot_texels: float) -> tuple[np.ndarray, np.
     area = stats[:, cv2.CC_STAT_AREA]
     box = np.maximum(stats[:, cv2.CC_STAT_WIDTH], stats[:, cv2.CC_STAT_HEIGHT]).astype(float)
     fill_ratio = area / np.maximum(box ** 2, 1)         # a disc fills pi/4 of its box; a line much less
-    keep = np.flatnonzero((area >= max(0.25 * dot_texels, 2)) & (area <= 2.5 * dot_texels + 4) & (fill_ratio > 0.35))
+    smallest = largest = np.full(count, float(dot_texels))
+    if local_dot_texels is not None:
+        cell = -(-size[0] // local_dot_texels.shape[0])
+        local = local_dot_texels[np.clip(mean_row // cell, 0, local_dot_texels.shape[0] - 1).astype(np.int64),
+                                 np.clip(mean_col // cell, 0, local_dot_texels.shape[1] - 1).astype(np.int64)]
+        # the atlas's own figure stays allowed: the texture bleeds past the charts, and where a chart is
+        # squeezed a dot at its border bleeds into many more texels than it covers
+        smallest, largest = np.minimum(local, smallest), np.maximum(local, largest)
+    keep = np.flatnonzero((area >= np.maximum(0.25 * smallest, 2)) & (area <= 2.5 * largest + 4) & (fill_ratio > 0.35))
     keep = keep[keep > 0]
     uv = np.stack([(mean_col[keep] + 0.5) / size[1], 1.0 - (mean_row[keep] + 0.5) / size[0]], axis=1)
     return uv, total[keep]
@@ -139,29 +169,51 @@ def centre_on_surface(positions: np.ndarray, dark: DarkTexels, points: np.ndarra
 
 
 def lift_to_surface(uv: np.ndarray, points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray,
-                    k: int = 24) -> tuple[np.ndarray, np.ndarray]:
+                    k: int = 24, max_gap: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """3D points on the mesh at atlas coordinates ``uv`` (corner_uv: (F, 3, 2)); returns points and a mask of
-    the coordinates that fell inside a triangle."""
+    the coordinates found. A coordinate outside every triangle but within ``max_gap`` (UV units) of one is
+    lifted from that triangle's nearest point: the texture is bled past the charts, so a dot cut by a chart
+    border has texels outside it, and its fragment's centroid can fall in the margin (on a 2M-triangle ICT
+    jawOpen, four dots beside the nostrils, 0.6-1.8 texels out)."""
     centroids = corner_uv.mean(1)
     tree = cKDTree(centroids)
     _, candidates = tree.query(uv, k=min(k, len(centroids)))
     out = np.zeros((len(uv), 3))
     found = np.zeros(len(uv), bool)
     for row, (p, tris) in enumerate(zip(uv, np.atleast_2d(candidates))):
-        a, b, c = corner_uv[tris, 0], corner_uv[tris, 1], corner_uv[tris, 2]
-        v0, v1, v2 = b - a, c - a, p - a
-        det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-        ok = np.abs(det) > 1e-18
-        w1 = np.where(ok, (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / np.where(ok, det, 1), -1)
-        w2 = np.where(ok, (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / np.where(ok, det, 1), -1)
-        w0 = 1 - w1 - w2
-        inside = (w0 >= -1e-6) & (w1 >= -1e-6) & (w2 >= -1e-6)
-        if inside.any():
-            j = int(np.argmax(inside))
-            tri = triangles[tris[j]]
-            out[row] = w0[j] * points[tri[0]] + w1[j] * points[tri[1]] + w2[j] * points[tri[2]]
+        corners = corner_uv[tris]
+        nearest, weights = _closest_in_triangles(p, corners)
+        gap = np.linalg.norm(nearest - p, axis=1)
+        j = int(np.argmin(gap))
+        if gap[j] <= max(max_gap, 1e-12):
+            out[row] = weights[j] @ points[triangles[tris[j]]]
             found[row] = True
     return out, found
+
+
+def _closest_in_triangles(p: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest point to ``p`` in each 2D triangle of ``corners`` (T, 3, 2), and its barycentrics."""
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    v0, v1, v2 = b - a, c - a, p - a
+    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    ok = np.abs(det) > 1e-18
+    w1 = np.where(ok, (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / np.where(ok, det, 1), -1)
+    w2 = np.where(ok, (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / np.where(ok, det, 1), -1)
+    weights = np.stack([1 - w1 - w2, w1, w2], 1)
+    inside = ok & (weights >= -1e-6).all(1)
+    best_point = np.where(inside[:, None], p, np.inf)
+    best_weights = weights.copy()
+    # outside: the nearest point of the nearest edge
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        start, edge = corners[:, i], corners[:, j] - corners[:, i]
+        t = np.clip(((p - start) * edge).sum(1) / np.maximum((edge * edge).sum(1), 1e-30), 0.0, 1.0)
+        on_edge = start + t[:, None] * edge
+        better = ~inside & (np.linalg.norm(on_edge - p, axis=1) < np.linalg.norm(best_point - p, axis=1))
+        best_point[better] = on_edge[better]
+        edge_weights = np.zeros((len(corners), 3))
+        edge_weights[:, i], edge_weights[:, j] = 1 - t, t
+        best_weights[better] = edge_weights[better]
+    return best_point, best_weights
 
 
 def merge_close(points: np.ndarray, radius: float, weights: np.ndarray | None = None) -> np.ndarray:

@@ -10,8 +10,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, expected_dot_texels,
-                                        lift_to_surface, marker_spacing, merge_close)
+from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, dot_texel_map,
+                                        expected_dot_texels, lift_to_surface, marker_spacing, merge_close)
 from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
 from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
@@ -51,13 +51,20 @@ def find_locators(scan: ScanData, dot_radius: float) -> Locators:
         raise FaceRigError(f"scan '{scan.name}': no texture and no marker positions, so no locators")
     texels = expected_dot_texels(scan.points, scan.triangles, scan.corner_uv, scan.texture.shape[0], dot_radius)
     dark = dark_texels(scan.texture, dot_texels=texels)
-    uv, weights = detect_dots(dark, dot_texels=texels)
+    local = dot_texel_map(scan.points, scan.triangles, scan.corner_uv, scan.texture.shape[0], dot_radius)
+    uv, weights = detect_dots(dark, dot_texels=texels, local_dot_texels=local)
     if len(uv) == 0:
         return Locators(np.zeros((0, 3)), "detected")
-    points, found = lift_to_surface(uv, scan.points, scan.triangles, scan.corner_uv)
+    # within two texels of a chart: baked textures are padded past their charts (the synthetic scans by four
+    # texels), and the fragment of a dot that a chart border cuts takes its padding with it
+    points, found = lift_to_surface(uv, scan.points, scan.triangles, scan.corner_uv,
+                                    max_gap=2.0 / scan.texture.shape[0])
+    if not found.any():
+        return Locators(np.zeros((0, 3)), "detected")
     merged = merge_close(points[found], dot_radius, weights[found])
-    return Locators(centre_on_surface(merged, dark, scan.points, scan.triangles, scan.corner_uv, dot_radius),
-                    "detected")
+    centred = centre_on_surface(merged, dark, scan.points, scan.triangles, scan.corner_uv, dot_radius)
+    # fragments of one dot lifted from the padding can land over a radius apart and centre on the same dot
+    return Locators(merge_close(centred, dot_radius), "detected")
 
 
 def _field(rest: np.ndarray, moved: np.ndarray):
