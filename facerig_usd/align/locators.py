@@ -2,8 +2,9 @@
 
 The talk placed them by hand (10-15 minutes a scan). Here: dark blobs against the local skin tone in the scan
 texture (connected components of about a dot's size where they are in the atlas, :func:`dot_texel_map`), their
-centroids lifted to 3D through the scan's UV atlas, duplicates across chart borders merged, each centroid found again on the surface from the dot's texels in 3D
-(:func:`centre_on_surface`), then labels from the rig's marker sites (:func:`label_by_nearest`).
+centroids lifted to 3D through the scan's UV atlas, duplicates across chart borders merged, each centroid found
+again on the surface from the dot's texels in 3D (:func:`centre_on_surface`), then labels from the rig's marker
+sites (:func:`label_by_nearest`).
 """
 from __future__ import annotations
 
@@ -15,8 +16,7 @@ from scipy.spatial import cKDTree
 from facerig_usd.samples.raster import surface_areas, uv_areas
 
 __all__ = ["DarkTexels", "dark_texels", "detect_dots", "expected_dot_texels", "dot_texel_map", "lift_to_surface",
-           "merge_close",
-           "centre_on_surface", "label_by_nearest", "marker_spacing"]
+           "merge_close", "centre_on_surface", "label_by_nearest", "marker_spacing"]
 
 
 def marker_spacing(sites: np.ndarray) -> float:
