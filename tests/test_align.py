@@ -101,6 +101,12 @@ class TestSteps:
         noisy = points + np.random.default_rng(0).normal(0, 0.2, points.shape)
         relaxed = relax_mesh(solver, noisy, 5.0)
         assert np.abs(relaxed - points).mean() < 0.5 * np.abs(noisy - points).mean()
+        # around another rest shape (an aligned mesh refined further): that shape's detail is kept, not the
+        # neutral's
+        detail = np.exp(-((points[:, 0] - 9.0) ** 2 + points[:, 1] ** 2) / (2 * 3.0 ** 2))  # 1 mm, 3 mm wide
+        rest = points + np.c_[np.zeros((len(points), 2)), detail]
+        np.testing.assert_array_equal(relax_mesh(solver, rest.copy(), 50.0, rest), rest)
+        assert np.abs(relax_mesh(solver, rest.copy(), 50.0) - rest).max() > 0.3  # around the neutral it flattens
 
 
 def test_recovery_of_a_known_smooth_deformation():

@@ -431,7 +431,11 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                     added = int(good.sum() - before)
                 if texture_pass >= TEXTURE_PASSES and added == 0:
                     break
-                result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=points)
+                # around the refined mesh: its relax keeps the texture's corrections where neither the lock nor
+                # the flow reaches (on a 2M-triangle ICT jawOpen, the nostrils' walls, 0.72 mm off after the
+                # refinement and 1.17 after a loop that relaxed towards the neutral)
+                result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=points,
+                                    rest=points)
             points, refinement = refine_with_texture(
                 solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
                 dots_rig[labels[good]], max_distance=schedule.lock_distance[-1])

@@ -224,10 +224,13 @@ def pull_to_unexplained(current: np.ndarray, normals: np.ndarray, scan: ScanSurf
     return out
 
 
-def relax_mesh(solver: RigSolver, current: np.ndarray, strength: float = 0.5) -> np.ndarray:
+def relax_mesh(solver: RigSolver, current: np.ndarray, strength: float = 0.5, rest: np.ndarray | None = None
+               ) -> np.ndarray:
     """RelaxMesh(): Laplacian smoothing of the displacement from the neutral, so the neutral's own detail (its
-    Laplacian coordinates) is kept: a mesh equal to the neutral is left unchanged."""
-    return solver.neutral + solver.smooth_displacement(current - solver.neutral, strength)
+    Laplacian coordinates) is kept: a mesh equal to the neutral is left unchanged. ``rest``: another shape to
+    relax around instead of the neutral (a mesh already aligned and refined, whose detail is to be kept)."""
+    rest = solver.neutral if rest is None else rest
+    return rest + solver.smooth_displacement(current - rest, strength)
 
 
 @dataclass(frozen=True)
@@ -259,9 +262,11 @@ class AlignResult:
 
 
 def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators: np.ndarray,
-               schedule: Schedule = Schedule(), start: np.ndarray | None = None) -> AlignResult:
+               schedule: Schedule = Schedule(), start: np.ndarray | None = None, rest: np.ndarray | None = None
+               ) -> AlignResult:
     """The talk's loop: SolveForLocators, LockToScan (with :func:`pull_to_unexplained`, unless the schedule
-    turns it off), RelaxMesh, iterated on ``schedule``; then a last lock so the result lies on the scan."""
+    turns it off), RelaxMesh (around ``rest``, default the neutral), iterated on ``schedule``; then a last
+    lock so the result lies on the scan."""
     current = solver.neutral.copy() if start is None else start.copy()
     # The directions to lock along: normals of the smooth deformation the locators alone ask for. The current
     # mesh's own normals tilt with every bump the lock finds, and moving along them slides the skin sideways.
@@ -279,7 +284,7 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
         if schedule.unexplained_distance > 0:
             current = pull_to_unexplained(current, directions, scan, locked, solver.triangles,
                                           min_distance=schedule.unexplained_distance, max_distance=distance)
-        current = relax_mesh(solver, current, strength)
+        current = relax_mesh(solver, current, strength, rest)
         if iteration >= len(schedule.lock_distance) - 1 and np.abs(current - before).max() < schedule.tolerance:
             converged = True
             break
