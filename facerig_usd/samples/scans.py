@@ -306,7 +306,8 @@ def seen_by_cameras(points: np.ndarray, triangles: np.ndarray, cameras: np.ndarr
     """Triangles whose centre at least ``min_views`` cameras see (photogrammetry needs two views): facing the
     camera at under arccos(``min_cosine``), the first thing on the ray from the camera (trimesh's ray queries,
     embree where installed). The inside of the lips, the nostrils and the deep folds are not, and a real scan
-    has no surface there."""
+    has no surface there. With embree (embreex, x86-64 only) a 200k scan's 12k coarse triangles take 0.1 s;
+    trimesh's own rays are about 90x slower (1.8 s against 0.02 for 7k rays of one camera)."""
     mesh = trimesh.Trimesh(points, triangles, process=False)
     centres, normals = mesh.triangles_center, mesh.face_normals
     views = np.zeros(len(triangles), np.int64)
