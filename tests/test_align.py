@@ -365,8 +365,8 @@ def test_dots_found_where_the_atlas_squeezes_the_skin():
     for centre in centres:
         luminance[np.linalg.norm(texel_points - centre, axis=1) < 2.5] = 0.1
     texture = np.repeat(luminance.reshape(size, size, 1), 3, 2).astype(np.float32)
-    texels = expected_dot_texels(points, tris, corner_uv, size, 2.5)
-    local = dot_texel_map(points, tris, corner_uv, size, 2.5)
+    texels, local = dot_texel_map(points, tris, corner_uv, size, 2.5)
+    assert texels == expected_dot_texels(points, tris, corner_uv, size, 2.5)
     block = lambda uv: local[int((1 - uv[1]) * size) // 32, int(uv[0] * size) // 32]  # noqa: E731
     assert block([0.53, 0.1]) / block([0.2, 0.4]) == pytest.approx(1 / 16, rel=1e-6)
     dark = dark_texels(texture, dot_texels=texels)

@@ -28,28 +28,32 @@ def expected_dot_texels(points: np.ndarray, triangles: np.ndarray, corner_uv: np
                         dot_radius: float) -> float:
     """How many texels a dot of ``dot_radius`` (stage units) covers, on average over the mesh: the whole
     surface's area over the texels its atlas covers (per triangle, :func:`~facerig_usd.samples.raster.texel_footprint` squared)."""
-    area = surface_areas(points[triangles]).sum()
-    texel_area = area / max(uv_areas(corner_uv).sum() * texture_size ** 2, 1.0)
+    return _dot_texels(surface_areas(points[triangles]).sum(), uv_areas(corner_uv).sum(), texture_size, dot_radius)
+
+
+def _dot_texels(skin_area: float, uv_area: float, texture_size: int, dot_radius: float) -> float:
+    texel_area = skin_area / max(uv_area * texture_size ** 2, 1.0)
     return float(np.pi * dot_radius ** 2 / texel_area)
 
 
 def dot_texel_map(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, texture_size: int,
-                  dot_radius: float, cell: int = 32) -> np.ndarray:
-    """:func:`expected_dot_texels` where each part of the atlas is: per ``cell`` x ``cell`` block of texels
-    (rows from v = 1 down), the texels a dot covers there, from the triangles whose UV centre is in it (the
-    whole atlas's figure in blocks without one). xatlas does not give every chart the same texel density: on a
-    2M-triangle ICT scan a texel spans 0.16-0.9 mm of skin against a median of 0.25, so a dot covers 9-270
-    texels where the atlas's mean says 110."""
+                  dot_radius: float, cell: int = 32) -> tuple[float, np.ndarray]:
+    """:func:`expected_dot_texels` (the first value, from the same triangle areas) and the same where each part
+    of the atlas is: per ``cell`` x ``cell`` block of texels (rows from v = 1 down), the texels a dot covers
+    there, from the triangles whose UV centre is in it (the whole atlas's figure in blocks without one). xatlas
+    does not give every chart the same texel density: on a 2M-triangle ICT scan a texel spans 0.16-0.9 mm of
+    skin against a median of 0.25, so a dot covers 9-270 texels where the atlas's mean says 110."""
     blocks = -(-texture_size // cell)
     centre = corner_uv.mean(1)
     col = np.clip((centre[:, 0] * texture_size // cell).astype(np.int64), 0, blocks - 1)
     row = np.clip(((1.0 - centre[:, 1]) * texture_size // cell).astype(np.int64), 0, blocks - 1)
     block = row * blocks + col
-    skin = np.bincount(block, surface_areas(points[triangles]), blocks * blocks)
-    texels = np.bincount(block, uv_areas(corner_uv) * texture_size ** 2, blocks * blocks)
-    overall = expected_dot_texels(points, triangles, corner_uv, texture_size, dot_radius)
+    triangle_skin, triangle_uv = surface_areas(points[triangles]), uv_areas(corner_uv)
+    skin = np.bincount(block, triangle_skin, blocks * blocks)
+    texels = np.bincount(block, triangle_uv * texture_size ** 2, blocks * blocks)
+    overall = _dot_texels(triangle_skin.sum(), triangle_uv.sum(), texture_size, dot_radius)
     local = np.where(skin > 0, np.pi * dot_radius ** 2 * texels / np.maximum(skin, 1e-30), overall)
-    return local.reshape(blocks, blocks)
+    return overall, local.reshape(blocks, blocks)
 
 
 @dataclass

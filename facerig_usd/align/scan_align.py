@@ -11,7 +11,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, dot_texel_map,
-                                        expected_dot_texels, lift_to_surface, marker_spacing, merge_close)
+                                        lift_to_surface, marker_spacing, merge_close)
 from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
 from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
@@ -49,9 +49,8 @@ def find_locators(scan: ScanData, dot_radius: float) -> Locators:
         return Locators(np.asarray(scan.given_positions, float), "manifest", list(scan.given_names or []))
     if scan.texture is None or scan.corner_uv is None:
         raise FaceRigError(f"scan '{scan.name}': no texture and no marker positions, so no locators")
-    texels = expected_dot_texels(scan.points, scan.triangles, scan.corner_uv, scan.texture.shape[0], dot_radius)
+    texels, local = dot_texel_map(scan.points, scan.triangles, scan.corner_uv, scan.texture.shape[0], dot_radius)
     dark = dark_texels(scan.texture, dot_texels=texels)
-    local = dot_texel_map(scan.points, scan.triangles, scan.corner_uv, scan.texture.shape[0], dot_radius)
     uv, weights = detect_dots(dark, dot_texels=texels, local_dot_texels=local)
     if len(uv) == 0:
         return Locators(np.zeros((0, 3)), "detected")
