@@ -53,7 +53,7 @@ def _face_mask(session: Path, rig_points: np.ndarray, source: str) -> np.ndarray
 def _covered(truth_points: np.ndarray, scan_rig: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Vertices whose true position is within 1 mm of the scan's surface (the true point-to-triangle distance:
     the tangent plane of the nearest scan vertex reaches over a hole, and counted the nostrils' insides)."""
-    from facerig_usd.align.solve import ScanSurface
+    from facerig_usd.align.deform import ScanSurface
 
     return ScanSurface(scan_rig, triangles).exact().closest(truth_points)[2] < 1.0
 
@@ -85,8 +85,11 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     from scipy.spatial import cKDTree
 
     from facerig_usd.align.rigid import apply
-    from facerig_usd.align.stage_tool import align_actor, read_rig
-    from facerig_usd.capture.ingest import ingest, read_mesh, weld_and_clean
+    from facerig_usd.actor import read_rig
+    from facerig_usd.align.stage_tool import align_actor
+    from facerig_usd.capture.ingest import ingest
+    from facerig_usd.geometry.mesh import read_mesh, weld_and_clean
+    from facerig_usd.progress import Progress
     from facerig_usd.stage import open_actor
 
     actor = workdir / f"actor_{faces}"
@@ -97,15 +100,10 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
                         "--out", str(session)], check=True, capture_output=True)
     ingest(session, actor)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    times: dict[str, float] = {}
-    stamps: list[tuple[float, str]] = []
     start = time.perf_counter()
-    results, problems = align_actor(actor, texture=use_texture,
-                                    progress=lambda m: stamps.append((time.perf_counter(), m)))
-    stamps.append((time.perf_counter(), "end"))
-    for (t0, message), (t1, _) in zip(stamps, stamps[1:]):
-        if message.startswith("align "):
-            times[message.split()[-1]] = t1 - t0
+    progress = Progress(enabled=False)
+    results, problems = align_actor(actor, texture=use_texture, progress=progress)
+    times = progress.durations
     total = time.perf_counter() - start
     peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
     rig = read_rig(open_actor(actor, load_payloads=False))

@@ -25,8 +25,8 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from facerig_usd.capture.ingest import clean_faces, read_mesh, weld_and_clean  # noqa: E402
-from facerig_usd.maps.projection import ScanPoints  # noqa: E402
+from facerig_usd.geometry.closest import ScanPoints  # noqa: E402
+from facerig_usd.geometry.mesh import clean_faces, read_mesh, weld_and_clean  # noqa: E402
 
 
 def _mesh(path: Path | None, rng: np.random.Generator, weld: bool = True) -> tuple[np.ndarray, np.ndarray, str]:

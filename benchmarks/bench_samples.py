@@ -41,7 +41,7 @@ CHILD = textwrap.dedent("""
 BASELINE = textwrap.dedent("""
     import json, sys, time
     import numpy as np, xatlas
-    from facerig_usd.capture.ingest import read_mesh
+    from facerig_usd.geometry.mesh import read_mesh
     from facerig_usd.samples.make import make_session
     import tempfile
     from pathlib import Path

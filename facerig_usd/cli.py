@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import numpy as np
 
 from facerig_usd import __version__
 from facerig_usd.errors import FaceRigError
@@ -19,12 +20,40 @@ from facerig_usd.errors import FaceRigError
 __all__ = ["main", "build_parser"]
 
 
+def _finite(kind: type, minimum: float | None = None, *, above: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number of ``kind`` at least (or, with ``above``, more than) ``minimum``."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a{'n integer' if kind is int else ' number'}")
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        if minimum is not None and (value <= minimum if above else value < minimum):
+            raise argparse.ArgumentTypeError(f"{text} must be {'more than' if above else 'at least'} {minimum:g}")
+        return value
+    return parse
+
+
+def _progress(args: argparse.Namespace):
+    from facerig_usd.progress import Progress
+
+    return Progress(enabled=not getattr(args, "quiet", False))
+
+
+def _outside(args: argparse.Namespace):
+    from facerig_usd.stage import outside_allowed
+
+    return outside_allowed(getattr(args, "allow_outside", False))
+
+
 def _cmd_validate(args: argparse.Namespace) -> int:
     from facerig_usd.stage import open_actor
     from facerig_usd.validators import validate_stage
 
-    stage = open_actor(args.stage)
-    findings = validate_stage(stage, only_facerig=args.facerig_only)
+    with _outside(args):
+        stage = open_actor(args.stage)
+        findings = validate_stage(stage, only_facerig=args.facerig_only)
     errors = sum(f.severity == "error" for f in findings)
     if args.json:
         print(json.dumps({"stage": str(args.stage), "errors": errors, "findings": [f.as_dict() for f in findings]},
@@ -40,22 +69,20 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 def _cmd_info(args: argparse.Namespace) -> int:
     from facerig_usd.info import summarize
 
-    summary = summarize(args.stage)
+    with _outside(args):
+        summary = summarize(args.stage)
     print(json.dumps(summary, indent=2) if args.json else summary["text"])
     return 0
-
-
-def _progress(message: str) -> None:
-    print(f"  {message}", file=sys.stderr, flush=True)
 
 
 def _cmd_samples_make(args: argparse.Namespace) -> int:
     from facerig_usd.samples.make import make_session
 
-    path = make_session(args.out, source=args.source, ict_dir=args.ict_dir, scans=args.scans,
-                        scan_faces=args.scan_faces, texture_size=args.texture_size, takes=args.takes,
-                        frames=args.frames, seed=args.seed, noise_mm=args.noise_mm, overwrite=args.overwrite,
-                        progress=_progress)
+    with _progress(args) as progress:
+        path = make_session(args.out, source=args.source, ict_dir=args.ict_dir, scans=args.scans,
+                            scan_faces=args.scan_faces, texture_size=args.texture_size, takes=args.takes,
+                            frames=args.frames, seed=args.seed, noise_mm=args.noise_mm, overwrite=args.overwrite,
+                            progress=progress.note)
     print(path)
     return 0
 
@@ -70,27 +97,37 @@ def _cmd_samples_preview(args: argparse.Namespace) -> int:
 def _cmd_ingest(args: argparse.Namespace) -> int:
     from facerig_usd.capture.ingest import ingest
 
-    problems = ingest(args.session, args.output, overwrite=args.overwrite, progress=_progress)
-    for problem in problems:
-        print(f"facerig: error: {problem}", file=sys.stderr)
-    print(args.output / "actor.usda")
-    return 1 if problems else 0
+    with _progress(args) as progress:
+        result = ingest(args.session, args.output, overwrite=args.overwrite, allow_outside=args.allow_outside,
+                        progress=progress)
+    if args.json:
+        print(json.dumps(result.as_dict(), indent=2))
+    else:
+        for problem in result.problems:
+            print(f"facerig: error: {problem}", file=sys.stderr)
+        print(result.root)
+    return 1 if result.problems else 0
 
 
 def _cmd_align(args: argparse.Namespace) -> int:
-    from facerig_usd.align.stage_tool import align_actor
+    from facerig_usd.align.stage_tool import align_actor, alignment_summary
 
-    results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
-                                    texture=not args.no_texture, progress=_progress)
-    for name, result in results.items():
-        stats = result.result
-        finite = stats.residual[np.isfinite(stats.residual)]
-        print(f"{name}: {int((result.labels >= 0).sum())}/{len(result.labels)} locators ({result.locator_source}), "
-              f"{stats.iterations} iterations, residual mean {finite.mean():.3f} p95 {np.percentile(finite, 95):.3f}, "
-              f"locked {stats.locked.mean():.0%}" + (
-                  f", texture flow {result.texture.rounds} rounds (left {result.texture.flow_texels:.2f} texels, "
-                  f"{result.texture.valid_fraction:.0%} of the face)" if result.texture else ""))
-        for warning in result.warnings:
+    with _outside(args), _progress(args) as progress:
+        results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
+                                        texture=not args.no_texture, progress=progress)
+    summaries = [alignment_summary(result) for result in results.values()]
+    if args.json:
+        print(json.dumps({"actor": str(args.actor), "scans": summaries, "problems": problems}, indent=2))
+        return 1 if problems else 0
+    for s in summaries:
+        flow = s["texture_flow"]
+        print(f"{s['scan']}: {s['labelled_sites']}/{s['sites']} marker sites labelled from {s['locators']} "
+              f"{s['locator_source']} locators, {s['iterations']} iterations, distance to the scan (mm) mean "
+              f"{s['distance_to_scan_mean_mm']:.3f} p95 {s['distance_to_scan_p95_mm']:.3f}, "
+              f"{s['locked_fraction']:.0%} of the vertices on the scan" + (
+                  f", texture flow {flow['rounds']} rounds ({flow['median_flow_left_texels']:.2f} texels left, "
+                  f"{flow['face_coverage']:.0%} of the face)" if flow else ""))
+        for warning in s["warnings"]:
             print(f"facerig: warning: {warning}", file=sys.stderr)
     for problem in problems:
         print(f"facerig: error: {problem}", file=sys.stderr)
@@ -98,9 +135,10 @@ def _cmd_align(args: argparse.Namespace) -> int:
 
 
 def _cmd_regions(args: argparse.Namespace) -> int:
-    from facerig_usd.align.stage_tool import write_regions
+    from facerig_usd.regions.stage_tool import write_regions
 
-    names = write_regions(args.actor, count=args.count, replace=args.replace)
+    with _outside(args):
+        names = write_regions(args.actor, count=args.count, replace=args.replace)
     print(f"{len(names)} regions: {', '.join(names)}")
     return 0
 
@@ -112,9 +150,15 @@ def build_parser() -> argparse.ArgumentParser:
                     "An actor is a folder with a root actor.usda that composes one layer per pipeline stage.")
     parser.add_argument("--version", action="version", version=f"facerig-usd {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    outside = argparse.ArgumentParser(add_help=False)
+    outside.add_argument("--allow-outside", action="store_true",
+                         help="read layers and files outside the actor folder and its capture session (refused "
+                              "by default)")
+    quiet = argparse.ArgumentParser(add_help=False)
+    quiet.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
     validate = sub.add_parser(
-        "validate", help="check an actor stage against OpenUSD's validators and the FaceRig rules",
+        "validate", parents=[outside], help="check an actor stage against OpenUSD's validators and the FaceRig rules",
         description="Run every registered OpenUSD validator and the FaceRig rules (faceRig:*) on a stage. Prints "
                     "each finding as SEVERITY id prim-path message. Exit status: 0 valid (warnings allowed), "
                     "1 errors found, 2 the stage could not be opened.")
@@ -123,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     validate.add_argument("--facerig-only", action="store_true", help="run only the FaceRig rules")
     validate.set_defaults(run=_cmd_validate)
 
-    info = sub.add_parser("info", help="summarise an actor: scans, shapes, regions, PCA bases, takes",
+    info = sub.add_parser("info", parents=[outside], help="summarise an actor: scans, shapes, regions, PCA bases, takes",
                           description="Print a short human summary of an actor stage (payloads stay unloaded).")
     info.add_argument("stage", help="actor folder or .usd/.usda/.usdc file")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -132,18 +176,22 @@ def build_parser() -> argparse.ArgumentParser:
     samples = sub.add_parser("samples", help="synthetic capture sessions with ground truth")
     samples_sub = samples.add_subparsers(dest="samples_command", required=True, metavar="SAMPLES_COMMAND")
     make = samples_sub.add_parser(
-        "make", help="write a synthetic capture session and its truth/ folder",
+        "make", parents=[quiet], help="write a synthetic capture session and its truth/ folder",
         description="Write a capture session (session.json, rig/, scans/, mocap/) made from a procedural head or "
                     "the ICT-FaceKit face, plus truth/ with the true rig points, UV map and weights.")
     make.add_argument("--source", choices=("procedural", "ict"), default="procedural")
-    make.add_argument("--ict-dir", type=Path, default=None, help="ICT-FaceKit folder (default ../shared/data/ict-facekit)")
-    make.add_argument("--scans", type=int, default=6, help="number of scans, the neutral included (default 6)")
-    make.add_argument("--scan-faces", type=int, default=50_000, help="triangles per scan, at least (default 50000)")
-    make.add_argument("--texture-size", type=int, default=512, help="scan texture resolution (default 512)")
-    make.add_argument("--takes", type=int, default=1, help="mocap takes (default 1)")
-    make.add_argument("--frames", type=int, default=120, help="frames per take (default 120)")
-    make.add_argument("--noise-mm", type=float, default=0.05, help="scan noise in mm (default 0.05)")
-    make.add_argument("--seed", type=int, default=0)
+    make.add_argument("--ict-dir", type=Path, default=None,
+                      help="ICT-FaceKit folder for --source ict (default: $FACERIG_ICT_DIR)")
+    make.add_argument("--scans", type=_finite(int, 1), default=6,
+                      help="number of scans, the neutral included (default 6)")
+    make.add_argument("--scan-faces", type=_finite(int, 100), default=50_000,
+                      help="triangles per scan, at least (default 50000)")
+    make.add_argument("--texture-size", type=_finite(int, 16), default=512,
+                      help="scan texture resolution (default 512)")
+    make.add_argument("--takes", type=_finite(int, 0), default=1, help="mocap takes (default 1)")
+    make.add_argument("--frames", type=_finite(int, 1), default=120, help="frames per take (default 120)")
+    make.add_argument("--noise-mm", type=_finite(float, 0.0), default=0.05, help="scan noise in mm (default 0.05)")
+    make.add_argument("--seed", type=_finite(int, 0), default=0)
     make.add_argument("--out", type=Path, required=True, help="session folder to create")
     make.add_argument("--overwrite", action="store_true", help="replace a session made here before")
     make.set_defaults(run=_cmd_samples_make)
@@ -157,17 +205,21 @@ def build_parser() -> argparse.ArgumentParser:
     preview.set_defaults(run=_cmd_samples_preview)
 
     ingest = sub.add_parser(
-        "ingest", help="turn a capture session into an actor stage",
+        "ingest", parents=[outside, quiet], help="turn a capture session into an actor stage",
         description="Read session.json and write an actor folder: the rig layer (base mesh, regions, marker sites), "
-                    "the ingest layer (scans as payloads, mocap markers). A scan that cannot be read is reported "
-                    "and skipped; the exit status is then 1.")
+                    "the ingest layer (scans as payloads, mocap markers). Every file is checked before anything is "
+                    "written; a bad rig, take or neutral scan writes nothing (exit 2). Another scan that cannot be "
+                    "read is reported and left out; the exit status is then 1. The output folder must be new, "
+                    "empty, or an actor (with --overwrite).")
     ingest.add_argument("session", type=Path, help="session folder or its session.json")
     ingest.add_argument("-o", "--output", type=Path, required=True, help="actor folder to write")
-    ingest.add_argument("--overwrite", action="store_true", help="replace an existing actor's layers")
+    ingest.add_argument("--overwrite", action="store_true",
+                        help="replace an existing actor's ingest and rig layers, or what a killed ingest left")
+    ingest.add_argument("--json", action="store_true", help="print what was ingested as JSON")
     ingest.set_defaults(run=_cmd_ingest)
 
     align = sub.add_parser(
-        "align", help="fit the base mesh to every scan and write the aligned shapes and blendshapes",
+        "align", parents=[outside, quiet], help="fit the base mesh to every scan and write the aligned shapes and blendshapes",
         description="Find each scan's locators (its painted dots, centred on its surface, or the manifest's "
                     "marker positions) and label them, pre-align it rigidly, then loop SolveForLocators / "
                     "LockToScan (and scan the mesh does not reach pulling the mesh that did not lock) / "
@@ -180,18 +232,22 @@ def build_parser() -> argparse.ArgumentParser:
                     "the others still aligned; the exit status is then 1.")
     align.add_argument("actor", type=Path, help="actor folder")
     align.add_argument("--scans", nargs="+", metavar="SCAN", help="align only these scans (default: all)")
-    align.add_argument("--dot-radius", type=float, default=None,
-                       help="radius of the painted dots in stage units (default: 1.5 mm)")
+    align.add_argument("--dot-radius", type=_finite(float, 0.0, above=True), default=None,
+                       help="radius of the painted dots in stage units (default: the manifest's rig.dot_radius, "
+                            "else 1.5 mm)")
+    align.add_argument("--json", action="store_true",
+                       help="print each scan's result (labels, distance to the scan in mm, flow) as JSON")
     align.add_argument("--no-texture", action="store_true",
                        help="geometry and dots only: skip the texture-flow refinement (faster, less accurate)")
     align.set_defaults(run=_cmd_align)
 
     regions = sub.add_parser(
-        "regions", help="make smooth face regions from the marker sites, for a rig without painted regions",
+        "regions", parents=[outside], help="make smooth face regions from the marker sites, for a rig without painted regions",
         description="Cluster the marker sites into regions and give every vertex smooth weights that sum to one; "
                     "writes layers/regions.usda.")
     regions.add_argument("actor", type=Path, help="actor folder")
-    regions.add_argument("--count", type=int, default=8, help="number of regions (default 8, as in the talk)")
+    regions.add_argument("--count", type=_finite(int, 1), default=8,
+                         help="number of regions (default 8, as in the talk; at most the marker sites)")
     regions.add_argument("--replace", action="store_true", help="replace the rig's own regions")
     regions.set_defaults(run=_cmd_regions)
     return parser
@@ -205,6 +261,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FaceRigError as exc:
         print(f"facerig: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:   # a file system refusal the tools did not name themselves
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"facerig: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("facerig: error: out of memory (an input is larger than this machine can hold)", file=sys.stderr)
+        return 2
+    except Exception as exc:   # a bug: one line, the traceback on request
+        if os.environ.get("FACERIG_TRACEBACK"):
+            raise
+        print(f"facerig: internal error: {type(exc).__name__}: {exc} (a bug in facerig-usd; set "
+              "FACERIG_TRACEBACK=1 to see where)", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
         print("facerig: interrupted; layers already written are complete, the one in progress was not written",
               file=sys.stderr)

@@ -8,19 +8,27 @@ Layout (paths relative to the actor folder)::
     textures/...                images a stage wrote
 
 Every write goes through :func:`write_layer` (or :func:`write_asset_layer` for payloads): the layer is built in
-memory, exported beside its destination and renamed over it, so a crash leaves the previous layer intact. Each
-layer records its provenance in ``customLayerData["faceRig"]``: the tool, the package version, the parameters
-and the sha256 of every input layer, which is what :func:`is_current` compares to skip a stage whose inputs did
-not change. Every path a tool writes is resolved inside the actor folder (:func:`resolve_inside`).
+memory, exported beside its destination under a name of this process's own (``.<name>.<pid>-<random>.facerig-tmp``)
+and renamed over it, so a crash leaves the previous layer intact and no other file is touched. Each layer
+records its provenance in ``customLayerData["faceRig"]``: the tool, the package version, the parameters and the
+sha256 of every input layer, which is what :func:`is_current` compares to skip a stage whose inputs did not
+change. Every path a tool writes is resolved inside the actor folder (:func:`resolve_inside`), and a tool holds
+the actor's lock (:func:`actor_lock`, an ``flock`` on ``.facerig.lock``) while it writes.
+
+Reading is contained too: :func:`open_actor` refuses sublayers, references and payloads outside the actor
+folder and the capture session it was ingested from, unless :func:`outside_allowed` says otherwise.
 """
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import errno
+import fcntl
 import hashlib
 import json
 import os
 import re
-import tempfile
+import secrets
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
@@ -30,14 +38,96 @@ from facerig_usd import __version__
 from facerig_usd.errors import FaceRigError
 from facerig_usd.schema import SCHEMA_VERSION
 
-__all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "create_actor", "open_actor", "actor_dir_of",
-           "resolve_inside", "write_layer", "write_asset_layer", "layer_provenance", "is_current", "file_sha256",
-           "stage_layer_path"]
+__all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", "create_actor", "open_actor",
+           "actor_dir_of", "resolve_inside", "write_layer", "write_asset_layer", "layer_provenance", "is_current",
+           "file_sha256", "stage_layer_path", "actor_lock", "outside_allowed", "allowed_roots", "check_inside",
+           "is_actor", "stale_leftovers"]
 
 ROOT_LAYER = "actor.usda"
 ACTOR_PRIM = "/Actor"
 STAGE_ORDER = ("ingest", "rig", "regions", "align", "shapes", "maps", "compress", "solve", "render")
 """Pipeline order; a later stage's layer is stronger, so it may refine what an earlier one wrote."""
+LOCK_FILE = ".facerig.lock"
+TEMP_MARK = ".facerig-tmp"
+"""Part of the name of every temporary file a writer makes; a killed writer's leftovers are known by it."""
+
+_allow_outside: contextvars.ContextVar[bool] = contextvars.ContextVar("facerig_allow_outside", default=False)
+_held_locks: dict[Path, list] = {}  # actor folder -> [open lock file, depth]: the lock is reentrant in-process
+
+
+@contextlib.contextmanager
+def outside_allowed(allowed: bool = True) -> Iterator[None]:
+    """Within this block, actors may compose layers and read files outside their folder and session."""
+    token = _allow_outside.set(allowed)
+    try:
+        yield
+    finally:
+        _allow_outside.reset(token)
+
+
+def is_actor(folder: Path) -> bool:
+    return (Path(folder) / ROOT_LAYER).is_file()
+
+
+def stale_leftovers(folder: Path) -> list[Path]:
+    """The temporary files killed writers left under ``folder`` (call with the actor's lock held)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.rglob(f".*{TEMP_MARK}*") if p.is_file())
+
+
+@contextlib.contextmanager
+def actor_lock(actor_dir: Path) -> Iterator[Path]:
+    """Hold the actor folder's write lock (reentrant within a process); a second process is refused with a
+    message naming the holder. On first taking it, the temporary files that killed writers left are removed.
+    The lock file is removed on release, so one left behind marks a writer that was killed."""
+    actor_dir = Path(actor_dir).resolve()
+    held = _held_locks.get(actor_dir)
+    if held is not None:
+        held[1] += 1
+        try:
+            yield actor_dir
+        finally:
+            held[1] -= 1
+        return
+    lock_path = actor_dir / LOCK_FILE
+    while True:
+        try:
+            actor_dir.mkdir(parents=True, exist_ok=True)
+            handle = open(lock_path, "a+")
+        except OSError as exc:
+            raise FaceRigError(f"{actor_dir}: cannot write here ({exc.strerror})") from None
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            handle.close()
+            if exc.errno in (errno.EAGAIN, errno.EACCES):
+                raise FaceRigError(f"{actor_dir}: another facerig process (pid {holder}) is writing this actor; "
+                                   "wait for it to finish") from None
+            raise FaceRigError(f"{actor_dir}: cannot lock the actor ({exc.strerror})") from None
+        try:   # the holder before us may have removed the file between our open and our lock: lock the new one
+            if os.stat(lock_path).st_ino == os.fstat(handle.fileno()).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        handle.close()
+    handle.seek(0)
+    handle.truncate()
+    handle.write(str(os.getpid()))
+    handle.flush()
+    for leftover in stale_leftovers(actor_dir):
+        leftover.unlink(missing_ok=True)
+    _held_locks[actor_dir] = [handle, 1]
+    try:
+        yield actor_dir
+    finally:
+        del _held_locks[actor_dir]
+        with contextlib.suppress(FileNotFoundError):
+            lock_path.unlink()   # while still held; a killed process leaves it, and so says it did not finish
+        handle.close()  # releases the flock
 
 
 def resolve_inside(root: Path, relative: str | os.PathLike) -> Path:
@@ -80,31 +170,53 @@ def _set_stage_metadata(layer: Sdf.Layer, up_axis: str, meters_per_unit: float, 
     layer.defaultPrim = ACTOR_PRIM.lstrip("/")
 
 
+def _file_mode() -> int:
+    """The mode a new file gets from the umask (0666 & ~umask), as any other program's files."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _atomic_export(layer: Sdf.Layer, destination: Path) -> None:
-    """Export ``layer`` to ``destination`` through a temporary file in the same folder and a rename."""
-    destination.parent.mkdir(parents=True, exist_ok=True)
-    for stale in destination.parent.glob(f".{destination.stem}.*"):
-        stale.unlink(missing_ok=True)  # ours or Sdf's own temporary, left by a writer killed mid-export
-    fd, tmp = tempfile.mkstemp(prefix=f".{destination.stem}.", suffix=destination.suffix, dir=destination.parent)
-    os.close(fd)
+    """Export ``layer`` to ``destination`` through a temporary file of this process's own in the same folder
+    and a rename; only that temporary is ever removed. Layers already open at ``destination`` are reloaded."""
     try:
-        if not layer.Export(tmp):
+        destination.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FaceRigError(f"{destination.parent}: cannot create the folder ({exc.strerror})") from None
+    # the format comes from the last suffix, so the temporary keeps the destination's
+    tmp = destination.parent / (f".{destination.name}.{os.getpid()}-{secrets.token_hex(4)}{TEMP_MARK}"
+                                f"{destination.suffix}")
+    try:
+        try:
+            exported = layer.Export(str(tmp))
+        except Tf.ErrorException as exc:
+            raise FaceRigError(f"{destination}: could not be written ({_first_line(exc)})") from None
+        if not exported:
             raise FaceRigError(f"{destination}: could not be written")
+        os.chmod(tmp, _file_mode())
         os.replace(tmp, destination)
-    except BaseException:
+    except PermissionError as exc:
+        raise FaceRigError(f"{destination}: cannot be written ({exc.strerror})") from None
+    finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        raise
+    opened = Sdf.Layer.Find(str(destination))
+    if opened is not None:
+        opened.Reload(force=True)
 
 
 def create_actor(actor_dir: Path, actor: str, *, meters_per_unit: float = 0.001, up_axis: str = "Y",
                  fps: float = 30.0, capture_units: str = "mm", camera_count: int = 0,
-                 camera_resolution: tuple[int, int] = (0, 0), overwrite: bool = False) -> Path:
+                 camera_resolution: tuple[int, int] = (0, 0), overwrite: bool = False,
+                 manifest: Path | None = None) -> Path:
     """Create an actor folder with its root ``actor.usda``; returns the root's path.
 
     Refuses to replace an existing actor unless ``overwrite``; the root keeps the stage layers it composes.
+    ``manifest``: the capture session's manifest it is made from, recorded (``faceRig:manifest``) so that the
+    actor may read the files of that session.
     """
-    actor_dir = Path(actor_dir)
+    actor_dir = Path(actor_dir).resolve()
     root_path = actor_dir / ROOT_LAYER
     if root_path.exists() and not overwrite:
         raise FaceRigError(f"{root_path}: an actor already exists here (pass overwrite to replace its root)")
@@ -113,7 +225,12 @@ def create_actor(actor_dir: Path, actor: str, *, meters_per_unit: float = 0.001,
     layer = Sdf.Layer.CreateAnonymous(".usda")
     _set_stage_metadata(layer, up_axis, meters_per_unit, fps)
     if root_path.exists():
-        layer.subLayerPaths = list(Sdf.Layer.FindOrOpen(str(root_path)).subLayerPaths)
+        try:
+            existing = Sdf.Layer.FindOrOpen(str(root_path))
+        except Tf.ErrorException:
+            existing = None  # a truncated root from a killed run: replaced whole
+        if existing is not None:  # held in a name: the list editor expires with its layer
+            layer.subLayerPaths = [p for p in existing.subLayerPaths]
     stage = Usd.Stage.Open(layer)
     prim = UsdGeom.Xform.Define(stage, ACTOR_PRIM).GetPrim()
     Usd.ModelAPI(prim).SetKind("component")
@@ -123,31 +240,87 @@ def create_actor(actor_dir: Path, actor: str, *, meters_per_unit: float = 0.001,
     prim.GetAttribute("faceRig:captureUnits").Set(capture_units)
     prim.GetAttribute("faceRig:cameraCount").Set(int(camera_count))
     prim.GetAttribute("faceRig:cameraResolution").Set(Gf.Vec2i(*(int(v) for v in camera_resolution)))
-    _atomic_export(layer, root_path)
+    if manifest is not None:
+        prim.GetAttribute("faceRig:manifest").Set(Sdf.AssetPath(
+            os.path.relpath(Path(manifest).resolve(), actor_dir).replace(os.sep, "/")))
+    with actor_lock(actor_dir):
+        _atomic_export(layer, root_path)
     return root_path
+
+
+def allowed_roots(root_layer: Sdf.Layer) -> list[Path]:
+    """The folders an actor may read from: its own, and the capture session's that its root records in
+    ``/Actor.faceRig:manifest`` (when that names a regular file)."""
+    actor_dir = Path(root_layer.realPath).resolve().parent
+    roots = [actor_dir]
+    spec = root_layer.GetAttributeAtPath(f"{ACTOR_PRIM}.faceRig:manifest")
+    value = spec.default if spec is not None else None
+    if isinstance(value, Sdf.AssetPath) and value.path:
+        manifest = (actor_dir / value.path).resolve()
+        if manifest.is_file():
+            roots.append(manifest.parent)
+    return roots
+
+
+def check_inside(path: Path | str, roots: list[Path], what: str) -> Path:
+    """``path`` resolved (symlinks followed), refused unless it lies in one of ``roots`` or
+    :func:`outside_allowed` is in force."""
+    resolved = Path(path).resolve()
+    if _allow_outside.get() or any(resolved == r or r in resolved.parents for r in roots):
+        return resolved
+    raise FaceRigError(f"{what} {path} lies outside the actor folder {roots[0]}"
+                       + (f" and its capture session {roots[1]}" if len(roots) > 1 else "")
+                       + "; refusing to read it (pass --allow-outside to allow this)")
+
+
+def _check_layer_tree(layer: Sdf.Layer, roots: list[Path], seen: set[str]) -> None:
+    """Every sublayer, reference and payload of ``layer`` and of the layers it composes: inside ``roots``,
+    and each sublayer present and readable."""
+    if layer.identifier in seen:
+        return
+    seen.add(layer.identifier)
+    sublayers = set(layer.subLayerPaths)
+    for dependency in layer.GetCompositionAssetDependencies():
+        resolved = layer.ComputeAbsolutePath(dependency)
+        kind = "sublayer" if dependency in sublayers else "referenced layer"
+        check_inside(resolved, roots, f"{layer.realPath or layer.identifier}: {kind}")
+        if not Path(resolved).exists():
+            if kind == "sublayer":
+                raise FaceRigError(f"{layer.realPath}: sublayer {dependency} is missing ({resolved})")
+            continue  # a missing payload is reported by the validators
+        try:
+            child = Sdf.Layer.FindOrOpen(resolved)
+        except Tf.ErrorException as exc:
+            raise FaceRigError(f"{resolved}: {kind} of {layer.realPath} is not a readable USD layer "
+                               f"({_first_line(exc)})") from None
+        if child is None:
+            raise FaceRigError(f"{resolved}: {kind} of {layer.realPath} is not a readable USD layer")
+        _check_layer_tree(child, roots, seen)
 
 
 def open_actor(path: Path | str, *, load_payloads: bool = True) -> Usd.Stage:
     """Open an actor stage (its folder or any root layer), checking what a tool needs before it reads.
 
-    Raises FaceRigError naming the file for: a missing path, a file that is not a USD layer, a missing
-    sublayer, no defaultPrim, or a FaceRig schema version newer than this package knows.
+    Raises FaceRigError naming the file for: a missing path, a file that is not a USD layer, a missing or
+    unreadable sublayer, a sublayer, reference or payload outside the actor folder and its capture session
+    (unless :func:`outside_allowed`), no defaultPrim, or a FaceRig schema version newer than this package
+    knows. Symlinks in ``path`` are resolved first, so every tool sees each layer under one name.
     """
-    path = Path(path)
+    path = Path(path).resolve()
     if path.is_dir():
         path = path / ROOT_LAYER
     if not path.exists():
         raise FaceRigError(f"{path}: no such file")
+    from facerig_usd.files import regular_file
+
+    regular_file(path, "actor root layer")
     try:
         layer = Sdf.Layer.FindOrOpen(str(path))
     except Tf.ErrorException as exc:
         raise FaceRigError(f"{path}: not a readable USD layer ({_first_line(exc)})") from None
     if layer is None:
         raise FaceRigError(f"{path}: not a readable USD layer")
-    for sub in layer.subLayerPaths:
-        resolved = Path(layer.ComputeAbsolutePath(sub))
-        if not resolved.exists():
-            raise FaceRigError(f"{path}: sublayer {sub} is missing ({resolved})")
+    _check_layer_tree(layer, allowed_roots(layer), set())
     load = Usd.Stage.LoadAll if load_payloads else Usd.Stage.LoadNone
     try:
         stage = Usd.Stage.Open(layer, load)
@@ -191,7 +364,6 @@ def _register_sublayer(actor_dir: Path, stage_name: str) -> None:
     updated.TransferContent(root)
     updated.subLayerPaths = paths
     _atomic_export(updated, root_path)
-    root.Reload()
 
 
 def _provenance(tool: str, parameters: Mapping, inputs: Mapping[str, Path]) -> dict:
@@ -240,8 +412,6 @@ def _register_part(actor_dir: Path, stage_name: str, part: str) -> None:
         index = _layer_like(Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER)), stage_name)
         index.subLayerPaths = sorted(set(paths) | {entry})
         _export_with_provenance(index, index_path, stage_name, {"index": True}, {})
-        if existing is not None:
-            existing.Reload()
     _register_sublayer(actor_dir, stage_name)
 
 
@@ -257,36 +427,37 @@ def write_layer(actor_dir: Path, stage_name: str, *, parameters: Mapping | None 
     ``part`` writes ``layers/<stage>/<part>.usda`` instead, composed by the stage's index layer, so that a stage
     working per scan can rerun one scan without touching the others.
     """
-    actor_dir = Path(actor_dir)
+    actor_dir = Path(actor_dir).resolve()
     destination = stage_layer_path(actor_dir, stage_name, part)
     root_path = actor_dir / ROOT_LAYER
     template = Sdf.Layer.FindOrOpen(str(root_path)) if root_path.exists() else None
     if template is None:
         raise FaceRigError(f"{root_path}: no actor root here")
-    if inputs is None:
-        inputs = _upstream_layers(actor_dir, stage_name)
-    with _layer_stage(stage_name, template) as stage:
-        stage.OverridePrim(ACTOR_PRIM)
-        yield stage
-        layer = stage.GetRootLayer()
-        actor_spec = layer.GetPrimAtPath(ACTOR_PRIM)
-        if actor_spec and not actor_spec.typeName:
-            actor_spec.specifier = Sdf.SpecifierOver  # the root defines /Actor; a stage layer only adds to it
-        _export_with_provenance(layer, destination, stage_name, parameters, inputs)
-    if part is None:
-        _register_sublayer(actor_dir, stage_name)
-    else:
-        _register_part(actor_dir, stage_name, part)
+    with actor_lock(actor_dir):
+        if inputs is None:
+            inputs = _upstream_layers(actor_dir, stage_name)
+        with _layer_stage(stage_name, template) as stage:
+            stage.OverridePrim(ACTOR_PRIM)
+            yield stage
+            layer = stage.GetRootLayer()
+            actor_spec = layer.GetPrimAtPath(ACTOR_PRIM)
+            if actor_spec and not actor_spec.typeName:
+                actor_spec.specifier = Sdf.SpecifierOver  # the root defines /Actor; a stage layer only adds to it
+            _export_with_provenance(layer, destination, stage_name, parameters, inputs)
+        if part is None:
+            _register_sublayer(actor_dir, stage_name)
+        else:
+            _register_part(actor_dir, stage_name, part)
 
 
 @contextlib.contextmanager
 def write_asset_layer(actor_dir: Path, relative: str, *, parameters: Mapping | None = None,
                       inputs: Mapping[str, Path] | None = None) -> Iterator[Usd.Stage]:
     """Like :func:`write_layer` for a payload or other asset layer at ``relative`` (not composed by the root)."""
-    actor_dir = Path(actor_dir)
+    actor_dir = Path(actor_dir).resolve()
     destination = resolve_inside(actor_dir, relative)
-    template = Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER))
-    with _layer_stage(destination.stem, template) as stage:
+    template = Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER)) if (actor_dir / ROOT_LAYER).exists() else None
+    with actor_lock(actor_dir), _layer_stage(destination.stem, template) as stage:
         yield stage
         _export_with_provenance(stage.GetRootLayer(), destination, destination.stem, parameters, inputs)
 

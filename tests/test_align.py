@@ -11,15 +11,15 @@ from pxr import Usd, UsdGeom, UsdSkel
 
 from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, dot_texel_map,
                                         expected_dot_texels, lift_to_surface, merge_close)
-from facerig_usd.align.regions import make_regions
+from facerig_usd.regions.partition import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
 from facerig_usd.align.scan_align import (assign_free_dots, choose_labels, grow_labels, label_locators,
                                          label_near_aligned, unexplained_surface)
-from facerig_usd.align.solve import (RigSolver, ScanSurface, align_mesh, lock_to_scan, pull_to_unexplained,
+from facerig_usd.align.deform import (RigSolver, ScanSurface, align_mesh, lock_to_scan, pull_to_unexplained,
                                      relax_mesh, solve_for_locators, vertex_normals)
 from facerig_usd.capture.ingest import ingest
 from facerig_usd.cli import main
-from facerig_usd.maps.projection import UVLocator
+from facerig_usd.geometry.raster import UVLocator
 from facerig_usd.samples.make import make_session
 from facerig_usd.validators import validate_stage
 
@@ -539,8 +539,9 @@ def test_scan_uvs_that_do_not_match_its_faces_are_reported(aligned_actor, tmp_pa
 
 def test_given_marker_positions_are_used(aligned_actor):
     """A scan without painted dots aligns on the manifest's marker positions, labelled by name."""
-    from facerig_usd.align.scan_align import ScanData, align_scan
-    from facerig_usd.capture.ingest import clean_faces, merge_seams, read_mesh
+    from facerig_usd.actor import ScanData
+    from facerig_usd.align.scan_align import align_scan
+    from facerig_usd.geometry.mesh import clean_faces, merge_seams, read_mesh
 
     session, _ = aligned_actor
     rig_points, rig_tris, _, _ = read_mesh(session / "rig" / "base.obj")

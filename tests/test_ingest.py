@@ -9,7 +9,8 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from facerig_usd import FaceRigError
-from facerig_usd.capture.ingest import clean_faces, ingest, merge_seams
+from facerig_usd.capture.ingest import ingest
+from facerig_usd.geometry.mesh import clean_faces, merge_seams
 from facerig_usd.capture.manifest import read_manifest
 from facerig_usd.cli import main
 from facerig_usd.samples.make import make_session
@@ -26,7 +27,7 @@ def session(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def actor(session, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ingest") / "actor"
-    assert ingest(session, out) == []
+    assert ingest(session, out).problems == []
     return out
 
 
@@ -100,7 +101,7 @@ def test_scan_without_texture_is_reported_and_the_rest_ingested(session, tmp_pat
 def test_empty_scan_message(session, tmp_path):
     copy = _copy(session, tmp_path)
     (copy / "scans" / "jawOpen.obj").write_text("# nothing here\n")
-    problems = ingest(copy, tmp_path / "actor")
+    problems = ingest(copy, tmp_path / "actor").problems
     assert problems == [f"scan 'jawOpen' ({(copy / 'scans' / 'jawOpen.obj').resolve()}): mesh is empty"]
 
 
@@ -121,9 +122,9 @@ def test_units_are_converted(session, tmp_path, actor):
 @pytest.mark.parametrize("edit, message", [
     (lambda m: m.update(version=2), "manifest version 2 is not 1, the one this facerig-usd reads"),
     (lambda m: m["scans"][0].update(mesh="scans/missing.obj"), "scans[0].mesh names scans/missing.obj, which does not exist"),
-    (lambda m: m["scans"][1].update(name="../evil"), "scans[1].name '../evil' must be a plain identifier (letters, digits, _)"),
-    (lambda m: m["scans"][1].update(neutral=True), "exactly one scan must be marked neutral, found 2"),
-    (lambda m: m.update(units="inch"), "units 'inch' must be one of mm, cm, m"),
+    (lambda m: m["scans"][1].update(name="../evil"), "scans[1].name: '../evil' must be a plain identifier (letters, digits, _; not starting with a digit)"),
+    (lambda m: m["scans"][1].update(neutral=True), "exactly one scan must be marked neutral, found 2 (neutral, smile)"),
+    (lambda m: m.update(units="inch"), "units: 'inch' is not one of ['mm', 'cm', 'm']"),
 ])
 def test_manifest_errors(session, tmp_path, edit, message):
     copy = _copy(session, tmp_path)
@@ -132,7 +133,7 @@ def test_manifest_errors(session, tmp_path, edit, message):
     (copy / "session.json").write_text(json.dumps(manifest))
     with pytest.raises(FaceRigError) as error:
         read_manifest(copy)
-    assert str(error.value) == f"{copy / 'session.json'}: {message}"
+    assert str(error.value) == f"{(copy / 'session.json').resolve()}: {message}"
     assert main(["ingest", str(copy), "-o", str(tmp_path / "actor")]) == 2
     assert not (tmp_path / "actor").exists()
 

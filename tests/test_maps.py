@@ -5,9 +5,11 @@ import cv2
 import numpy as np
 import trimesh
 
-from facerig_usd.align.solve import RigSolver
-from facerig_usd.maps.flow import dense_flow, flow_targets, high_pass
-from facerig_usd.maps.projection import RigTexels, ScanPoints, UVLocator, project_texture, sample_image
+from facerig_usd.align.deform import RigSolver
+from facerig_usd.geometry.closest import ScanPoints
+from facerig_usd.geometry.flow import dense_flow, flow_targets, high_pass
+from facerig_usd.geometry.projection import RigTexels, project_texture, sample_image
+from facerig_usd.geometry.raster import UVLocator
 
 
 def _grid(n: int, size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from facerig_usd import FaceRigError
-from facerig_usd.capture.ingest import read_mesh
+from facerig_usd.geometry.mesh import read_mesh
 from facerig_usd.samples.heads import procedural_head
 from facerig_usd.samples.make import make_session
 
@@ -183,7 +183,7 @@ def test_pores_are_round_on_the_skin_where_the_uvs_squash_it():
     times wider in u than in v in the texture (so round on the skin), one per square millimetre."""
     from types import SimpleNamespace
 
-    from facerig_usd.samples.raster import rasterize
+    from facerig_usd.geometry.raster import rasterize
     from facerig_usd.samples.scans import surface_pores
 
     vertices = np.array([[0, 0, 0], [20, 0, 0], [20, 20, 0], [0, 20, 0]], float)

@@ -68,23 +68,30 @@ class TestCli:
         assert capsys.readouterr().out.strip().endswith(": valid")
 
     def test_errors_exit_one(self, capsys):
-        assert main(["validate", str(ASSETS / "bad_region_partition.usda")]) == 1
+        # the bad assets sublayer the sample actor, which lies outside their folder
+        assert main(["validate", "--allow-outside", str(ASSETS / "bad_region_partition.usda")]) == 1
         out = capsys.readouterr().out
         assert "ERROR   faceRig:RegionPartition.NotPartitionOfUnity  /Actor/Rig/Head  region weights of 8 of 12" in out
 
     def test_json(self, capsys):
-        assert main(["validate", "--json", str(ASSETS / "bad_locators.usda")]) == 1
+        assert main(["validate", "--json", "--allow-outside", str(ASSETS / "bad_locators.usda")]) == 1
         report = json.loads(capsys.readouterr().out)
         assert report["errors"] == 1
         assert report["findings"] == [{"id": "faceRig:LocatorSet.LengthMismatch", "severity": "error",
                                        "path": "/Actor/Rig/Markers", "message": "2 positions for 3 names"}]
 
     def test_newer_schema_exits_two_with_one_line(self, capsys):
-        assert main(["validate", str(ASSETS / "bad_schema_version.usda")]) == 2
+        assert main(["validate", "--allow-outside", str(ASSETS / "bad_schema_version.usda")]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1
         assert err.startswith(f"facerig: error: {ASSETS / 'bad_schema_version.usda'}: /Actor was written with "
                               "FaceRig schema version 2")
+
+    def test_sublayer_outside_is_refused_without_allow_outside(self, capsys):
+        assert main(["validate", str(ASSETS / "bad_locators.usda")]) == 2
+        assert capsys.readouterr().err == (
+            f"facerig: error: {ASSETS / 'bad_locators.usda'}: sublayer {MINIMAL_ACTOR / 'actor.usda'} lies outside "
+            f"the actor folder {ASSETS}; refusing to read it (pass --allow-outside to allow this)\n")
 
     def test_unopenable_stage_exits_two(self, tmp_path, capsys):
         path = tmp_path / "broken.usda"

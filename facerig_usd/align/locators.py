@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from facerig_usd.samples.raster import surface_areas, uv_areas
+from facerig_usd.geometry.barycentric import uv_barycentrics
+from facerig_usd.geometry.raster import UVLocator, surface_areas, uv_areas
 
 __all__ = ["DarkTexels", "dark_texels", "detect_dots", "expected_dot_texels", "dot_texel_map", "lift_to_surface",
            "merge_close", "centre_on_surface", "label_by_nearest", "marker_spacing"]
@@ -27,7 +28,7 @@ def marker_spacing(sites: np.ndarray) -> float:
 def expected_dot_texels(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, texture_size: int,
                         dot_radius: float) -> float:
     """How many texels a dot of ``dot_radius`` (stage units) covers, on average over the mesh: the whole
-    surface's area over the texels its atlas covers (per triangle, :func:`~facerig_usd.samples.raster.texel_footprint` squared)."""
+    surface's area over the texels its atlas covers (per triangle, :func:`~facerig_usd.geometry.raster.texel_footprint` squared)."""
     return _dot_texels(surface_areas(points[triangles]).sum(), uv_areas(corner_uv).sum(), texture_size, dot_radius)
 
 
@@ -130,8 +131,6 @@ def centre_on_surface(positions: np.ndarray, dark: DarkTexels, points: np.ndarra
     A centroid taken in the texture is off where the scan's atlas stretches across a dot, and a dot that a
     chart border cuts is merged from fragments weighted by texels, not by skin (bench_align.py's dot error
     column, in benchmarks/RESULTS.md)."""
-    from facerig_usd.maps.projection import UVLocator
-
     mask, weights = dark.mask, dark.weights
     size = mask.shape[0]
     # only the triangles whose texel box holds a dark texel are rasterized (a summed-area table counts them):
@@ -197,14 +196,8 @@ def lift_to_surface(uv: np.ndarray, points: np.ndarray, triangles: np.ndarray, c
 
 def _closest_in_triangles(p: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The nearest point to ``p`` in each 2D triangle of ``corners`` (T, 3, 2), and its barycentrics."""
-    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-    v0, v1, v2 = b - a, c - a, p - a
-    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-    ok = np.abs(det) > 1e-18
-    w1 = np.where(ok, (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / np.where(ok, det, 1), -1)
-    w2 = np.where(ok, (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / np.where(ok, det, 1), -1)
-    weights = np.stack([1 - w1 - w2, w1, w2], 1)
-    inside = ok & (weights >= -1e-6).all(1)
+    weights = uv_barycentrics(p, corners[:, 0], corners[:, 1], corners[:, 2])
+    inside = (weights >= -1e-6).all(1)
     best_point = np.where(inside[:, None], p, np.inf)
     best_weights = weights.copy()
     # outside: the nearest point of the nearest edge

@@ -4,6 +4,7 @@ Nothing here touches USD: :mod:`facerig_usd.align.stage_tool` reads the actor an
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -13,27 +14,16 @@ from scipy.spatial import cKDTree
 from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, dot_texel_map,
                                         lift_to_surface, marker_spacing, merge_close)
 from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
-from facerig_usd.align.solve import AlignResult, RigSolver, ScanSurface, Schedule, align_mesh
+from facerig_usd.actor import ScanData
+from facerig_usd.align.deform import AlignResult, RigSolver, ScanSurface, align_mesh
+from facerig_usd.align.settings import AlignSettings
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
                                        refit_rigid)
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["ScanData", "Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
+__all__ = ["Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
            "unexplained_surface", "grow_labels", "coherent_point_drift", "assign_free_dots", "label_near_aligned",
            "align_scan", "ScanAlignment"]
-
-
-@dataclass
-class ScanData:
-    """A cleaned scan in its own frame, as ingest wrote it (stage units)."""
-
-    name: str
-    points: np.ndarray
-    triangles: np.ndarray
-    corner_uv: np.ndarray | None = None     # (F, 3, 2) atlas coordinates
-    texture: np.ndarray | None = None       # (H, W, 3) float
-    given_names: list[str] | None = None    # locators from the manifest, if any
-    given_positions: np.ndarray | None = None
 
 
 @dataclass
@@ -321,18 +311,6 @@ def label_near_aligned(site_points: np.ndarray, dots: np.ndarray, labels: np.nda
     return out
 
 
-# the solve loop and the texture refinement, run twice: the second loop starts from where the texture moved the
-# skin, so the lock finds the right surface where the first had none in reach (a pucker's rolled-out lower lip:
-# on the ICT pucker, 0.236 / 0.654 -> 0.214 / 0.489 mm, benchmarks/RESULTS.md), and the sites the first pass
-# could not label get their dots
-TEXTURE_PASSES = 2
-# and more, up to MAX_TEXTURE_PASSES, while each labels more sites: an open jaw's chin, whose dots moved two
-# spacings, is labelled from the mouth outwards as the refined mesh reaches it
-MAX_TEXTURE_PASSES = 4
-FREE_DOT_LIMIT = 1.0  # how near a free dot must be to a free site's predicted place, in marker spacings
-RELABEL_LIMIT = 0.2  # how near a site's place on the refined mesh its dot must be, in marker spacings
-
-
 @dataclass
 class ScanAlignment:
     """What aligning one scan produced."""
@@ -369,19 +347,24 @@ def _rigid_fit(source: np.ndarray, target: np.ndarray, rigid: np.ndarray, still:
 
 
 def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan: ScanData, *,
-               rigid_sites: np.ndarray | None = None, dot_radius: float = 1.5, min_locators: int = 12,
-               schedule: Schedule = Schedule(), initial: np.ndarray | None = None,
-               layout: TextureLayout | None = None, reference: TextureReference | None = None) -> ScanAlignment:
+               rigid_sites: np.ndarray | None = None, settings: AlignSettings = AlignSettings(),
+               initial: np.ndarray | None = None, layout: TextureLayout | None = None,
+               reference: TextureReference | None = None,
+               on_step: Callable[[str], None] | None = None) -> ScanAlignment:
     """Locators, rigid pre-alignment, labels (the free dots then assigned to the free sites,
     :func:`assign_free_dots`), then the SolveForLocators / LockToScan / RelaxMesh loop, then
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
     refinement of :mod:`facerig_usd.align.texture`, the sites still unlabelled labelled from the refined
-    mesh (:func:`label_near_aligned`), the loop and the refinement again from there (``TEXTURE_PASSES``, and
-    more while each pass labels more sites), and the rigid re-fit.
+    mesh (:func:`label_near_aligned`), the loop and the refinement again from there
+    (``settings.texture_passes``, and more while each pass labels more sites), and the rigid re-fit.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
-    transform to start the rigid search from (default: identity, scans are taken in about the rig's frame)."""
+    transform to start the rigid search from (default: identity, scans are taken in about the rig's frame).
+    ``on_step`` is told the step that starts, for progress."""
+    step = on_step or (lambda what: None)
     rigid_sites = np.zeros(len(sites), bool) if rigid_sites is None else np.asarray(rigid_sites, bool)
+    dot_radius, min_locators, schedule = settings.dot_radius, settings.min_locators, settings.schedule
+    step("locators")
     locators = find_locators(scan, dot_radius)
     if len(locators.positions) < min_locators:
         raise FaceRigError(f"scan '{scan.name}': only {len(locators.positions)} locators found "
@@ -401,8 +384,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
             raise FaceRigError(f"scan '{scan.name}': only {(labels >= 0).sum()} of {len(locators.positions)} "
                                f"locators could be matched to the rig's {len(sites)} marker sites")
     good = labels >= 0
+    step("rigid fit and labels")
     transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good], rigid_sites[good],
-                                 still=0.2 * dot_radius)
+                                 still=settings.still_fraction * dot_radius)
     fitted = np.zeros(len(sites), bool)
     fitted[np.flatnonzero(good)[used]] = True
     dots_rig = apply(transform, locators.positions)
@@ -411,16 +395,17 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         # relabelled in the rigid frame from several first guesses; the labels of the ICP frame compete too
         labels = choose_labels(solver, sites, dots_rig, surface,
                                [labels] + label_candidates(solver, sites, dots_rig))
-        assigned = assign_free_dots(solver, sites, dots_rig, labels, limit=FREE_DOT_LIMIT * marker_spacing(rig_sites))
+        assigned = assign_free_dots(solver, sites, dots_rig, labels, limit=settings.free_dot_limit * marker_spacing(rig_sites))
         if (assigned != labels).any():  # most scans have no free dot near a free site: nothing to score
             labels = choose_labels(solver, sites, dots_rig, surface, [labels, assigned])
         good = labels >= 0
-    start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=3.0)
+    step("solve loop")
+    start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=settings.start_weight)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
     points, refinement = result.points, None
     if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
-        limit = RELABEL_LIMIT * marker_spacing(rig_sites)
-        for texture_pass in range(MAX_TEXTURE_PASSES):
+        limit = settings.relabel_limit * marker_spacing(rig_sites)
+        for texture_pass in range(settings.max_texture_passes):
             if texture_pass:
                 added = 0
                 if not locators.names:
@@ -428,16 +413,17 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                     labels = label_near_aligned(points[sites], dots_rig, labels, limit=limit)
                     good = labels >= 0
                     added = int(good.sum() - before)
-                if texture_pass >= TEXTURE_PASSES and added == 0:
+                if texture_pass >= settings.texture_passes and added == 0:
                     break
                 # around the refined mesh: its relax keeps the texture's corrections where neither the lock nor
-                # the flow reaches (on a 2M-triangle ICT jawOpen, the nostrils' walls, 0.72 mm off after the
-                # refinement and 1.17 after a loop that relaxed towards the neutral)
+                # the flow reaches (relaxing towards the neutral undoes them)
                 result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=points,
                                     rest=points)
+            step(f"texture pass {texture_pass + 1}")
             points, refinement = refine_with_texture(
                 solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
-                dots_rig[labels[good]], max_distance=schedule.lock_distance[-1])
+                dots_rig[labels[good]], max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
+                rounds=settings.flow_rounds, tolerance=settings.flow_tolerance)
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)

@@ -17,16 +17,17 @@ from scipy.spatial import cKDTree
 
 from facerig_usd.align.locators import marker_spacing
 from facerig_usd.align.rigid import apply, procrustes
-from facerig_usd.align.solve import RigSolver, ScanSurface, lock_to_scan, vertex_normals
-from facerig_usd.maps.flow import dense_flow, flow_targets, high_pass
-from facerig_usd.maps.projection import RigTexels, ScanPoints, project_texture
-from facerig_usd.samples.raster import texel_footprint
+from facerig_usd.align.deform import RigSolver, ScanSurface, lock_to_scan
+from facerig_usd.geometry.closest import ScanPoints
+from facerig_usd.geometry.flow import dense_flow, flow_targets, high_pass
+from facerig_usd.geometry.mesh import vertex_normals
+from facerig_usd.geometry.projection import RigTexels, project_texture
+from facerig_usd.geometry.raster import texel_footprint
 
 __all__ = ["TextureLayout", "TextureReference", "TextureRefinement", "project_features", "texture_reference",
            "refine_with_texture", "refit_rigid"]
 
-DEFAULT_TEXELS = 1024  # on the ICT sessions 2048 is a little better at twice the time per scan; with the two
-# passes of the solve loop and the refinement (scan_align.TEXTURE_PASSES), 1024 meets the 200k targets
+DEFAULT_TEXELS = 1024  # the rig-UV texture size the flow runs on (AlignSettings.texture_texels)
 
 
 @dataclass
@@ -115,8 +116,7 @@ def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: Tex
     """Flow from this scan's projection to the neutral's, each vertex moved to where the flow says its skin is
     (soft constraints weighted by :meth:`TextureLayout.flow_trust`, with the locators, in the bi-Laplacian
     deformation; vertices without a valid flow follow smoothly), then locked back onto the scan; ``rounds``
-    times or until the median flow is under ``tolerance`` texels. ``points`` and ``surface`` are in rig space. Two rounds: in tuning runs on ICT,
-    further rounds let the vertices with a valid flow drift and did not win back the rest."""
+    times or until the median flow is under ``tolerance`` texels. ``points`` and ``surface`` are in rig space."""
     scan = surface.exact()
     erode = np.ones((5, 5), np.uint8)
     trust = layout.flow_trust()
@@ -138,8 +138,7 @@ def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: Tex
         goals = goals[::-1][first]
         directions = vertex_normals(points, solver.triangles)
         # vertices without a valid flow (no skin detail there, or a flow that does not come back) follow
-        # their neighbours' corrections smoothly: in tuning runs on ICT, holding them where the geometry put
-        # them was worse
+        # their neighbours' corrections smoothly rather than stay where the geometry put them
         points = solver.deform(points, constrained, goals, weight * trust[constrained], keep=False)
         points, _ = lock_to_scan(points, directions, surface, max_distance=max_distance)
         if median_flow < tolerance:

@@ -1,150 +1,369 @@
 """``facerig ingest SESSION -o ACTOR``: a capture session into an actor stage (rig layer, ingest layer, scan
-payloads, mocap markers), through the layer writer."""
+payloads, mocap markers), through the layer writer.
+
+Everything the manifest names is read and checked before anything is written: the rig (mesh, marker and joint
+sites, regions) and the takes first, then each scan (the neutral first), whose payload is written once it is
+known good. A scan that fails is reported and left out (exit 1); a bad rig, take or neutral writes nothing
+(exit 2). The root and the stage layers come last, so a killed ingest leaves no actor that looks complete, and
+``--overwrite`` resumes it.
+"""
 from __future__ import annotations
 
-import json
 import os
-from collections.abc import Callable
+import re
+import shutil
+import struct
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
+from pxr import Sdf, UsdGeom, UsdSkel, Vt
 
-from facerig_usd.capture.manifest import UNITS_TO_MM, Session, read_manifest
+from facerig_usd.actor import CAPTURE, MOCAP, RIG, RIG_JOINT_SITES, RIG_MARKERS, RIG_MESH, set_mesh
+from facerig_usd.capture.manifest import IDENTIFIER, UNITS_TO_MM, ScanEntry, Session, TakeEntry, read_manifest
 from facerig_usd.errors import FaceRigError
-from facerig_usd.stage import create_actor, write_asset_layer, write_layer
+from facerig_usd.files import image_spec, read_image, read_json, regular_file
+from facerig_usd.geometry.mesh import MeshData, read_mesh, triangle_edges, weld_and_clean
+from facerig_usd.progress import Progress, quiet
+from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, write_asset_layer,
+                               write_layer)
 
-__all__ = ["read_mesh", "clean_faces", "triangle_edges", "merge_seams", "weld_and_clean", "set_mesh", "ingest"]
+__all__ = ["ingest", "IngestResult", "check_output_folder"]
 
-
-def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Points, triangles, UVs and per-corner UV indices of an OBJ (polygons fanned) or PLY (trimesh)."""
-    if path.suffix.lower() == ".ply":
-        import trimesh
-
-        mesh = trimesh.load(path, process=False, force="mesh")
-        uv = getattr(mesh.visual, "uv", None)
-        return np.asarray(mesh.vertices), np.asarray(mesh.faces), uv, None if uv is None else np.asarray(mesh.faces)
-    if path.suffix.lower() != ".obj":
-        raise FaceRigError(f"{path}: scan meshes must be OBJ or PLY")
-    vertices, uvs, faces, uv_faces = [], [], [], []
-    with open(path) as handle:
-        for line in handle:
-            tag = line[:2]
-            if tag == "v ":
-                vertices.append(line.split()[1:4])
-            elif tag == "vt":
-                uvs.append(line.split()[1:3])
-            elif tag == "f ":
-                corners = [c.split("/") for c in line.split()[1:]]
-                v = [int(c[0]) - 1 for c in corners]
-                t = [int(c[1]) - 1 if len(c) > 1 and c[1] else -1 for c in corners]
-                for k in range(1, len(v) - 1):
-                    faces.append((v[0], v[k], v[k + 1]))
-                    uv_faces.append((t[0], t[k], t[k + 1]))
-    points = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    tris = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    uv = np.asarray(uvs, dtype=np.float64).reshape(-1, 2) if uvs else None
-    uv_index = np.asarray(uv_faces, dtype=np.int64).reshape(-1, 3) if uv is not None else None
-    if uv_index is not None and (uv_index < 0).any():
-        uv, uv_index = None, None
-    return points, tris, uv, uv_index
+_NAME = re.compile(IDENTIFIER)
 
 
-def clean_faces(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Indices of the faces to keep: no repeated vertex, non-zero area, no duplicate of an earlier face."""
-    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
-    a, b, c = points[faces[:, 0]], points[faces[:, 1]], points[faces[:, 2]]
-    keep &= np.linalg.norm(np.cross(b - a, c - a), axis=1) > 1e-12
-    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
-    unique = np.zeros(len(faces), bool); unique[first] = True
-    return np.flatnonzero(keep & unique)
+@dataclass
+class _Rig:
+    mesh: MeshData
+    markers: dict[str, int]
+    joints: dict[str, int]
+    regions: dict[str, np.ndarray] | None
 
 
-def triangle_edges(faces: np.ndarray) -> np.ndarray:
-    """(3F, 2) the three edges of every triangle, each once per triangle that has it."""
-    return np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+@dataclass
+class _Take:
+    entry: TakeEntry
+    names: list[str]
+    points: np.ndarray      # (frames, markers, 3) mm, NaN where occluded
+    fps: float
 
 
-def merge_seams(points: np.ndarray, faces: np.ndarray, tolerance: float = 0.1
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """Weld the vertices that an exporter split at UV seams, so the mesh is one connected surface: vertices
-    closer than ``tolerance`` times the median edge length become one, at their mean. Copies are not always
-    bit-identical (a float path of their own, or, in sessions made before the generator kept them together,
-    each side's normal moved them a few hundredths of an edge apart, where the next vertex is a third of an
-    edge or more away). An exact match left a crack along every chart seam of those scans, where the nearest
-    vertex's fan misses the closest point by up to 1.7 mm (``benchmarks/bench_projection.py --no-weld``)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+@dataclass
+class IngestResult:
+    """What ``ingest`` wrote: the root layer, each ingested scan's statistics, and the problems of those
+    that were left out."""
 
-    if len(faces) == 0:
-        return points, faces
-    edges = triangle_edges(faces)
-    radius = tolerance * float(np.median(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)))
-    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray") if radius > 0 else np.zeros((0, 2), int)
-    n = len(points)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    count, group = connected_components(graph, directed=False)
-    welded = np.zeros((count, points.shape[1]))
-    np.add.at(welded, group, points)
-    welded /= np.bincount(group, minlength=count)[:, None]
-    return welded, group[faces]
+    root: Path
+    scans: dict[str, dict]
+    takes: dict[str, dict]
+    problems: list[str]
+
+    def as_dict(self) -> dict:
+        return {"actor": str(self.root), "scans": self.scans, "takes": self.takes, "problems": self.problems}
 
 
-def weld_and_clean(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A scan's surface as ingest stores it: the seams welded (:func:`merge_seams`), then the faces
-    :func:`clean_faces` keeps (after the weld: it may join the corners of a sliver too). Returns the points,
-    the kept faces and their indices into ``faces``."""
-    points, faces = merge_seams(points, faces)
-    keep = clean_faces(points, faces)
-    return points, faces[keep], keep
+def check_output_folder(actor_dir: Path, overwrite: bool) -> None:
+    """An actor may be written into a new or empty folder, over an actor (with ``overwrite``), or over what a
+    killed ingest left (its lock file, with ``overwrite``); never into another non-empty folder."""
+    if actor_dir.exists() and not actor_dir.is_dir():
+        raise FaceRigError(f"{actor_dir}: exists and is not a folder")
+    if not actor_dir.exists() or not any(actor_dir.iterdir()):
+        return
+    if is_actor(actor_dir):
+        if not overwrite:
+            raise FaceRigError(f"{actor_dir / ROOT_LAYER}: an actor already exists here (pass --overwrite to "
+                               "replace its ingest and rig layers)")
+        return
+    if (actor_dir / LOCK_FILE).exists():
+        if not overwrite:
+            raise FaceRigError(f"{actor_dir}: an ingest that did not finish left files here; pass --overwrite "
+                               "to replace them")
+        return
+    raise FaceRigError(f"{actor_dir}: the folder is not empty and holds no actor; refusing to write into it "
+                       "(give a new or empty folder)")
 
 
-def set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None,
-             counts: np.ndarray | None = None) -> None:
-    """Author a polygon mesh: points, topology (triangles, or ``counts`` per face with flat ``faces``),
-    extent, no subdivision, and a face-varying ``st`` primvar when UVs are given."""
-    mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
-    counts = np.full(len(faces), 3, np.int32) if counts is None else np.asarray(counts, np.int32)
-    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(counts))
-    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(np.asarray(faces).astype(np.int32).ravel()))
-    mesh.GetSubdivisionSchemeAttr().Set(UsdGeom.Tokens.none)
-    lo, hi = points.min(0), points.max(0)
-    mesh.GetExtentAttr().Set([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])
-    if uv is not None:
-        primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                                            UsdGeom.Tokens.faceVarying)
-        primvar.Set(Vt.Vec2fArray.FromNumpy(uv.astype(np.float32)))
-        primvar.SetIndices(Vt.IntArray.FromNumpy(uv_index.astype(np.int32).ravel()))
+def _read_sites(path: Path, what: str, vertex_count: int, allow_empty: bool = False) -> dict[str, int]:
+    sites = read_json(path, what)
+    if not isinstance(sites, dict) or not (sites or allow_empty):
+        raise FaceRigError(f"{path}: {what} must be a JSON object of name -> base-mesh vertex index")
+    for name, vertex in sites.items():
+        if not _NAME.match(name):
+            raise FaceRigError(f"{path}: {what} name {name!r} must be a plain identifier (letters, digits, _)")
+        if isinstance(vertex, bool) or not isinstance(vertex, int):
+            raise FaceRigError(f"{path}: {what} '{name}' must be a vertex index (an integer), not {vertex!r}")
+        if not 0 <= vertex < vertex_count:
+            raise FaceRigError(f"{path}: {what} '{name}' names vertex {vertex}, outside the base mesh's "
+                               f"{vertex_count} vertices")
+    return sites
+
+
+def _read_regions(path: Path, vertex_count: int) -> dict[str, np.ndarray]:
+    import zipfile
+
+    regular_file(path, "rig.regions")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = sorted({"names", "weights"} - set(data.files))
+            if missing:
+                raise FaceRigError(f"{path}: regions file lacks {' and '.join(missing)} (it needs 'names' (R,) "
+                                   "and 'weights' (V, R))")
+            names, weights = [str(n) for n in np.atleast_1d(data["names"])], np.asarray(data["weights"])
+    except FaceRigError:
+        raise
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise FaceRigError(f"{path}: not a readable .npz regions file ({exc})") from None
+    if weights.shape != (vertex_count, len(names)) or not np.issubdtype(weights.dtype, np.number):
+        raise FaceRigError(f"{path}: weights are {weights.shape} {weights.dtype}, expected ({vertex_count}, "
+                           f"{len(names)}) numbers")
+    bad = [n for n in names if not _NAME.match(n)]
+    if bad or len(set(names)) != len(names):
+        raise FaceRigError(f"{path}: region names must be unique plain identifiers ({bad or names})")
+    weights = weights.astype(np.float64)
+    if not np.isfinite(weights).all():
+        vertex = int(np.flatnonzero(~np.isfinite(weights).all(1))[0])
+        raise FaceRigError(f"{path}: region weight of vertex {vertex} is NaN or infinite")
+    if weights.min() < -1e-3 or weights.max() > 1 + 1e-3:
+        raise FaceRigError(f"{path}: region weights must lie in [0, 1] (found {weights.min():.4g} to "
+                           f"{weights.max():.4g})")
+    if np.abs(weights.sum(1) - 1).max() > 1e-3:
+        vertex = int(np.argmax(np.abs(weights.sum(1) - 1)))
+        raise FaceRigError(f"{path}: region weights do not sum to one at every vertex (vertex {vertex}: "
+                           f"{weights[vertex].sum():.4g})")
+    return dict(zip(names, weights.T))
+
+
+def _read_rig(session: Session, scale: float) -> _Rig:
+    mesh = read_mesh(session.rig_mesh)
+    if len(mesh.triangles) == 0:
+        raise FaceRigError(f"{session.rig_mesh}: the base mesh has no faces")
+    mesh = mesh._replace(points=mesh.points * scale)
+    markers = _read_sites(session.rig_markers, "marker site", len(mesh.points))
+    unknown = sorted(set(session.rigid_markers) - set(markers))
+    if unknown:
+        raise FaceRigError(f"{session.path}: rig.rigid_markers names {', '.join(unknown)}, which are not marker "
+                           f"sites of {session.rig_markers.name}")
+    joints = _read_sites(session.rig_joints, "joint site", len(mesh.points), allow_empty=True) if session.rig_joints else {}
+    shared = sorted(set(joints) & set(markers))
+    if shared:
+        raise FaceRigError(f"{session.rig_joints}: joint sites {', '.join(shared)} have the names of marker sites")
+    regions = _read_regions(session.rig_regions, len(mesh.points)) if session.rig_regions else None
+    return _Rig(mesh, markers, joints, regions)
+
+
+def _c3d_declared_frames(path: Path) -> tuple[int, int] | None:
+    """(frames, bytes the point and analog data need) from a little-endian (Intel) C3D header, or None when
+    the header is of another processor type. ezc3d reads what a truncated file holds without a word."""
+    with open(path, "rb") as handle:
+        header = handle.read(512)
+        if len(header) < 512:
+            return None
+        handle.seek(512)
+        parameters = handle.read(4)
+    if len(parameters) < 4 or parameters[3] != 84:   # 84: Intel
+        return None
+    points, analog, first, last = struct.unpack_from("<HHHH", header, 2)
+    scale, = struct.unpack_from("<f", header, 12)
+    data_start, = struct.unpack_from("<H", header, 16)
+    frames = last - first + 1
+    size = 4 if scale < 0 else 2
+    return frames, (data_start - 1) * 512 + frames * (points * 4 + analog) * size
+
+
+def _read_take(take: TakeEntry, rig_markers: dict[str, int], scale: float) -> _Take:
+    import ezc3d
+
+    path = regular_file(take.c3d, f"take '{take.name}'")
+    try:
+        c3d = ezc3d.c3d(str(path))
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise FaceRigError(f"{path}: take '{take.name}' is not a readable C3D file ({exc})") from None
+    point = c3d["parameters"]["POINT"]
+    names: list[str] = []
+    block = 1
+    while True:  # LABELS, LABELS2, LABELS3, ...: 255 labels a block
+        key = "LABELS" if block == 1 else f"LABELS{block}"
+        if key not in point:
+            break
+        names += [str(n).strip() for n in point[key]["value"]]
+        block += 1
+    data = np.asarray(c3d["data"]["points"], dtype=np.float64)
+    count = data.shape[1]
+    names = names[:count]
+    if len(names) < count:
+        raise FaceRigError(f"{path}: take '{take.name}' has {count} points but only {len(names)} labels")
+    declared = _c3d_declared_frames(path)
+    if declared is not None and (data.shape[2] < declared[0] or path.stat().st_size < declared[1]):
+        raise FaceRigError(f"{path}: take '{take.name}' is truncated: its header declares {declared[0]} frames, "
+                           f"the file holds {data.shape[2]} whole")
+    if data.shape[2] == 0:
+        raise FaceRigError(f"{path}: take '{take.name}' has no frames")
+    rate = float(point["RATE"]["value"][0]) if "RATE" in point and len(point["RATE"]["value"]) else 0.0
+    if take.fps is not None and rate > 0 and abs(take.fps - rate) > 1e-3 * rate:
+        raise FaceRigError(f"{path}: take '{take.name}' is recorded at {rate:g} frames/s but the manifest says "
+                           f"{take.fps:g}")
+    fps = take.fps if take.fps is not None else rate
+    if not fps > 0:
+        raise FaceRigError(f"{path}: take '{take.name}' states no frame rate; give takes[].fps in the manifest")
+    known = [n for n in names if n in rig_markers]
+    if not known:
+        raise FaceRigError(f"{path}: take '{take.name}' shares no marker with the rig (its labels: "
+                           f"{', '.join(names[:5])}{', ...' if len(names) > 5 else ''})")
+    positions = data[:3].transpose(2, 1, 0) * scale        # (frames, markers, 3)
+    if "meta_points" in c3d["data"]:
+        residual = np.asarray(c3d["data"]["meta_points"]["residuals"])[0].T  # (frames, markers)
+        positions[residual < 0] = np.nan   # the C3D convention for an occluded sample
+    positions[~np.isfinite(positions).all(-1)] = np.nan
+    return _Take(take, names, positions, fps)
 
 
 def _relative(from_dir: Path, target: Path) -> str:
     return os.path.relpath(target, from_dir).replace(os.sep, "/")
 
 
+def _check_texture(scan: ScanEntry, where: str) -> None:
+    """A texture's header within the caps; a float image (EXR, float TIFF) decoded and checked for NaN."""
+    import OpenImageIO as oiio
+
+    image_spec(scan.texture, f"texture of {where}")
+    reader = oiio.ImageInput.open(str(scan.texture))
+    floating = reader is not None and reader.spec().format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+    if reader is not None:
+        reader.close()
+    if floating:
+        read_image(scan.texture, f"texture of {where}")
+
+
+def _prepare_scan(scan: ScanEntry, scale: float) -> tuple[np.ndarray, np.ndarray, MeshData, dict, dict | None]:
+    where = f"scan '{scan.name}' ({scan.mesh})"
+    mesh = read_mesh(scan.mesh)
+    if len(mesh.triangles) == 0:
+        raise FaceRigError(f"{where}: mesh is empty")
+    markers = None
+    if scan.markers is not None:
+        given = read_json(scan.markers, f"markers of scan '{scan.name}'")
+        ok = isinstance(given, dict) and given and all(
+            _NAME.match(k) and isinstance(v, list) and len(v) == 3 and
+            all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v) for k, v in given.items())
+        if not ok:
+            raise FaceRigError(f"{scan.markers}: markers of scan '{scan.name}' must be a JSON object of marker "
+                               "name -> [x, y, z]")
+        markers = {k: np.asarray(v, float) * scale for k, v in given.items()}
+    if scan.texture is None and markers is None:
+        raise FaceRigError(f"{where}: has no texture to find its painted dots in and no marker positions; give "
+                           "it a texture or a markers file")
+    if scan.texture is not None:
+        if mesh.uv is None:
+            raise FaceRigError(f"{where}: has a texture but no texture coordinates (vt) to map it")
+        _check_texture(scan, where)
+    count = len(mesh.triangles)
+    points, faces, keep = weld_and_clean(mesh.points * scale, mesh.triangles)
+    if len(faces) == 0:
+        raise FaceRigError(f"{where}: every face is degenerate")
+    uv_index = mesh.uv_index[keep] if mesh.uv_index is not None else None
+    edges = triangle_edges(faces)
+    stats = {"triangleCount": len(faces), "vertexCount": len(points),
+             "meanEdgeLength": float(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1).mean()),
+             "removedFaceCount": count - len(keep)}
+    return points, faces, mesh._replace(uv_index=uv_index), stats, markers
+
+
+def _write_scan_payload(actor_dir: Path, scan: ScanEntry, prepared) -> dict:
+    points, faces, mesh, stats, markers = prepared
+    with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
+        geom = UsdGeom.Mesh.Define(stage, "/Scan")
+        stage.SetDefaultPrim(geom.GetPrim())
+        set_mesh(geom, points, faces, mesh.uv, mesh.uv_index)
+        if markers is not None:
+            locators = stage.DefinePrim("/Scan/Locators", "FaceRigLocatorSet")
+            locators.GetAttribute("names").Set(list(markers))
+            locators.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(
+                np.asarray(list(markers.values())).astype(np.float32)))
+            locators.GetAttribute("source").Set("manifest")
+    return stats
+
+
 def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool = False,
-           progress: Callable[[str], None] | None = None) -> list[str]:
-    """Ingest a session; returns the problems of scans that could not be ingested (the others are)."""
-    session = read_manifest(session_path)
-    actor_dir = Path(actor_dir)
-    say = progress or (lambda message: None)
+           allow_outside: bool = False, progress: Progress | None = None) -> IngestResult:
+    """Ingest a session into ``actor_dir``; returns what was written and the problems of the scans left out.
+    Raises FaceRigError, having written nothing, for a bad manifest, rig, take or neutral scan."""
+    progress = progress or quiet()
+    session = read_manifest(session_path, allow_outside=allow_outside)
+    actor_dir = Path(actor_dir).resolve()
+    check_output_folder(actor_dir, overwrite)
     scale = UNITS_TO_MM[session.units]
-    create_actor(actor_dir, session.actor, meters_per_unit=0.001, capture_units=session.units,
-                 camera_count=session.cameras, camera_resolution=session.resolution, overwrite=overwrite)
-    _write_rig(session, actor_dir, scale)
-    problems, ingested = [], []
-    for scan in session.scans:
-        say(f"scan {scan.name}")
-        try:
-            ingested.append(_write_scan(session, scan, actor_dir, scale))
-        except FaceRigError as exc:
-            problems.append(str(exc))
+    rig = _read_rig(session, scale)
+    takes = [_read_take(take, rig.markers, scale) for take in session.takes]
+    problems: list[str] = []
+    ingested: list[tuple[ScanEntry, dict]] = []
+    scans = sorted(session.scans, key=lambda s: not s.neutral)   # the neutral first: without it, nothing
+    fresh = not actor_dir.exists() or not any(actor_dir.iterdir())
+    try:
+        with actor_lock(actor_dir):
+            for scan in scans:
+                progress.item(scan.name, 2, "read and check")
+                try:
+                    prepared = _prepare_scan(scan, scale)
+                    progress.step(scan.name, "write")
+                    ingested.append((scan, _write_scan_payload(actor_dir, scan, prepared)))
+                    progress.finish(scan.name, f"{ingested[-1][1]['triangleCount']:,} triangles")
+                except FaceRigError as exc:
+                    if scan.neutral:
+                        raise FaceRigError(f"{exc} (the neutral: nothing was ingested)") from None
+                    problems.append(str(exc))
+                    progress.finish(scan.name, "left out")
+            create_actor(actor_dir, session.actor, meters_per_unit=0.001, capture_units=session.units,
+                         camera_count=session.cameras, camera_resolution=session.resolution, overwrite=True,
+                         manifest=session.path)
+            _write_rig_layer(actor_dir, session, rig, scale)
+            _write_ingest_layer(actor_dir, session, ingested, takes)
+    except FaceRigError:
+        if fresh and actor_dir.exists() and not is_actor(actor_dir):
+            for child in actor_dir.iterdir():   # the folder was empty: a refused ingest leaves it so
+                shutil.rmtree(child) if child.is_dir() else child.unlink()
+        raise
+    return IngestResult(actor_dir / ROOT_LAYER, {scan.name: stats for scan, stats in ingested},
+                        {t.entry.name: {"frames": int(len(t.points)), "fps": t.fps, "markers": len(t.names)}
+                         for t in takes}, problems)
+
+
+def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float) -> None:
+    points = rig.mesh.points
+    with write_layer(actor_dir, "rig", parameters={"mesh": str(session.rig_mesh)}) as stage:
+        UsdSkel.Root.Define(stage, RIG)
+        mesh = UsdGeom.Mesh.Define(stage, RIG_MESH)
+        set_mesh(mesh, points, rig.mesh.triangles, rig.mesh.uv, rig.mesh.uv_index)
+        prim = mesh.GetPrim()
+        for name, weight in (rig.regions or {}).items():
+            prim.ApplyAPI("FaceRigRegionAPI", name)
+            prim.GetAttribute(f"faceRegion:{name}:vertexWeights").Set(Vt.FloatArray.FromNumpy(
+                weight.astype(np.float32)))
+        locators = stage.DefinePrim(RIG_MARKERS, "FaceRigLocatorSet")
+        ids = np.asarray(list(rig.markers.values()), np.int64)
+        locators.GetAttribute("names").Set(list(rig.markers))
+        locators.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(points[ids].astype(np.float32)))
+        locators.GetAttribute("vertexIndices").Set(Vt.IntArray.FromNumpy(ids.astype(np.int32)))
+        locators.GetAttribute("source").Set("rig")
+        locators.GetAttribute("rigidNames").Set(session.rigid_markers)
+        if session.dot_radius is not None:
+            locators.GetAttribute("dotRadius").Set(float(session.dot_radius * scale))
+        if rig.joints:
+            extra = stage.DefinePrim(RIG_JOINT_SITES, "FaceRigLocatorSet")
+            ids = np.asarray(list(rig.joints.values()), dtype=np.int64)
+            extra.GetAttribute("names").Set(list(rig.joints))
+            extra.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(points[ids].astype(np.float32)))
+            extra.GetAttribute("vertexIndices").Set(Vt.IntArray.FromNumpy(ids.astype(np.int32)))
+            extra.GetAttribute("source").Set("rig")
+
+
+def _write_ingest_layer(actor_dir: Path, session: Session, ingested: list[tuple[ScanEntry, dict]],
+                        takes: list[_Take]) -> None:
     with write_layer(actor_dir, "ingest", parameters={"session": str(session.path)}) as stage:
-        UsdGeom.Scope.Define(stage, "/Actor/Capture")
+        UsdGeom.Scope.Define(stage, CAPTURE)
         layers_dir = actor_dir / "layers"
         for scan, stats in ingested:
-            prim = UsdGeom.Mesh.Define(stage, f"/Actor/Capture/{scan.name}").GetPrim()
+            prim = UsdGeom.Mesh.Define(stage, f"{CAPTURE}/{scan.name}").GetPrim()
             prim.GetPayloads().AddPayload(f"../scans/{scan.name}.usdc")
             prim.ApplyAPI("FaceRigScanAPI")
             prim.GetAttribute("faceRig:scan:expression").Set(scan.expression)
@@ -156,101 +375,16 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
                     Sdf.AssetPath(_relative(layers_dir, scan.texture)))
             for key, value in stats.items():
                 prim.GetAttribute(f"faceRig:scan:{key}").Set(value)
-        _write_takes(stage, session, scale)
-    return problems
-
-
-def _write_rig(session: Session, actor_dir: Path, scale: float) -> None:
-    points, faces, uv, uv_index = read_mesh(session.rig_mesh)
-    points = points * scale
-    markers = json.loads(session.rig_markers.read_text())
-    if any(not 0 <= int(v) < len(points) for v in markers.values()):
-        raise FaceRigError(f"{session.rig_markers}: a marker site names a vertex outside the base mesh's "
-                           f"{len(points)} vertices")
-    regions = None
-    if session.rig_regions is not None:
-        with np.load(session.rig_regions, allow_pickle=False) as data:
-            names, weights = [str(n) for n in data["names"]], data["weights"]
-        if weights.shape != (len(points), len(names)):
-            raise FaceRigError(f"{session.rig_regions}: weights are {weights.shape}, expected "
-                               f"({len(points)}, {len(names)})")
-        if np.abs(weights.sum(1) - 1).max() > 1e-3:
-            raise FaceRigError(f"{session.rig_regions}: region weights do not sum to one at every vertex")
-        regions = dict(zip(names, weights.T))
-    with write_layer(actor_dir, "rig", parameters={"mesh": str(session.rig_mesh)}) as stage:
-        UsdSkel.Root.Define(stage, "/Actor/Rig")
-        mesh = UsdGeom.Mesh.Define(stage, "/Actor/Rig/Head")
-        set_mesh(mesh, points, faces, uv, uv_index)
-        prim = mesh.GetPrim()
-        for name, weight in (regions or {}).items():
-            prim.ApplyAPI("FaceRigRegionAPI", name)
-            prim.GetAttribute(f"faceRegion:{name}:vertexWeights").Set(Vt.FloatArray.FromNumpy(
-                weight.astype(np.float32)))
-        locators = stage.DefinePrim("/Actor/Rig/Markers", "FaceRigLocatorSet")
-        ids = np.asarray([int(v) for v in markers.values()])
-        locators.GetAttribute("names").Set(list(markers))
-        locators.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(points[ids].astype(np.float32)))
-        locators.GetAttribute("vertexIndices").Set(Vt.IntArray.FromNumpy(ids.astype(np.int32)))
-        locators.GetAttribute("source").Set("rig")
-        unknown = sorted(set(session.rigid_markers) - set(markers))
-        if unknown:
-            raise FaceRigError(f"{session.path}: rig.rigid_markers names {unknown}, which are not marker sites")
-        locators.GetAttribute("rigidNames").Set(session.rigid_markers)
-        if session.rig_joints is not None:
-            joints = json.loads(session.rig_joints.read_text())
-            if any(not 0 <= int(v) < len(points) for v in joints.values()):
-                raise FaceRigError(f"{session.rig_joints}: a joint site names a vertex outside the base mesh")
-            extra = stage.DefinePrim("/Actor/Rig/JointSites", "FaceRigLocatorSet")
-            ids = np.asarray([int(v) for v in joints.values()], dtype=np.int64).reshape(-1)
-            extra.GetAttribute("names").Set(list(joints))
-            extra.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(points[ids].astype(np.float32).reshape(-1, 3)))
-            extra.GetAttribute("vertexIndices").Set(Vt.IntArray.FromNumpy(ids.astype(np.int32)))
-            extra.GetAttribute("source").Set("rig")
-
-
-def _write_scan(session: Session, scan, actor_dir: Path, scale: float):
-    where = f"scan '{scan.name}' ({scan.mesh})"
-    if scan.texture is None:
-        raise FaceRigError(f"{where}: has no texture")
-    points, faces, uv, uv_index = read_mesh(scan.mesh)
-    if len(faces) == 0:
-        raise FaceRigError(f"{where}: mesh is empty")
-    count = len(faces)
-    points, faces, keep = weld_and_clean(points * scale, faces)
-    removed = count - len(keep)
-    uv_index = uv_index[keep] if uv_index is not None else None
-    edges = triangle_edges(faces)
-    mean_edge = float(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1).mean())
-    with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
-        mesh = UsdGeom.Mesh.Define(stage, "/Scan")
-        stage.SetDefaultPrim(mesh.GetPrim())
-        set_mesh(mesh, points, faces, uv, uv_index)
-        if scan.markers is not None:
-            given = json.loads(scan.markers.read_text())
-            locators = stage.DefinePrim("/Scan/Locators", "FaceRigLocatorSet")
-            locators.GetAttribute("names").Set(list(given))
-            locators.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(
-                (np.asarray(list(given.values()), float) * scale).astype(np.float32)))
-            locators.GetAttribute("source").Set("manifest")
-    return scan, {"triangleCount": len(faces), "vertexCount": len(points), "meanEdgeLength": mean_edge,
-                  "removedFaceCount": removed}
-
-
-def _write_takes(stage, session: Session, scale: float) -> None:
-    import ezc3d
-
-    if not session.takes:
-        return
-    UsdGeom.Scope.Define(stage, "/Actor/Mocap")
-    for take in session.takes:
-        c3d = ezc3d.c3d(str(take.c3d))
-        names = list(c3d["parameters"]["POINT"]["LABELS"]["value"])
-        points = np.asarray(c3d["data"]["points"])[:3].transpose(2, 1, 0) * scale   # (frames, markers, 3)
-        prim = stage.DefinePrim(f"/Actor/Mocap/{take.name}", "FaceRigLocatorSet")
-        prim.GetAttribute("names").Set(names)
-        prim.GetAttribute("source").Set("manifest")
-        positions, confidence = prim.GetAttribute("positions"), prim.GetAttribute("confidence")
-        for frame, frame_points in enumerate(points):
-            seen = np.isfinite(frame_points).all(1)
-            positions.Set(Vt.Vec3fArray.FromNumpy(np.nan_to_num(frame_points).astype(np.float32)), frame)
-            confidence.Set(Vt.FloatArray.FromNumpy(seen.astype(np.float32)), frame)
+        if takes:
+            UsdGeom.Scope.Define(stage, MOCAP)
+        for take in takes:
+            prim = stage.DefinePrim(f"{MOCAP}/{take.entry.name}", "FaceRigLocatorSet")
+            prim.GetAttribute("names").Set(take.names)
+            prim.GetAttribute("source").Set("manifest")
+            prim.CreateAttribute("faceRig:take:framesPerSecond", Sdf.ValueTypeNames.Double, True,
+                                 Sdf.VariabilityUniform).Set(float(take.fps))
+            positions, confidence = prim.GetAttribute("positions"), prim.GetAttribute("confidence")
+            for frame, frame_points in enumerate(take.points):
+                seen = np.isfinite(frame_points).all(1)
+                positions.Set(Vt.Vec3fArray.FromNumpy(np.nan_to_num(frame_points).astype(np.float32)), frame)
+                confidence.Set(Vt.FloatArray.FromNumpy(seen.astype(np.float32)), frame)

@@ -1,16 +1,74 @@
-"""The capture-session manifest (``session.json``, format ``facerig-session`` version 1); see samples/README.md."""
+"""The capture-session manifest (``session.json``, format ``facerig-session`` version 1); see samples/README.md.
+
+The manifest is checked against :data:`SESSION_SCHEMA` (JSON Schema, draft 2020-12) with ``jsonschema``, so a
+wrong type or range is reported with the field's path (``scans[2].facs``); then every file it names must be a
+regular file inside the session folder (``../``, absolute paths and symlinks that leave it are refused unless
+``allow_outside``).
+"""
 from __future__ import annotations
 
-import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from facerig_usd.errors import FaceRigError
+from facerig_usd.files import read_json, regular_file
 
-__all__ = ["Session", "ScanEntry", "TakeEntry", "read_manifest", "MANIFEST_VERSION", "UNITS_TO_MM"]
+__all__ = ["Session", "ScanEntry", "TakeEntry", "read_manifest", "MANIFEST_VERSION", "UNITS_TO_MM",
+           "SESSION_SCHEMA", "IDENTIFIER"]
 
 MANIFEST_VERSION = 1
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+IDENTIFIER = "^[A-Za-z_][A-Za-z0-9_]*$"
+
+_path = {"type": "string", "minLength": 1}
+_name = {"type": "string", "pattern": IDENTIFIER}
+SESSION_SCHEMA: dict = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "type": "object",
+    "required": ["format", "version", "rig", "scans"],
+    "properties": {
+        "format": {"const": "facerig-session"},
+        "version": {"type": "integer"},
+        "actor": {"type": "string"},
+        "units": {"enum": list(UNITS_TO_MM)},
+        "capture": {
+            "type": "object", "additionalProperties": False,
+            "properties": {
+                "cameras": {"type": "integer", "minimum": 0},
+                "resolution": {"type": "array", "items": {"type": "integer", "minimum": 1},
+                               "minItems": 2, "maxItems": 2},
+            },
+        },
+        "rig": {
+            "type": "object", "additionalProperties": False, "required": ["mesh", "markers"],
+            "properties": {
+                "mesh": _path, "markers": _path, "regions": _path, "joints": _path,
+                "rigid_markers": {"type": "array", "items": _name, "uniqueItems": True},
+                "dot_radius": {"type": "number", "exclusiveMinimum": 0},
+            },
+        },
+        "scans": {
+            "type": "array", "minItems": 1,
+            "items": {
+                "type": "object", "additionalProperties": False, "required": ["name", "mesh"],
+                "properties": {
+                    "name": _name, "mesh": _path, "texture": _path, "markers": _path,
+                    "expression": {"type": "string"},
+                    "facs": {"type": "array", "items": {"type": "string", "minLength": 1}},
+                    "neutral": {"type": "boolean"},
+                },
+            },
+        },
+        "takes": {
+            "type": "array",
+            "items": {
+                "type": "object", "additionalProperties": False, "required": ["name", "c3d"],
+                "properties": {"name": _name, "c3d": _path, "fps": {"type": "number", "exclusiveMinimum": 0}},
+            },
+        },
+    },
+}
 
 
 @dataclass
@@ -28,7 +86,7 @@ class ScanEntry:
 class TakeEntry:
     name: str
     c3d: Path
-    fps: float
+    fps: float | None   # None: the C3D's own rate
 
 
 @dataclass
@@ -43,68 +101,94 @@ class Session:
     rig_regions: Path | None
     rig_joints: Path | None
     rigid_markers: list[str]
-    dot_radius: float
+    dot_radius: float | None   # manifest units; None: not given
     scans: list[ScanEntry]
     takes: list[TakeEntry]
 
 
-def _file(root: Path, manifest: Path, where: str, value, required: bool = True) -> Path | None:
-    if value is None and not required:
+def _where(error) -> str:
+    parts = []
+    for part in error.absolute_path:
+        parts.append(f"[{part}]" if isinstance(part, int) else (f".{part}" if parts else str(part)))
+    return "".join(parts) or "the manifest"
+
+
+def _schema_error(path: Path, data) -> None:
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(SESSION_SCHEMA)
+    error = jsonschema.exceptions.best_match(validator.iter_errors(data))
+    if error is None:
+        return
+    where = _where(error)
+    if error.validator == "additionalProperties":
+        message = error.message.replace("Additional properties are not allowed", "unknown field(s)")
+    elif error.validator == "pattern":
+        message = f"{error.instance!r} must be a plain identifier (letters, digits, _; not starting with a digit)"
+    elif error.validator == "const":
+        message = f"must be {error.validator_value!r}, not {error.instance!r}"
+    else:
+        message = error.message
+    raise FaceRigError(f"{path}: {where}: {message}")
+
+
+def _file(root: Path, manifest: Path, where: str, value: str | None, allow_outside: bool) -> Path | None:
+    if value is None:
         return None
-    if not isinstance(value, str) or not value:
-        raise FaceRigError(f"{manifest}: {where} must be a relative file path")
+    if Path(value).is_absolute() and not allow_outside:
+        raise FaceRigError(f"{manifest}: {where} names the absolute path {value}; paths are relative to the "
+                           "session folder (pass --allow-outside to read files elsewhere)")
     path = (root / value).resolve()
+    if not allow_outside and path != root and root not in path.parents:
+        raise FaceRigError(f"{manifest}: {where} names {value}, which lies outside the session folder {root} "
+                           "(pass --allow-outside to read files elsewhere)")
     if not path.exists():
         raise FaceRigError(f"{manifest}: {where} names {value}, which does not exist")
+    regular_file(path, where)
     return path
 
 
-def read_manifest(path: Path | str) -> Session:
+def read_manifest(path: Path | str, *, allow_outside: bool = False) -> Session:
     """Read and check a session manifest; every error names the manifest and the field."""
-    path = Path(path)
+    path = Path(path).resolve()
     if path.is_dir():
         path = path / "session.json"
     if not path.exists():
         raise FaceRigError(f"{path}: no session manifest here")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise FaceRigError(f"{path}: not valid JSON ({exc})") from None
-    if data.get("format") != "facerig-session":
-        raise FaceRigError(f"{path}: 'format' must be 'facerig-session'")
-    if data.get("version") != MANIFEST_VERSION:
-        raise FaceRigError(f"{path}: manifest version {data.get('version')!r} is not {MANIFEST_VERSION}, the one "
+    data = read_json(path, "session manifest")
+    _schema_error(path, data)
+    if data["version"] != MANIFEST_VERSION:
+        raise FaceRigError(f"{path}: manifest version {data['version']!r} is not {MANIFEST_VERSION}, the one "
                            "this facerig-usd reads")
-    units = data.get("units", "mm")
-    if units not in UNITS_TO_MM:
-        raise FaceRigError(f"{path}: units '{units}' must be one of {', '.join(UNITS_TO_MM)}")
     root = path.parent
-    rig = data.get("rig") or {}
+    rig = data["rig"]
+    files = lambda where, value: _file(root, path, where, value, allow_outside)  # noqa: E731
     scans = []
-    for i, entry in enumerate(data.get("scans") or []):
+    for i, entry in enumerate(data["scans"]):
         where = f"scans[{i}]"
-        name = entry.get("name")
-        if not isinstance(name, str) or not name.isidentifier():
-            raise FaceRigError(f"{path}: {where}.name {name!r} must be a plain identifier (letters, digits, _)")
-        scans.append(ScanEntry(name, _file(root, path, f"{where}.mesh", entry.get("mesh")),
-                               _file(root, path, f"{where}.texture", entry.get("texture"), required=False),
-                               entry.get("expression", name), list(entry.get("facs", [])),
-                               bool(entry.get("neutral", False)),
-                               _file(root, path, f"{where}.markers", entry.get("markers"), required=False)))
-    if not scans:
-        raise FaceRigError(f"{path}: 'scans' lists no scan")
-    if sum(s.neutral for s in scans) != 1:
-        raise FaceRigError(f"{path}: exactly one scan must be marked neutral, "
-                           f"found {sum(s.neutral for s in scans)}")
+        scans.append(ScanEntry(entry["name"], files(f"{where}.mesh", entry["mesh"]),
+                               files(f"{where}.texture", entry.get("texture")),
+                               entry.get("expression", entry["name"]), list(entry.get("facs", [])),
+                               entry.get("neutral", False), files(f"{where}.markers", entry.get("markers"))))
+    neutrals = [s.name for s in scans if s.neutral]
+    if len(neutrals) != 1:
+        raise FaceRigError(f"{path}: exactly one scan must be marked neutral, found {len(neutrals)}"
+                           + (f" ({', '.join(neutrals)})" if neutrals else ""))
     names = [s.name for s in scans]
     if len(set(names)) != len(names):
-        raise FaceRigError(f"{path}: scan names must be unique")
-    takes = [TakeEntry(t.get("name", f"take{i}"), _file(root, path, f"takes[{i}].c3d", t.get("c3d")),
-                       float(t.get("fps", 30.0))) for i, t in enumerate(data.get("takes") or [])]
-    capture = data.get("capture") or {}
-    return Session(path, str(data.get("actor", root.name)), units, int(capture.get("cameras", 0)),
-                   tuple(capture.get("resolution", (0, 0))), _file(root, path, "rig.mesh", rig.get("mesh")),
-                   _file(root, path, "rig.markers", rig.get("markers")),
-                   _file(root, path, "rig.regions", rig.get("regions"), required=False),
-                   _file(root, path, "rig.joints", rig.get("joints"), required=False),
-                   [str(n) for n in rig.get("rigid_markers", [])], float(rig.get("dot_radius", 1.5)), scans, takes)
+        raise FaceRigError(f"{path}: scan name '{next(n for n in names if names.count(n) > 1)}' is used twice")
+    takes = [TakeEntry(t["name"], files(f"takes[{i}].c3d", t["c3d"]), t.get("fps"))
+             for i, t in enumerate(data.get("takes", []))]
+    take_names = [t.name for t in takes]
+    if len(set(take_names)) != len(take_names):
+        raise FaceRigError(f"{path}: take name '{next(n for n in take_names if take_names.count(n) > 1)}' is "
+                           "used twice")
+    capture = data.get("capture", {})
+    dot_radius = rig.get("dot_radius")
+    if dot_radius is not None and not math.isfinite(dot_radius):
+        raise FaceRigError(f"{path}: rig.dot_radius must be a finite number")
+    return Session(path, data.get("actor", root.name), data.get("units", "mm"), capture.get("cameras", 0),
+                   tuple(capture.get("resolution", (0, 0))), files("rig.mesh", rig["mesh"]),
+                   files("rig.markers", rig["markers"]), files("rig.regions", rig.get("regions")),
+                   files("rig.joints", rig.get("joints")), list(rig.get("rigid_markers", [])), dot_radius,
+                   scans, takes)

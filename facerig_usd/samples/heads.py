@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,10 +14,20 @@ import numpy as np
 
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["SourceHead", "REGION_NAMES", "procedural_head", "ict_head", "DEFAULT_ICT_DIR"]
+__all__ = ["SourceHead", "REGION_NAMES", "procedural_head", "ict_head", "ICT_DIR_VARIABLE", "ict_dir_from"]
 
 REGION_NAMES = ("foreheadBrows", "eyes", "nose", "cheekLeft", "cheekRight", "mouthLeft", "mouthRight", "chinNeck")
-DEFAULT_ICT_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ict-facekit"
+ICT_DIR_VARIABLE = "FACERIG_ICT_DIR"
+"""The environment variable naming the ICT-FaceKit folder when no ``--ict-dir`` is given."""
+
+
+def ict_dir_from(ict_dir: Path | str | None) -> Path:
+    """The ICT-FaceKit folder: ``ict_dir``, else ``$FACERIG_ICT_DIR``; a clear error when neither is given."""
+    chosen = ict_dir or os.environ.get(ICT_DIR_VARIABLE)
+    if not chosen:
+        raise FaceRigError(f"the ict source needs the ICT-FaceKit folder: pass --ict-dir or set {ICT_DIR_VARIABLE} "
+                           "(in this project: ../shared/data/ict-facekit)")
+    return Path(chosen)
 
 
 @dataclass
@@ -202,10 +213,10 @@ ICT_FACS = {"smile": ["AU6", "AU12"], "jawOpen": ["AU27"], "browsUp": ["AU1", "A
 
 def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead:
     """The ICT-FaceKit face and head-and-neck region as a base rig (converted from cm to mm)."""
-    ict_dir = Path(ict_dir or DEFAULT_ICT_DIR)
+    ict_dir = ict_dir_from(ict_dir)
     neutral_path = ict_dir / "generic_neutral_mesh.obj.gz"
     if not neutral_path.exists():
-        raise FaceRigError(f"{neutral_path}: ICT-FaceKit neutral not found (pass --ict-dir)")
+        raise FaceRigError(f"{neutral_path}: ICT-FaceKit neutral not found (check --ict-dir or {ICT_DIR_VARIABLE})")
     vertices, uvs, faces, _materials = _read_obj_gz(neutral_path)
     indices = json.loads((ict_dir / "vertex_indices.json").read_text())
     keep = ICT_FACE_HEAD_VERTICES

@@ -10,9 +10,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from facerig_usd.capture.ingest import read_mesh
+from facerig_usd.geometry.mesh import read_mesh
 from facerig_usd.capture.manifest import read_manifest
-from facerig_usd.samples.raster import rasterize
+from facerig_usd.geometry.raster import rasterize
 
 __all__ = ["render_scan", "contact_sheet"]
 

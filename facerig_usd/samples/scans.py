@@ -16,9 +16,8 @@ import trimesh
 import xatlas
 from scipy.spatial import Delaunay, cKDTree
 
-from facerig_usd.maps.projection import UVLocator
 from facerig_usd.samples.heads import SourceHead
-from facerig_usd.samples.raster import interpolate, rasterize, surface_areas, texel_footprint, uv_areas
+from facerig_usd.geometry.raster import UVLocator, interpolate, rasterize, surface_areas, texel_footprint, uv_areas
 
 __all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain",
            "capture_cameras", "seen_by_cameras", "COARSE_FACES"]

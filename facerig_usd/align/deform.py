@@ -21,41 +21,12 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
-from facerig_usd.maps.projection import ScanPoints
+from facerig_usd.geometry.closest import ScanPoints
+from facerig_usd.geometry.laplacian import cotangent_laplacian
+from facerig_usd.geometry.mesh import vertex_normals
 
-__all__ = ["cotangent_laplacian", "RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan",
-           "pull_to_unexplained", "relax_mesh", "Schedule", "AlignResult", "align_mesh", "vertex_normals"]
-
-
-def cotangent_laplacian(points: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
-    """The cotangent Laplacian L (V x V, rows sum to zero), negative cotangents clamped to keep it stable."""
-    n = len(points)
-    rows, cols, weights = [], [], []
-    for k in range(3):
-        i, j, o = triangles[:, k], triangles[:, (k + 1) % 3], triangles[:, (k + 2) % 3]
-        u, v = points[i] - points[o], points[j] - points[o]
-        cot = (u * v).sum(1) / np.maximum(np.linalg.norm(np.cross(u, v), axis=1), 1e-12)
-        w = 0.5 * np.clip(cot, 0.0, 1e3)
-        rows += [i, j]; cols += [j, i]; weights += [w, w]
-    rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
-    adjacency = sp.coo_matrix((weights, (rows, cols)), shape=(n, n)).tocsr()
-    degree = np.asarray(adjacency.sum(axis=1)).ravel()
-    isolated = degree <= 0
-    degree[isolated] = 1.0
-    # normalised rows (a weighted mean of the neighbours minus the vertex): scale-free, like the talk's
-    # "offset of a vertex from the average of its neighbours"
-    # Border vertices (neck cut, mouth and eye openings) keep their one-sided rows: tested on ICT scans, the
-    # 1D border Laplacian or no border rows let the lips and eyelids slide (mean error 0.9 -> 1.3-31 mm).
-    return (sp.diags(1.0 / degree) @ adjacency - sp.diags((~isolated).astype(float))).tocsr()
-
-
-def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    a, b, c = (points[triangles[:, k]] for k in range(3))
-    face = np.cross(b - a, c - a)
-    normals = np.zeros_like(points)
-    for k in range(3):
-        np.add.at(normals, triangles[:, k], face)
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+__all__ = ["RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan",
+           "pull_to_unexplained", "relax_mesh", "Schedule", "AlignResult", "align_mesh"]
 
 
 class RigSolver:

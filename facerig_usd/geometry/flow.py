@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from facerig_usd.maps.projection import UVLocator
+from facerig_usd.geometry.raster import UVLocator
 
 __all__ = ["high_pass", "dense_flow", "flow_targets"]
 

@@ -1,4 +1,4 @@
-"""``facerig regions``: 8 smooth regions from the rig's marker sites, for a rig that has none painted.
+"""Smooth face regions from the rig's marker sites, for a rig that has none painted (the talk's 8 regions).
 
 Marker sites are clustered by k-means (Lloyd's algorithm, farthest-point initialisation, so it is
 deterministic) and every vertex gets a softmax of its squared distance to the cluster centres: a partition of

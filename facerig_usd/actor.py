@@ -1,0 +1,197 @@
+"""What an actor stage holds and where: its prim paths and the read and write helpers every stage tool shares.
+
+:mod:`facerig_usd.stage` is the folder (layers, provenance, atomic writes); this module is the content: the
+rig, the scans, the aligned shapes, as numpy arrays, and the authoring of a mesh.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+from facerig_usd.errors import FaceRigError
+from facerig_usd.files import read_image
+from facerig_usd.geometry.mesh import fan_corners
+from facerig_usd.stage import ACTOR_PRIM
+
+__all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "SKELETON", "CAPTURE", "ALIGNED",
+           "MOCAP", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
+           "read_aligned", "region_instances", "corner_uv", "triangulate", "set_mesh"]
+
+RIG = "/Actor/Rig"
+RIG_MESH = "/Actor/Rig/Head"
+RIG_MARKERS = "/Actor/Rig/Markers"
+RIG_JOINT_SITES = "/Actor/Rig/JointSites"
+SKELETON = "/Actor/Rig/Skeleton"
+CAPTURE = "/Actor/Capture"
+ALIGNED = "/Actor/Aligned"
+MOCAP = "/Actor/Mocap"
+
+
+@dataclass
+class RigData:
+    """The base mesh as ingest wrote it, its marker and joint sites."""
+
+    points: np.ndarray
+    triangles: np.ndarray
+    counts: np.ndarray
+    indices: np.ndarray
+    site_names: list[str]
+    sites: np.ndarray
+    rigid: np.ndarray
+    joint_names: list[str]
+    joint_vertices: np.ndarray
+    corner_uv: np.ndarray | None = None     # (T, 3, 2) rig UVs of the triangles' corners
+    dot_radius: float | None = None         # the painted dots' radius from the manifest, stage units
+
+
+@dataclass
+class ScanData:
+    """A cleaned scan in its own frame, as ingest wrote it (stage units)."""
+
+    name: str
+    points: np.ndarray
+    triangles: np.ndarray
+    corner_uv: np.ndarray | None = None     # (F, 3, 2) atlas coordinates
+    texture: np.ndarray | None = None       # (H, W, 3) float
+    given_names: list[str] | None = None    # locators from the manifest, if any
+    given_positions: np.ndarray | None = None
+
+
+def triangulate(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """(T, 3) vertex indices of the triangles that fan each polygon."""
+    return np.asarray(indices)[fan_corners(counts)]
+
+
+def corner_uv(prim: Usd.Prim, counts: np.ndarray, indices: np.ndarray, what: str) -> np.ndarray | None:
+    """(T, 3, 2) UVs of the fanned triangles' corners from the ``st`` primvar (face-varying or per vertex)."""
+    primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
+    if not primvar or not primvar.HasValue():
+        return None
+    uv = np.asarray(primvar.Get(), dtype=np.float64)
+    index = np.asarray(primvar.GetIndices()) if primvar.IsIndexed() else np.arange(len(uv))
+    interpolation = primvar.GetInterpolation()
+    if interpolation == UsdGeom.Tokens.faceVarying:
+        expected, per = len(indices), "face-vertices"
+    elif interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
+        expected, per = int(indices.max()) + 1 if len(indices) else 0, "vertices"
+    else:
+        return None
+    if len(index) < expected or (len(index) and (index.max() >= len(uv) or index.min() < 0)):
+        raise FaceRigError(f"{what}: primvars:st has {len(index)} {interpolation} values for {expected} {per}"
+                           + (" or indexes past its values" if len(index) >= expected else ""))
+    positions = fan_corners(counts)
+    return uv[index[positions if per == "face-vertices" else indices[positions]]]
+
+
+def _mesh_arrays(prim: Usd.Prim, what: str, points=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    geom = UsdGeom.Mesh(prim)
+    points = geom.GetPointsAttr().Get() if points is None else points
+    if points is None or len(points) == 0:
+        raise FaceRigError(f"{what}: mesh is empty")
+    points = np.asarray(points, dtype=np.float64)
+    counts = np.asarray(geom.GetFaceVertexCountsAttr().Get() or [], np.int64)
+    indices = np.asarray(geom.GetFaceVertexIndicesAttr().Get() or [], np.int64)
+    if counts.sum() != len(indices) or (len(indices) and (indices.min() < 0 or indices.max() >= len(points))):
+        raise FaceRigError(f"{what}: faceVertexCounts and faceVertexIndices do not describe faces of its "
+                           f"{len(points)} points")
+    if not np.isfinite(points).all():
+        raise FaceRigError(f"{what}: point {int(np.flatnonzero(~np.isfinite(points).all(1))[0])} is NaN or "
+                           "infinite")
+    return points, counts, indices
+
+
+def read_rig(stage: Usd.Stage) -> RigData:
+    """The base mesh as ingest made it (not the aligned neutral the shapes layer puts on the same prim), its
+    marker sites (which of them rigid) and joint sites."""
+    where = stage.GetRootLayer().identifier
+    mesh = stage.GetPrimAtPath(RIG_MESH)
+    if not mesh or not mesh.IsA(UsdGeom.Mesh):
+        raise FaceRigError(f"{where}: no rig mesh at {RIG_MESH} (run facerig ingest)")
+    geom = UsdGeom.Mesh(mesh)
+    # the shapes layer (stronger) puts the aligned neutral on the mesh as the blendshapes' base; aligning
+    # again must start from the rig: the weakest authored value
+    specs = geom.GetPointsAttr().GetPropertyStack(Usd.TimeCode.Default())
+    authored = [spec.default for spec in specs if spec.HasDefaultValue()]
+    points, counts, indices = _mesh_arrays(mesh, RIG_MESH, authored[-1] if authored else None)
+    markers = stage.GetPrimAtPath(RIG_MARKERS)
+    if not markers:
+        raise FaceRigError(f"{where}: no marker sites at {RIG_MARKERS}")
+    names = list(markers.GetAttribute("names").Get() or [])
+    sites = np.asarray(markers.GetAttribute("vertexIndices").Get() or [], dtype=np.int64)
+    if len(names) != len(sites) or (len(sites) and (sites.min() < 0 or sites.max() >= len(points))):
+        raise FaceRigError(f"{where}: {RIG_MARKERS} has {len(names)} names and {len(sites)} vertex indices, "
+                           f"which must match and index the rig's {len(points)} points")
+    rigid_names = set(markers.GetAttribute("rigidNames").Get() or [])
+    dot_radius = markers.GetAttribute("dotRadius").Get()
+    joints = stage.GetPrimAtPath(RIG_JOINT_SITES)
+    joint_names = list(joints.GetAttribute("names").Get() or []) if joints else []
+    joint_vertices = np.asarray(joints.GetAttribute("vertexIndices").Get() or [], np.int64) if joints else \
+        np.zeros(0, np.int64)
+    return RigData(points, triangulate(counts, indices), counts, indices, names, sites,
+                   np.array([n in rigid_names for n in names], bool), joint_names, joint_vertices,
+                   corner_uv(mesh, counts, indices, RIG_MESH), float(dot_radius) if dot_radius else None)
+
+
+def scan_prims(stage: Usd.Stage) -> list[Usd.Prim]:
+    """The scan prims under /Actor/Capture, loaded or not."""
+    capture = stage.GetPrimAtPath(CAPTURE)
+    return [p for p in (capture.GetAllChildren() if capture else []) if p.HasAPI("FaceRigScanAPI")]
+
+
+def neutral_scan_name(prims: list[Usd.Prim]) -> str | None:
+    return next((p.GetName() for p in prims if p.GetAttribute("faceRig:scan:isNeutral").Get()), None)
+
+
+def read_scan(prim: Usd.Prim) -> ScanData:
+    """A loaded scan prim's triangles, corner UVs, texture (decoded) and manifest locators."""
+    name = prim.GetName()
+    what = f"scan '{name}'"
+    points, counts, indices = _mesh_arrays(prim, what)
+    if (counts != 3).any():
+        raise FaceRigError(f"{what}: faces must be triangles (ingest triangulates them)")
+    triangles = indices.reshape(-1, 3)
+    uv = corner_uv(prim, counts, indices, what)
+    texture = None
+    asset = prim.GetAttribute("faceRig:scan:sourceTexture").Get()
+    if asset is not None and asset.path:
+        if not asset.resolvedPath:
+            raise FaceRigError(f"{what}: texture @{asset.path}@ does not exist")
+        texture = read_image(asset.resolvedPath, f"the texture of {what}")
+    locators = prim.GetChild("Locators")
+    given_names = given_positions = None
+    if locators and locators.GetAttribute("source").Get() == "manifest":
+        given_names = list(locators.GetAttribute("names").Get())
+        given_positions = np.asarray(locators.GetAttribute("positions").Get(), dtype=np.float64)
+    return ScanData(name, points, triangles, uv, texture, given_names, given_positions)
+
+
+def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:
+    """Every aligned shape's points, by scan name."""
+    group = stage.GetPrimAtPath(ALIGNED)
+    return {p.GetName(): np.asarray(UsdGeom.Mesh(p).GetPointsAttr().Get(), dtype=np.float64)
+            for p in (group.GetChildren() if group else []) if p.HasAPI("FaceRigAlignmentAPI")}
+
+
+def region_instances(prim: Usd.Prim) -> list[str]:
+    """The names of the FaceRigRegionAPI instances applied to a prim."""
+    return [name.split(":", 1)[1] for name in prim.GetAppliedSchemas() if name.startswith("FaceRigRegionAPI:")]
+
+
+def set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None,
+             counts: np.ndarray | None = None) -> None:
+    """Author a polygon mesh: points, topology (triangles, or ``counts`` per face with flat ``faces``),
+    extent, no subdivision, and a face-varying ``st`` primvar when UVs are given."""
+    mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+    counts = np.full(len(faces), 3, np.int32) if counts is None else np.asarray(counts, np.int32)
+    mesh.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(counts))
+    mesh.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(np.asarray(faces).astype(np.int32).ravel()))
+    mesh.GetSubdivisionSchemeAttr().Set(UsdGeom.Tokens.none)
+    lo, hi = points.min(0), points.max(0)
+    mesh.GetExtentAttr().Set([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])
+    if uv is not None:
+        primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                            UsdGeom.Tokens.faceVarying)
+        primvar.Set(Vt.Vec2fArray.FromNumpy(uv.astype(np.float32)))
+        primvar.SetIndices(Vt.IntArray.FromNumpy(uv_index.astype(np.int32).ravel()))

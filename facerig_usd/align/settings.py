@@ -1,0 +1,55 @@
+"""Every tunable number of the alignment in one place, recorded whole in the provenance of each layer it makes."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from facerig_usd.align.deform import Schedule
+
+__all__ = ["AlignSettings", "DEFAULT_DOT_RADIUS_MM"]
+
+DEFAULT_DOT_RADIUS_MM = 1.5
+"""The painted dots' radius when the session manifest gives none."""
+
+
+@dataclass(frozen=True)
+class AlignSettings:
+    """Parameters of :func:`facerig_usd.align.scan_align.align_scan`; lengths in stage units, spacings in
+    marker spacings (the median distance of a marker site to its nearest other site)."""
+
+    dot_radius: float = DEFAULT_DOT_RADIUS_MM
+    """Radius of the painted dots."""
+    min_locators: int = 12
+    """A scan with fewer locators (or labels) is refused."""
+    schedule: Schedule = field(default_factory=Schedule)
+    """The SolveForLocators / LockToScan / RelaxMesh loop."""
+    start_weight: float = 3.0
+    """Weight of the locators in the smooth deformation the loop starts from."""
+    still_fraction: float = 0.2
+    """Rigid fit: a site within this many dot radii of where the skull's fit puts it counts as still."""
+    free_dot_limit: float = 1.0
+    """How near a free dot must be to a free site's predicted place to be assigned to it (spacings)."""
+    relabel_limit: float = 0.2
+    """How near a site's place on the refined mesh its dot must be to label it (spacings)."""
+    texture_passes: int = 2
+    """Passes of the solve loop and the texture refinement: the second starts where the texture moved the skin,
+    so the lock finds surface the first had none in reach of, and sites the first could not label get dots."""
+    max_texture_passes: int = 4
+    """More passes, up to this many, while each pass labels more sites (an open jaw's chin, labelled from the
+    mouth outwards as the refined mesh reaches it)."""
+    texture_texels: int = 1024
+    """Size of the rig-UV textures the flow runs on."""
+    rigid_radius: float = 0.75
+    """Rigid re-fit: the skin within this many spacings of a rigid site."""
+    flow_weight: float = 3.0
+    """Weight of the flow's targets in the deformation (times each vertex's flow trust)."""
+    flow_rounds: int = 2
+    """Rounds of flow and re-projection per pass: more let the vertices with a valid flow drift."""
+    flow_tolerance: float = 0.15
+    """Stop the rounds once the median flow is under this many texels."""
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def with_dot_radius(self, dot_radius: float) -> AlignSettings:
+        return dataclasses.replace(self, dot_radius=float(dot_radius))

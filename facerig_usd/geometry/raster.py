@@ -1,0 +1,112 @@
+"""Triangles in UV space: a rasterizer (OpenCV fills, numpy barycentrics), the lookup of the triangle under any
+UV (:class:`UVLocator`), and triangle areas in space and in UV."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from facerig_usd.geometry.barycentric import outside_amount, uv_barycentrics
+
+__all__ = ["rasterize", "interpolate", "surface_areas", "uv_areas", "texel_footprint", "UVLocator"]
+
+
+def rasterize(tri_uv: np.ndarray, size: int, barycentrics: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per texel of a ``size`` x ``size`` image: the covering triangle (-1 for none) and its barycentrics
+    (None when not asked for).
+
+    UV (0, 0) is the bottom-left corner of the image (row 0 is v = 1), as USD and OpenGL read textures.
+    """
+    pix = np.empty_like(tri_uv, dtype=np.float64)
+    pix[..., 0] = tri_uv[..., 0] * size - 0.5
+    pix[..., 1] = (1.0 - tri_uv[..., 1]) * size - 0.5
+    ids = np.full((size, size), -1, np.int32)
+    shift = 4
+    fixed = np.round(pix * (1 << shift)).astype(np.int32)
+    for index, corners in enumerate(fixed):
+        cv2.fillConvexPoly(ids, corners, int(index), lineType=cv2.LINE_8, shift=shift)
+    if not barycentrics:
+        return ids, None
+    rows, cols = np.nonzero(ids >= 0)
+    tri = ids[rows, cols]
+    p = np.stack([cols, rows], axis=1).astype(np.float64)
+    weights = np.clip(uv_barycentrics(p, pix[tri, 0], pix[tri, 1], pix[tri, 2]), 0, 1)
+    bary = np.zeros((size, size, 3))
+    bary[rows, cols] = weights / weights.sum(1, keepdims=True)
+    return ids, bary
+
+
+def interpolate(ids: np.ndarray, bary: np.ndarray, corner_values: np.ndarray) -> np.ndarray:
+    """Interpolate per-corner values (T, 3, C) over a rasterization; empty texels are 0."""
+    out = np.zeros(ids.shape + corner_values.shape[2:])
+    mask = ids >= 0
+    values = corner_values[ids[mask]]
+    out[mask] = (values * bary[mask][..., None]).sum(1)
+    return out
+
+
+def surface_areas(corners: np.ndarray) -> np.ndarray:
+    """Area of each triangle from its (T, 3, 3) corner positions."""
+    return 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+
+
+def uv_areas(corner_uv: np.ndarray) -> np.ndarray:
+    """Area of each triangle in UV space (the unit square) from its (T, 3, 2) corner UVs."""
+    e1, e2 = corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0]
+    return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def texel_footprint(corners: np.ndarray, corner_uv: np.ndarray, size: int) -> np.ndarray:
+    """Per triangle, the width of skin one texel of a ``size`` x ``size`` texture spans (the square root of the
+    surface area over the texture area): (T, 3, 3) corner positions, (T, 3, 2) corner UVs."""
+    return np.sqrt(surface_areas(corners) / np.maximum(uv_areas(corner_uv), 1e-15)) / size
+
+
+class UVLocator:
+    """Triangle and barycentrics under any rig UV, from a rasterization of the layout at ``size``.
+
+    A rasterizer gives the texels along an edge to one of the two triangles, so a point near an edge may
+    find the other one: the triangles of the 3 x 3 texels around the point are all tried and the one that
+    holds it (or misses it least) wins."""
+
+    def __init__(self, corner_uv: np.ndarray, size: int, triangles: np.ndarray | None = None) -> None:
+        self.corner_uv = corner_uv
+        self.size = size
+        chosen = np.arange(len(corner_uv)) if triangles is None else np.asarray(triangles)
+        ids, _ = rasterize(corner_uv[chosen], size, barycentrics=False)
+        self.ids = np.where(ids >= 0, chosen[np.maximum(ids, 0)], -1)
+
+    def locate(self, uv: np.ndarray, strict: bool = True, chunk: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
+        """(triangle, barycentrics) of each UV; triangle -1 outside the layout (``strict``) or, when not
+        strict, the nearest triangle of the texels around it with clipped barycentrics. In chunks of ``chunk``
+        queries: the nine candidates per query would take gigabytes for a 7.5M-triangle scan's points."""
+        if len(uv) > chunk:
+            parts = [self.locate(uv[lo:lo + chunk], strict, chunk) for lo in range(0, len(uv), chunk)]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        s = self.size
+        col = np.floor(uv[:, 0] * s).astype(int)
+        row = np.floor((1.0 - uv[:, 1]) * s).astype(int)
+        # most points lie in their own texel's triangle: only the others try the 3 x 3 texels around
+        own = self.ids[np.clip(row, 0, s - 1), np.clip(col, 0, s - 1)][:, None]
+        bary, miss = self._barycentrics(uv, own)
+        tri, bary = own[:, 0].copy(), bary[:, 0]
+        elsewhere = np.flatnonzero(miss[:, 0] > 0)
+        if len(elsewhere):
+            offsets = np.array([(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)])
+            r = np.clip(row[elsewhere, None] + offsets[None, :, 0], 0, s - 1)
+            c = np.clip(col[elsewhere, None] + offsets[None, :, 1], 0, s - 1)
+            candidates = self.ids[r, c]                                        # (Q, 9)
+            around, around_miss = self._barycentrics(uv[elsewhere], candidates)
+            best = np.argmin(around_miss, axis=1)
+            rows = np.arange(len(elsewhere))
+            limit = 1e-9 if strict else np.inf
+            tri[elsewhere] = np.where(around_miss[rows, best] <= limit, candidates[rows, best], -1)
+            bary[elsewhere] = around[rows, best]
+        bary = np.clip(bary, 0, 1)
+        return tri, bary / np.maximum(bary.sum(1, keepdims=True), 1e-12)
+
+    def _barycentrics(self, uv: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Barycentrics (Q, K, 3) of each UV in each of its (Q, K) candidate triangles, and how far outside
+        each it is (the sum of the negative barycentrics; inf for no triangle)."""
+        a, b, c = (self.corner_uv[np.maximum(candidates, 0), k] for k in range(3))
+        bary = uv_barycentrics(uv[:, None], a, b, c)
+        return bary, np.where(candidates >= 0, outside_amount(bary), np.inf)
