@@ -13,7 +13,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image
 from facerig_usd.geometry.mesh import fan_corners
-from facerig_usd.stage import ACTOR_PRIM
+from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
 __all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
@@ -158,7 +158,8 @@ def read_scan(prim: Usd.Prim) -> ScanData:
     if asset is not None and asset.path:
         if not asset.resolvedPath:
             raise FaceRigError(f"{what}: texture @{asset.path}@ does not exist")
-        texture = read_image(asset.resolvedPath, f"the texture of {what}")
+        path = check_inside(asset.resolvedPath, allowed_roots(prim.GetStage().GetRootLayer()), f"{what}: texture")
+        texture = read_image(path, f"the texture of {what}")
     locators = prim.GetChild("Locators")
     given_names = given_positions = None
     if locators and locators.GetAttribute("source").Get() == "manifest":

@@ -6,7 +6,7 @@ from pathlib import Path
 from pxr import Usd, UsdGeom, UsdSkel
 
 from facerig_usd.stage import layer_provenance, open_actor
-from facerig_usd.validators.rules import region_instances
+from facerig_usd.actor import region_instances
 
 __all__ = ["summarize"]
 

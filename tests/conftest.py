@@ -19,3 +19,32 @@ def minimal_actor_copy(tmp_path: Path) -> Path:
     target = tmp_path / "actor"
     shutil.copytree(MINIMAL_ACTOR, target)
     return target
+
+
+@pytest.fixture(scope="session")
+def small_session(tmp_path_factory) -> Path:
+    """A small procedural capture session (2 scans of 3k triangles, 128-texel textures, one 20-frame take),
+    plus each scan's true marker positions as a markers file (geometry-only scans need one)."""
+    import json
+
+    import numpy as np
+
+    from facerig_usd.samples.make import make_session
+
+    out = tmp_path_factory.mktemp("small") / "session"
+    make_session(out, scans=2, scan_faces=3000, texture_size=128, frames=20)
+    for name in ("neutral", "smile"):
+        truth = np.load(out / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
+        markers = {str(n): [float(x) for x in p] for n, p in zip(truth["marker_names"], truth["markers_scan"])}
+        (out / "truth" / f"{name}_markers.json").write_text(json.dumps(markers))
+    return out
+
+
+@pytest.fixture
+def session_copy(small_session, tmp_path) -> Path:
+    """A copy of the small session to break."""
+    import shutil
+
+    target = tmp_path / "session"
+    shutil.copytree(small_session, target)
+    return target

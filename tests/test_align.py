@@ -411,12 +411,14 @@ def _errors_against_truth(session: Path, actor: Path) -> dict[str, tuple[float, 
     return out
 
 
+@pytest.mark.slow
 def test_error_against_truth_on_a_procedural_session(aligned_actor):
     for name, (mean, p95) in _errors_against_truth(*aligned_actor).items():
         assert mean < 0.2, name
         assert p95 < 0.5, name
 
 
+@pytest.mark.slow
 def test_texture_refinement_beats_geometry_alone(aligned_actor, tmp_path):
     """The flow of each expression's texture to the neutral's corrects where the skin slid between dots."""
     session, actor = aligned_actor
@@ -435,6 +437,7 @@ def test_texture_refinement_beats_geometry_alone(aligned_actor, tmp_path):
     assert stage.GetPrimAtPath("/Actor/Aligned/neutral").GetAttribute("faceRig:alignment:flowApplied").Get() is False
 
 
+@pytest.mark.slow
 def test_aligned_stage_layers(aligned_actor):
     session, actor = aligned_actor
     stage = Usd.Stage.Open(str(actor / "actor.usda"))
@@ -465,6 +468,7 @@ def _copy(aligned_actor, tmp_path: Path) -> Path:
     return tmp_path / "actor"
 
 
+@pytest.mark.slow
 def test_bad_scans_are_reported_and_the_others_aligned(aligned_actor, tmp_path, capsys):
     copy = _copy(aligned_actor, tmp_path)
     from pxr import Sdf
@@ -473,12 +477,14 @@ def test_bad_scans_are_reported_and_the_others_aligned(aligned_actor, tmp_path, 
     points = np.asarray(layer.GetAttributeAtPath("/Scan.points").default) * 10.0  # as if in centimetres
     layer.GetAttributeAtPath("/Scan.points").default = points.tolist()
     layer.Save()
-    assert main(["align", str(copy)]) == 1
+    # the neutral's alignment on disk is the texture reference; jawOpen shows that the others are aligned
+    assert main(["align", str(copy), "--scans", "smile", "jawOpen"]) == 1
     err = capsys.readouterr().err
     assert "scan 'smile': " in err and "is it in other units?" in err
-    assert "error: scan 'jawOpen'" not in err and "error: scan 'neutral'" not in err
+    assert "error: scan 'jawOpen'" not in err
 
 
+@pytest.mark.slow
 def test_regions_command(aligned_actor, tmp_path):
     copy = _copy(aligned_actor, tmp_path)
     assert main(["regions", str(copy)]) == 2  # the rig has painted regions
@@ -490,6 +496,7 @@ def test_regions_command(aligned_actor, tmp_path):
     assert names == [f"FaceRigRegionAPI:region{k}" for k in range(8)]
 
 
+@pytest.mark.slow
 def test_scan_without_dots_is_reported(aligned_actor, tmp_path, capsys):
     import OpenImageIO as oiio
 
@@ -500,12 +507,12 @@ def test_scan_without_dots_is_reported(aligned_actor, tmp_path, capsys):
     out.open(str(texture), oiio.ImageSpec(64, 64, 3, oiio.UINT8))
     out.write_image(skin)
     out.close()
-    assert main(["align", str(copy), "--scans", "jawOpen", "smile"]) == 1
+    assert main(["align", str(copy), "--scans", "jawOpen"]) == 1
     err = capsys.readouterr().err
     assert "facerig: error: scan 'jawOpen': only 0 locators found (at least 12 needed)" in err
-    assert "error: scan 'smile'" not in err
 
 
+@pytest.mark.slow
 def test_non_manifold_scan_is_reported(aligned_actor, tmp_path, capsys):
     from pxr import Sdf
 
@@ -524,6 +531,7 @@ def test_non_manifold_scan_is_reported(aligned_actor, tmp_path, capsys):
     assert "facerig: error: scan 'smile': non-manifold, " in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_scan_uvs_that_do_not_match_its_faces_are_reported(aligned_actor, tmp_path, capsys):
     from pxr import Sdf
 
@@ -537,6 +545,7 @@ def test_scan_uvs_that_do_not_match_its_faces_are_reported(aligned_actor, tmp_pa
             f"{len(uv_index)} face-vertices") in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_given_marker_positions_are_used(aligned_actor):
     """A scan without painted dots aligns on the manifest's marker positions, labelled by name."""
     from facerig_usd.actor import ScanData

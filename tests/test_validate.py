@@ -31,6 +31,9 @@ EXPECTED = {
     "bad_alignment_source.usda": {"faceRig:Alignment.MissingSourceScan"},
     "bad_scans_two_neutrals.usda": {"faceRig:Scans.NeutralCount"},
     "bad_schema_version.usda": {"faceRig:SchemaVersion.UnknownSchemaVersion"},
+    "bad_nonfinite_points.usda": {"faceRig:FinitePoints.NonFiniteValue"},
+    "bad_actor_layers.usda": {"faceRig:ActorLayers.MissingStageLayer"},
+    "bad_shapes_missing.usda": {"faceRig:Shapes.AlignedWithoutBlendShape"},
 }
 
 

@@ -9,13 +9,15 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdSkel, UsdValidation
 
+from facerig_usd.actor import ALIGNED, RIG_MESH, region_instances
 from facerig_usd.schema import SCHEMA_VERSION
 
-__all__ = ["Rule", "RULES", "KEYWORD", "register_rules", "region_instances", "PARTITION_TOLERANCE"]
+__all__ = ["Rule", "RULES", "KEYWORD", "register_rules", "PARTITION_TOLERANCE", "STAGE_LAYERS_NEEDED"]
 
 PARTITION_TOLERANCE = 1e-3
 """How far the region weights of a vertex may sum from one (weights are painted and stored as float32)."""
@@ -63,10 +65,6 @@ def _point_count(prim: Usd.Prim) -> int | None:
 
 # --- regions -----------------------------------------------------------------------------------------------
 
-def region_instances(prim: Usd.Prim) -> list[str]:
-    return [name.split(":", 1)[1] for name in prim.GetAppliedSchemas() if name.startswith("FaceRigRegionAPI:")]
-
-
 def check_region_partition(prim: Usd.Prim, time_range=None) -> list:
     """Region weights form a partition of unity: one weight in [0, 1] per vertex and region, summing to one."""
     regions = region_instances(prim)
@@ -81,7 +79,8 @@ def check_region_partition(prim: Usd.Prim, time_range=None) -> list:
             findings.append(_finding("WeightCountMismatch", prim,
                                      f"region '{region}' has {len(weights)} vertex weights for {count} points"))
             continue
-        bad = np.flatnonzero((weights < -PARTITION_TOLERANCE) | (weights > 1 + PARTITION_TOLERANCE))
+        bad = np.flatnonzero(~np.isfinite(weights) | (weights < -PARTITION_TOLERANCE)
+                             | (weights > 1 + PARTITION_TOLERANCE))
         if len(bad):
             findings.append(_finding("WeightOutOfRange", prim,
                                      f"region '{region}': {len(bad)} weights outside [0, 1], first at vertex "
@@ -407,6 +406,68 @@ def check_schema_version(stage: Usd.Stage, time_range=None) -> list:
     return []
 
 
+def check_finite_points(prim: Usd.Prim, time_range=None) -> list:
+    """A mesh's points, a blendshape's offsets and a locator set's positions are finite numbers (no NaN or
+    infinity), at every time sample."""
+    if prim.IsA(UsdGeom.Mesh):
+        attr = UsdGeom.Mesh(prim).GetPointsAttr()
+    elif prim.IsA(UsdSkel.BlendShape):
+        attr = UsdSkel.BlendShape(prim).GetOffsetsAttr()
+    elif prim.GetTypeName() == "FaceRigLocatorSet":
+        attr = prim.GetAttribute("positions")
+    else:
+        return []
+    for time in _sample_times(attr):
+        values = attr.Get(time)
+        if values is None or not len(values):
+            continue
+        values = np.asarray(values, dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(values).all(axis=-1))
+        if len(bad):
+            return [_finding("NonFiniteValue", prim, f"{_frame(time)}: {attr.GetName()} holds {len(bad)} NaN or "
+                                                     f"infinite values, the first at index {bad[0]}")]
+    return []
+
+
+STAGE_LAYERS_NEEDED = ("ingest", "rig")
+"""The stage layers every actor composes once ingest finished."""
+
+
+def check_actor_layers(stage: Usd.Stage, time_range=None) -> list:
+    """An actor (a defaultPrim with FaceRigCaptureSessionAPI) composes the layers ingest writes
+    (``layers/ingest.usda``, ``layers/rig.usda``): without them an ingest did not finish."""
+    default = stage.GetDefaultPrim()
+    if not default or not default.HasAPI("FaceRigCaptureSessionAPI"):
+        return []
+    present = {Path(layer.realPath or layer.identifier).as_posix() for layer in stage.GetLayerStack()}
+    missing = [name for name in STAGE_LAYERS_NEEDED if not any(p.endswith(f"/layers/{name}.usda") for p in present)]
+    if missing:
+        return [_finding("MissingStageLayer", default,
+                         f"the actor composes no {', '.join(f'layers/{m}.usda' for m in missing)}: its ingest did "
+                         f"not finish (run facerig ingest again with --overwrite)")]
+    return []
+
+
+def check_shapes(stage: Usd.Stage, time_range=None) -> list:
+    """Every aligned shape but the neutral is a blendshape of the rig mesh (``skel:blendShapes``)."""
+    group = stage.GetPrimAtPath(ALIGNED)
+    if not group:
+        return []
+    neutral = {p.GetName() for p in stage.Traverse() if p.HasAPI("FaceRigScanAPI")
+               and p.GetAttribute("faceRig:scan:isNeutral").Get()}
+    aligned = [p.GetName() for p in group.GetChildren() if p.HasAPI("FaceRigAlignmentAPI")]
+    expressions = [n for n in aligned if n not in neutral]
+    rig = stage.GetPrimAtPath(RIG_MESH)
+    names = set(UsdSkel.BindingAPI(rig).GetBlendShapesAttr().Get() or []) if rig else set()
+    missing = [n for n in expressions if n not in names]
+    if missing:
+        return [_stage_finding("AlignedWithoutBlendShape", stage,
+                               f"{len(missing)} aligned shapes have no blendshape on {RIG_MESH} "
+                               f"({', '.join(missing)}): the shapes layer is stale or was written from a stale "
+                               f"index (run facerig align again)")]
+    return []
+
+
 RULES: tuple[Rule, ...] = (
     Rule("RegionPartition", check_region_partition.__doc__, check_region_partition, schema_types=("UsdGeomMesh",)),
     Rule("BlendShapeTargets", check_blendshape_targets.__doc__, check_blendshape_targets,
@@ -427,6 +488,10 @@ RULES: tuple[Rule, ...] = (
     Rule("Scans", check_scans.__doc__, check_scans, kind="stage"),
     Rule("Units", check_units.__doc__, check_units, kind="stage"),
     Rule("SchemaVersion", check_schema_version.__doc__, check_schema_version, kind="stage"),
+    Rule("FinitePoints", check_finite_points.__doc__, check_finite_points,
+         schema_types=("UsdGeomMesh", "UsdSkelBlendShape", "FaceRigLocatorSet")),
+    Rule("ActorLayers", check_actor_layers.__doc__, check_actor_layers, kind="stage"),
+    Rule("Shapes", check_shapes.__doc__, check_shapes, kind="stage"),
 )
 
 KEYWORD = "faceRig"

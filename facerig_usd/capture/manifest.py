@@ -7,6 +7,7 @@ regular file inside the session folder (``../``, absolute paths and symlinks tha
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -113,6 +114,18 @@ def _where(error) -> str:
     return "".join(parts) or "the manifest"
 
 
+def _json_type(value) -> str:
+    for kind, name in ((bool, "boolean"), (int, "integer"), (float, "number"), (str, "string"), (list, "array"),
+                       (dict, "object"), (type(None), "null")):
+        if isinstance(value, kind):
+            return name
+    return type(value).__name__
+
+
+def _a(kind: str) -> str:
+    return f"an {kind}" if kind[0] in "aeiou" else f"a {kind}"
+
+
 def _schema_error(path: Path, data) -> None:
     import jsonschema
 
@@ -121,7 +134,14 @@ def _schema_error(path: Path, data) -> None:
     if error is None:
         return
     where = _where(error)
-    if error.validator == "additionalProperties":
+    if error.validator == "type":
+        expected = error.validator_value
+        message = f"must be {_a(expected)}, not {_a(_json_type(error.instance))} ({json.dumps(error.instance)[:60]})"
+    elif error.validator in ("minItems", "maxItems"):
+        low, high = error.schema.get("minItems"), error.schema.get("maxItems")
+        wanted = f"exactly {low}" if low == high else (f"at least {low}" if high is None else f"{low} to {high}")
+        message = f"must have {wanted} item{'s' if high != 1 else ''}, not {len(error.instance)}"
+    elif error.validator == "additionalProperties":
         message = error.message.replace("Additional properties are not allowed", "unknown field(s)")
     elif error.validator == "pattern":
         message = f"{error.instance!r} must be a plain identifier (letters, digits, _; not starting with a digit)"
