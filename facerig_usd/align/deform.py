@@ -44,7 +44,7 @@ class RigSolver:
         if key in self._cache:
             return self._cache[key]
         # the systems are symmetric positive definite: a symmetric fill-reducing order and no pivoting (an
-        # LDL^T in effect) factor them 2.4x faster than SuperLU's default column order on the ICT rig
+        # LDL^T in effect) factor them several times faster than SuperLU's default column order
         solve = splu(matrix_fn().tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                      options={"SymmetricMode": True}).solve
         if keep:
@@ -78,8 +78,8 @@ class RigSolver:
         return solve(np.ascontiguousarray(displacement))
 
 
-UNEXPLAINED_SAMPLES = 100_000  # scan vertices, at most, that pull_to_unexplained tests: of a 2M-triangle ICT
-# scan's 0.9M vertices (0.46 mm median edge) every tenth, about 1.4 mm apart, against the rig's 3.2 mm median edge
+UNEXPLAINED_SAMPLES = 100_000  # scan vertices, at most, that pull_to_unexplained tests: on a dense scan every
+# n-th vertex, still several samples per rig edge
 
 
 @dataclass
@@ -164,12 +164,11 @@ def pull_to_unexplained(current: np.ndarray, normals: np.ndarray, scan: ScanSurf
 
     LockToScan alone cannot find skin the mesh is not near: a pucker rolls the lower lip's inner band out of
     the mouth, the mesh's band stays tucked behind the outer lip, too far and facing away to lock, and the scan
-    of the rolled-out band has no vertex to claim it (on the ICT pucker, band vertices 4 mm off). Only scan in
-    front pulls: unlocked mesh in front of the scan is mostly skin over a hole of it (lips over the open mouth),
-    and the scan behind is the mouth's inside (pulled both ways, the ICT smiles lost 0.015-0.02 mm of mean)."""
+    of the rolled-out band has no vertex to claim it. Only scan in front pulls: unlocked mesh in front of the
+    scan is mostly skin over a hole of it (lips over the open mouth), and the scan behind is the mouth's
+    inside."""
     # only scan points whose nearest mesh vertex did not lock can have their closest point in a triangle that
-    # did not: a KD-tree query leaves the exact closest points to those few (6-11% of an ICT rig's vertices
-    # did not lock)
+    # did not: a KD-tree query leaves the exact closest points to those few (most of the rig locks)
     samples = scan.samples[~locked[cKDTree(current).query(scan.points[scan.samples], workers=-1)[1]]]
     if not len(samples):
         return current

@@ -41,9 +41,9 @@ def dot_texel_map(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarr
                   dot_radius: float, cell: int = 32) -> tuple[float, np.ndarray]:
     """:func:`expected_dot_texels` (the first value, from the same triangle areas) and the same where each part
     of the atlas is: per ``cell`` x ``cell`` block of texels (rows from v = 1 down), the texels a dot covers
-    there, from the triangles whose UV centre is in it (the whole atlas's figure in blocks without one). xatlas
-    does not give every chart the same texel density: on a 2M-triangle ICT scan a texel spans 0.16-0.9 mm of
-    skin against a median of 0.25, so a dot covers 9-270 texels where the atlas's mean says 110."""
+    there, from the triangles whose UV centre is in it (the whole atlas's figure in blocks without one). An atlas
+    does not give every chart the same texel density, so a dot can cover a tenth or several times the texels
+    the atlas's mean says."""
     blocks = -(-texture_size // cell)
     centre = corner_uv.mean(1)
     col = np.clip((centre[:, 0] * texture_size // cell).astype(np.int64), 0, blocks - 1)
@@ -129,12 +129,11 @@ def centre_on_surface(positions: np.ndarray, dark: DarkTexels, points: np.ndarra
     triangle); ``rounds`` times, from where the last round put it.
 
     A centroid taken in the texture is off where the scan's atlas stretches across a dot, and a dot that a
-    chart border cuts is merged from fragments weighted by texels, not by skin (bench_align.py's dot error
-    column, in benchmarks/RESULTS.md)."""
+    chart border cuts is merged from fragments weighted by texels, not by skin."""
     mask, weights = dark.mask, dark.weights
     size = mask.shape[0]
     # only the triangles whose texel box holds a dark texel are rasterized (a summed-area table counts them):
-    # all of a 2M-triangle atlas at 2048 texels takes 3 s
+    # rasterizing a dense scan's whole atlas costs seconds
     table = np.pad(mask.astype(np.int64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
     col = corner_uv[..., 0] * size
     row = (1.0 - corner_uv[..., 1]) * size
@@ -145,7 +144,7 @@ def centre_on_surface(positions: np.ndarray, dark: DarkTexels, points: np.ndarra
     rows, cols = np.nonzero(mask)
     uv = np.stack([(cols + 0.5) / size, 1.0 - (rows + 0.5) / size], axis=1)
     # not strict: a triangle smaller than a texel may be under no texel's centre, so the 3 x 3 texels' own
-    # triangles can all miss it (on a 2M-triangle scan, half a dot's texels, and its centroid 0.2 mm off); the
+    # triangles can all miss it (on a dense scan, half a dot's texels, which moves its centroid); the
     # nearest of them is taken unless it is half a texel away (a texel of the dilated margin beyond a chart)
     tri, bary = UVLocator(corner_uv, size, under).locate(uv, strict=False)
     inside = (tri >= 0) & (np.linalg.norm((corner_uv[np.maximum(tri, 0)] * bary[..., None]).sum(1) - uv, axis=1)
@@ -176,8 +175,7 @@ def lift_to_surface(uv: np.ndarray, points: np.ndarray, triangles: np.ndarray, c
     """3D points on the mesh at atlas coordinates ``uv`` (corner_uv: (F, 3, 2)); returns points and a mask of
     the coordinates found. A coordinate outside every triangle but within ``max_gap`` (UV units) of one is
     lifted from that triangle's nearest point: the texture is bled past the charts, so a dot cut by a chart
-    border has texels outside it, and its fragment's centroid can fall in the margin (on a 2M-triangle ICT
-    jawOpen, four dots beside the nostrils, 0.6-1.8 texels out)."""
+    border has texels outside it, and its fragment's centroid can fall in the margin, a texel or two out."""
     centroids = corner_uv.mean(1)
     tree = cKDTree(centroids)
     _, candidates = tree.query(uv, k=min(k, len(centroids)))

@@ -144,9 +144,9 @@ DRIFT_SMOOTHNESS = (3.0, 1.0)   # and the weights of its smoothness prior (CPD's
 def label_candidates(solver: RigSolver, sites: np.ndarray, dots: np.ndarray) -> list[np.ndarray]:
     """Labellings from several first guesses: the rest positions, the coherent drift at each of
     ``DRIFT_WIDTHS`` and ``DRIFT_SMOOTHNESS``, and :func:`label_locators`' merge of the rest and the first
-    drift. Which drift follows a motion depends on the motion and even on where the dots were detected (on
-    ICT's open jaw, one width labels a 200k scan best, and on a 2M scan of it only the weaker prior labels
-    none wrong), so :func:`choose_labels` picks by how well each explains the scan."""
+    drift. Which drift follows a motion depends on the motion and even on where the dots were detected (the
+    same expression scanned at two densities can favour different widths), so :func:`choose_labels` picks by
+    how well each explains the scan."""
     rest = solver.neutral[sites]
     spacing = marker_spacing(rest)
     results = [grow_labels(rest, dots, rest)]
@@ -188,8 +188,8 @@ def choose_labels(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, surfac
     """Of the candidate labellings whose smooth deformation of the neutral explains the scan about as well as
     the best (:func:`unexplained_surface` within ``margin`` of it), the one that labels the most sites (then
     the best explaining). The score is no count of right labels: a site whose dot moved far, labelled while its
-    neighbours are not, bends the smooth deformation off the scan between them (on the ICT browsUp, three more
-    right labels scored worse), and the solve is better off with every right label."""
+    neighbours are not, bends the smooth deformation off the scan between them (more right labels can score
+    worse), and the solve is better off with every right label."""
     explained = _Explained(solver, sites, surface)
     scores = np.array([explained.score(dots, labels) if (labels >= 0).sum() >= 4 else np.inf
                        for labels in candidates])
@@ -264,7 +264,7 @@ def assign_free_dots(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, lab
     its field is over the rest positions, where the lips touch: on an open jaw the lower lip moves three
     spacings while the upper lip beside it stays, and no prediction from its neighbours in space is near. The
     deformation follows the mesh, across the mouth's corners and not through its slit, so it puts the lower
-    lip's sites within a spacing of their dots (7-10 mm, a spacing being 14, on ICT's open jaws), and the
+    lip's sites within a spacing of their dots, and the
     assignment decides between neighbouring sites by all the free dots at once, not by one ratio test each.
     :func:`choose_labels` keeps it only where it explains the scan about as well."""
     out = labels.copy()

@@ -32,7 +32,7 @@ __all__ = ["check_scan", "align_actor", "alignment_summary"]
 def check_scan(scan: ScanData, rig: RigData) -> None:
     """Refuse scans the solve cannot mean anything on: non-manifold, or in other units than the rig."""
     edges = np.sort(triangle_edges(scan.triangles), axis=1).astype(np.int64)
-    # one integer per edge: np.unique over rows sorts 5M edges of a 2M-face scan several times slower
+    # one integer per edge: np.unique over rows sorts millions of edges several times slower
     _, counts = np.unique(edges[:, 0] * len(scan.points) + edges[:, 1], return_counts=True)
     shared = int((counts > 2).sum())
     if shared > 0.005 * len(counts):

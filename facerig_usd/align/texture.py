@@ -67,8 +67,9 @@ class TextureLayout:
     def flow_trust(self, power: float = 6.0) -> np.ndarray:
         """(V,) weight of each vertex's flow target, 1 where a texel spans no more skin than the face's median
         and falling with the ``power`` of the excess: a flow is only as sharp as a texel, and where the layout
-        squashes the skin (ICT's nostrils and inner lips) a fraction of a texel is millimetres. The inverse
-        variance would be power 2; on the ICT sessions power 6 was better (benchmarks/RESULTS.md)."""
+        squashes the skin (nostrils, inner lips) a fraction of a texel is millimetres. The inverse variance
+        would be power 2; a steeper fall-off trusts those places less (benchmarks/HISTORY.md has the measured
+        choice)."""
         median = float(np.median(self.texel_mm[self.face_vertices]))
         return np.minimum(1.0, (median / self.texel_mm) ** power)
 
