@@ -20,7 +20,7 @@ from facerig_usd.geometry.mesh import read_mesh
 from facerig_usd.stage import LOCK_FILE, TEMP_MARK, actor_lock, write_layer
 from facerig_usd.validators import validate_stage
 
-from conftest import MINIMAL_ACTOR
+from conftest import MINIMAL_ACTOR, REPO
 
 
 def _edit(session: Path, change) -> Path:
@@ -476,3 +476,39 @@ def test_geometry_only_scans_and_a_symlinked_actor(session_copy, tmp_path, capsy
     stage = Usd.Stage.Open(str(actor / "actor.usda"))
     assert list(stage.GetPrimAtPath("/Actor/Rig/Head").GetAttribute("skel:blendShapes").Get()) == ["smile"]
     assert validate_stage(stage) == []
+
+
+class TestObjReaderAgainstTrimesh:
+    """Why the OBJ reader is our own: trimesh (``process=False, maintain_order=True``) gives the same points,
+    faces and corner UVs where every vertex has one UV (our scans), but splits vertices that have several (a
+    rig's UV seams), which renumbers them and breaks the marker files that index them."""
+
+    def test_same_mesh_where_each_vertex_has_one_uv(self, small_session):
+        import trimesh
+
+        path = small_session / "scans" / "smile.obj"
+        ours = read_mesh(path)
+        theirs = trimesh.load(path, process=False, maintain_order=True, force="mesh")
+        np.testing.assert_array_equal(ours.points, theirs.vertices)
+        np.testing.assert_array_equal(ours.triangles, theirs.faces)
+        np.testing.assert_allclose(ours.uv[ours.uv_index], theirs.visual.uv[theirs.faces], atol=1e-12)
+
+    @pytest.mark.heavy
+    @pytest.mark.skipif(not (REPO.parent / "shared" / "data" / "ict-facekit").exists(),
+                        reason="ICT-FaceKit not in ../shared")
+    def test_trimesh_renumbers_a_rig_with_uv_seams(self, tmp_path):
+        import gzip
+
+        import trimesh
+
+        path = tmp_path / "ict.obj"
+        source = REPO.parent / "shared" / "data" / "ict-facekit" / "generic_neutral_mesh.obj.gz"
+        path.write_bytes(gzip.decompress(source.read_bytes()))
+        ours = read_mesh(path)
+        theirs = trimesh.load(path, process=False, maintain_order=True, force="mesh")
+        assert len(ours.points) == sum(line.startswith(b"v ") for line in path.read_bytes().splitlines())
+        assert len(theirs.vertices) > len(ours.points)   # split at the seams: the OBJ's vertex numbers are lost
+        assert len(theirs.faces) == len(ours.triangles)  # the same surface (in another face order, by material)
+        corners = ours.points[ours.triangles]
+        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+        assert theirs.area == pytest.approx(area.sum(), rel=1e-9)

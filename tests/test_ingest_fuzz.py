@@ -39,6 +39,15 @@ def _paths(value, prefix=()):
             yield from _paths(child, prefix + (index,))
 
 
+@contextlib.contextmanager
+def _session_copy(small_session: Path):
+    """A fresh work folder with a copy of the session in it: (work folder, session)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        workdir = Path(tmp)
+        shutil.copytree(small_session, workdir / "session")
+        yield workdir, workdir / "session"
+
+
 def _run_ingest(session: Path, workdir: Path) -> None:
     before = {p for p in workdir.rglob("*")}
     actor = workdir / "actor"
@@ -63,10 +72,7 @@ def _run_ingest(session: Path, workdir: Path) -> None:
 @FUZZ
 @given(data=st.data())
 def test_mutated_manifests(small_session, data):
-    with tempfile.TemporaryDirectory() as tmp:
-        workdir = Path(tmp)
-        session = workdir / "session"
-        shutil.copytree(small_session, session)
+    with _session_copy(small_session) as (workdir, session):
         manifest = json.loads((session / "session.json").read_text())
         for _ in range(data.draw(st.integers(1, 3))):
             places = [p for p in _paths(manifest) if p]
@@ -85,10 +91,7 @@ def test_mutated_manifests(small_session, data):
 @FUZZ
 @given(data=st.data())
 def test_mutated_obj_files(small_session, data):
-    with tempfile.TemporaryDirectory() as tmp:
-        workdir = Path(tmp)
-        session = workdir / "session"
-        shutil.copytree(small_session, session)
+    with _session_copy(small_session) as (workdir, session):
         target = session / data.draw(st.sampled_from(["rig/base.obj", "scans/smile.obj", "scans/neutral.obj"]))
         lines = target.read_text().splitlines()
         for _ in range(data.draw(st.integers(1, 4))):
