@@ -16,6 +16,12 @@ pre-alignment and our labelled locators as landmarks.
 
     python benchmarks/bench_align.py --session DIR    # an existing session (its truth/), not a new one
     python benchmarks/bench_align.py --no-texture     # geometry and dots only
+    python benchmarks/bench_align.py --faces 200000 --seeds 100 101 102   # held-out seeds (see TUNING_SEEDS)
+
+Besides the score over the face: the error over the whole face where the scan has surface (eyelids and lips
+included, ``face_mean_mm``/``face_p95_mm``), and where it has none (``uncovered_mean_mm``: what the delivered
+shape carries there), and the count of scored vertices. With several seeds the top-level figures of ``--json``
+are the worst of every run, and ``heldout_seeds`` names the seeds never used for tuning.
 """
 from __future__ import annotations
 
@@ -34,20 +40,27 @@ REPO = Path(__file__).resolve().parents[1]
 ICT = REPO.parent / "shared" / "data" / "ict-facekit"
 
 
-def _face_mask(session: Path, rig_points: np.ndarray, source: str) -> np.ndarray:
+TUNING_SEEDS = (0, 1, 2, 3, 4)
+"""The session seeds the alignment was tuned on; figures on other seeds are held out."""
+
+
+def _face_masks(session: Path, rig_points: np.ndarray, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """The scored face (without the eyelids and the inner lips) and the whole face (with them)."""
     from scipy.spatial import cKDTree
 
     if source == "ict":
         joints = json.loads((session / "rig" / "joints.json").read_text())
         eyes = [v for n, v in joints.items() if n in {f"lm{i}" for i in range(36, 48)}]
         inner_lips = [v for n, v in joints.items() if n in {f"lm{i}" for i in range(60, 68)}]
-        mask = np.arange(len(rig_points)) < 6706
+        whole = np.arange(len(rig_points)) < 6706
+        mask = whole.copy()
         for sites, radius in ((eyes, 10.0), (inner_lips, 6.0)):
             if sites:
                 mask &= cKDTree(rig_points[sites]).query(rig_points)[0] > radius
-        return mask
+        return mask, whole
     markers = np.array(list(json.loads((session / "rig" / "markers.json").read_text()).values()))
-    return cKDTree(rig_points[markers]).query(rig_points)[0] < 20.0
+    mask = cKDTree(rig_points[markers]).query(rig_points)[0] < 20.0
+    return mask, mask
 
 
 def _covered(truth_points: np.ndarray, scan_rig: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -81,7 +94,7 @@ def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[
 
 
 def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path,
-        session: Path | None = None, use_texture: bool = True) -> dict:
+        session: Path | None = None, use_texture: bool = True, seed: int = 0, realism: str | None = None) -> dict:
     from scipy.spatial import cKDTree
 
     from facerig_usd.align.rigid import apply
@@ -92,12 +105,14 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     from facerig_usd.progress import Progress
     from facerig_usd.stage import open_actor
 
-    actor = workdir / f"actor_{faces}"
+    actor = workdir / f"actor_{faces}_{seed}"
     if session is None:
-        session = workdir / f"session_{faces}"
+        session = workdir / f"session_{faces}_{seed}"
         subprocess.run([sys.executable, "-m", "facerig_usd.cli", "samples", "make", "--source", source, "--scans",
                         str(scans), "--scan-faces", str(faces), "--texture-size", str(texture), "--frames", "5",
-                        "--out", str(session)], check=True, capture_output=True)
+                        "--seed", str(seed), "--out", str(session), "-q", "--ict-dir", str(ICT)]
+                       + (["--realism", realism] if realism else []), check=True, capture_output=True)
+    generator = json.loads((session / "session.json").read_text()).get("generator", {})
     ingest(session, actor)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
@@ -107,7 +122,7 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     total = time.perf_counter() - start
     peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
     rig = read_rig(open_actor(actor, load_payloads=False))
-    mask_face = _face_mask(session, rig.points, source)
+    mask_face, whole_face = _face_masks(session, rig.points, source)
     rows = []
     for name, result in results.items():
         truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
@@ -115,8 +130,12 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
         # a seam cuts the fan in two (bench_projection.py --no-weld: p99 0.29 mm too far)
         points, tris, _ = weld_and_clean(*read_mesh(session / "scans" / f"{name}.obj")[:2])
         true_rig = apply(np.linalg.inv(truth["rig_to_scan"]), points)
-        mask = mask_face & _covered(truth["rig_points"], true_rig, tris)
+        covered = _covered(truth["rig_points"], true_rig, tris)
+        mask = mask_face & covered
         mean, p95 = _errors(result.points, truth["rig_points"], mask)
+        face_mean, face_p95 = _errors(result.points, truth["rig_points"], whole_face & covered)
+        uncovered = whole_face & ~covered
+        uncovered_mean = _errors(result.points, truth["rig_points"], uncovered)[0] if uncovered.any() else None
         pose = np.linalg.norm(apply(result.scan_to_rig, points) - true_rig, axis=1)
         good = result.labels >= 0
         # wrong: a site given a dot other than the one nearest its true marker, or one over 3 mm (two dot radii)
@@ -129,7 +148,9 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
                "locators": int(good.sum()), "sites": int(len(result.labels)), "wrong_labels": int(wrong.sum()),
                "dot_error_mm": float(dot_error.mean()) if len(dot_error) else None,
                "dot_error_p90_mm": float(np.percentile(dot_error, 90)) if len(dot_error) else None,
-               "face_vertices": int(mask.sum()), "pose_error_mm": float(np.median(pose)),
+               "scored_vertices": int(mask.sum()), "face_mean_mm": face_mean, "face_p95_mm": face_p95,
+               "face_vertices": int((whole_face & covered).sum()), "uncovered_mean_mm": uncovered_mean,
+               "uncovered_vertices": int(uncovered.sum()), "pose_error_mm": float(np.median(pose)),
                "flow_coverage": result.texture.valid_fraction if result.texture else None}
         if result.texture is not None:
             no_flow = mask & ~result.texture.valid
@@ -146,13 +167,18 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
                     row[base] = {"mean_mm": b_mean, "p95_mm": b_p95, "seconds": seconds}
         rows.append(row)
     return {"faces": faces, "texture_size": texture, "source": source, "rows": rows, "problems": problems,
-            "total_seconds": total, "peak_gb": peak}
+            "total_seconds": total, "peak_gb": peak, "seed": generator.get("seed"),
+            "realism": generator.get("realism")}
 
 
 def summarise(run_result: dict) -> dict:
     rows = run_result["rows"]
+    uncovered = [r["uncovered_mean_mm"] for r in rows if r["uncovered_mean_mm"] is not None]
     out = {"faces": run_result["faces"], "mean_mm": max(r["mean_mm"] for r in rows),
            "p95_mm": max(r["p95_mm"] for r in rows),
+           "face_mean_mm": max(r["face_mean_mm"] for r in rows), "face_p95_mm": max(r["face_p95_mm"] for r in rows),
+           "uncovered_mean_mm": max(uncovered) if uncovered else None,
+           "scored_vertices": min(r["scored_vertices"] for r in rows),
            "seconds_per_scan": float(np.mean([r["seconds"] for r in rows])), "peak_gb": run_result["peak_gb"]}
     best = None
     for base in ("nricp_sumner", "nricp_amberg"):
@@ -181,6 +207,11 @@ def main() -> None:
                         help="an existing session folder to align (its truth/ is the ground truth) instead of "
                              "making one")
     parser.add_argument("--no-texture", action="store_true", help="align without the texture-flow refinement")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0],
+                        help=f"one session per seed (default 0); seeds {', '.join(map(str, TUNING_SEEDS))} were "
+                             "used for tuning, the others are held out")
+    parser.add_argument("--realism", choices=("honest", "ideal"), default=None,
+                        help="the sessions' realism (default: the generator's, honest for ict)")
     args = parser.parse_args()
     source = "ict" if ICT.exists() else "procedural"
     faces = args.faces or ([50_000] if args.quick else [200_000, 2_000_000])
@@ -189,17 +220,19 @@ def main() -> None:
         faces, source = [int(generator.get("scan_faces", 0))], generator.get("source", source)
     scans, texture = (2, 1024) if args.quick else (args.scans, args.texture_size)
     report = {"source": source, "runs": []}
+    seeds = [None] if args.session is not None else args.seeds
     with tempfile.TemporaryDirectory() as tmp:
-        for count in faces:
+        for count, seed in ((c, s) for c in faces for s in seeds):
             result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp),
-                         args.session, not args.no_texture)
+                         args.session, not args.no_texture, seed or 0, args.realism)
             result["summary"] = summarise(result)
             report["runs"].append(result)
             if not args.json:
-                print(f"{source} scans of {count:,} faces, {texture}px textures "
+                held = "held out" if result["seed"] not in TUNING_SEEDS else "a tuning seed"
+                print(f"{source} scans of {count:,} faces, {texture}px textures, seed {result['seed']} ({held}) "
                       f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s)")
                 print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'wrong':>5} {'dot mm':>6} {'mean mm':>8} {'p95 mm':>7} "
-                      f"{'s':>6} "
+                      f"{'face mm':>11} {'uncov mm':>8} {'s':>6} "
                       f"{'pose mm':>7} {'flow':>5} {'no-flow mm':>10}   {'sumner mean/p95/s':>20}   "
                       f"{'amberg mean/p95/s':>20}")
                 for r in result["rows"]:
@@ -211,7 +244,10 @@ def main() -> None:
                     print(f"  {r['scan']:10} {r['triangles']:>9,} {r['locators']:>3}/{r['sites']:<3} "
                           f"{r['wrong_labels']:>5} "
                           f"{'-' if r['dot_error_mm'] is None else format(r['dot_error_mm'], '6.3f'):>6} "
-                          f"{r['mean_mm']:8.3f} {r['p95_mm']:7.3f} {r['seconds']:6.1f} "
+                          f"{r['mean_mm']:8.3f} {r['p95_mm']:7.3f} "
+                          f"{r['face_mean_mm']:5.3f}/{r['face_p95_mm']:5.3f} "
+                          f"{'-' if r['uncovered_mean_mm'] is None else format(r['uncovered_mean_mm'], '8.3f'):>8} "
+                          f"{r['seconds']:6.1f} "
                           f"{r['pose_error_mm']:7.3f} "
                           f"{'-' if r['flow_coverage'] is None else format(r['flow_coverage'], '5.0%'):>5} "
                           f"{format(r['no_flow_mean_mm'], '10.3f') if 'no_flow_mean_mm' in r else '-':>10}   "
@@ -222,7 +258,13 @@ def main() -> None:
     if args.json:
         # the first density's summary at the top level (mean_mm, p95_mm, seconds_per_scan, peak_gb,
         # baseline_mean_mm, baseline_p95_mm, baseline_seconds_per_scan), every run in "runs"
-        print(json.dumps({**report["runs"][0]["summary"], **report}, indent=2, default=str))
+        run_seeds = [r["seed"] for r in report["runs"]]
+        worst = {key: max(r["summary"][key] for r in report["runs"] if r["summary"].get(key) is not None)
+                 for key in ("mean_mm", "p95_mm", "face_mean_mm", "face_p95_mm", "uncovered_mean_mm")
+                 if any(r["summary"].get(key) is not None for r in report["runs"])}
+        report["heldout_seeds"] = sorted({s for s in run_seeds if s is not None and s not in TUNING_SEEDS})
+        report["tuning_seeds"] = sorted({s for s in run_seeds if s in TUNING_SEEDS})
+        print(json.dumps({**report["runs"][0]["summary"], **worst, **report}, indent=2, default=str))
 
 
 if __name__ == "__main__":

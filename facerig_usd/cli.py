@@ -75,14 +75,33 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _realism(args: argparse.Namespace):
+    """The session's realism: the source's default, with each option given on the command line over it."""
+    import dataclasses
+
+    from facerig_usd.samples.realism import HONEST, IDEAL
+
+    chosen = {"honest": HONEST, "ideal": IDEAL}.get(args.realism) or (HONEST if args.source == "ict" else IDEAL)
+    overrides = {"dot_offset_mm": args.dot_offset_mm and tuple(args.dot_offset_mm),
+                 "dot_radius_mm": args.dot_radius_mm and tuple(args.dot_radius_mm),
+                 "skull_slide_mm": args.skull_slide_mm, "any_pose": None if args.pose is None else args.pose == "any",
+                 "detail_mm": args.detail_mm, "exposure": args.exposure}
+    for key in ("dot_offset_mm", "dot_radius_mm"):
+        if overrides[key] and overrides[key][0] > overrides[key][1]:
+            raise FaceRigError(f"--{key.replace('_', '-')} {overrides[key][0]:g} {overrides[key][1]:g}: the "
+                               "first must not exceed the second")
+    return dataclasses.replace(chosen, **{k: v for k, v in overrides.items() if v is not None})
+
+
 def _cmd_samples_make(args: argparse.Namespace) -> int:
     from facerig_usd.samples.make import make_session
 
+    realism = _realism(args)
     with _progress(args) as progress:
         path = make_session(args.out, source=args.source, ict_dir=args.ict_dir, scans=args.scans,
                             scan_faces=args.scan_faces, texture_size=args.texture_size, takes=args.takes,
                             frames=args.frames, seed=args.seed, noise_mm=args.noise_mm, overwrite=args.overwrite,
-                            progress=progress.note)
+                            realism=realism, progress=progress.note)
     print(path)
     return 0
 
@@ -192,6 +211,21 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--frames", type=_finite(int, 1), default=120, help="frames per take (default 120)")
     make.add_argument("--noise-mm", type=_finite(float, 0.0), default=0.05, help="scan noise in mm (default 0.05)")
     make.add_argument("--seed", type=_finite(int, 0), default=0)
+    real = make.add_argument_group(
+        "realism", "how far the capture departs from the rig; 'honest' (the default for --source ict): dots "
+                   "0.3-1.0 mm off their marker vertex with radii 1.2-1.8 mm (the manifest says 1.5), skull dots "
+                   "sliding up to 0.3 mm, any scan pose, 0.1 mm of skin detail in the geometry, exposure and white "
+                   "balance 25% apart; 'ideal' (the default for procedural): none of it. Each option below "
+                   "overrides one part.")
+    real.add_argument("--realism", choices=("honest", "ideal"), default=None)
+    real.add_argument("--dot-offset-mm", type=_finite(float, 0.0), nargs=2, metavar=("LO", "HI"), default=None)
+    real.add_argument("--dot-radius-mm", type=_finite(float, 0.0, above=True), nargs=2, metavar=("LO", "HI"),
+                      default=None)
+    real.add_argument("--skull-slide-mm", type=_finite(float, 0.0), default=None)
+    real.add_argument("--pose", choices=("near", "any"), default=None)
+    real.add_argument("--detail-mm", type=_finite(float, 0.0), default=None)
+    real.add_argument("--exposure", type=_finite(float, 0.0), default=None,
+                      help="spread of each scan's exposure gain (white balance a third of it)")
     make.add_argument("--out", type=Path, required=True, help="session folder to create")
     make.add_argument("--overwrite", action="store_true", help="replace a session made here before")
     make.set_defaults(run=_cmd_samples_make)

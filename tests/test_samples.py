@@ -156,7 +156,11 @@ def test_overwrite_replaces_only_sessions(tmp_path):
 @pytest.mark.skipif(not ICT_DIR.exists(), reason="ICT-FaceKit not in ../shared")
 def test_ict_session_truth(tmp_path):
     out = tmp_path / "ict"
-    make_session(out, source="ict", ict_dir=ICT_DIR, scans=2, scan_faces=200_000, texture_size=512, frames=10)
+    from facerig_usd.samples.realism import IDEAL
+
+    # the ideal realism: the scan is the rig's surface but for its noise (the honest one adds skin detail)
+    make_session(out, source="ict", ict_dir=ICT_DIR, scans=2, scan_faces=200_000, texture_size=512, frames=10,
+                 realism=IDEAL)
     truth, rig, faces, _ = _scan_in_rig_space(out, "smile")
     _, distance, _ = trimesh.proximity.closest_point(trimesh.Trimesh(rig, faces, process=False), truth["rig_points"])
     covered = distance < 1.0
@@ -239,3 +243,30 @@ def test_scans_drop_what_no_two_cameras_see():
     seen = seen_by_cameras(points, triangles, cameras)
     assert seen[:-1].all() and not seen[-1]
     assert seen_by_cameras(inner, np.array([[0, 1, 2]]), cameras)[0]  # alone, the same triangle is seen
+
+
+def test_honest_session_departs_from_the_rig_as_asked(tmp_path):
+    """The honest realism: dots off their vertices with their own radii, skull dots sliding, any pose, skin
+    detail in the geometry, each scan's own exposure; the truth follows all of it."""
+    import trimesh
+
+    from facerig_usd.samples.realism import HONEST
+
+    out = tmp_path / "honest"
+    make_session(out, scans=2, scan_faces=6000, texture_size=256, frames=5, realism=HONEST)
+    generator = json.loads((out / "session.json").read_text())["generator"]
+    assert generator["realism"]["any_pose"] and generator["realism"]["dot_offset_mm"] == [0.3, 1.0]
+    truth = {name: np.load(out / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
+             for name in ("neutral", "smile")}
+    neutral = truth["neutral"]
+    offset = np.linalg.norm(neutral["markers_rig"] - neutral["rig_points"][neutral["marker_vertices"]], axis=1)
+    assert offset.min() > 0.25 and offset.max() < 1.05
+    assert 1.2 <= neutral["dot_radius_mm"].min() and neutral["dot_radius_mm"].max() <= 1.8
+    assert np.linalg.norm(neutral["rig_to_scan"][:3, 3]) > 10.0   # a pose of the scanner's own
+    faces = read_mesh(out / "rig" / "base.obj").triangles
+    for name in ("neutral", "smile"):
+        _, rig, _, _ = _scan_in_rig_space(out, name)
+        rig_surface = trimesh.Trimesh(truth[name]["rig_points"], faces, process=False)
+        # on the rig's surface but for the noise and the skin detail (0.1 mm deep pores and wrinkles)
+        distance = np.abs(trimesh.proximity.signed_distance(rig_surface, rig[::7]))
+        assert np.median(distance) < 0.2 and np.percentile(distance, 99) < 0.6

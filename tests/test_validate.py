@@ -34,7 +34,9 @@ EXPECTED = {
     "bad_nonfinite_points.usda": {"faceRig:FinitePoints.NonFiniteValue"},
     "bad_actor_layers.usda": {"faceRig:ActorLayers.MissingStageLayer"},
     "bad_shapes_missing.usda": {"faceRig:Shapes.AlignedWithoutBlendShape"},
+    "bad_alignment_suspect.usda": {"faceRig:AlignmentQuality.SuspectAlignment"},
 }
+WARNINGS = {"bad_alignment_suspect.usda"}   # reported as warnings: the stage is valid, a person should look
 
 
 def test_every_bad_asset_is_listed():
@@ -56,7 +58,7 @@ def test_bad_asset_reports_exactly_its_finding(name):
     stage = Usd.Stage.Open(str(ASSETS / name))
     findings = validate_stage(stage)
     assert {f.id for f in findings} == EXPECTED[name]
-    assert all(f.severity == "error" for f in findings)
+    assert all(f.severity == ("warning" if name in WARNINGS else "error") for f in findings)
 
 
 def test_finding_names_prim_and_frame():

@@ -429,6 +429,21 @@ def check_finite_points(prim: Usd.Prim, time_range=None) -> list:
     return []
 
 
+def check_alignment_quality(prim: Usd.Prim, time_range=None) -> list:
+    """An aligned shape the aligner found suspicious (``faceRig:alignment:warnings``: refused labels, sites
+    far from their dots, few labels, little texture flow), or with under 80% of the marker sites labelled,
+    is reported as a warning: look at it before building on it."""
+    if not prim.HasAPI("FaceRigAlignmentAPI"):
+        return []
+    findings = [_finding("SuspectAlignment", prim, text, _Warn)
+                for text in prim.GetAttribute("faceRig:alignment:warnings").Get() or []]
+    sites = prim.GetAttribute("faceRig:alignment:siteCount").Get() or 0
+    labelled = prim.GetAttribute("faceRig:alignment:labelledSites").Get() or 0
+    if sites and labelled < 0.8 * sites and not findings:
+        findings.append(_finding("FewLabels", prim, f"{labelled} of {sites} marker sites were labelled", _Warn))
+    return findings
+
+
 STAGE_LAYERS_NEEDED = ("ingest", "rig")
 """The stage layers every actor composes once ingest finished."""
 
@@ -492,6 +507,8 @@ RULES: tuple[Rule, ...] = (
          schema_types=("UsdGeomMesh", "UsdSkelBlendShape", "FaceRigLocatorSet")),
     Rule("ActorLayers", check_actor_layers.__doc__, check_actor_layers, kind="stage"),
     Rule("Shapes", check_shapes.__doc__, check_shapes, kind="stage"),
+    Rule("AlignmentQuality", check_alignment_quality.__doc__, check_alignment_quality,
+         schema_types=("UsdGeomMesh",)),
 )
 
 KEYWORD = "faceRig"

@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from facerig_usd.geometry.closest import ScanPoints
 from facerig_usd.geometry.laplacian import cotangent_laplacian
-from facerig_usd.geometry.mesh import vertex_normals
+from facerig_usd.geometry.mesh import geodesic_distances, vertex_normals
 
 __all__ = ["RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan",
            "pull_to_unexplained", "relax_mesh", "Schedule", "AlignResult", "align_mesh"]
@@ -71,6 +71,37 @@ class RigSolver:
         rhs = np.zeros_like(current)
         rhs[sites] = squared[:, None] * (targets - current[sites])
         return current + solve(rhs)
+
+    def site_geodesics(self, sites: np.ndarray) -> np.ndarray:
+        """(M, M) distances along the neutral's edges between the ``sites`` (cached per site set)."""
+        key = ("geodesic", np.asarray(sites).tobytes())
+        if key not in self._cache:
+            self._cache[key] = geodesic_distances(self.neutral, self.triangles, sites)[:, sites]
+        return self._cache[key]
+
+    def _rings(self, sites: np.ndarray) -> np.ndarray:
+        """(M, K) each site's one-ring neighbours, padded with the site itself (cached per site set)."""
+        key = ("rings", np.asarray(sites).tobytes())
+        if key not in self._cache:
+            edges = np.concatenate([self.triangles[:, [0, 1]], self.triangles[:, [1, 2]], self.triangles[:, [2, 0]]])
+            rings = [np.unique(np.concatenate([edges[edges[:, 0] == v, 1], edges[edges[:, 1] == v, 0]]))
+                     for v in sites]
+            width = max((len(r) for r in rings), default=1)
+            self._cache[key] = np.array([np.pad(r, (0, width - len(r)), constant_values=v)
+                                         for r, v in zip(rings, sites)], dtype=np.int64).reshape(len(sites), -1)
+        return self._cache[key]
+
+    def transport(self, current: np.ndarray, sites: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """Offsets (M, 3) from each site vertex on the neutral, carried onto ``current``: times the least-squares
+        deformation gradient of the site's one-ring (neutral edges to current edges), so an offset along the skin
+        turns and stretches with it."""
+        rings = self._rings(sites)
+        rest = self.neutral[rings] - self.neutral[sites][:, None]            # (M, K, 3)
+        moved = current[rings] - current[sites][:, None]
+        cross = np.einsum("mki,mkj->mij", moved, rest)                      # sum_k moved_k rest_k^T
+        gram = np.einsum("mki,mkj->mij", rest, rest)
+        gradient = cross @ np.linalg.pinv(gram, rcond=1e-6)
+        return np.einsum("mij,mj->mi", gradient, offsets)
 
     def smooth_displacement(self, displacement: np.ndarray, strength: float) -> np.ndarray:
         """(I + strength L^T L)^-1 displacement: the implicit Laplacian relaxation of a displacement field."""
@@ -232,15 +263,22 @@ class AlignResult:
 
 
 def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators: np.ndarray,
-               schedule: Schedule = Schedule(), start: np.ndarray | None = None, rest: np.ndarray | None = None
-               ) -> AlignResult:
+               schedule: Schedule = Schedule(), start: np.ndarray | None = None, rest: np.ndarray | None = None,
+               offsets: np.ndarray | None = None) -> AlignResult:
     """The talk's loop: SolveForLocators, LockToScan (with :func:`pull_to_unexplained`, unless the schedule
     turns it off), RelaxMesh (around ``rest``, default the neutral), iterated on ``schedule``; then a last
-    lock so the result lies on the scan."""
+    lock so the result lies on the scan. ``offsets`` (M, 3): where each locator lies from its site vertex on
+    the neutral (a dot painted beside its vertex), carried onto the mesh of each iteration
+    (:meth:`RigSolver.transport`), so the site vertex is asked to lie beside its locator, not on it."""
     current = solver.neutral.copy() if start is None else start.copy()
+    offsets = np.zeros((len(sites), 3)) if offsets is None else np.asarray(offsets, float)
+
+    def shifted(mesh: np.ndarray) -> np.ndarray:
+        """Where the site vertices should be on ``mesh``: beside their locators by the carried offsets."""
+        return locators - solver.transport(mesh, sites, offsets) if offsets.any() else locators
     # The directions to lock along: normals of the smooth deformation the locators alone ask for. The current
     # mesh's own normals tilt with every bump the lock finds, and moving along them slides the skin sideways.
-    carrier = solver.deform(solver.neutral, sites, locators, 10.0) if len(sites) else solver.neutral
+    carrier = solver.deform(solver.neutral, sites, locators - offsets, 10.0) if len(sites) else solver.neutral
     directions = vertex_normals(carrier, solver.triangles)
     converged = False
     iteration = 0
@@ -249,7 +287,7 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
         weight, distance, strength = schedule.at(iteration)
         before = current
         tangential = directions if iteration >= schedule.tangential_after else None
-        current = solve_for_locators(solver, current, sites, locators, weight, tangential)
+        current = solve_for_locators(solver, current, sites, shifted(current), weight, tangential)
         current, locked = lock_to_scan(current, directions, scan, max_distance=distance)
         if schedule.unexplained_distance > 0:
             current = pull_to_unexplained(current, directions, scan, locked, solver.triangles,
@@ -259,10 +297,10 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
             converged = True
             break
     weight, distance, _ = schedule.at(iteration)
-    current = solve_for_locators(solver, current, sites, locators, weight, directions)
+    current = solve_for_locators(solver, current, sites, shifted(current), weight, directions)
     # the residual: how far the smooth solution is from the scan, before the last lock puts it there
     _, _, residual = scan.closest(current)
     current, locked = lock_to_scan(current, directions, scan, max_distance=distance)
     residual = np.where(locked, residual, np.inf)
-    locator_residual = float(np.linalg.norm(current[sites] - locators, axis=1).mean()) if len(sites) else 0.0
+    locator_residual = float(np.linalg.norm(current[sites] - shifted(current), axis=1).mean()) if len(sites) else 0.0
     return AlignResult(current, iteration + 1, converged, residual, locked, locator_residual)

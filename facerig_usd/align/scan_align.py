@@ -13,17 +13,18 @@ from scipy.spatial import cKDTree
 
 from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_dots, dot_texel_map,
                                         lift_to_surface, marker_spacing, merge_close)
-from facerig_usd.align.rigid import apply, icp_points, trimmed_procrustes
+from facerig_usd.align.rigid import apply, coarse_pose, icp_points, surface_pose, trimmed_procrustes
 from facerig_usd.actor import ScanData
 from facerig_usd.align.deform import AlignResult, RigSolver, ScanSurface, align_mesh
 from facerig_usd.align.settings import AlignSettings
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
                                        refit_rigid)
 from facerig_usd.errors import FaceRigError
+from facerig_usd.geometry.mesh import vertex_normals
 
 __all__ = ["Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
            "unexplained_surface", "grow_labels", "coherent_point_drift", "assign_free_dots", "label_near_aligned",
-           "align_scan", "ScanAlignment"]
+           "align_scan", "ScanAlignment", "unsupported_labels", "bind_offsets"]
 
 
 @dataclass
@@ -76,6 +77,30 @@ def _leave_one_out_outliers(rest: np.ndarray, moved: np.ndarray, limit: float) -
         others = np.arange(len(rest)) != i
         predicted = rest[i] + _field(rest[others], moved[others])(rest[i:i + 1])[0]
         bad[i] = np.linalg.norm(predicted - moved[i]) > limit
+    return bad
+
+
+def unsupported_labels(geodesic: np.ndarray, rest: np.ndarray, dots: np.ndarray, labels: np.ndarray, *,
+                       limit: float, neighbours: int = 6) -> np.ndarray:
+    """(M,) the labelled sites whose dot the rest of the labelling does not support: the site's displacement
+    (its dot minus its rest position) differs by more than ``limit`` from the mean displacement of its
+    ``neighbours`` nearest labelled sites along the skin (``geodesic``: (M, M) distances along the mesh, so
+    the sites across the mouth's slit are no neighbours), weighted by inverse distance. A skin displacement is
+    smooth along the skin; a site that took a neighbour's dot (its own not on the scan: below the neck cut, in a
+    hole) is a spacing or more off what its neighbours say."""
+    good = np.flatnonzero(labels >= 0)
+    bad = np.zeros(len(labels), bool)
+    if len(good) <= neighbours:
+        return bad
+    distance = geodesic[np.ix_(good, good)].astype(float)
+    np.fill_diagonal(distance, np.inf)
+    nearest = np.argsort(distance, axis=1)[:, :neighbours]
+    near_distance = np.take_along_axis(distance, nearest, 1)
+    weight = np.where(np.isfinite(near_distance), 1.0 / np.maximum(near_distance, 1e-9), 0.0)
+    moved = dots[labels[good]] - rest[good]
+    predicted = (moved[nearest] * weight[..., None]).sum(1) / np.maximum(weight.sum(1, keepdims=True), 1e-12)
+    off = np.linalg.norm(moved - predicted, axis=1) > limit
+    bad[good[off & (weight.sum(1) > 0)]] = True
     return bad
 
 
@@ -325,6 +350,43 @@ class ScanAlignment:
     locator_source: str
     warnings: list[str] = field(default_factory=list)
     texture: TextureRefinement | None = None  # None: not refined by the texture (the neutral, or no texture)
+    refused: np.ndarray | None = None       # (M,) sites whose label was refused (unsupported by their neighbours)
+    site_residual: np.ndarray | None = None  # (M,) distance of each site to its dot after the solve (nan: none)
+    site_offsets: np.ndarray | None = None   # (M, 3) where each site's dot lies from its vertex on the neutral
+
+
+def _refuse(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels: np.ndarray, settings: AlignSettings,
+            refused: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``labels`` without those :func:`unsupported_labels` refuses (and the sites refused before), and the
+    running mask of refused sites. Dots and the neutral's sites in the same (rig) frame."""
+    rest = solver.neutral[sites]
+    bad = unsupported_labels(solver.site_geodesics(sites), rest, dots, labels,
+                             limit=settings.support_limit * marker_spacing(rest))
+    refused = refused | bad
+    out = labels.copy()
+    out[refused] = -1
+    return out, refused
+
+
+def bind_offsets(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels: np.ndarray, dot_radius: float
+                 ) -> np.ndarray:
+    """(M, 3) where each labelled site's dot lies from its vertex, measured on the neutral rig (dots in rig
+    space): the dot's closest point on the rig, where the rig's surface is within a dot radius of the dot and
+    that point within two of the vertex (a dot painted beside its vertex), else zero (the rig does not match the
+    scan there: an expression, or a base mesh not the actor's). Dots are painted by hand and rarely on a
+    vertex; a site pulled onto its dot slides the skin around it by that much."""
+    from facerig_usd.geometry.closest import ScanPoints
+
+    offsets = np.zeros((len(sites), 3))
+    good = np.flatnonzero(labels >= 0)
+    if not len(good):
+        return offsets
+    tri, bary, distance = ScanPoints(solver.neutral, solver.triangles).closest(dots[labels[good]])
+    on_rig = (solver.neutral[solver.triangles[tri]] * bary[..., None]).sum(1)
+    offset = on_rig - solver.neutral[sites[good]]
+    ok = (distance < dot_radius) & (np.linalg.norm(offset, axis=1) < 2.0 * dot_radius)
+    offsets[good[ok]] = offset[ok]
+    return offsets
 
 
 def _rigid_fit(source: np.ndarray, target: np.ndarray, rigid: np.ndarray, still: float
@@ -349,8 +411,8 @@ def _rigid_fit(source: np.ndarray, target: np.ndarray, rigid: np.ndarray, still:
 def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan: ScanData, *,
                rigid_sites: np.ndarray | None = None, settings: AlignSettings = AlignSettings(),
                initial: np.ndarray | None = None, layout: TextureLayout | None = None,
-               reference: TextureReference | None = None,
-               on_step: Callable[[str], None] | None = None) -> ScanAlignment:
+               reference: TextureReference | None = None, site_offsets: np.ndarray | None = None,
+               measure_offsets: bool = False, on_step: Callable[[str], None] | None = None) -> ScanAlignment:
     """Locators, rigid pre-alignment, labels (the free dots then assigned to the free sites,
     :func:`assign_free_dots`), then the SolveForLocators / LockToScan / RelaxMesh loop, then
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
@@ -359,8 +421,12 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     (``settings.texture_passes``, and more while each pass labels more sites), and the rigid re-fit.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
-    transform to start the rigid search from (default: identity, scans are taken in about the rig's frame).
-    ``on_step`` is told the step that starts, for progress."""
+    transform to start the rigid search from (default: :func:`~facerig_usd.align.rigid.coarse_pose`, for a
+    scan in any orientation).
+    ``site_offsets`` (M, 3): where each site's dot lies from its vertex on the neutral (the neutral's
+    :attr:`ScanAlignment.site_offsets`); ``measure_offsets`` (the neutral): measure them on this scan
+    (:func:`bind_offsets`) after posing it by its surface where that fits the rig (the rig is the actor's
+    neutral); else none. ``on_step`` is told the step that starts, for progress."""
     step = on_step or (lambda what: None)
     rigid_sites = np.zeros(len(sites), bool) if rigid_sites is None else np.asarray(rigid_sites, bool)
     dot_radius, min_locators, schedule = settings.dot_radius, settings.min_locators, settings.schedule
@@ -377,19 +443,34 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
             if name in index:
                 labels[index[name]] = j
     else:
-        # unlabelled dots: a rigid ICP onto the sites, labels in that frame, refined after the rigid fit
+        # unlabelled dots: the scan's pose found from its surface (a scanner's frame is its own), a rigid ICP
+        # of the dots onto the sites from there, labels in that frame, refined after the rigid fit
+        if initial is None:
+            initial, _ = coarse_pose(scan.points, solver.neutral, vertex_normals(solver.neutral, solver.triangles))
         labels = label_locators(solver, sites, apply(icp_points(locators.positions, rig_sites, initial=initial),
                                                      locators.positions))
         if (labels >= 0).sum() < min_locators:
             raise FaceRigError(f"scan '{scan.name}': only {(labels >= 0).sum()} of {len(locators.positions)} "
                                f"locators could be matched to the rig's {len(sites)} marker sites")
     good = labels >= 0
+    refused = np.zeros(len(sites), bool)
     step("rigid fit and labels")
-    transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good], rigid_sites[good],
-                                 still=settings.still_fraction * dot_radius)
+    measured = measure_offsets
+    offsets = np.zeros((len(sites), 3)) if site_offsets is None or measured else np.asarray(site_offsets, float)
+    transform, used = _rigid_fit(locators.positions[labels[good]], rig_sites[good] + offsets[good],
+                                 rigid_sites[good], still=settings.still_fraction * dot_radius)
+    if measured:
+        # the dots lie off their vertices by what is to be measured, so the pose comes from the surface where
+        # the rig is the scan's shape (the actor's neutral): trimmed point-to-plane ICP, kept when it fits
+        correction, fit = surface_pose(apply(transform, scan.points), solver.neutral,
+                                       vertex_normals(solver.neutral, solver.triangles))
+        if fit < settings.surface_fit_limit * dot_radius:
+            transform = correction @ transform
+    dots_rig = apply(transform, locators.positions)
+    if measured:
+        offsets = bind_offsets(solver, sites, dots_rig, labels, dot_radius)
     fitted = np.zeros(len(sites), bool)
     fitted[np.flatnonzero(good)[used]] = True
-    dots_rig = apply(transform, locators.positions)
     surface = ScanSurface(apply(transform, scan.points), scan.triangles)
     if not locators.names:
         # relabelled in the rigid frame from several first guesses; the labels of the ICP frame compete too
@@ -398,10 +479,15 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         assigned = assign_free_dots(solver, sites, dots_rig, labels, limit=settings.free_dot_limit * marker_spacing(rig_sites))
         if (assigned != labels).any():  # most scans have no free dot near a free site: nothing to score
             labels = choose_labels(solver, sites, dots_rig, surface, [labels, assigned])
-        good = labels >= 0
+    labels, refused = _refuse(solver, sites, dots_rig, labels, settings, refused)
+    good = labels >= 0
+    if measured:   # the labels may have changed in the rigid frame
+        offsets = bind_offsets(solver, sites, dots_rig, labels, dot_radius)
     step("solve loop")
-    start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]], weight=settings.start_weight)
-    result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start)
+    start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]] - offsets[good],
+                          weight=settings.start_weight)
+    result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start,
+                        offsets=offsets[good])
     points, refinement = result.points, None
     if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
         limit = settings.relabel_limit * marker_spacing(rig_sites)
@@ -411,6 +497,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                 if not locators.names:
                     before = good.sum()
                     labels = label_near_aligned(points[sites], dots_rig, labels, limit=limit)
+                    labels, refused = _refuse(solver, sites, dots_rig, labels, settings, refused)
                     good = labels >= 0
                     added = int(good.sum() - before)
                 if texture_pass >= settings.texture_passes and added == 0:
@@ -418,19 +505,43 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                 # around the refined mesh: its relax keeps the texture's corrections where neither the lock nor
                 # the flow reaches (relaxing towards the neutral undoes them)
                 result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=points,
-                                    rest=points)
+                                    rest=points, offsets=offsets[good])
             step(f"texture pass {texture_pass + 1}")
+            targets = dots_rig[labels[good]] - solver.transport(result.points, sites[good], offsets[good])
             points, refinement = refine_with_texture(
                 solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
-                dots_rig[labels[good]], max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
+                targets, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
                 rounds=settings.flow_rounds, tolerance=settings.flow_tolerance)
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)
             refinement.rigid_correction_mm = float(np.linalg.norm(corrected - points, axis=1).max())
             points, transform, dots_rig = corrected, correction @ transform, apply(correction, dots_rig)
-    warnings = []
-    if good.sum() < 0.8 * len(sites):
-        warnings.append(f"scan '{scan.name}': {good.sum()} of {len(sites)} marker sites have a locator")
+    site_residual = np.full(len(sites), np.nan)
+    site_residual[good] = np.linalg.norm(
+        points[sites[good]] + solver.transport(points, sites[good], offsets[good]) - dots_rig[labels[good]], axis=1)
+    warnings = _warnings(scan.name, site_names, good, refused, site_residual, refinement, dot_radius)
     return ScanAlignment(scan.name, points, transform, result, dots_rig, labels, fitted,
-                         locators.source, warnings, refinement)
+                         locators.source, warnings, refinement, refused, site_residual, offsets)
+
+
+def _warnings(name: str, site_names: list[str], good: np.ndarray, refused: np.ndarray, site_residual: np.ndarray,
+              refinement: TextureRefinement | None, dot_radius: float) -> list[str]:
+    """What an aligned scan says about itself that a person should look at: few labels, refused labels, a
+    site the solve left far from its dot, a texture flow that holds on little of the face."""
+    out = []
+    if good.sum() < 0.8 * len(good):
+        out.append(f"scan '{name}': {good.sum()} of {len(good)} marker sites have a locator")
+    if refused.any():
+        names = [site_names[i] for i in np.flatnonzero(refused)]
+        out.append(f"scan '{name}': {len(names)} labels refused, their dots far from where their neighbours put "
+                   f"them ({', '.join(names[:6])}{', ...' if len(names) > 6 else ''})")
+    far = np.flatnonzero(np.nan_to_num(site_residual) > 2.0 * dot_radius)
+    if len(far):
+        worst = far[np.argmax(site_residual[far])]
+        out.append(f"scan '{name}': {len(far)} sites end over two dot radii from their dots (worst "
+                   f"{site_names[worst]}, {site_residual[worst]:.2f} mm): a wrong label or a scan the mesh cannot "
+                   "reach there")
+    if refinement is not None and refinement.valid_fraction < 0.5:
+        out.append(f"scan '{name}': the texture flow holds on only {refinement.valid_fraction:.0%} of the face")
+    return out

@@ -29,6 +29,11 @@ class AlignSettings:
     """Rigid fit: a site within this many dot radii of where the skull's fit puts it counts as still."""
     free_dot_limit: float = 1.0
     """How near a free dot must be to a free site's predicted place to be assigned to it (spacings)."""
+    surface_fit_limit: float = 0.1
+    """A scan whose own pose is measured takes the pose of its surface on the rig when the kept surface lies
+    within this many dot radii of the rig on average (the rig is the scan's shape)."""
+    support_limit: float = 1.0
+    """A label is refused when its site's displacement differs from its neighbours' by more (spacings)."""
     relabel_limit: float = 0.2
     """How near a site's place on the refined mesh its dot must be to label it (spacings)."""
     texture_passes: int = 2

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from facerig_usd.actor import (ALIGNED, CAPTURE, RigData, ScanData, neutral_scan_name, read_aligned, read_rig,
+from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, neutral_scan_name, read_aligned, read_rig,
                                read_scan, scan_prims, set_mesh)
 from facerig_usd.align.deform import RigSolver, ScanSurface
 from facerig_usd.align.rigid import apply
@@ -23,6 +23,7 @@ from facerig_usd.align.shapes import write_shapes
 from facerig_usd.align.texture import TextureLayout, TextureReference, texture_reference
 from facerig_usd.errors import FaceRigError
 from facerig_usd.geometry.mesh import triangle_edges
+from facerig_usd.geometry.raster import pack_udim
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import actor_lock, open_actor, write_layer
 
@@ -59,6 +60,9 @@ def alignment_summary(alignment: ScanAlignment) -> dict:
         "distance_to_scan_mean_mm": float(finite.mean()) if len(finite) else None,
         "distance_to_scan_p95_mm": float(np.percentile(finite, 95)) if len(finite) else None,
         "locked_fraction": float(result.locked.mean()),
+        "refused_labels": int(alignment.refused.sum()),
+        "site_residual_max_mm": float(np.nanmax(alignment.site_residual)) if np.isfinite(
+            alignment.site_residual).any() else None,
         "texture_flow": None,
         "warnings": list(alignment.warnings),
     }
@@ -95,6 +99,13 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
         if alignment.texture is not None:
             stats.update(flowResidual=alignment.texture.flow_texels, flowCoverage=alignment.texture.valid_fraction,
                          rigidCorrection=alignment.texture.rigid_correction_mm)
+        residual_sites = alignment.site_residual[np.isfinite(alignment.site_residual)]
+        stats.update(siteCount=int(len(alignment.labels)), labelledSites=int((alignment.labels >= 0).sum()),
+                     refusedLabels=int(alignment.refused.sum()),
+                     siteResidualMax=float(residual_sites.max()) if len(residual_sites) else 0.0)
+        prim.GetAttribute("faceRig:alignment:warnings").Set(list(alignment.warnings))
+        prim.GetAttribute("faceRig:alignment:siteOffsets").Set(Vt.Vec3fArray.FromNumpy(
+            alignment.site_offsets.astype(np.float32)))
         for key, value in stats.items():
             prim.GetAttribute(f"faceRig:alignment:{key}").Set(value)
         prim.GetRelationship("faceRig:alignment:sourceScan").SetTargets([scan_path])
@@ -139,7 +150,11 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     solver = RigSolver(rig.points, rig.triangles)
     layout = None
     if texture and rig.corner_uv is not None:
-        layout = TextureLayout.build(rig.points, rig.triangles, rig.corner_uv, rig.sites, rig.rigid,
+        corner_uv, tiles = pack_udim(rig.corner_uv, f"{RIG_MESH} primvars:st")
+        if len(tiles) > 1:
+            progress.note(f"the rig's UVs span UDIM tiles {', '.join(map(str, tiles))}: the texture flow runs on "
+                          "them packed side by side")
+        layout = TextureLayout.build(rig.points, rig.triangles, corner_uv, rig.sites, rig.rigid,
                                      size=settings.texture_texels, rigid_radius=settings.rigid_radius)
     parameters = {"settings": settings.as_dict(), "textureRefinement": layout is not None}
     results: dict[str, ScanAlignment] = {}
@@ -151,6 +166,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     reference = None
     if layout is not None and not aligning_neutral:
         reference = _stored_reference(stage, layout, neutral, settings, progress)
+    neutral_offsets = None if aligning_neutral else _stored_offsets(stage, neutral, len(rig.sites))
     steps = 4 + (settings.texture_passes if layout is not None else 0)
     for prim in prims:
         name = prim.GetName()
@@ -164,7 +180,10 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
             check_scan(data, rig)
             result = align_scan(solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid, settings=settings,
                                 layout=layout, reference=None if is_neutral else reference,
+                                site_offsets=None if is_neutral else neutral_offsets, measure_offsets=is_neutral,
                                 on_step=progress.callback(name))
+            if is_neutral:
+                neutral_offsets = result.site_offsets
             if is_neutral and layout is not None and data.texture is not None and data.corner_uv is not None:
                 reference = _reference(layout, result.points, result.scan_to_rig, data, settings)
             _write_aligned(actor_dir, result, rig, prim.GetPath(), parameters)
@@ -184,6 +203,15 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     elif neutral is not None:
         problems.append(f"scan '{neutral}': the neutral is not aligned, so no blendshapes were written")
     return results, problems
+
+
+def _stored_offsets(stage: Usd.Stage, neutral: str | None, count: int) -> np.ndarray | None:
+    """The neutral's site offsets from its alignment on disk (None when it has none)."""
+    aligned = stage.GetPrimAtPath(f"{ALIGNED}/{neutral}") if neutral else None
+    value = aligned.GetAttribute("faceRig:alignment:siteOffsets").Get() if aligned else None
+    if value is None or len(value) != count:
+        return None
+    return np.asarray(value, dtype=np.float64)
 
 
 def _stored_reference(stage: Usd.Stage, layout: TextureLayout, neutral: str | None, settings: AlignSettings,

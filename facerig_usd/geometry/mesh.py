@@ -10,7 +10,7 @@ from facerig_usd.errors import FaceRigError
 from facerig_usd.files import regular_file
 
 __all__ = ["MeshData", "read_mesh", "read_obj", "read_ply", "fan_corners", "triangle_edges", "clean_faces",
-           "merge_seams", "weld_and_clean", "vertex_normals"]
+           "merge_seams", "weld_and_clean", "vertex_normals", "edge_graph", "geodesic_distances"]
 
 
 class MeshData(NamedTuple):
@@ -226,3 +226,21 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     for k in range(3):
         np.add.at(normals, triangles[:, k], face)
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
+def edge_graph(points: np.ndarray, triangles: np.ndarray):
+    """The mesh's edges as a sparse (V, V) graph weighted by their lengths."""
+    from scipy.sparse import coo_matrix
+
+    edges = np.unique(np.sort(triangle_edges(triangles), axis=1), axis=0)
+    lengths = np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)
+    n = len(points)
+    return coo_matrix((lengths, (edges[:, 0], edges[:, 1])), shape=(n, n)).tocsr()
+
+
+def geodesic_distances(points: np.ndarray, triangles: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    """(S, V) shortest distances along the mesh's edges from each source vertex (Dijkstra; an upper bound of the
+    geodesic distance, within a few percent of it on a regular mesh); inf where no path leads."""
+    from scipy.sparse.csgraph import dijkstra
+
+    return dijkstra(edge_graph(points, triangles), directed=False, indices=np.asarray(sources))

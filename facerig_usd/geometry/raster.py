@@ -7,7 +7,8 @@ import numpy as np
 
 from facerig_usd.geometry.barycentric import outside_amount, uv_barycentrics
 
-__all__ = ["rasterize", "interpolate", "surface_areas", "uv_areas", "texel_footprint", "UVLocator"]
+__all__ = ["rasterize", "interpolate", "surface_areas", "uv_areas", "texel_footprint", "UVLocator", "udim_tiles",
+           "pack_udim"]
 
 
 def rasterize(tri_uv: np.ndarray, size: int, barycentrics: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
@@ -110,3 +111,37 @@ class UVLocator:
         a, b, c = (self.corner_uv[np.maximum(candidates, 0), k] for k in range(3))
         bary = uv_barycentrics(uv[:, None], a, b, c)
         return bary, np.where(candidates >= 0, outside_amount(bary), np.inf)
+
+
+def udim_tiles(corner_uv: np.ndarray) -> np.ndarray:
+    """(T,) the UDIM tile number of each triangle (1001 + u tile + 10 x v tile), from its UV centre."""
+    centre = np.floor(corner_uv.mean(1)).astype(np.int64)
+    return 1001 + centre[:, 0] + 10 * centre[:, 1]
+
+
+def pack_udim(corner_uv: np.ndarray, what: str = "rig UVs") -> tuple[np.ndarray, list[int]]:
+    """Corner UVs (T, 3, 2) laid out in UDIM tiles, packed side by side into the unit square (a grid of
+    tiles, each scaled down), so one texture holds every tile; and the tile numbers in the grid's order.
+    A layout in tile 1001 alone comes back unchanged. Raises FaceRigError for a triangle that spans two tiles
+    or a tile outside UDIM's ten columns."""
+    from facerig_usd.errors import FaceRigError
+
+    tiles = udim_tiles(corner_uv)
+    names = sorted(set(tiles.tolist()))
+    if names == [1001]:
+        return corner_uv, names
+    tile_origin = np.floor(corner_uv.mean(1))[:, None, :]
+    local = corner_uv - tile_origin
+    spans = np.flatnonzero(((local < -1e-6) | (local > 1 + 1e-6)).any(axis=(1, 2)))
+    if len(spans):
+        raise FaceRigError(f"{what}: triangle {spans[0]} spans two UDIM tiles ({len(spans)} triangles do); a "
+                           "UDIM layout keeps every triangle within one tile")
+    columns = np.floor(corner_uv.mean(1))[:, 0]
+    if columns.min() < 0 or columns.max() > 9:
+        raise FaceRigError(f"{what}: UVs reach u = {corner_uv[..., 0].min():.3g} to {corner_uv[..., 0].max():.3g}, "
+                           "outside UDIM's ten tiles across (0 <= u < 10, v >= 0)")
+    grid = int(np.ceil(np.sqrt(len(names))))
+    slot = {name: index for index, name in enumerate(names)}
+    index = np.array([slot[t] for t in tiles.tolist()])
+    offset = np.stack([index % grid, index // grid], axis=1)[:, None, :]
+    return (np.clip(local, 0.0, 1.0) + offset) / grid, names

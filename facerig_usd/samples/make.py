@@ -14,6 +14,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.samples.heads import REGION_NAMES, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
+from facerig_usd.samples.realism import HONEST, IDEAL, Realism, dot_centres, exposure_and_white_balance, slide
 from facerig_usd.samples.scans import SkinTexture, SurfaceLocator, capture_cameras, dot_outlines, make_scan
 
 __all__ = ["make_session", "write_image", "MANIFEST_NAME", "MANIFEST_VERSION"]
@@ -70,8 +71,12 @@ def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarr
 def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None = None, scans: int = 6,
                  scan_faces: int = 50_000, texture_size: int = 512, takes: int = 1, frames: int = 120,
                  seed: int = 0, noise_mm: float = 0.05, fps: float = 30.0, overwrite: bool = False,
-                 progress: Callable[[str], None] | None = None) -> Path:
+                 realism: Realism | None = None, progress: Callable[[str], None] | None = None) -> Path:
     """Write a session to ``out``; returns the manifest path. Same arguments, same bytes.
+
+    ``realism``: how far the capture departs from the rig (:mod:`facerig_usd.samples.realism`); default
+    :data:`~facerig_usd.samples.realism.HONEST` for ``ict``, :data:`~facerig_usd.samples.realism.IDEAL` for
+    ``procedural``.
 
     ``overwrite`` replaces a session folder made before (one holding a session.json), never another folder."""
     out = Path(out)
@@ -88,6 +93,18 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
     if scans < 1 or scans > len(head.expressions) + 1:
         raise FaceRigError(f"--scans must be between 1 and {len(head.expressions) + 1} for source {source}")
     say = progress or (lambda message: None)
+    try:
+        return _write_session(out, head, source=source, scans=scans, scan_faces=scan_faces,
+                              texture_size=texture_size, takes=takes, frames=frames, seed=seed, noise_mm=noise_mm,
+                              fps=fps, realism=realism, say=say)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)   # a session half written is no session: nothing is left
+        raise
+
+
+def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int, texture_size: int, takes: int,
+                   frames: int, seed: int, noise_mm: float, fps: float, realism: Realism | None,
+                   say: Callable[[str], None]) -> Path:
     for folder in ("rig", "scans", "mocap", "truth/scans", "truth/takes"):
         (out / folder).mkdir(parents=True, exist_ok=True)
 
@@ -100,9 +117,15 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
     (out / "rig" / "joints.json").write_text(json.dumps(head.joint_sites, indent=1) + "\n")
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
 
-    dots = dot_outlines(head)
-    marker_rig_uv = np.asarray([outline.mean(0) for outline in dots])
-    skin = SkinTexture(head, texture_size, seed, dots)
+    realism = realism or (HONEST if source == "ict" else IDEAL)
+    realism_rng = np.random.default_rng([seed, 2000])
+    centres = dot_centres(head.vertices, head.triangles, head.marker_vertices, realism.dot_offset_mm, realism_rng)
+    radii = realism_rng.uniform(*realism.dot_radius_mm, len(head.marker_vertices))
+    reach = realism.dot_offset_mm[1] + realism.dot_radius_mm[1] + realism.skull_slide_mm
+    dots = dot_outlines(head, radius_mm=max(reach, 1.5))
+    movable = head.rigid if realism.skull_slide_mm > 0 else None
+    skin = SkinTexture(head, texture_size, seed, dots, centres=centres.on(head.vertices, head.triangles),
+                       radii=radii, outline_radius_mm=max(reach, 1.5), movable=movable)
     locator = SurfaceLocator(head)
     expression_names = ["neutral"] + list(head.expressions)[: scans - 1]
     scan_entries = []
@@ -110,20 +133,29 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
         say(f"scan {index + 1}/{len(expression_names)}: {name}")
         weights = {} if name == "neutral" else head.expressions[name]
         offsets = head.expression_offsets(weights)
-        albedo = skin.albedo(offsets)
+        scan_dots = centres
+        if movable is not None and name != "neutral":
+            scan_dots = slide(head.vertices, head.triangles, centres, movable, realism.skull_slide_mm,
+                              np.random.default_rng([seed, 3000 + index]))
+        albedo = skin.albedo(offsets, None if scan_dots is centres else scan_dots.on(head.vertices, head.triangles))
+        height = skin.height(offsets, realism.detail_mm) if realism.detail_mm > 0 else None
+        colour = exposure_and_white_balance(np.random.default_rng([seed, 4000 + index]), realism.exposure)
         scan = make_scan(head, offsets, albedo, faces=scan_faces, texture_size=texture_size,
-                         rng=np.random.default_rng([seed, index]), noise_mm=noise_mm, locator=locator)
+                         rng=np.random.default_rng([seed, index]), noise_mm=noise_mm, locator=locator,
+                         any_pose=realism.any_pose, height=height,
+                         colour=None if realism.exposure <= 0 else colour)
         _write_obj(out / "scans" / f"{name}.obj", scan.vertices, scan.faces, scan.uv, texture=f"{name}.png")
         write_image(out / "scans" / f"{name}.png", scan.texture, srgb=True)
         write_image(out / "truth" / "scans" / f"{name}_diffuse_rig_uv.exr", albedo, srgb=False)
         write_image(out / "truth" / "scans" / f"{name}_scan_texel_rig_uv.exr", scan.rig_uv_of_texel, srgb=False)
         rig_points = head.vertices + offsets
-        markers_rig = rig_points[head.marker_vertices]
+        markers_rig = scan_dots.on(rig_points, head.triangles)   # the dots' centres: off their vertices
         markers_scan = markers_rig @ scan.rig_to_scan[:3, :3].T + scan.rig_to_scan[:3, 3]
         np.savez_compressed(out / "truth" / "scans" / f"{name}.npz", rig_points=rig_points,
                             rig_to_scan=scan.rig_to_scan, marker_names=np.asarray(head.marker_names),
                             markers_rig=markers_rig, markers_scan=markers_scan,
-                            marker_rig_uv=marker_rig_uv,
+                            marker_rig_uv=(head.tri_uv[scan_dots.triangles] * scan_dots.bary[..., None]).sum(1),
+                            marker_vertices=head.marker_vertices, dot_radius_mm=radii,
                             scan_vertex_rig_uv=scan.vertex_rig_uv,
                             injected_degenerate_faces=scan.degenerate_faces,
                             shape_names=np.asarray(sorted(weights), dtype=str),
@@ -155,7 +187,7 @@ def make_session(out: Path, *, source: str = "procedural", ict_dir: Path | None 
                 "dot_radius": 1.5},
         "scans": scan_entries, "takes": take_entries,
         "generator": {"source": source, "seed": seed, "scan_faces": scan_faces, "texture_size": texture_size,
-                      "noise_mm": noise_mm},
+                      "noise_mm": noise_mm, "realism": realism.as_dict()},
     }
     path = out / MANIFEST_NAME
     path.write_text(json.dumps(manifest, indent=2) + "\n")

@@ -17,6 +17,8 @@ import xatlas
 from scipy.spatial import Delaunay, cKDTree
 
 from facerig_usd.samples.heads import SourceHead
+from facerig_usd.samples.realism import random_pose
+from facerig_usd.geometry.projection import sample_image
 from facerig_usd.geometry.raster import UVLocator, interpolate, rasterize, surface_areas, texel_footprint, uv_areas
 
 __all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain",
@@ -134,25 +136,41 @@ class SkinTexture:
     would recover. What does not depend on the expression is made once per actor."""
 
     def __init__(self, head: SourceHead, size: int, seed: int, dots: list[np.ndarray] | None = None,
-                 dot_radius_mm: float = 1.5) -> None:
+                 dot_radius_mm: float = 1.5, *, centres: np.ndarray | None = None, radii: np.ndarray | None = None,
+                 outline_radius_mm: float | None = None, movable: np.ndarray | None = None) -> None:
+        """``dots``: outlines bounding each dot (:func:`dot_outlines`, of ``outline_radius_mm``, default
+        ``dot_radius_mm``); ``centres`` (M, 3) where each dot is painted on the neutral (default its marker
+        vertex) and ``radii`` (M,) its radius (default ``dot_radius_mm``); ``movable`` (M,) the dots that
+        :meth:`albedo` may be given other centres for (the skull's, which slide)."""
         rng = np.random.default_rng(seed)  # the skin is the actor's: seeded by the session, not by the scan
         self.head, self.size = head, size
         base = np.array([0.72, 0.52, 0.42], np.float32)
         melanin = 0.06 * _smooth_noise(rng, size, 0.03)
         self.ids, self.bary = rasterize(head.tri_uv, size)
-        pores = surface_pores(head, self.ids, self.bary, rng)
-        self.skin = base[None, None] * (1.0 + melanin[..., None]) - 0.5 * pores[..., None] * base
+        self.pores = surface_pores(head, self.ids, self.bary, rng)
+        self.skin = base[None, None] * (1.0 + melanin[..., None]) - 0.5 * self.pores[..., None] * base
         rows = np.arange(size, dtype=np.float32)[:, None] / size
         self.wrinkle_pattern = 0.5 + 0.5 * np.sin(2 * np.pi * 90 * rows + _smooth_noise(rng, size, 0.02) * 0.6)
+        count = len(head.marker_vertices)
+        self.outlines = dots or []
+        self.outline_radius = outline_radius_mm or dot_radius_mm
+        self.centres = head.vertices[head.marker_vertices] if centres is None else np.asarray(centres, float)
+        self.radii = np.full(count, dot_radius_mm) if radii is None else np.asarray(radii, float)
+        self.movable = np.zeros(count, bool) if movable is None else np.asarray(movable, bool)
         self.paint = np.zeros((size, size), np.float32)
+        self.paint_fixed = self.paint
         if dots:
-            self._paint_dots(dots, dot_radius_mm)
+            self.paint_fixed = self._paint_dots(np.zeros((size, size), np.float32), np.flatnonzero(~self.movable),
+                                                self.centres)
+            self.paint = self._paint_dots(self.paint_fixed.copy(), np.flatnonzero(self.movable), self.centres)
 
-    def _paint_dots(self, dots: list[np.ndarray], radius: float) -> None:
-        """Paint each dot where the skin is within ``radius`` of its site, measured on the neutral surface, so
-        dots are round on the skin whatever the UVs do; the outlines only bound the texels to look at."""
+    def _paint_dots(self, paint: np.ndarray, which: np.ndarray, centres: np.ndarray) -> np.ndarray:
+        """Paint the dots ``which`` where the skin is within their radius of their centre, measured on the
+        neutral surface, so dots are round on the skin whatever the UVs do; the outlines only bound the texels
+        to look at."""
         size, head = self.size, self.head
-        for vertex, outline in zip(head.marker_vertices, dots):
+        for i in which:
+            outline = self.outlines[i]
             lo = np.floor(np.stack([outline[:, 0].min(), 1 - outline[:, 1].max()]) * size).astype(int) - 3
             hi = np.ceil(np.stack([outline[:, 0].max(), 1 - outline[:, 1].min()]) * size).astype(int) + 3
             (c0, r0), (c1, r1) = np.clip(lo, 0, size - 1), np.clip(hi, 0, size - 1)
@@ -161,23 +179,36 @@ class SkinTexture:
             inside = ids >= 0
             corners = head.vertices[head.triangles[ids[inside]]]
             points = (corners * bary[inside][..., None]).sum(1)
-            distance = np.linalg.norm(points - head.vertices[vertex], axis=1)
-            texel = np.sqrt(max(np.ptp(outline[:, 0]) * np.ptp(outline[:, 1]), 1e-12)) * size / (2 * radius)
+            distance = np.linalg.norm(points - centres[i], axis=1)
+            texel = np.sqrt(max(np.ptp(outline[:, 0]) * np.ptp(outline[:, 1]), 1e-12)) * size / (
+                2 * self.outline_radius)
             coverage = np.zeros(ids.shape, np.float32)
-            coverage[inside] = np.clip((radius - distance) * texel + 0.5, 0, 1)  # antialiased edge
-            window = self.paint[r0:r1 + 1, c0:c1 + 1]
+            coverage[inside] = np.clip((self.radii[i] - distance) * texel + 0.5, 0, 1)  # antialiased edge
+            window = paint[r0:r1 + 1, c0:c1 + 1]
             np.maximum(window, coverage, out=window)
+        return paint
 
-    def albedo(self, offsets: np.ndarray) -> np.ndarray:
+    def _strain(self, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         strain = vertex_strain(self.head, offsets)
         strain_tex = interpolate(self.ids, self.bary, strain[self.head.triangles][..., None])[..., 0]
-        compress = np.clip(-strain_tex, 0, 0.6)[..., None]
-        stretch = np.clip(strain_tex, 0, 0.6)[..., None]
+        return np.clip(-strain_tex, 0, 0.6)[..., None], np.clip(strain_tex, 0, 0.6)[..., None]
+
+    def albedo(self, offsets: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
+        """The albedo of the expression ``offsets``; ``centres`` (M, 3) on the neutral moves the movable dots."""
+        compress, stretch = self._strain(offsets)
         albedo = self.skin + compress * np.array([0.10, -0.08, -0.06]) + stretch * np.array([0.10, 0.10, 0.10])
         albedo -= (compress[..., 0] * 0.5 * self.wrinkle_pattern)[..., None] * np.array([0.20, 0.20, 0.18])
-        paint = self.paint[..., None]
+        paint = self.paint if centres is None else self._paint_dots(
+            self.paint_fixed.copy(), np.flatnonzero(self.movable), centres)
+        paint = paint[..., None]
         albedo = albedo * (1 - paint) + paint * np.array([0.05, 0.08, 0.05])
         return np.clip(albedo, 0, 1).astype(np.float32)
+
+    def height(self, offsets: np.ndarray, depth_mm: float) -> np.ndarray:
+        """(H, W) skin detail in rig UVs, mm along the normal (negative: into the skin): the pores, and the
+        wrinkles where the expression compresses the skin, ``depth_mm`` deep."""
+        compress, _ = self._strain(offsets)
+        return (-depth_mm * (self.pores + 2.0 * compress[..., 0] * self.wrinkle_pattern)).astype(np.float32)
 
 
 def uv_charts(head: SourceHead) -> np.ndarray:
@@ -220,17 +251,13 @@ def isometric_uv_transform(head: SourceHead) -> np.ndarray:
     return vectors @ np.diag(np.sqrt(np.clip(values, 1e-12, None))) @ vectors.T
 
 
-def _random_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:
-    axis = rng.standard_normal(3); axis /= np.linalg.norm(axis)
-    angle = np.radians(rng.uniform(-degrees, degrees))
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
 def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, faces: int, texture_size: int,
-              rng: np.random.Generator, noise_mm: float = 0.05, pose_mm: float = 4.0, pose_degrees: float = 3.0,
-              locator: SurfaceLocator | None = None) -> Scan:
-    """One scan of the rig surface ``head.vertices + offsets`` (see the module doc for what makes it a scan)."""
+              rng: np.random.Generator, noise_mm: float = 0.05, locator: SurfaceLocator | None = None,
+              any_pose: bool = False, height: np.ndarray | None = None, colour: np.ndarray | None = None) -> Scan:
+    """One scan of the rig surface ``head.vertices + offsets`` (see the module doc for what makes it a scan).
+    ``any_pose``: any orientation and up to 100 mm away (:func:`~facerig_usd.samples.realism.random_pose`);
+    ``height``: (H, W) skin detail in rig UVs, mm along the normal, displaced into the geometry; ``colour``:
+    (3,) the scan's exposure and white balance, applied to its texture."""
     locator = locator or SurfaceLocator(head)
     deformed = head.vertices + offsets
     levels = max(0, int(round(np.log(max(faces, 1) / COARSE_FACES) / np.log(4.0))))
@@ -256,8 +283,9 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     shading = 0.72 + 0.38 * np.clip((normal_tex * light).sum(-1), 0, 1)
     map_x = (rig_uv_tex[..., 0] * albedo.shape[1] - 0.5).astype(np.float32)
     map_y = ((1 - rig_uv_tex[..., 1]) * albedo.shape[0] - 0.5).astype(np.float32)
-    colour = cv2.remap(albedo, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    texture = np.clip(colour * shading[..., None], 0, 1) * cover[..., None]
+    colour_tex = cv2.remap(albedo, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    lit = colour_tex * shading[..., None] * (1.0 if colour is None else np.asarray(colour, np.float32))
+    texture = np.clip(lit, 0, 1) * cover[..., None]
     texture = _dilate(texture.astype(np.float32), cover)
     faces_out = atlas_faces.astype(np.int64)
     for _ in range(levels):
@@ -274,15 +302,16 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     normals = np.zeros((len(first), 3))
     np.add.at(normals, inverse, trimesh.Trimesh(verts, faces_out, process=False).vertex_normals)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    verts = verts + (rng.normal(0.0, noise_mm, len(first))[:, None] * normals)[inverse]
+    along = rng.normal(0.0, noise_mm, len(first))
+    if height is not None:   # the skin's detail, sampled at each vertex's rig UV
+        along = along + sample_image(height[..., None], attrs["rig_uv"][first])[:, 0]
+    verts = verts + (along[:, None] * normals)[inverse]
     degenerate = max(3, len(faces_out) // 2000)
     pick = rng.integers(0, len(faces_out), degenerate)
     faces_out = np.concatenate([faces_out, faces_out[pick[: degenerate // 2]],
                                 faces_out[pick[degenerate // 2:]][:, [0, 0, 1]]])
-    rotation = _random_rotation(rng, pose_degrees)
-    translation = rng.uniform(-pose_mm, pose_mm, 3)
-    rig_to_scan = np.eye(4); rig_to_scan[:3, :3] = rotation; rig_to_scan[:3, 3] = translation
-    verts = verts @ rotation.T + translation
+    rig_to_scan = random_pose(rng, any_pose)
+    verts = verts @ rig_to_scan[:3, :3].T + rig_to_scan[:3, 3]
     rig_uv_of_texel = np.concatenate([rig_uv_tex, cover[..., None]], axis=-1).astype(np.float32)
     return Scan(verts, faces_out, attrs["uv"], texture, rig_uv_of_texel, rig_to_scan, degenerate, attrs["rig_uv"])
 
