@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -37,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-ICT = REPO.parent / "shared" / "data" / "ict-facekit"
+ICT = Path(os.environ.get("FACERIG_ICT_DIR") or REPO.parent / "shared" / "data" / "ict-facekit")
 
 
 TUNING_SEEDS = (0, 1, 2, 3, 4)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -73,6 +74,9 @@ def main() -> None:
     parser.add_argument("--faces", type=int, default=1_000_000, help="with --scan-counts")
     parser.add_argument("--default", action="store_true", help="instead: time the embedded default session")
     args = parser.parse_args()
+    ict_dir = Path(os.environ.get("FACERIG_ICT_DIR") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
+                   / "ict-facekit")
+    os.environ["FACERIG_ICT_DIR"] = str(ict_dir)   # the children read it
     if args.default:
         row = _run(CHILD, "procedural", 50_000, 512, 6, 120)
         print(json.dumps(row) if args.json else
@@ -92,7 +96,7 @@ def main() -> None:
         return
     densities = [20_000, 50_000] if args.quick else [50_000, 200_000, 1_000_000]
     size = 512 if args.quick else args.texture_size
-    ict = (Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ict-facekit").exists()
+    ict = ict_dir.exists()
     rows = []
     for source in ["procedural"] + (["ict"] if ict else []):
         for faces in densities:
