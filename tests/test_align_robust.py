@@ -139,3 +139,37 @@ class TestSiteOffsets:
         keep[[5, 7]] = False
         np.testing.assert_allclose(offsets[keep], expected[keep], atol=1e-6)
         assert not offsets[[5, 7]].any()
+
+
+@pytest.mark.slow
+def test_an_honest_session_aligns(tmp_path):
+    """Dots off their vertices, their own radii, sliding skull dots, any pose, skin detail, exposure: the
+    procedural head's neutral and smile still come out within a fraction of a millimetre, every label right."""
+    import json
+
+    from scipy.spatial import cKDTree
+
+    from facerig_usd.capture.ingest import ingest
+    from facerig_usd.cli import main
+    from facerig_usd.samples.make import make_session
+
+    session, actor = tmp_path / "session", tmp_path / "actor"
+    make_session(session, scans=2, scan_faces=40_000, texture_size=1024, frames=5, seed=7, realism=HONEST)
+    ingest(session, actor)
+    assert main(["align", str(actor), "-q", "--json"]) == 0
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    markers = json.loads((session / "rig" / "markers.json").read_text())
+    for name in ("neutral", "smile"):
+        truth = np.load(session / "truth" / "scans" / f"{name}.npz", allow_pickle=False)
+        prim = stage.GetPrimAtPath(f"/Actor/Aligned/{name}")
+        points = np.asarray(prim.GetAttribute("points").Get(), dtype=np.float64)
+        near = cKDTree(truth["rig_points"][list(markers.values())]).query(truth["rig_points"])[0] < 20.0
+        error = np.linalg.norm(points - truth["rig_points"], axis=1)[near]
+        assert error.mean() < 0.25 and np.percentile(error, 95) < 0.7, (name, error.mean())
+        assert prim.GetAttribute("faceRig:alignment:refusedLabels").Get() == 0
+        offsets = np.asarray(prim.GetAttribute("faceRig:alignment:siteOffsets").Get())
+        true_offsets = truth["markers_rig"] - truth["rig_points"][truth["marker_vertices"]]
+        if name == "neutral":   # measured on the neutral to within the dots' detection
+            assert np.median(np.linalg.norm(offsets - true_offsets, axis=1)) < 0.15
