@@ -278,7 +278,7 @@ class TestRigAndTakes:
         markers = session_copy / "rig" / "markers.json"
         data = json.loads(markers.read_text())
         first = next(iter(data))
-        for bad, message in ((99999999, f"names vertex 99999999, outside the base mesh's"),
+        for bad, message in ((99999999, "names vertex 99999999, outside the base mesh's"),
                              (True, "must be a vertex index (an integer), not True"),
                              ("7", "must be a vertex index (an integer), not '7'")):
             markers.write_text(json.dumps({**data, first: bad}))
