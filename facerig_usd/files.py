@@ -74,8 +74,9 @@ def read_json(path: Path | str, what: str) -> Any:
         raise FaceRigError(f"{path}: {what} is not valid JSON ({exc})") from None
 
 
-def image_spec(path: Path | str, what: str) -> tuple[int, int, int]:
-    """(width, height, channels) of an image from its header, checked against the caps, without decoding."""
+def image_spec(path: Path | str, what: str) -> tuple[int, int, int, bool]:
+    """(width, height, channels, floating) of an image from its header, checked against the caps, without
+    decoding; ``floating``: its texels are floating point (EXR, float TIFF), so they may hold NaN."""
     import OpenImageIO as oiio
 
     path = regular_file(path, what)
@@ -85,6 +86,7 @@ def image_spec(path: Path | str, what: str) -> tuple[int, int, int]:
     try:
         spec = reader.spec()
         width, height, channels = int(spec.width), int(spec.height), int(spec.nchannels)
+        floating = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
     finally:
         reader.close()
     if width <= 0 or height <= 0 or channels <= 0:
@@ -92,7 +94,7 @@ def image_spec(path: Path | str, what: str) -> tuple[int, int, int]:
     if max(width, height) > MAX_IMAGE_SIDE or width * height > MAX_IMAGE_TEXELS:
         raise FaceRigError(f"{path}: {what} is {width} x {height} texels, more than the {MAX_IMAGE_TEXELS:,} "
                            f"(at most {MAX_IMAGE_SIDE} a side) a texture may have")
-    return width, height, channels
+    return width, height, channels, floating
 
 
 def _oiio_error(oiio) -> str:
@@ -105,7 +107,7 @@ def read_image(path: Path | str, what: str) -> np.ndarray:
     Refused when it cannot be decoded, is over the caps, or holds a NaN or infinite texel."""
     import OpenImageIO as oiio
 
-    width, height, channels = image_spec(path, what)
+    width, height, channels, _ = image_spec(path, what)
     image = oiio.ImageBuf(str(path))
     pixels = image.get_pixels(oiio.FLOAT)
     if image.has_error or pixels is None:

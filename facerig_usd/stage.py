@@ -36,6 +36,7 @@ from pxr import Gf, Sdf, Tf, Usd, UsdGeom
 
 from facerig_usd import __version__
 from facerig_usd.errors import FaceRigError
+from facerig_usd.files import regular_file
 from facerig_usd.schema import SCHEMA_VERSION
 
 __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", "create_actor", "open_actor",
@@ -311,8 +312,6 @@ def open_actor(path: Path | str, *, load_payloads: bool = True) -> Usd.Stage:
         path = path / ROOT_LAYER
     if not path.exists():
         raise FaceRigError(f"{path}: no such file")
-    from facerig_usd.files import regular_file
-
     regular_file(path, "actor root layer")
     try:
         layer = Sdf.Layer.FindOrOpen(str(path))

@@ -14,6 +14,7 @@ iterations and scans.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,16 @@ class RigSolver:
         self.bilaplacian = (self.laplacian.T @ self.laplacian).tocsc()
         self.n = len(self.neutral)
         self._cache: dict = {}
+
+    @functools.cached_property
+    def neutral_normals(self) -> np.ndarray:
+        """(V, 3) the neutral's vertex normals."""
+        return vertex_normals(self.neutral, self.triangles)
+
+    @functools.cached_property
+    def neutral_surface(self) -> ScanPoints:
+        """Closest points on the neutral."""
+        return ScanPoints(self.neutral, self.triangles)
 
     def _factor(self, key, matrix_fn, keep: bool = True):
         if key in self._cache:

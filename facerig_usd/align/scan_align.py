@@ -20,7 +20,6 @@ from facerig_usd.align.settings import AlignSettings
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
                                        refit_rigid)
 from facerig_usd.errors import FaceRigError
-from facerig_usd.geometry.mesh import vertex_normals
 
 __all__ = ["Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
            "unexplained_surface", "grow_labels", "coherent_point_drift", "assign_free_dots", "label_near_aligned",
@@ -375,13 +374,11 @@ def bind_offsets(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels:
     that point within two of the vertex (a dot painted beside its vertex), else zero (the rig does not match the
     scan there: an expression, or a base mesh not the actor's). Dots are painted by hand and rarely on a
     vertex; a site pulled onto its dot slides the skin around it by that much."""
-    from facerig_usd.geometry.closest import ScanPoints
-
     offsets = np.zeros((len(sites), 3))
     good = np.flatnonzero(labels >= 0)
     if not len(good):
         return offsets
-    tri, bary, distance = ScanPoints(solver.neutral, solver.triangles).closest(dots[labels[good]])
+    tri, bary, distance = solver.neutral_surface.closest(dots[labels[good]])
     on_rig = (solver.neutral[solver.triangles[tri]] * bary[..., None]).sum(1)
     offset = on_rig - solver.neutral[sites[good]]
     ok = (distance < dot_radius) & (np.linalg.norm(offset, axis=1) < 2.0 * dot_radius)
@@ -446,7 +443,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         # unlabelled dots: the scan's pose found from its surface (a scanner's frame is its own), a rigid ICP
         # of the dots onto the sites from there, labels in that frame, refined after the rigid fit
         if initial is None:
-            initial, _ = coarse_pose(scan.points, solver.neutral, vertex_normals(solver.neutral, solver.triangles))
+            initial, _ = coarse_pose(scan.points, solver.neutral, solver.neutral_normals)
         labels = label_locators(solver, sites, apply(icp_points(locators.positions, rig_sites, initial=initial),
                                                      locators.positions))
         if (labels >= 0).sum() < min_locators:
@@ -462,8 +459,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     if measured:
         # the dots lie off their vertices by what is to be measured, so the pose comes from the surface where
         # the rig is the scan's shape (the actor's neutral): trimmed point-to-plane ICP, kept when it fits
-        correction, fit = surface_pose(apply(transform, scan.points), solver.neutral,
-                                       vertex_normals(solver.neutral, solver.triangles))
+        correction, fit = surface_pose(apply(transform, scan.points), solver.neutral, solver.neutral_normals)
         if fit < settings.surface_fit_limit * dot_radius:
             transform = correction @ transform
     dots_rig = apply(transform, locators.positions)

@@ -224,14 +224,7 @@ def _relative(from_dir: Path, target: Path) -> str:
 
 def _check_texture(scan: ScanEntry, where: str) -> None:
     """A texture's header within the caps; a float image (EXR, float TIFF) decoded and checked for NaN."""
-    import OpenImageIO as oiio
-
-    image_spec(scan.texture, f"texture of {where}")
-    reader = oiio.ImageInput.open(str(scan.texture))
-    floating = reader is not None and reader.spec().format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
-    if reader is not None:
-        reader.close()
-    if floating:
+    if image_spec(scan.texture, f"texture of {where}")[3]:
         read_image(scan.texture, f"texture of {where}")
 
 
