@@ -11,7 +11,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from facerig_usd.errors import FaceRigError
-from facerig_usd.files import read_image
+from facerig_usd.files import image_spec, read_image
 from facerig_usd.geometry.mesh import fan_corners
 from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
@@ -57,6 +57,7 @@ class ScanData:
     texture: np.ndarray | None = None       # (H, W, 3) float
     given_names: list[str] | None = None    # locators from the manifest, if any
     given_positions: np.ndarray | None = None
+    texture_encoding: str = "srgb"          # "srgb" (8/16-bit images) or "linear" (floating point: EXR)
 
 
 def triangulate(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -153,19 +154,20 @@ def read_scan(prim: Usd.Prim) -> ScanData:
         raise FaceRigError(f"{what}: faces must be triangles (ingest triangulates them)")
     triangles = indices.reshape(-1, 3)
     uv = corner_uv(prim, counts, indices, what)
-    texture = None
+    texture, encoding = None, "srgb"
     asset = prim.GetAttribute("faceRig:scan:sourceTexture").Get()
     if asset is not None and asset.path:
         if not asset.resolvedPath:
             raise FaceRigError(f"{what}: texture @{asset.path}@ does not exist")
         path = check_inside(asset.resolvedPath, allowed_roots(prim.GetStage().GetRootLayer()), f"{what}: texture")
         texture = read_image(path, f"the texture of {what}")
+        encoding = "linear" if image_spec(path, f"the texture of {what}")[3] else "srgb"
     locators = prim.GetChild("Locators")
     given_names = given_positions = None
     if locators and locators.GetAttribute("source").Get() == "manifest":
         given_names = list(locators.GetAttribute("names").Get())
         given_positions = np.asarray(locators.GetAttribute("positions").Get(), dtype=np.float64)
-    return ScanData(name, points, triangles, uv, texture, given_names, given_positions)
+    return ScanData(name, points, triangles, uv, texture, given_names, given_positions, encoding)
 
 
 def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:

@@ -162,6 +162,30 @@ def _cmd_regions(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_maps(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from facerig_usd.maps.bake import MapSettings
+    from facerig_usd.maps.stage_tool import make_maps
+
+    settings = dataclasses.replace(MapSettings(), size=args.size, crop_size=args.crop_size or args.size // 2,
+                                   delight=not args.no_delight, ao_rays=args.ao_rays, ao_size=args.ao_size)
+    with _outside(args), _progress(args) as progress:
+        results, problems = make_maps(args.actor, scans=args.scans, settings=settings, progress=progress)
+    if args.json:
+        print(json.dumps({"actor": str(args.actor), "scans": list(results.values()), "problems": problems},
+                         indent=2))
+        return 1 if problems else 0
+    for stats in results.values():
+        gains = ", ".join(f"{g:.3f}" for g in stats["exposure_gains"])
+        print(f"{stats['scan']}: {len(stats['files'])} maps at {stats['size']} texels in "
+              f"textures/maps/{stats['scan']}/, {stats['coverage']:.0%} of the layout seen (the rest from the "
+              f"neutral), exposure gains {gains}")
+    for problem in problems:
+        print(f"facerig: error: {problem}", file=sys.stderr)
+    return 1 if problems else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerig",
@@ -284,6 +308,29 @@ def build_parser() -> argparse.ArgumentParser:
                          help="number of regions (default 8, as in the talk; at most the marker sites)")
     regions.add_argument("--replace", action="store_true", help="replace the rig's own regions")
     regions.set_defaults(run=_cmd_regions)
+
+    maps = sub.add_parser(
+        "maps", parents=[outside, quiet], help="bake each aligned scan's maps in the rig's UVs: diffuse, normal, AO, curvature, SH-AO",
+        description="For every aligned scan, the neutral first: the scan texture projected through the aligned "
+                    "mesh into the rig's UV layout, decoded to linear, the capture's lighting divided out (order-2 "
+                    "SH of the scan's normals, fitted robustly), exposure matched to the neutral, and what the scan "
+                    "does not see filled from the neutral (a coverage map says where); tangent-space normals "
+                    "(MikkTSpace) of the scan's detail against the aligned mesh; ambient occlusion and mean "
+                    "curvature on the scan surface; the aligned shape's per-vertex SH ambient occlusion. Writes "
+                    "EXRs under textures/maps/<scan>/ (one per UDIM tile where the layout spans several), the "
+                    "maps also cut from the face's centre at the crop size, and layers/maps/<scan>.usda. A scan "
+                    "that cannot be mapped is named and the others still made; the exit status is then 1.")
+    maps.add_argument("actor", type=Path, help="actor folder")
+    maps.add_argument("--scans", nargs="+", metavar="SCAN", help="only these scans (default: all aligned)")
+    maps.add_argument("--size", type=_finite(int, 16), default=2048, help="texels a side (default 2048)")
+    maps.add_argument("--crop-size", type=_finite(int, 16), default=None,
+                      help="texels a side of the maps cut from the face's centre (default half of --size)")
+    maps.add_argument("--ao-size", type=_finite(int, 16), default=512,
+                      help="texels a side AO is ray traced at before it is upsampled (default 512)")
+    maps.add_argument("--ao-rays", type=_finite(int, 1), default=64, help="rays per AO texel (default 64)")
+    maps.add_argument("--no-delight", action="store_true", help="keep the capture's lighting in the diffuse")
+    maps.add_argument("--json", action="store_true", help="print each scan's maps and statistics as JSON")
+    maps.set_defaults(run=_cmd_maps)
     return parser
 
 

@@ -1,4 +1,4 @@
-"""Reading user files safely: only regular files, within a size cap, every failure one FaceRigError line.
+"""Reading user files safely, and writing images whole or not at all: only regular files, within a size cap, every failure one FaceRigError line.
 
 A FIFO would block a reader forever and ``/dev/zero`` never ends; a 1 MB PNG can decode to 20000 x 20000
 texels. These helpers refuse what is not a regular file, files past a cap, images past a texel count, and
@@ -16,7 +16,7 @@ import numpy as np
 
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["regular_file", "read_json", "read_image", "image_spec", "MAX_JSON_BYTES", "MAX_IMAGE_SIDE",
+__all__ = ["regular_file", "read_json", "read_image", "write_image", "image_spec", "MAX_JSON_BYTES", "MAX_IMAGE_SIDE",
            "MAX_IMAGE_TEXELS"]
 
 MAX_JSON_BYTES = 64 << 20
@@ -120,3 +120,44 @@ def read_image(path: Path | str, what: str) -> np.ndarray:
         bad = np.argwhere(~np.isfinite(pixels).all(-1))[0]
         raise FaceRigError(f"{path}: {what} has a NaN or infinite texel (row {bad[0]}, column {bad[1]})")
     return np.ascontiguousarray(pixels)
+
+
+def write_image(path: Path | str, pixels: np.ndarray, *, srgb: bool = False, half: bool = False,
+                channel_names: list[str] | None = None) -> Path:
+    """Write float pixels (H, W, C) as an 8-bit PNG (sRGB-encoded with ``srgb``) or an EXR (32-bit float, or
+    16-bit ``half``; zip compressed), through a temporary file and a rename, so a reader never sees half an
+    image. EXRs get a fixed DateTime: OpenImageIO stamps the clock otherwise, and the same input should give
+    the same bytes."""
+    import secrets
+
+    import OpenImageIO as oiio
+
+    path = Path(path)
+    pixels = np.ascontiguousarray(pixels, dtype=np.float32)
+    if pixels.ndim == 2:
+        pixels = pixels[..., None]
+    if srgb:
+        pixels = np.where(pixels <= 0.0031308, 12.92 * pixels, 1.055 * np.power(np.maximum(pixels, 0), 1 / 2.4)
+                          - 0.055).astype(np.float32)
+    fmt = oiio.UINT8 if path.suffix == ".png" else (oiio.HALF if half else oiio.FLOAT)
+    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], fmt)
+    if path.suffix == ".exr":
+        spec.attribute("compression", "zip")
+        spec.attribute("DateTime", "2000:01:01 00:00:00")
+        if channel_names:
+            spec.channelnames = tuple(channel_names)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FaceRigError(f"{path.parent}: cannot create the folder ({exc.strerror})") from None
+    tmp = path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.facerig-tmp{path.suffix}"
+    try:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None or not out.open(str(tmp), spec) or not out.write_image(pixels):
+            raise FaceRigError(f"{path}: could not be written ({oiio.geterror()})")
+        out.close()
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path

@@ -17,7 +17,7 @@ import numpy as np
 import facerig_usd  # noqa: F401  (registers the schema before pxr opens a stage)
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
-from facerig_usd.samples.make import write_image
+from facerig_usd.files import write_image
 from facerig_usd.stage import create_actor, write_asset_layer, write_layer
 
 GRID = (4, 3)  # a 4 x 3 vertex patch of "skin", 10 mm apart

@@ -12,6 +12,19 @@ MINIMAL_ACTOR = REPO / "samples" / "minimal_actor"
 ICT_DIR = REPO.parent / "shared" / "data" / "ict-facekit"
 
 
+def flat_grid(n: int, size: float):
+    """A flat n x n vertex grid of side ``size`` in the z = 0 plane (normal +z), its triangles, and UVs = xy / size."""
+    import numpy as np
+
+    u = np.linspace(0.0, 1.0, n)
+    uv = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
+    points = np.column_stack([uv * size, np.zeros(len(uv))])
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None]).ravel()
+    triangles = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
+    return points, triangles, uv
+
+
 @pytest.fixture
 def minimal_actor_copy(tmp_path: Path) -> Path:
     import shutil

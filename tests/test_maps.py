@@ -1,138 +1,197 @@
-"""Projection of scan textures into rig UVs and the optical flow on them, against known answers."""
+"""The maps stage's algorithms against known answers: tangent frames and normal maps, ambient occlusion, SH-AO,
+de-lighting, curvature, and one tile baked from a scan that is the rig's own surface."""
 from __future__ import annotations
 
-import cv2
 import numpy as np
+import pytest
 import trimesh
 
-from facerig_usd.align.deform import RigSolver
-from facerig_usd.geometry.closest import ScanPoints
-from facerig_usd.geometry.flow import dense_flow, flow_targets, high_pass
-from facerig_usd.geometry.projection import RigTexels, project_texture, sample_image
-from facerig_usd.geometry.raster import UVLocator
+from conftest import flat_grid
+from facerig_usd.geometry.tangents import bake_tangent_normals, surface_gradient, tangent_frames
+from facerig_usd.maps.bake import MapSettings, ScanSurfaceMaps, bake_tile, crop_window, decode_texture
+from facerig_usd.maps.curvature import mean_curvature
+from facerig_usd.maps.delight import delight, fit_irradiance, match_exposure
+from facerig_usd.maps.occlusion import Occluder, ambient_occlusion, sh_occlusion
+from facerig_usd.maps.sh import irradiance, sh_basis, sphere_directions
 
 
-def _grid(n: int, size: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A flat n x n vertex grid of side ``size`` in the z = 0 plane, its triangles, and UVs = xy / size."""
-    u = np.linspace(0.0, 1.0, n)
-    uv = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
-    points = np.column_stack([uv * size, np.zeros(len(uv))])
-    i = np.arange(n - 1)
-    a = (i[:, None] * n + i[None]).ravel()
-    triangles = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
+def _sphere_uv(radius: float = 20.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A UV sphere (latitude-longitude UVs, seam at u = 0/1), vertices split on the seam."""
+    rows, cols = 24, 48
+    theta = np.linspace(0.05, np.pi - 0.05, rows)
+    phi = np.linspace(0.0, 2 * np.pi, cols + 1)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    points = radius * np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
+    uv = np.stack([p / (2 * np.pi), 1.0 - t / np.pi], -1).reshape(-1, 2)
+    w = cols + 1
+    r, c = np.meshgrid(np.arange(rows - 1), np.arange(cols), indexing="ij")
+    a = (r * w + c).ravel()
+    triangles = np.concatenate([np.stack([a, a + w, a + w + 1], 1), np.stack([a, a + w + 1, a + 1], 1)])
     return points, triangles, uv
 
 
-def _pores(size: int, seed: int = 0) -> np.ndarray:
-    """A skin-like texture: mid tone with sparse dark blobs, two texels across."""
-    noise = cv2.GaussianBlur(np.random.default_rng(seed).standard_normal((size, size)).astype(np.float32), (0, 0), 1.0)
-    noise /= noise.std()
-    tone = 0.6 - 0.3 * np.clip(noise - 1.2, 0, None)
-    return np.repeat(tone[..., None], 3, axis=2)
+# --- tangent frames and normal maps (MikkTSpace convention) ---------------------------------------------------
+
+def test_tangent_frame_of_a_plane_follows_its_uv_axes_and_mirrors_with_them():
+    points, triangles, uv = flat_grid(6, 10.0)
+    frames = tangent_frames(points, triangles, uv[triangles])
+    tri = np.arange(len(triangles))
+    bary = np.full((len(tri), 3), 1 / 3)
+    n, t, b = frames.at(tri, bary)
+    np.testing.assert_allclose(t / np.linalg.norm(t, axis=1, keepdims=True), [[1, 0, 0]] * len(tri), atol=1e-9)
+    np.testing.assert_allclose(b, [[0, 1, 0]] * len(tri), atol=1e-9)
+    np.testing.assert_allclose(n, [[0, 0, 1]] * len(tri), atol=1e-9)
+    mirrored = uv.copy()
+    mirrored[:, 1] = 1.0 - mirrored[:, 1]           # v runs down: the bitangent must flip, the tangent not
+    _, t2, b2 = tangent_frames(points, triangles, mirrored[triangles]).at(tri, bary)
+    np.testing.assert_allclose(t2 / np.linalg.norm(t2, axis=1, keepdims=True), [[1, 0, 0]] * len(tri), atol=1e-9)
+    np.testing.assert_allclose(b2, [[0, -1, 0]] * len(tri), atol=1e-9)
 
 
-def test_closest_points_find_their_triangle_and_barycentrics():
-    sphere = trimesh.creation.icosphere(subdivisions=4, radius=50.0)
-    points, triangles = np.asarray(sphere.vertices), np.asarray(sphere.faces)
-    rng = np.random.default_rng(1)
-    tri = rng.integers(0, len(triangles), 2000)
-    bary = rng.dirichlet([2.0, 2.0, 2.0], len(tri))
-    on_surface = (points[triangles[tri]] * bary[..., None]).sum(1)
-    normal = np.asarray(sphere.face_normals)[tri]
-    queries = on_surface + 0.05 * normal
-    found, found_bary, distance = ScanPoints(points, triangles).closest(queries)
-    assert (found == tri).mean() > 0.99
-    assert np.abs(found_bary[found == tri] - bary[found == tri]).max() < 1e-6
-    assert np.allclose(distance, 0.05, atol=1e-6)
+def test_baked_normals_decode_back_as_a_mikktspace_shader_does():
+    points, triangles, uv = _sphere_uv()
+    frames = tangent_frames(points, triangles, uv[triangles])
+    rng = np.random.default_rng(0)
+    tri = rng.integers(0, len(triangles), 500)
+    bary = rng.dirichlet([1, 1, 1], len(tri))
+    n, t, b = frames.at(tri, bary)
+    unit = n / np.linalg.norm(n, axis=1, keepdims=True)
+    detail = unit + 0.3 * rng.standard_normal((len(tri), 3))
+    detail -= np.minimum((detail * unit).sum(1, keepdims=True) - 0.2, 0) * unit   # keep them facing out
+    detail /= np.linalg.norm(detail, axis=1, keepdims=True)
+    local = bake_tangent_normals(frames, tri, bary, detail)
+    decoded = local[:, :1] * t + local[:, 1:2] * b + local[:, 2:] * n
+    decoded /= np.linalg.norm(decoded, axis=1, keepdims=True)
+    np.testing.assert_allclose(decoded, detail, atol=1e-9)
+    # the base normal itself is (0, 0, 1) up to the interpolated frame's skew (tangent nearly orthogonal)
+    flat = bake_tangent_normals(frames, tri, bary, unit)
+    assert np.degrees(np.arccos(np.clip(flat[:, 2], -1, 1))).max() < 1.0
 
 
-def test_projection_reads_the_scan_texture_where_the_rig_meets_the_scan():
-    # the scan: the rig's sheet with its own atlas (mirrored and shrunk), textured with a pattern known in
-    # rig UVs; projected through the sheet itself, the rig-UV pattern must come back
-    points, triangles, rig_uv = _grid(21, 40.0)
-    scan_uv = 0.1 + 0.8 * (1.0 - rig_uv)
-    pattern = _pores(256)
+def test_surface_gradient_of_a_linear_height_on_a_plane():
+    points, triangles, uv = flat_grid(6, 10.0)        # u = x / 10, v = y / 10
+    tri = np.arange(len(triangles))
+    gradient = surface_gradient(points, triangles, uv[triangles], tri, np.tile([[2.0, -3.0]], (len(tri), 1)))
+    np.testing.assert_allclose(gradient, [[0.2, -0.3, 0.0]] * len(tri), atol=1e-12)
+
+
+# --- occlusion -------------------------------------------------------------------------------------------------
+
+def test_ambient_occlusion_of_an_open_plane_is_one_and_of_a_cup_its_analytic_value():
+    points, triangles, _ = flat_grid(21, 200.0)
+    plane = Occluder(points - [100, 100, 0], triangles)
+    queries = np.array([[0.0, 0.0, 0.0], [30.0, -20.0, 0.0]])
+    np.testing.assert_array_equal(ambient_occlusion(plane, queries, [[0, 0, 1.0]] * 2), [1.0, 1.0])
+    # a point at the bottom of an open cylinder (radius R, height H) sees the sky through a cone of half-angle
+    # atan(R / H): its cosine-weighted share of the hemisphere is sin^2 = R^2 / (R^2 + H^2)
+    radius, height = 10.0, 20.0
+    cup = trimesh.creation.cylinder(radius=radius, height=height, sections=256)
+    cup.apply_translation([0, 0, height / 2])
+    open_top = ~((cup.triangles_center[:, 2] > height - 1e-6) & (cup.face_normals[:, 2] > 0.9))
+    occluder = Occluder(cup.vertices, cup.faces[open_top])
+    ao = ambient_occlusion(occluder, np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), rays=4096)
+    assert ao[0] == pytest.approx(radius ** 2 / (radius ** 2 + height ** 2), abs=0.005)
+    # occluders beyond the distance limit do not count
+    far = ambient_occlusion(occluder, np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, 1.0]]), rays=1024,
+                            max_distance=5.0)
+    assert far[0] == 1.0
+
+
+def test_sh_occlusion_of_a_plane_is_the_hemisphere():
+    points, triangles, _ = flat_grid(11, 200.0)
+    coefficients = sh_occlusion(Occluder(points - [100, 100, 0], triangles), np.zeros((1, 3)), np.array([[0, 0, 1.0]]),
+                                rays=512)[0]
+    # integral over the upper hemisphere of Y00 = 2 pi * 0.282095, of Y10 (z) = pi * 0.488603, the rest 0
+    expected = np.zeros(9)
+    expected[0], expected[2] = 2 * np.pi * 0.282095, np.pi * 0.488603
+    np.testing.assert_allclose(coefficients, expected, atol=0.02)
+
+
+def test_sh_basis_is_orthonormal():
+    directions = sphere_directions(20000)
+    basis = sh_basis(directions)
+    gram = basis.T @ basis * (4 * np.pi / len(directions))
+    np.testing.assert_allclose(gram, np.eye(9), atol=5e-3)
+
+
+# --- de-lighting -----------------------------------------------------------------------------------------------
+
+def test_delighting_a_texture_lit_by_a_known_sh_light_gives_back_the_albedo():
+    rng = np.random.default_rng(4)
+    normals = rng.standard_normal((20000, 3))
+    normals[:, 2] = np.abs(normals[:, 2]) + 0.3     # a face seen from the front: normals in the front half
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    albedo = np.array([0.6, 0.42, 0.33]) * (1 + 0.08 * rng.standard_normal((len(normals), 1)))
+    albedo[:500] *= 0.2                             # painted dots: dark, and no lighting to fit
+    light = np.zeros((9, 3))
+    light[0], light[1], light[2], light[3], light[6] = [0.5, 0.45, 0.4], 0.1, 0.25, -0.15, 0.05
+    lit = albedo * irradiance(light, normals)
+    coefficients = fit_irradiance(lit, normals)
+    flat = delight(lit, normals, coefficients)
+    # back to the albedo up to one constant per channel (exposure): the ratio is flat across the normals
+    ratio = flat[500:] / albedo[500:]
+    assert (ratio.std(0) / ratio.mean(0)).max() < 0.01
+    before = lit[500:] / albedo[500:]
+    assert (before.std(0) / before.mean(0)).min() > 0.1
+    matched, gains = match_exposure(flat, albedo, np.ones(len(albedo), bool))
+    np.testing.assert_allclose(matched[500:], albedo[500:], rtol=0.03)
+
+
+def test_srgb_decoding_is_colour_sciences():
+    values = np.array([[[0.0, 0.04045, 0.5], [1.0, 0.2, 0.9]]], np.float32)
+    decoded = decode_texture(values, "srgb")
+    expected = np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(decoded, expected, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(decode_texture(values, "linear"), values)
+
+
+# --- curvature -------------------------------------------------------------------------------------------------
+
+def test_mean_curvature_of_a_sphere_is_one_over_its_radius():
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=12.5)
+    h = mean_curvature(sphere.vertices, sphere.faces)
+    np.testing.assert_allclose(h, 1 / 12.5, rtol=0.02)
+    points, triangles, _ = flat_grid(11, 10.0)
+    assert np.abs(mean_curvature(points, triangles)).max() < 1e-12
+
+
+# --- one tile baked ---------------------------------------------------------------------------------------------
+
+def _dome(n: int = 41) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    points, triangles, uv = flat_grid(n, 60.0)
+    r2 = ((points[:, :2] - 30.0) ** 2).sum(1)
+    points[:, 2] = 8.0 * np.exp(-r2 / 400.0)        # a smooth bump: curved, unoccluded from above mostly
+    return points, triangles, uv
+
+
+def test_a_detail_free_scan_bakes_a_flat_normal_map_and_its_texture_back():
+    rig, rig_triangles, rig_uv = _dome(31)
+    # the scan: the same surface, finer and with an atlas of its own (the rig UVs mirrored)
+    scan_points, scan_triangles, scan_grid_uv = _dome(121)
+    scan_uv = 1.0 - scan_grid_uv
+    size = 128
     rows, cols = np.mgrid[0:256, 0:256]
-    texel_uv = np.stack([(cols + 0.5) / 256, 1.0 - (rows + 0.5) / 256], -1).reshape(-1, 2)
-    rig_of_texel = 1.0 - (texel_uv - 0.1) / 0.8
-    scan_texture = sample_image(pattern, rig_of_texel).reshape(256, 256, 3)
-    texels = RigTexels(rig_uv[triangles], 128)
-    colours, hit = project_texture(texels, points, triangles, ScanPoints(points + [0, 0, 0.02], triangles),
-                                   scan_uv[triangles], scan_texture, max_distance=0.1)
-    assert hit.all()
-    expected = sample_image(pattern, np.stack([(texels.cols + 0.5) / 128, 1.0 - (texels.rows + 0.5) / 128], 1))
-    inside = (texels.rows > 2) & (texels.rows < 125) & (texels.cols > 2) & (texels.cols < 125)
-    assert np.abs(colours - expected)[inside].mean() < 0.01
-    _, missed = project_texture(texels, points + [0, 0, 1.0], triangles, ScanPoints(points, triangles),
-                                scan_uv[triangles], scan_texture, max_distance=0.5)
-    assert not missed.any()
+    texel_uv = np.stack([(cols + 0.5) / 256, 1.0 - (rows + 0.5) / 256], -1)
+    pattern = (0.3 + 0.4 * (np.sin(texel_uv[..., 0] * 25) * np.cos(texel_uv[..., 1] * 17) > 0)).astype(np.float32)
+    scan_texture = np.repeat(pattern[::-1, ::-1, None], 3, axis=2)   # the pattern, in the scan's mirrored atlas
+    surface = ScanSurfaceMaps(scan_points, scan_triangles, scan_uv[scan_triangles], scan_texture)
+    settings = MapSettings(size=size, crop_size=64, ao_size=32, ao_rays=16, delight=False, normal_smoothing=0)
+    maps = bake_tile(1001, rig_uv[rig_triangles], np.arange(len(rig_triangles)), rig, rig_triangles, surface,
+                     settings)
+    inner = np.zeros((size, size), bool)
+    inner[8:-8, 8:-8] = True
+    inner &= maps.layout
+    assert maps.coverage[inner].all()
+    angle = np.degrees(np.arccos(np.clip(maps.normal[inner][:, 2], -1, 1)))
+    assert angle.mean() < 0.5 and angle.max() < 2.0
+    expected = pattern[::2, ::2]                                     # the rig's own layout, at 128 texels
+    edges = np.abs(np.gradient(expected)[0]) + np.abs(np.gradient(expected)[1]) > 0
+    assert np.abs(maps.diffuse[..., 0] - expected)[inner & ~edges].mean() < 0.01
+    assert (maps.ao[inner] > 0.9).all()
+    assert np.abs(maps.curvature[inner]).max() < 0.2
 
 
-def test_flow_recovers_a_known_subtexel_shift():
-    image = _pores(256, seed=3)
-    shift = (1.3, -0.7)
-    moved = cv2.warpAffine(image, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (256, 256),
-                           flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
-    mask = np.ones((256, 256), bool)
-    flow, valid = dense_flow(high_pass(image, mask), high_pass(moved, mask))
-    inner = np.zeros_like(valid)
-    inner[16:-16, 16:-16] = True
-    assert valid[inner].mean() > 0.95
-    error = np.linalg.norm(flow[inner & valid] - shift, axis=1)
-    assert np.median(error) < 0.1
-
-
-def test_flow_targets_move_vertices_by_the_flow():
-    points, triangles, uv = _grid(21, 40.0)
-    size = 200
-    flow = np.zeros((size, size, 2), np.float32)
-    flow[..., 0], flow[..., 1] = 2.0, -1.0             # texels: right and up in the image
-    valid = np.ones((size, size), bool)
-    vertex_uv = uv.copy()
-    targets, ok = flow_targets(flow, valid, vertex_uv, UVLocator(uv[triangles], size), points, triangles)
-    inside = (uv > 0.05).all(1) & (uv < 0.95).all(1)
-    assert ok[inside].all()
-    mm_per_texel = 40.0 / size
-    expected = points[inside] + np.array([2.0, 1.0, 0.0]) * mm_per_texel  # image up is +v, +y here
-    assert np.abs(targets[inside] - expected).max() < 1e-6  # the flow is sampled in float32
-    border = uv[:, 0] > 0.995
-    flow[..., 0], flow[..., 1] = 1.0, 0.0                # a texel off the layout: kept on its border
-    targets, ok = flow_targets(flow, valid, vertex_uv, UVLocator(uv[triangles], size), points, triangles)
-    assert ok[border].all() and np.allclose(targets[border, 0], 40.0)
-    flow[..., 0] = 5.0                                   # far off the layout: no target
-    _, ok = flow_targets(flow, valid, vertex_uv, UVLocator(uv[triangles], size), points, triangles)
-    assert not ok[border].any()
-
-
-def test_varying_constraint_weights_pull_in_proportion():
-    points, triangles, _ = _grid(11, 20.0)
-    solver = RigSolver(points, triangles)
-    sites = np.array([0, 120])
-    targets = points[sites] + [0, 0, 1.0]
-    strong = solver.deform(points, sites, targets, np.array([10.0, 0.01]), keep=False)
-    assert strong[0, 2] > 0.95 and strong[120, 2] < strong[0, 2]
-
-
-def test_flow_trust_falls_where_the_layout_squashes_the_skin():
-    """A 40 x 40 mm sheet whose right half the UVs squash four times across: a texel there spans twice the
-    skin (the square root of the area ratio), and its flow targets weigh the sixth power less."""
-    from facerig_usd.align.texture import TextureLayout
-
-    xs = np.linspace(0.0, 40.0, 41)
-    gx, gy = np.meshgrid(xs, xs)
-    points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
-    u = np.where(gx <= 20.0, gx / 20.0 * 0.5, 0.5 + (gx - 20.0) / 20.0 * 0.125).ravel()
-    uv = np.stack([u * 0.9 + 0.05, (gy / 40.0 * 0.5 + 0.25).ravel()], 1)
-    cells = [(r * 41 + c, r * 41 + c + 1, (r + 1) * 41 + c + 1, (r + 1) * 41 + c) for r in range(40) for c in range(40)]
-    triangles = np.array([(a, b, c) for a, b, c, _ in cells] + [(a, c, d) for a, _, c, d in cells])
-    sites = np.flatnonzero((gx.ravel() % 10 == 0) & (gy.ravel() % 10 == 0))
-    layout = TextureLayout.build(points, triangles, uv[triangles], sites, np.zeros(len(sites), bool), size=256)
-    left, right = (gx.ravel() < 18) & (gx.ravel() > 2), gx.ravel() > 22
-    # u: 0.45 of the texture over 20 mm on the left; v: 0.5 over 40 mm
-    np.testing.assert_allclose(layout.texel_mm[left], np.sqrt(20 / (0.45 * 256) * 40 / (0.5 * 256)), rtol=1e-6)
-    np.testing.assert_allclose(layout.texel_mm[right] / layout.texel_mm[left].mean(), 2.0, rtol=1e-6)
-    trust = layout.flow_trust()
-    assert trust[left].min() == 1.0
-    median = np.median(layout.texel_mm[layout.face_vertices])
-    np.testing.assert_allclose(trust[right], (median / layout.texel_mm[right]) ** 6, rtol=1e-9)
-    assert trust[right].max() < 0.2  # the median lies between the halves (1.5 left texels): 0.75^6
+def test_crop_window_centres_on_the_sites_and_stays_inside():
+    assert crop_window(np.array([[0.5, 0.5]]), 2048, 1024) == (512, 512)
+    assert crop_window(np.array([[0.05, 0.95]]), 2048, 1024) == (0, 0)
+    assert crop_window(np.zeros((0, 2)), 2048, 512) == (768, 768)

@@ -12,33 +12,17 @@ from pathlib import Path
 import numpy as np
 
 from facerig_usd.errors import FaceRigError
+from facerig_usd.files import write_image
 from facerig_usd.samples.heads import REGION_NAMES, ict_head, procedural_head
 from facerig_usd.samples.mocap import marker_trajectories, weight_curves, write_c3d
 from facerig_usd.samples.realism import HONEST, IDEAL, Realism, dot_centres, exposure_and_white_balance, slide
-from facerig_usd.samples.scans import SkinTexture, SurfaceLocator, capture_cameras, dot_outlines, make_scan
+from facerig_usd.samples.scans import (SkinTexture, SurfaceLocator, capture_cameras, dot_outlines, make_scan,
+                                      true_normal_map)
 
-__all__ = ["make_session", "write_image", "MANIFEST_NAME", "MANIFEST_VERSION"]
+__all__ = ["make_session", "MANIFEST_NAME", "MANIFEST_VERSION"]
 
 MANIFEST_NAME = "session.json"
 MANIFEST_VERSION = 1
-
-
-def write_image(path: Path, pixels: np.ndarray, srgb: bool = False) -> None:
-    """Write float pixels as an 8-bit PNG (sRGB-encoded if ``srgb``) or a float EXR with a fixed DateTime."""
-    import OpenImageIO as oiio
-
-    pixels = np.ascontiguousarray(pixels, dtype=np.float32)
-    if srgb:
-        pixels = np.where(pixels <= 0.0031308, 12.92 * pixels, 1.055 * np.power(pixels, 1 / 2.4) - 0.055)
-    fmt = oiio.UINT8 if path.suffix == ".png" else oiio.FLOAT
-    spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], fmt)
-    if path.suffix == ".exr":
-        spec.attribute("compression", "zip")
-        spec.attribute("DateTime", "2000:01:01 00:00:00")  # OIIO stamps the clock otherwise: same seed, same bytes
-    out = oiio.ImageOutput.create(str(path))
-    if out is None or not out.open(str(path), spec) or not out.write_image(pixels):
-        raise FaceRigError(f"{path}: could not be written ({oiio.geterror()})")
-    out.close()
 
 
 def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None,
@@ -148,6 +132,8 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
         write_image(out / "scans" / f"{name}.png", scan.texture, srgb=True)
         write_image(out / "truth" / "scans" / f"{name}_diffuse_rig_uv.exr", albedo, srgb=False)
         write_image(out / "truth" / "scans" / f"{name}_scan_texel_rig_uv.exr", scan.rig_uv_of_texel, srgb=False)
+        write_image(out / "truth" / "scans" / f"{name}_normal_rig_uv.exr",
+                    true_normal_map(head, offsets, height, skin.ids, skin.bary), half=True)
         rig_points = head.vertices + offsets
         markers_rig = scan_dots.on(rig_points, head.triangles)   # the dots' centres: off their vertices
         markers_scan = markers_rig @ scan.rig_to_scan[:3, :3].T + scan.rig_to_scan[:3, 3]

@@ -18,10 +18,13 @@ from scipy.spatial import Delaunay, cKDTree
 
 from facerig_usd.samples.heads import SourceHead
 from facerig_usd.samples.realism import random_pose
+from facerig_usd.geometry.mesh import vertex_normals
 from facerig_usd.geometry.projection import sample_image
+from facerig_usd.geometry.tangents import bake_tangent_normals, surface_gradient, tangent_frames
 from facerig_usd.geometry.raster import UVLocator, interpolate, rasterize, surface_areas, texel_footprint, uv_areas
 
 __all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlines", "make_scan", "vertex_strain",
+           "true_normal_map",
            "capture_cameras", "seen_by_cameras", "COARSE_FACES"]
 
 COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas about this many, subdivide the rest
@@ -209,6 +212,49 @@ class SkinTexture:
         wrinkles where the expression compresses the skin, ``depth_mm`` deep."""
         compress, _ = self._strain(offsets)
         return (-depth_mm * (self.pores + 2.0 * compress[..., 0] * self.wrinkle_pattern)).astype(np.float32)
+
+
+def _fill_outside(values: np.ndarray, inside: np.ndarray, rounds: int = 4) -> np.ndarray:
+    """``values`` with the texels outside the layout given their inside neighbours' mean, a texel a round, so
+    differences across a chart's border see the chart's own values, not zeros."""
+    out, known = np.where(inside, values, 0).astype(np.float32), inside.astype(np.float32)
+    kernel = np.ones((3, 3), np.float32)
+    for _ in range(rounds):
+        total = cv2.filter2D(out * known, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        count = cv2.filter2D(known, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        grow = (known == 0) & (count > 0)
+        out[grow] = total[grow] / count[grow]
+        known[grow] = 1.0
+    return out
+
+
+def true_normal_map(head: SourceHead, offsets: np.ndarray, height: np.ndarray | None, ids: np.ndarray,
+                    bary: np.ndarray) -> np.ndarray:
+    """(S, S, 3) the tangent-space normal map (MikkTSpace frames of the expression's base surface, unit
+    vectors in [-1, 1]; (0, 0, 1) off the layout) of the skin the scan displaces by ``height`` (mm along the
+    normal, in rig UVs at the rasterization ``ids``/``bary``): the base normal tilted by the height's surface
+    gradient, ``normalize(N - grad h)``. None: the flat map."""
+    size = ids.shape[0]
+    out = np.zeros((size, size, 3), np.float32)
+    out[..., 2] = 1.0
+    if height is None:
+        return out
+    inside = ids >= 0
+    points = head.vertices + offsets
+    h = _fill_outside(height, inside)
+    # d/du along columns, d/dv up the rows (v = 0 is the bottom row)
+    h_u = (np.roll(h, -1, 1) - np.roll(h, 1, 1)) * (size / 2.0)
+    h_v = -(np.roll(h, -1, 0) - np.roll(h, 1, 0)) * (size / 2.0)
+    tri, b = ids[inside], bary[inside]
+    gradient = surface_gradient(points, head.triangles, head.tri_uv, tri, np.stack([h_u[inside], h_v[inside]], 1))
+    normals = vertex_normals(points, head.triangles)
+    base = (normals[head.triangles[tri]] * b[..., None]).sum(1)
+    base /= np.linalg.norm(base, axis=1, keepdims=True)
+    detail = base - gradient
+    detail /= np.linalg.norm(detail, axis=1, keepdims=True)
+    frames = tangent_frames(points, head.triangles, head.tri_uv)
+    out[inside] = bake_tangent_normals(frames, tri, b, detail).astype(np.float32)
+    return out
 
 
 def uv_charts(head: SourceHead) -> np.ndarray:
