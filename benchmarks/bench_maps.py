@@ -10,8 +10,9 @@ Per scan, against the session's ``truth/``:
 - **swim**: for every rig texel of the face at 1k (ICT's face area without the eyelids and the inner lips,
   where the scan has surface), the distance in texels between the rig UV of the scan point its colour is taken
   from (the texel's closest scan point through the aligned mesh, its true rig UV from ``scan_vertex_rig_uv``)
-  and the texel's own: mean and p95, for the actor aligned without the texture (``align --no-texture``) and
-  with its flow to the neutral (the default); and the same on a sparse rig of ``--sparse`` markers (the
+  and the texel's own: mean and p95, for the actor aligned without the texture (``align --no-texture``),
+  with its flow to the neutral (the default) and with the talk's flow to the 5 nearest scans by curvature and
+  the neutral (``align --flow neighbours``); and the same on a sparse rig of ``--sparse`` markers (the
   others' dots are left painted, unlabelled), where the dots alone leave the skin sliding between them.
 - **colour**: CIEDE2000 (colour-science) of the stage's de-lit diffuse against
   ``truth/scans/<scan>_diffuse_rig_uv.exr`` on the face where the scan was seen, after one gain per channel
@@ -164,7 +165,7 @@ def run(session: Path, work: Path, size: int, sparse: int) -> dict:
     names = [s["name"] for s in json.loads((session / "session.json").read_text())["scans"]]
     neutral = next(s["name"] for s in json.loads((session / "session.json").read_text())["scans"] if s.get("neutral"))
     actors = {}
-    for key, extra in (("flow", []), ("noflow", ["--no-texture"])):
+    for key, extra in (("flow", []), ("noflow", ["--no-texture"]), ("neighbours", ["--flow", "neighbours"])):
         actors[key] = work / f"actor_{key}"
         _cli("ingest", str(session), "-o", str(actors[key]), "-q")
         _cli("align", str(actors[key]), "-q", *extra)
@@ -258,6 +259,7 @@ def summarise(result: dict) -> dict:
     return {
         "swim_mean_texels": worst("swim_flow"), "swim_p95_texels": worst("swim_flow", 1),
         "swim_noflow_mean_texels": worst("swim_noflow"),
+        "swim_neighbours_mean_texels": worst("swim_neighbours"), "swim_neighbours_p95_texels": worst("swim_neighbours", 1),
         "swim_sparse_mean_texels": worst("swim_sparse_flow"),
         "swim_sparse_noflow_mean_texels": worst("swim_sparse_noflow"),
         "de2000_mean": worst("de2000"), "de2000_lit_mean": worst("de2000_lit"),
@@ -304,11 +306,11 @@ def main() -> None:
         return
     print(f"{source} session {result['session']}: maps at {args.size}, swim at {SWIM_TEXELS} texels, "
           f"sparse rig of {args.sparse} markers")
-    print(f"  {'scan':10} {'swim flow':>12} {'no flow':>12} {'sparse flow':>12} {'sparse none':>12} "
+    print(f"  {'scan':10} {'swim flow':>12} {'no flow':>12} {'neighbours':>12} {'sparse flow':>12} {'sparse none':>12} "
           f"{'dE00 de-lit':>12} {'dE00 lit':>12} {'normal deg':>12} {'detail':>6} {'seen':>5} {'s':>6} {'GB':>5}")
     fmt = lambda v: "-" if v is None else f"{v[0]:.2f}/{v[1]:.2f}"  # noqa: E731
     for r in result["rows"]:
-        print(f"  {r['scan']:10} {fmt(r['swim_flow']):>12} {fmt(r['swim_noflow']):>12} "
+        print(f"  {r['scan']:10} {fmt(r['swim_flow']):>12} {fmt(r['swim_noflow']):>12} {fmt(r['swim_neighbours']):>12} "
               f"{fmt(r['swim_sparse_flow']):>12} {fmt(r['swim_sparse_noflow']):>12} {fmt(r['de2000']):>12} "
               f"{fmt(r['de2000_lit']):>12} {fmt(r['normal_deg']):>12} {r['true_detail_deg_mean']:6.2f} "
               f"{r['coverage']:5.0%} {r['seconds']:6.1f} {r['peak_gb']:5.2f}")

@@ -133,7 +133,7 @@ def _cmd_align(args: argparse.Namespace) -> int:
 
     with _outside(args), _progress(args) as progress:
         results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
-                                        texture=not args.no_texture, progress=progress)
+                                        texture=not args.no_texture, flow=args.flow, progress=progress)
     summaries = [alignment_summary(result) for result in results.values()]
     if args.json:
         print(json.dumps({"actor": str(args.actor), "scans": summaries, "problems": problems}, indent=2))
@@ -297,6 +297,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="print each scan's result (labels, distance to the scan in mm, flow) as JSON")
     align.add_argument("--no-texture", action="store_true",
                        help="geometry and dots only: skip the texture-flow refinement (faster, less accurate)")
+    align.add_argument("--flow", choices=("neutral", "neighbours"), default=None,
+                       help="whom each expression's texture flows to: the neutral (the default), or then, once "
+                            "every scan is aligned, the talk's three rounds of flow to its 5 nearest scans by "
+                            "curvature and the neutral, each vertex moved by the median")
     align.set_defaults(run=_cmd_align)
 
     regions = sub.add_parser(

@@ -9,7 +9,7 @@ import trimesh
 from conftest import flat_grid
 from facerig_usd.geometry.tangents import bake_tangent_normals, surface_gradient, tangent_frames
 from facerig_usd.maps.bake import MapSettings, ScanSurfaceMaps, bake_tile, crop_window, decode_texture
-from facerig_usd.maps.curvature import mean_curvature
+from facerig_usd.geometry.curvature import mean_curvature
 from facerig_usd.maps.delight import delight, fit_irradiance, match_exposure
 from facerig_usd.maps.occlusion import Occluder, ambient_occlusion, sh_occlusion
 from facerig_usd.maps.sh import irradiance, sh_basis, sphere_directions
@@ -195,3 +195,9 @@ def test_crop_window_centres_on_the_sites_and_stays_inside():
     assert crop_window(np.array([[0.5, 0.5]]), 2048, 1024) == (512, 512)
     assert crop_window(np.array([[0.05, 0.95]]), 2048, 1024) == (0, 0)
     assert crop_window(np.zeros((0, 2)), 2048, 512) == (768, 768)
+
+
+def test_srgb_decoding_of_8_bit_codes_goes_through_the_table_exactly():
+    codes = np.arange(256, dtype=np.float32).reshape(1, -1, 1).repeat(3, axis=2) / 255.0
+    expected = np.where(codes <= 0.04045, codes / 12.92, ((codes + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(decode_texture(codes, "srgb"), expected, rtol=1e-5, atol=1e-7)

@@ -52,6 +52,14 @@ class AlignSettings:
     """Rounds of flow and re-projection per pass: more let the vertices with a valid flow drift."""
     flow_tolerance: float = 0.15
     """Stop the rounds once the median flow is under this many texels."""
+    flow: str = "neutral"
+    """Whom each expression's texture flows to: "neutral" (each to the neutral, while it is aligned) or
+    "neighbours" (then, once every scan is aligned, the talk's three rounds of flow to each one's 5 nearest
+    scans by curvature and the neutral, the per-vertex median: :mod:`facerig_usd.align.neighbours`)."""
+    neighbour_rounds: int = 3
+    """Rounds of the neighbour flow (the talk's three)."""
+    neighbour_features: tuple[str, ...] = ("curvature", "diffuse")
+    """What the neighbour flow runs on each round, in order: the talk's curvature then high-pass diffuse."""
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)

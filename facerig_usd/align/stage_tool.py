@@ -8,6 +8,7 @@ FaceRigAlignmentAPI statistics, and the scan's solved rigid transform), then the
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, neutral_scan_name, read_aligned, read_rig,
                                read_scan, scan_prims, set_mesh)
 from facerig_usd.align.deform import RigSolver, ScanSurface
+from facerig_usd.align.neighbours import NeighbourScan, neighbour_flow
 from facerig_usd.align.rigid import apply
 from facerig_usd.align.scan_align import ScanAlignment, align_scan
 from facerig_usd.align.settings import DEFAULT_DOT_RADIUS_MM, AlignSettings
@@ -116,21 +118,22 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
 
 
 def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settings: AlignSettings | None = None,
-                dot_radius: float | None = None, texture: bool = True, progress: Progress | None = None
-                ) -> tuple[dict[str, ScanAlignment], list[str]]:
+                dot_radius: float | None = None, texture: bool = True, flow: str | None = None,
+                progress: Progress | None = None) -> tuple[dict[str, ScanAlignment], list[str]]:
     """Align the actor's scans (all, or ``scans``); returns the alignments and the problems of those that
     failed. The neutral is aligned first; with ``texture`` (and rig UVs) every other scan is then refined by
     the optical flow of its texture to the neutral's (the neutral's alignment on disk is used when it is not
     among ``scans``). The shapes layer is rewritten from every aligned scan on disk once the neutral is
-    aligned. ``dot_radius`` (stage units) overrides the manifest's and the settings'."""
+    aligned. ``dot_radius`` (stage units) overrides the manifest's and the settings'; ``flow`` the settings'
+    choice of whom the texture flows to ("neutral" or "neighbours", :class:`AlignSettings`)."""
     actor_dir = Path(actor_dir).resolve()
     progress = progress or quiet()
     with actor_lock(actor_dir):
-        return _align_locked(actor_dir, scans, settings, dot_radius, texture, progress)
+        return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, progress)
 
 
 def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSettings | None,
-                  dot_radius: float | None, texture: bool, progress: Progress
+                  dot_radius: float | None, texture: bool, flow: str | None, progress: Progress
                   ) -> tuple[dict[str, ScanAlignment], list[str]]:
     stage = open_actor(actor_dir, load_payloads=False)
     rig = read_rig(stage)
@@ -146,6 +149,10 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     radius = dot_radius if dot_radius is not None else rig.dot_radius
     if radius is not None:
         settings = settings.with_dot_radius(radius)
+    if flow is not None:
+        if flow not in ("neutral", "neighbours"):
+            raise FaceRigError(f"unknown flow '{flow}' (neutral or neighbours)")
+        settings = dataclasses.replace(settings, flow=flow)
     neutral = neutral_scan_name(prims)
     solver = RigSolver(rig.points, rig.triangles)
     layout = None
@@ -159,6 +166,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     parameters = {"settings": settings.as_dict(), "textureRefinement": layout is not None}
     results: dict[str, ScanAlignment] = {}
     problems: list[str] = []
+    kept: dict[str, tuple[ScanData, ScanAlignment]] = {}   # what the neighbour flow needs of each scan
     # the neutral first: its projected texture is what the other scans' textures flow to; when this run does
     # not align it, its alignment on disk is the reference
     prims.sort(key=lambda p: p.GetName() != neutral)
@@ -184,6 +192,8 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
                                 on_step=progress.callback(name))
             if is_neutral:
                 neutral_offsets = result.site_offsets
+            if settings.flow == "neighbours" and layout is not None and data.texture is not None:
+                kept[name] = (data, result)
             if is_neutral and layout is not None and data.texture is not None and data.corner_uv is not None:
                 reference = _reference(layout, result.points, result.scan_to_rig, data, settings)
             _write_aligned(actor_dir, result, rig, prim.GetPath(), parameters)
@@ -197,12 +207,67 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
                 progress.note("the neutral failed: the other scans are not refined by the texture")
         finally:
             prim.Unload()
+    if settings.flow == "neighbours" and layout is not None and kept:
+        _neighbour_pass(actor_dir, stage, solver, layout, rig, kept, results, neutral, settings, parameters,
+                        progress)
     aligned = read_aligned(open_actor(actor_dir, load_payloads=False))
     if neutral in aligned:
         write_shapes(actor_dir, rig, aligned, neutral, parameters)
     elif neutral is not None:
         problems.append(f"scan '{neutral}': the neutral is not aligned, so no blendshapes were written")
     return results, problems
+
+
+def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout: TextureLayout, rig: RigData,
+                    kept: dict[str, tuple[ScanData, ScanAlignment]], results: dict[str, ScanAlignment],
+                    neutral: str | None, settings: AlignSettings, parameters: dict, progress: Progress) -> None:
+    """The talk's flow to each scan's nearest scans and the neutral (:func:`neighbour_flow`) over every aligned
+    textured scan (those of this run, and from disk the others, as references), then the refined scans' layers
+    rewritten."""
+    if neutral is None:
+        progress.note("no neutral scan: the neighbour flow needs one, skipped")
+        return
+    aligned = read_aligned(stage)
+    scans: dict[str, NeighbourScan] = {}
+    for prim in scan_prims(stage):
+        name = prim.GetName()
+        if name in kept:
+            data, result = kept[name]
+            points, transform = result.points, result.scan_to_rig
+        elif name in aligned:
+            transform = prim.GetAttribute("faceRig:scan:rigTransform").Get()
+            prim.Load()
+            try:
+                data = read_scan(prim)
+            finally:
+                prim.Unload()
+            points, transform = aligned[name], np.asarray(transform, dtype=np.float64).T
+        else:
+            continue
+        if data.texture is None or data.corner_uv is None:
+            continue
+        scans[name] = NeighbourScan(points, ScanSurface(apply(transform, data.points), data.triangles),
+                                    data.corner_uv, data.texture)
+    if neutral not in scans:
+        progress.note(f"the neutral '{neutral}' is not aligned with a texture: the neighbour flow is skipped")
+        return
+    refine = [name for name in kept if name != neutral]
+    sites = {}
+    for name in refine:
+        result = kept[name][1]
+        good = result.labels >= 0
+        offsets = result.site_offsets[good]
+        targets = result.locators_rig[result.labels[good]] - solver.transport(result.points, rig.sites[good], offsets)
+        sites[name] = (rig.sites[good], targets)
+    progress.item("neighbour flow", settings.neighbour_rounds, f"{len(refine)} scans, {len(scans)} in all")
+    refined = neighbour_flow(solver, layout, scans, neutral, refine, sites=sites, rounds=settings.neighbour_rounds,
+                             weight=settings.flow_weight, max_distance=settings.schedule.lock_distance[-1],
+                             features_in_order=settings.neighbour_features, on_round=lambda r: progress.step("neighbour flow", f"round {r}"))
+    progress.finish("neighbour flow", "done")
+    for name, points in refined.items():
+        result = results[name]
+        result.points = points
+        _write_aligned(actor_dir, result, rig, stage.GetPrimAtPath(f"{CAPTURE}/{name}").GetPath(), parameters)
 
 
 def _stored_offsets(stage: Usd.Stage, neutral: str | None, count: int) -> np.ndarray | None:

@@ -31,7 +31,7 @@ class RigTexels:
 
     def positions(self, points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         """The 3D point of every covered texel on a mesh with the rig's triangles."""
-        return (points[triangles[self.triangle]] * self.bary[..., None]).sum(1)
+        return np.einsum("tk,tkc->tc", self.bary, points[triangles[self.triangle]])
 
     def image(self, values: np.ndarray, fill: float = 0.0) -> np.ndarray:
         """Per-texel values (T, ...) as a (size, size, ...) image, ``fill`` elsewhere."""

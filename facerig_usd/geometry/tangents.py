@@ -82,8 +82,11 @@ def bake_tangent_normals(frames: TangentFrames, triangle: np.ndarray, bary: np.n
     ``bary``) whose world-space detail normal is ``detail``: ``normalize(M^-1 detail)`` with ``M = [T B N]``
     as the shader interpolates them, so that the shader's ``normalize(M x)`` gives ``detail`` back."""
     n, t, b = frames.at(triangle, bary)
-    basis = np.stack([t, b, n], axis=2)                       # columns T, B, N
-    local = np.linalg.solve(basis, np.asarray(detail, np.float64)[..., None])[..., 0]
+    d = np.asarray(detail, np.float64)
+    # M^-1 d by the adjugate: the rows of M^-1 are (b x n, n x t, t x b) / det M
+    rows = np.stack([np.cross(b, n), np.cross(n, t), np.cross(t, b)], axis=1)          # (N, 3, 3)
+    det = np.einsum("ni,ni->n", t, rows[:, 0])
+    local = np.einsum("nij,nj->ni", rows, d) / np.where(np.abs(det) > 1e-20, det, 1e-20)[:, None]
     local[:, 2] = np.maximum(local[:, 2], 1e-3)               # a detail normal facing into the base: grazing
     return local / np.linalg.norm(local, axis=1, keepdims=True)
 

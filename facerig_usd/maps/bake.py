@@ -20,7 +20,8 @@ import numpy as np
 from facerig_usd.geometry.closest import ScanPoints
 from facerig_usd.geometry.mesh import vertex_normals
 from facerig_usd.geometry.projection import RigTexels, sample_image
-from facerig_usd.maps.curvature import mean_curvature
+from facerig_usd.geometry.raster import texel_footprint
+from facerig_usd.geometry.curvature import mean_curvature
 from facerig_usd.maps.delight import delight, fit_irradiance, match_exposure
 from facerig_usd.geometry.tangents import bake_tangent_normals, tangent_frames
 from facerig_usd.maps.normals import smooth_normal_map
@@ -42,8 +43,9 @@ class MapSettings:
     """A texel whose closest scan point is farther has no scan there (filled from the neutral)."""
     delight: bool = True
     """Divide out the capture's lighting, fitted as order-2 SH of the scan's normals."""
-    normal_smoothing: float = 1.0
-    """Sigma in texels (at ``size``) of the normal map's noise reduction (0: none)."""
+    normal_smoothing: float | None = None
+    """Sigma in texels (at ``size``) of the normal map's noise reduction (0: none). None: half the scan's median
+    edge length, in the layout's median texel footprint: detail finer than the scan samples is its noise."""
     ao_size: int = 512
     """Texels a side AO is cast at, then upsampled to ``size`` (AO is smooth; rays are the cost)."""
     ao_rays: int = 64
@@ -72,13 +74,21 @@ class TileMaps:
 
 def decode_texture(texture: np.ndarray, encoding: str) -> np.ndarray:
     """A scan texture as linear values: ``srgb`` decoded with colour-science's sRGB inverse transfer function
-    (IEC 61966-2-1), ``linear`` (float EXR) as it is."""
+    (IEC 61966-2-1), ``linear`` (float EXR) as it is. The sRGB decode goes through a table of 65536 entries made
+    by colour-science where the values are 8- or 16-bit codes (multiples of 1/65535: exact), a tenth of the time
+    of decoding 12 million texels one by one."""
     if encoding == "linear":
         return np.asarray(texture, np.float32)
     with warnings.catch_warnings():   # colour-science warns on import that matplotlib (its plots) is missing
         warnings.simplefilter("ignore")
         import colour
-    return np.asarray(colour.cctf_decoding(np.clip(texture, 0.0, 1.0), function="sRGB"), np.float32)
+    texture = np.clip(texture, 0.0, 1.0)
+    codes = texture * 65535.0
+    sample = codes.reshape(-1)[:: max(1, codes.size // 4096)]
+    if np.abs(sample - np.rint(sample)).max() > 0.05:   # not 8- or 16-bit values: decode each one
+        return np.asarray(colour.cctf_decoding(texture, function="sRGB"), np.float32)
+    table = np.asarray(colour.cctf_decoding(np.linspace(0.0, 1.0, 65536), function="sRGB"), np.float32)
+    return table[np.rint(codes).astype(np.int32)]
 
 
 class ScanSurfaceMaps:
@@ -93,16 +103,24 @@ class ScanSurfaceMaps:
         self.normals = vertex_normals(points, triangles)
         self.curvature = mean_curvature(points, triangles)
         self.occluder = Occluder(points, triangles)
+        self.points32, self.normals32 = points.astype(np.float32), self.normals.astype(np.float32)
+        self.curvature32 = self.curvature.astype(np.float32)[:, None]
+        edges = points[triangles[:, [1, 2, 0]]] - points[triangles]
+        self.edge_length = float(np.median(np.linalg.norm(edges, axis=-1)))
 
     def sample(self, queries: np.ndarray, max_distance: float) -> dict[str, np.ndarray]:
         tri, bary, distance = self.closest.closest(queries)
         corners = self.triangles[tri]
-        normal = (self.normals[corners] * bary[..., None]).sum(1)
+        bary32 = bary.astype(np.float32)
+
+        def blend(values: np.ndarray) -> np.ndarray:
+            return np.einsum("qk,qkc->qc", bary32, values[corners])
+        normal = blend(self.normals32)
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        out = {"hit": distance < max_distance, "point": (self.points[corners] * bary[..., None]).sum(1),
-               "normal": normal, "curvature": (self.curvature[corners] * bary).sum(1), "distance": distance}
+        out = {"hit": distance < max_distance, "point": blend(self.points32), "normal": normal,
+               "curvature": blend(self.curvature32)[:, 0], "distance": distance}
         if self.texture is not None and self.corner_uv is not None:
-            out["colour"] = sample_image(self.texture, (self.corner_uv[tri] * bary[..., None]).sum(1))
+            out["colour"] = sample_image(self.texture, np.einsum("qk,qkc->qc", bary, self.corner_uv[tri]))
         return out
 
 
@@ -125,14 +143,22 @@ def _upsample(values: np.ndarray, mask: np.ndarray, size: int, fill: float) -> n
 
 def bake_tile(tile: int, corner_uv: np.ndarray, tile_triangles: np.ndarray, aligned: np.ndarray,
               rig_triangles: np.ndarray, scan: ScanSurfaceMaps, settings: MapSettings, *,
-              reference: TileMaps | None = None, say: Callable[[str], None] | None = None) -> TileMaps:
+              reference: TileMaps | None = None, say: Callable[[str], None] | None = None,
+              layouts: dict | None = None) -> TileMaps:
     """The maps of one tile: ``corner_uv`` (T, 3, 2) every rig triangle's UVs, moved so that ``tile`` is the
     unit square, ``tile_triangles`` the rig triangles in it, ``aligned`` the aligned base mesh (rig space, like ``scan``).
     ``reference``: the neutral's maps of this tile, whose exposure this scan's diffuse is matched to and which
     fill what the scan does not see (None for the neutral itself)."""
     say = say or (lambda what: None)
     size = settings.size
-    texels = RigTexels(corner_uv, size, tile_triangles)
+    layouts = {} if layouts is None else layouts
+
+    def rasterized(texel_count: int) -> RigTexels:
+        key = (tile, texel_count)
+        if key not in layouts:
+            layouts[key] = RigTexels(corner_uv, texel_count, tile_triangles)
+        return layouts[key]
+    texels = rasterized(size)
     layout = texels.mask
     say("project")
     positions = texels.positions(aligned, rig_triangles)
@@ -162,12 +188,18 @@ def bake_tile(tile: int, corner_uv: np.ndarray, tile_triangles: np.ndarray, alig
     normal = np.zeros((size, size, 3), np.float32)
     normal[..., 2] = 1.0
     normal[texels.rows, texels.cols] = tangent.astype(np.float32)
-    normal = smooth_normal_map(normal, coverage, settings.normal_smoothing)
+    sigma = settings.normal_smoothing
+    if sigma is None:
+        footprint = float(np.median(texel_footprint(aligned[rig_triangles[tile_triangles]],
+                                                    corner_uv[tile_triangles], size)))
+        sigma = 0.5 * scan.edge_length / max(footprint, 1e-9)
+    stats["normalSmoothingTexels"] = round(float(sigma), 3)
+    normal = smooth_normal_map(normal, coverage, sigma)
 
     curvature = texels.image(hit_data["curvature"].astype(np.float32) * hit)
 
     say("ambient occlusion")
-    small = RigTexels(corner_uv, settings.ao_size, tile_triangles)
+    small = rasterized(settings.ao_size)
     small_data = scan.sample(small.positions(aligned, rig_triangles), settings.max_distance)
     seen_small = small_data["hit"]
     ao_values = np.ones(len(seen_small))

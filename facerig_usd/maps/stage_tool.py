@@ -91,6 +91,7 @@ def make_maps(actor_dir: Path | str, *, scans: list[str] | None = None, settings
     results: dict[str, dict] = {}
     problems: list[str] = []
     by_name = dict(zip(names, prims))
+    layouts: dict = {}   # each tile's rasterized layout, shared by the scans
     for name in wanted:
         progress.item(name, 3 + 4 * len(tiles), "read")
         if name not in aligned:
@@ -117,7 +118,8 @@ def make_maps(actor_dir: Path | str, *, scans: list[str] | None = None, settings
                 origin = np.array([(tile - 1001) % 10, (tile - 1001) // 10], float)
                 tile_maps.append(bake_tile(tile, rig.corner_uv - origin, np.flatnonzero(tiles_of == tile),
                                            aligned[name], rig.triangles, surface, settings,
-                                           reference=None if reference is None else reference[tile], say=step))
+                                           reference=None if reference is None else reference[tile], say=step,
+                                           layouts=layouts))
             step("SH ambient occlusion")
             shao = shape_sh_occlusion(aligned[name], rig.triangles, settings)
             crops = {m.tile: crop_window(_site_uv(rig, m.tile), settings.size, settings.crop_size)
