@@ -201,3 +201,68 @@ def test_srgb_decoding_of_8_bit_codes_goes_through_the_table_exactly():
     codes = np.arange(256, dtype=np.float32).reshape(1, -1, 1).repeat(3, axis=2) / 255.0
     expected = np.where(codes <= 0.04045, codes / 12.92, ((codes + 0.055) / 1.055) ** 2.4)
     np.testing.assert_allclose(decode_texture(codes, "srgb"), expected, rtol=1e-5, atol=1e-7)
+
+
+# --- the talk's neighbour flow: its pieces -----------------------------------------------------------------------
+
+def test_nearest_scans_by_curvature_are_the_most_alike():
+    from facerig_usd.align.neighbours import nearest_by_curvature
+
+    rng = np.random.default_rng(2)
+    base = rng.integers(0, 255, (64, 64)).astype(np.uint8)
+    valid = np.ones((64, 64), bool)
+
+    def moved(amount: int) -> np.ndarray:
+        return np.clip(base.astype(int) + amount, 0, 255).astype(np.uint8)
+    features = {"neutral": (base, valid), "a": (moved(5), valid), "b": (moved(40), valid), "c": (moved(10), valid),
+                "d": (moved(80), valid)}
+    nearest = nearest_by_curvature(features, count=2, exclude=("neutral",))
+    assert nearest["a"] == ["c", "b"] and nearest["d"] == ["b", "c"]
+    assert all("neutral" not in chosen and name not in chosen for name, chosen in nearest.items())
+
+
+def test_near_openings_finds_the_holes_not_the_outer_border():
+    from facerig_usd.align.neighbours import near_openings
+
+    points, triangles, _ = flat_grid(21, 20.0)              # 1 mm cells
+    centre = np.linalg.norm(points[:, :2] - 10.0, axis=1)
+    hole = (centre[triangles] < 3.0).any(1)                   # an "eye" in the middle
+    near = near_openings(points, triangles[~hole], radius=1.5)
+    # the hole's border lies 3 to 3 + sqrt(2) mm from the centre (the cells it cut)
+    ring = (centre > 3.0 + np.sqrt(2)) & (centre < 3.0 + 1.5)
+    assert near[ring].all() and not near[centre > 3.0 + np.sqrt(2) + 1.5].any()
+    outer = (points[:, :2].min(1) < 0.5) | (points[:, :2].max(1) > 19.5)
+    assert not near[outer].any()
+
+
+def test_the_median_leaves_out_a_flow_that_does_not_converge():
+    import cv2
+
+    from facerig_usd.align.deform import RigSolver
+    from facerig_usd.align.neighbours import _median_targets
+    from facerig_usd.align.texture import TextureLayout
+    from facerig_usd.geometry.flow import high_pass
+
+    points, triangles, uv = flat_grid(41, 40.0)
+    uv = 0.05 + 0.9 * uv
+    sites = np.flatnonzero((points[:, 0] % 10 == 0) & (points[:, 1] % 10 == 0))
+    size = 256
+    layout = TextureLayout.build(points, triangles, uv[triangles], sites, np.zeros(len(sites), bool), size=size)
+    rng = np.random.default_rng(5)
+    noise = cv2.GaussianBlur(rng.standard_normal((size, size)).astype(np.float32), (0, 0), 1.2)
+    skin = np.repeat((0.5 + 0.2 * noise / noise.std())[..., None], 3, axis=2)
+    mask = layout.texels.mask
+    reference = high_pass(skin, mask)
+    moved = high_pass(cv2.warpAffine(skin, np.float32([[1, 0, 1.5], [0, 1, 0]]), (size, size),
+                                     borderMode=cv2.BORDER_REFLECT), mask)
+    unrelated = high_pass(np.repeat(rng.random((size, size, 1)).astype(np.float32), 3, axis=2), mask)
+    references = [(reference, mask), (unrelated, mask), (reference, mask)]
+    targets, chosen, left_out = _median_targets(RigSolver(points, triangles), layout, moved, mask, references,
+                                                points, min_votes=2, min_consistent=0.3)
+    assert left_out == [1]
+    inner = chosen & (np.abs(points[:, :2] - 20).max(1) < 15)
+    assert inner.sum() > 500
+    # the skin moved 1.5 texels right in the moving image: each vertex is sent that far along +x
+    step = 1.5 / size / 0.9 * 40.0
+    np.testing.assert_allclose((targets - points)[inner, 0].mean(), step, rtol=0.1)
+    assert np.abs((targets - points)[inner, 1]).mean() < 0.1 * step

@@ -146,3 +146,64 @@ def test_unknown_scan_and_oversized_crop_are_refused(actor_copy, capsys):
     assert capsys.readouterr().err == "facerig: error: no scan named grin (the actor has neutral, smile)\n"
     assert main(["maps", str(actor_copy), "--size", "64", "--crop-size", "128", "-q"]) == 2
     assert capsys.readouterr().err == "facerig: error: the crop (128 texels) is larger than the maps (64)\n"
+
+
+def _split_into_two_tiles(session: Path) -> None:
+    """Move the UVs of the rig's left half (x < 0) one UDIM tile to the right (1001 -> 1002)."""
+    lines = (session / "rig" / "base.obj").read_text().splitlines()
+    points = [list(map(float, line.split()[1:4])) for line in lines if line.startswith("v ")]
+    uvs = [list(map(float, line.split()[1:3])) for line in lines if line.startswith("vt ")]
+    for line in lines:
+        if line.startswith("f "):
+            corners = [c.split("/") for c in line.split()[1:]]
+            if np.mean([points[int(v) - 1][0] for v, _ in corners]) < 0:
+                for _, t in corners:   # the rig's corners each have a UV of their own
+                    uvs[int(t) - 1][0] += 1.0
+    out, k = [], 0
+    for line in lines:
+        if line.startswith("vt "):
+            out.append(f"vt {uvs[k][0]:.6f} {uvs[k][1]:.6f}")
+            k += 1
+        else:
+            out.append(line)
+    (session / "rig" / "base.obj").write_text("\n".join(out) + "\n")
+
+
+def test_a_layout_in_two_udim_tiles_gets_a_map_per_tile(marked_session, tmp_path, capsys):
+    session = tmp_path / "session"
+    shutil.copytree(marked_session, session)
+    _split_into_two_tiles(session)
+    actor = tmp_path / "actor"
+    assert main(["ingest", str(session), "-o", str(actor), "-q"]) == 0
+    assert main(["align", str(actor), "-q"]) == 0
+    capsys.readouterr()
+    code, report, _ = _maps(actor, capsys)
+    assert code == 0 and report["scans"][0]["tiles"] == [1001, 1002]
+    names = {p.name for p in (actor / "textures" / "maps" / "smile").iterdir()}
+    assert names == {f"{stem}.{tile}.exr" for stem in (n.removesuffix(".exr") for n in MAP_FILES)
+                     for tile in (1001, 1002)}
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    assert [f for f in validate_stage(stage) if f.severity == "error"] == []
+    asset = stage.GetPrimAtPath("/Actor/Maps/smile").GetAttribute("faceRig:maps:diffuse").Get()
+    assert asset.path == "../../textures/maps/smile/diffuse.<UDIM>.exr"
+    for tile in (1001, 1002):   # each tile's map holds the skin of its half of the face, seen by the scan
+        coverage = read_image(actor / "textures" / "maps" / "smile" / f"coverage.{tile}.exr", "c")[..., 0]
+        assert coverage.mean() > 0.05
+
+
+def test_a_scan_whose_uvs_leave_its_texture_is_named(actor_copy, capsys):
+    from pxr import Sdf, Vt
+
+    layer = Sdf.Layer.FindOrOpen(str(actor_copy / "scans" / "smile.usdc"))
+    found = []
+    layer.Traverse(Sdf.Path.absoluteRootPath, lambda path: found.append(path) if path.name == "primvars:st" else None)
+    attr = layer.GetAttributeAtPath(found[0])
+    uv = np.array(attr.default)
+    uv[0] = (1.5, 0.2)                        # one corner past the texture's right edge
+    attr.default = Vt.Vec2fArray.FromNumpy(uv.astype(np.float32))
+    layer.Save()
+    code, report, _ = _maps(actor_copy, capsys)
+    assert code == 1 and [s["scan"] for s in report["scans"]] == ["neutral"]
+    assert len(report["problems"]) == 1
+    assert report["problems"][0].startswith("scan 'smile': its UVs reach u ")
+    assert report["problems"][0].endswith("outside [0, 1]: its texture has no texels there")

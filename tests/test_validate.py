@@ -35,6 +35,8 @@ EXPECTED = {
     "bad_actor_layers.usda": {"faceRig:ActorLayers.MissingStageLayer"},
     "bad_shapes_missing.usda": {"faceRig:Shapes.AlignedWithoutBlendShape"},
     "bad_alignment_suspect.usda": {"faceRig:AlignmentQuality.SuspectAlignment"},
+    "bad_map_set.usda": {"faceRig:MapSet.MissingMap", "faceRig:MapSet.MissingSHAO",
+                         "usdUtilsValidators:MissingReferenceValidator.UnresolvableDependency"},
 }
 WARNINGS = {"bad_alignment_suspect.usda"}   # reported as warnings: the stage is valid, a person should look
 

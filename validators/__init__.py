@@ -55,4 +55,13 @@ def validate_stage(stage: Usd.Stage, *, only_facerig: bool = False) -> list[Find
         validators = registry.GetOrLoadAllValidators()
     errors = UsdValidation.ValidationContext(validators).Validate(stage)
     findings = {_finding(e) for e in errors if not e.HasNoError()}
-    return sorted(findings, key=lambda f: (f.path, f.id, f.message))
+    return sorted((f for f in findings if not _udim_blind(f)), key=lambda f: (f.path, f.id, f.message))
+
+
+_UDIM_BLIND = {"usdShadeValidators:NormalMapTextureValidator.InvalidFile"}
+
+
+def _udim_blind(finding: Finding) -> bool:
+    """OpenUSD's normal-map validator (usd-core 26.11) resolves ``inputs:file`` as one file and calls a ``<UDIM>``
+    template unresolvable; the FaceRig TextureExists and MapSet rules check each of its tiles instead."""
+    return finding.id in _UDIM_BLIND and "<UDIM>" in finding.message

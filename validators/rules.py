@@ -272,12 +272,33 @@ def _asset_paths(attr: Usd.Attribute) -> list[Sdf.AssetPath]:
     return list(value) if not isinstance(value, Sdf.AssetPath) else [value]
 
 
+def _udim_files(attr: Usd.Attribute, asset: Sdf.AssetPath, tiles: Iterable[int] | None = None) -> list[str]:
+    """The files of a ``<UDIM>`` asset path (relative to the layer that authored it): those of ``tiles``
+    that exist, or with no tiles given every tile found."""
+    import glob
+
+    specs = attr.GetPropertyStack(Usd.TimeCode.Default())
+    if not specs:
+        return []
+    pattern = specs[0].layer.ComputeAbsolutePath(asset.path)
+    if tiles is None:
+        return sorted(glob.glob(glob.escape(pattern).replace(glob.escape("<UDIM>"), "[1-9][0-9][0-9][0-9]")))
+    return [pattern.replace("<UDIM>", str(tile)) for tile in tiles
+            if os.path.exists(pattern.replace("<UDIM>", str(tile)))]
+
+
 def check_texture_exists(prim: Usd.Prim, time_range=None) -> list:
-    """Every texture a FaceRig prim or a UsdShade texture reader names exists on disk."""
+    """Every texture a FaceRig prim or a UsdShade texture reader names exists on disk (a ``<UDIM>`` path: at
+    least one tile of it)."""
     findings = []
     for attr in _texture_attributes(prim):
         for asset in _asset_paths(attr):
             if not asset.path:
+                continue
+            if "<UDIM>" in asset.path:
+                if not _udim_files(attr, asset):
+                    findings.append(_finding("MissingTexture", prim, f"{attr.GetName()}: no tile of the UDIM "
+                                             f"texture @{asset.path}@ exists (relative to the layer that authored it)"))
                 continue
             if not asset.resolvedPath or not os.path.exists(asset.resolvedPath):
                 findings.append(_finding("MissingTexture", prim, f"{attr.GetName()}: texture @{asset.path}@ "
@@ -313,6 +334,56 @@ def check_texture_resolution(prim: Usd.Prim, time_range=None) -> list:
                 findings.append(_finding("ResolutionMismatch", prim,
                                          f"{attr_name}: @{asset.path}@ is {size[0]}x{size[1]}, the basis declares "
                                          f"{declared[0]}x{declared[1]}"))
+    return findings
+
+
+# --- map sets ----------------------------------------------------------------------------------------------
+
+def check_map_set(prim: Usd.Prim, time_range=None) -> list:
+    """A scan's map set (FaceRigMapSetAPI): every map exists, one file per listed UDIM tile where the path
+    has <UDIM>, at the declared size (the crops at the crop's); the aligned mesh it names carries 9 SH-AO
+    coefficients per point."""
+    if not prim.HasAPI("FaceRigMapSetAPI"):
+        return []
+    findings = []
+    size = prim.GetAttribute("faceRig:maps:size").Get() or 0
+    crop = tuple(prim.GetAttribute("faceRig:maps:crop").Get() or (0, 0, 0, 0))
+    tiles = list(prim.GetAttribute("faceRig:maps:tiles").Get() or [1001])
+    for attr in prim.GetAttributes():
+        name = attr.GetName()
+        if not name.startswith("faceRig:maps:") or attr.GetTypeName() != Sdf.ValueTypeNames.Asset:
+            continue
+        asset = attr.Get()
+        if asset is None or not asset.path:
+            findings.append(_finding("MissingMap", prim, f"{name}: no map"))
+            continue
+        files = _udim_files(attr, asset, tiles) if "<UDIM>" in asset.path else (
+            [asset.resolvedPath] if asset.resolvedPath and os.path.exists(asset.resolvedPath) else [])
+        expected = len(tiles) if "<UDIM>" in asset.path else 1
+        if len(files) < expected:
+            findings.append(_finding("MissingMap", prim, f"{name}: @{asset.path}@ has {len(files)} of its {expected} "
+                                     "file(s) on disk"))
+            continue
+        want = (crop[2], crop[3]) if name.endswith("Crop") else (size, size)
+        for path in files:
+            found = _image_size(path)
+            if found is None:
+                findings.append(_finding("UnreadableMap", prim, f"{name}: {os.path.basename(path)} is not an image"))
+            elif want[0] and found != want:
+                findings.append(_finding("MapSizeMismatch", prim, f"{name}: {os.path.basename(path)} is "
+                                         f"{found[0]}x{found[1]}, the map set declares {want[0]}x{want[1]}"))
+    targets = prim.GetRelationship("faceRig:maps:alignedMesh").GetTargets()
+    mesh = prim.GetStage().GetPrimAtPath(targets[0]) if targets else None
+    if not mesh:
+        findings.append(_finding("MissingAlignedMesh", prim, "faceRig:maps:alignedMesh: names no prim on the stage"))
+        return findings
+    points = _point_count(mesh)
+    shao = mesh.GetAttribute("primvars:faceRig:shao").Get()
+    if shao is None:
+        findings.append(_finding("MissingSHAO", prim, f"{mesh.GetPath()}: no primvars:faceRig:shao"))
+    elif points is not None and len(shao) != 9 * points:
+        findings.append(_finding("SHAOCount", prim, f"{mesh.GetPath()}: primvars:faceRig:shao has {len(shao)} "
+                                 f"values, 9 per point would be {9 * points}"))
     return findings
 
 
@@ -509,6 +580,7 @@ RULES: tuple[Rule, ...] = (
     Rule("Shapes", check_shapes.__doc__, check_shapes, kind="stage"),
     Rule("AlignmentQuality", check_alignment_quality.__doc__, check_alignment_quality,
          schema_types=("UsdGeomMesh",)),
+    Rule("MapSet", check_map_set.__doc__, check_map_set, schema_types=("UsdGeomScope",)),
 )
 
 KEYWORD = "faceRig"

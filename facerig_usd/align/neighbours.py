@@ -104,40 +104,49 @@ def near_openings(points: np.ndarray, triangles: np.ndarray, radius: float) -> n
 
 
 def _median_targets(solver: RigSolver, layout: TextureLayout, moving: np.ndarray, moving_valid: np.ndarray,
-                    references: list[tuple[np.ndarray, np.ndarray]], points: np.ndarray, min_votes: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    references: list[tuple[np.ndarray, np.ndarray]], points: np.ndarray, min_votes: int,
+                    min_consistent: float) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Per vertex, the component-wise median of where the flows from each reference put it (vertices with at
-    least ``min_votes`` valid flows; the others keep their place)."""
+    least ``min_votes`` valid flows; the others keep their place), and the references left out: those whose
+    flow came back consistent on under ``min_consistent`` of the texels both have (it did not converge)."""
     erode = np.ones((5, 5), np.uint8)
     estimates = np.full((len(references), len(points), 3), np.nan)
+    left_out = []
     for k, (reference, reference_valid) in enumerate(references):
         flow, consistent = dense_flow(reference, moving)
-        usable = cv2.erode((consistent & moving_valid & reference_valid).astype(np.uint8), erode).astype(bool)
+        both = moving_valid & reference_valid
+        if not both.any() or (consistent & both).sum() < min_consistent * both.sum():
+            left_out.append(k)
+            continue
+        usable = cv2.erode((consistent & both).astype(np.uint8), erode).astype(bool)
         targets, ok = flow_targets(flow, usable, layout.vertex_uv, layout.texels.locator, points, solver.triangles)
         estimates[k, ok] = targets[ok]
     votes = np.isfinite(estimates[..., 0]).sum(0)
     chosen = votes >= min_votes
     median = np.where(chosen[:, None], np.nanmedian(np.where(chosen[None, :, None], estimates, 0.0), axis=0), points)
-    return median, chosen
+    return median, chosen, left_out
 
 
 def neighbour_flow(solver: RigSolver, layout: TextureLayout, scans: dict[str, NeighbourScan], neutral: str,
                    refine: list[str], *, sites: dict[str, tuple[np.ndarray, np.ndarray]], rounds: int = 3,
                    neighbours: int = 5, weight: float = 3.0, max_distance: float = 1.0,
-                   features_in_order: tuple[str, ...] = ("curvature", "diffuse"),
-                   on_round: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+                   features_in_order: tuple[str, ...] = ("curvature", "diffuse"), min_consistent: float = 0.3,
+                   on_round: Callable[[int], None] | None = None
+                   ) -> tuple[dict[str, np.ndarray], dict[str, set[str]]]:
     """The refined meshes of the scans named in ``refine`` (the others, and the neutral, are references only).
     ``sites``: per scan, its labelled site vertices and where the locators put them (kept as constraints: a
     locator is a locator). Each round computes every scan's curvature and high-pass diffuse through the meshes
     as they stand, then moves each scan in ``refine`` by the median correction, first from curvature, then from
     the diffuse, deformed smoothly (the bi-Laplacian of :class:`RigSolver`, weighted by
     :meth:`TextureLayout.flow_trust`) and locked back onto its scan. ``features_in_order``: the talk's
-    curvature then high-pass diffuse, or either alone."""
+    curvature then high-pass diffuse, or either alone. Also returns, per refined scan, the scans whose flow to
+    it did not converge (consistent on under ``min_consistent`` of the texels) and the median left out."""
     spacing = marker_spacing(solver.neutral[next(iter(sites.values()))[0]]) if sites else 10.0
     masked = near_openings(solver.neutral, solver.triangles, 0.5 * spacing)
     trust = layout.flow_trust()
     points = {name: scan.points.copy() for name, scan in scans.items()}
     nearest: dict[str, list[str]] = {}
+    left_out: dict[str, set[str]] = {name: set() for name in refine}
     for round_index in range(rounds):
         if on_round:
             on_round(round_index + 1)
@@ -155,9 +164,12 @@ def neighbour_flow(solver: RigSolver, layout: TextureLayout, scans: dict[str, Ne
             for name in refine:
                 if name == neutral:
                     continue
-                references = [features[other] for other in nearest.get(name, [])] + [features[neutral]]
-                targets, chosen = _median_targets(solver, layout, features[name][0], features[name][1], references,
-                                                  points[name], min_votes=max(1, (len(references) + 1) // 2))
+                others = nearest.get(name, []) + [neutral]
+                references = [features[other] for other in others]
+                targets, chosen, skipped = _median_targets(
+                    solver, layout, features[name][0], features[name][1], references, points[name],
+                    min_votes=max(1, (len(references) + 1) // 2), min_consistent=min_consistent)
+                left_out[name].update(others[k] for k in skipped)
                 chosen &= ~masked
                 site_vertices, site_targets = sites[name]
                 moved = np.flatnonzero(chosen)
@@ -169,4 +181,4 @@ def neighbour_flow(solver: RigSolver, layout: TextureLayout, scans: dict[str, Ne
                 directions = vertex_normals(points[name], solver.triangles)
                 deformed = solver.deform(points[name], constrained, goals, weight * point_weight, keep=False)
                 points[name], _ = lock_to_scan(deformed, directions, scans[name].surface, max_distance=max_distance)
-    return {name: points[name] for name in refine if name != neutral}
+    return {name: points[name] for name in refine if name != neutral}, left_out

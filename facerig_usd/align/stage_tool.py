@@ -260,13 +260,18 @@ def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout
         targets = result.locators_rig[result.labels[good]] - solver.transport(result.points, rig.sites[good], offsets)
         sites[name] = (rig.sites[good], targets)
     progress.item("neighbour flow", settings.neighbour_rounds, f"{len(refine)} scans, {len(scans)} in all")
-    refined = neighbour_flow(solver, layout, scans, neutral, refine, sites=sites, rounds=settings.neighbour_rounds,
+    refined, left_out = neighbour_flow(solver, layout, scans, neutral, refine, sites=sites, rounds=settings.neighbour_rounds,
                              weight=settings.flow_weight, max_distance=settings.schedule.lock_distance[-1],
                              features_in_order=settings.neighbour_features, on_round=lambda r: progress.step("neighbour flow", f"round {r}"))
     progress.finish("neighbour flow", "done")
     for name, points in refined.items():
         result = results[name]
         result.points = points
+        if left_out.get(name):
+            warning = (f"scan '{name}': the flow from {', '.join(sorted(left_out[name]))} did not converge; the "
+                       "median of the neighbour flow left it out")
+            result.warnings.append(warning)
+            progress.note(warning)
         _write_aligned(actor_dir, result, rig, stage.GetPrimAtPath(f"{CAPTURE}/{name}").GetPath(), parameters)
 
 

@@ -33,6 +33,8 @@ __all__ = ["MAPS", "make_maps", "maps_folder", "map_file"]
 MAPS = "/Actor/Maps"
 MAP_NAMES = ("diffuse", "normal", "ao", "curvature", "coverage")
 CROPPED = ("diffuse", "normal", "ao")
+UV_SLACK = 1e-3
+"""How far past [0, 1] a scan's UVs may reach (exporters round) before the scan is refused."""
 
 
 def maps_folder(actor_dir: Path, scan: str) -> Path:
@@ -108,6 +110,10 @@ def make_maps(actor_dir: Path | str, *, scans: list[str] | None = None, settings
             if data.texture is None or data.corner_uv is None:
                 raise FaceRigError(f"scan '{name}': {'no texture' if data.texture is None else 'no UVs'}, so no "
                                    "diffuse map can be projected from it")
+            low, high = data.corner_uv.min(axis=(0, 1)), data.corner_uv.max(axis=(0, 1))
+            if (low < -UV_SLACK).any() or (high > 1 + UV_SLACK).any():
+                raise FaceRigError(f"scan '{name}': its UVs reach u {low[0]:.3g} to {high[0]:.3g}, v {low[1]:.3g} to "
+                                   f"{high[1]:.3g}, outside [0, 1]: its texture has no texels there")
             transform = prim.GetAttribute("faceRig:scan:rigTransform").Get()
             scan_to_rig = np.asarray(transform, dtype=np.float64).T
             surface = ScanSurfaceMaps(apply(scan_to_rig, data.points), data.triangles, data.corner_uv,
