@@ -207,3 +207,20 @@ def test_a_scan_whose_uvs_leave_its_texture_is_named(actor_copy, capsys):
     assert len(report["problems"]) == 1
     assert report["problems"][0].startswith("scan 'smile': its UVs reach u ")
     assert report["problems"][0].endswith("outside [0, 1]: its texture has no texels there")
+
+
+@pytest.mark.slow
+def test_the_neighbour_flow_runs_on_an_aligned_actor(actor_copy, capsys):
+    assert main(["align", str(actor_copy), "-q", "--json", "--flow", "neighbours"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert [s["scan"] for s in report["scans"]] == ["neutral", "smile"] and report["problems"] == []
+    from facerig_usd.stage import layer_provenance
+
+    provenance = layer_provenance(actor_copy / "layers" / "align" / "smile.usda")
+    assert provenance["parameters"]["settings"]["flow"] == "neighbours"
+    stage = Usd.Stage.Open(str(actor_copy / "actor.usda"))
+    assert np.isfinite(np.asarray(stage.GetPrimAtPath("/Actor/Aligned/smile").GetAttribute("points").Get())).all()
+    with pytest.raises(SystemExit) as refused:
+        main(["align", str(actor_copy), "-q", "--flow", "sideways"])
+    assert refused.value.code == 2
+    assert "argument --flow: invalid choice: 'sideways'" in capsys.readouterr().err

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -159,7 +160,12 @@ def bake_tile(tile: int, corner_uv: np.ndarray, tile_triangles: np.ndarray, alig
             layouts[key] = RigTexels(corner_uv, texel_count, tile_triangles)
         return layouts[key]
     texels = rasterized(size)
+    small = rasterized(settings.ao_size)
     layout = texels.mask
+    # the rays release the GIL: AO is cast on a second core while this one projects and bakes the normals
+    pool = ThreadPoolExecutor(1)
+    ao_job = pool.submit(_ambient_occlusion, small, aligned, rig_triangles, scan, settings)
+    pool.shutdown(wait=False)
     say("project")
     positions = texels.positions(aligned, rig_triangles)
     hit_data = scan.sample(positions, settings.max_distance)
@@ -199,15 +205,7 @@ def bake_tile(tile: int, corner_uv: np.ndarray, tile_triangles: np.ndarray, alig
     curvature = texels.image(hit_data["curvature"].astype(np.float32) * hit)
 
     say("ambient occlusion")
-    small = rasterized(settings.ao_size)
-    small_data = scan.sample(small.positions(aligned, rig_triangles), settings.max_distance)
-    seen_small = small_data["hit"]
-    ao_values = np.ones(len(seen_small))
-    if seen_small.any():
-        ao_values[seen_small] = ambient_occlusion(scan.occluder, small_data["point"][seen_small],
-                                                  small_data["normal"][seen_small], rays=settings.ao_rays,
-                                                  max_distance=settings.ao_distance)
-    ao = _upsample(small.image(ao_values.astype(np.float32), 1.0), small.image(seen_small, False), size, 1.0)
+    ao = ao_job.result()
 
     if reference is not None:   # what this scan does not see, the neutral's maps hold
         missing = layout & ~coverage
@@ -217,6 +215,19 @@ def bake_tile(tile: int, corner_uv: np.ndarray, tile_triangles: np.ndarray, alig
         ao[missing] = reference.ao[missing]
     ao[~layout] = 1.0
     return TileMaps(tile, diffuse, normal, ao, curvature, coverage, layout, stats)
+
+
+def _ambient_occlusion(small: RigTexels, aligned: np.ndarray, rig_triangles: np.ndarray, scan: ScanSurfaceMaps,
+                       settings: MapSettings) -> np.ndarray:
+    """The AO map at ``settings.size``: cast at the texels of ``small`` (``settings.ao_size``) on the scan
+    surface, upsampled (1 where the scan is not seen)."""
+    data = scan.sample(small.positions(aligned, rig_triangles), settings.max_distance)
+    seen = data["hit"]
+    values = np.ones(len(seen))
+    if seen.any():
+        values[seen] = ambient_occlusion(scan.occluder, data["point"][seen], data["normal"][seen],
+                                         rays=settings.ao_rays, max_distance=settings.ao_distance)
+    return _upsample(small.image(values.astype(np.float32), 1.0), small.image(seen, False), settings.size, 1.0)
 
 
 def shape_sh_occlusion(points: np.ndarray, triangles: np.ndarray, settings: MapSettings) -> np.ndarray:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import secrets
+from concurrent.futures import ThreadPoolExecutor
 import shutil
 from pathlib import Path
 
@@ -119,6 +120,9 @@ def make_maps(actor_dir: Path | str, *, scans: list[str] | None = None, settings
             surface = ScanSurfaceMaps(apply(scan_to_rig, data.points), data.triangles, data.corner_uv,
                                       decode_texture(data.texture, data.texture_encoding))
             step = progress.callback(name)
+            pool = ThreadPoolExecutor(1)   # SH-AO's rays on a second core while the tiles bake
+            shao_job = pool.submit(shape_sh_occlusion, aligned[name], rig.triangles, settings)
+            pool.shutdown(wait=False)
             tile_maps = []
             for tile in tiles:
                 origin = np.array([(tile - 1001) % 10, (tile - 1001) // 10], float)
@@ -127,7 +131,7 @@ def make_maps(actor_dir: Path | str, *, scans: list[str] | None = None, settings
                                            reference=None if reference is None else reference[tile], say=step,
                                            layouts=layouts))
             step("SH ambient occlusion")
-            shao = shape_sh_occlusion(aligned[name], rig.triangles, settings)
+            shao = shao_job.result()
             crops = {m.tile: crop_window(_site_uv(rig, m.tile), settings.size, settings.crop_size)
                      for m in tile_maps}
             step("write")
