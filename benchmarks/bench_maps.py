@@ -152,7 +152,7 @@ def _resized(image: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA if image.shape[0] > size else cv2.INTER_LINEAR)
 
 
-def run(session: Path, work: Path, size: int, sparse: int) -> dict:
+def run(session: Path, work: Path, size: int, sparse: int, neighbours: bool = True) -> dict:
     import colour
 
     from facerig_usd.actor import read_rig
@@ -165,7 +165,9 @@ def run(session: Path, work: Path, size: int, sparse: int) -> dict:
     names = [s["name"] for s in json.loads((session / "session.json").read_text())["scans"]]
     neutral = next(s["name"] for s in json.loads((session / "session.json").read_text())["scans"] if s.get("neutral"))
     actors = {}
-    for key, extra in (("flow", []), ("noflow", ["--no-texture"]), ("neighbours", ["--flow", "neighbours"])):
+    variants = [("flow", []), ("noflow", ["--no-texture"])] + ([("neighbours", ["--flow", "neighbours"])]
+                                                               if neighbours else [])
+    for key, extra in variants:
         actors[key] = work / f"actor_{key}"
         _cli("ingest", str(session), "-o", str(actors[key]), "-q")
         _cli("align", str(actors[key]), "-q", *extra)
@@ -192,7 +194,7 @@ def run(session: Path, work: Path, size: int, sparse: int) -> dict:
         covered = _covered(truth.npz["rig_points"], truth.true_rig, truth.triangles)
         texels = _face_texels(rig, narrow, SWIM_TEXELS, covered)
         row: dict = {"scan": name, "face_texels_1k": int(len(texels.rows)), "swim_sparse_flow": None,
-                     "swim_sparse_noflow": None}
+                     "swim_sparse_noflow": None, "swim_neighbours": None}
         for key in actors:
             aligned, transforms = meshes[key]
             if name not in aligned:
@@ -280,13 +282,16 @@ def main() -> None:
                         help=f"the session's seed (default 0; {', '.join(map(str, TUNING_SEEDS))} were used for "
                              "tuning the alignment)")
     parser.add_argument("--sparse", type=int, default=40, help="markers of the sparse rig (default 40; 0: none)")
+    parser.add_argument("--no-neighbours", action="store_true", help="skip the actor aligned with --flow neighbours")
     parser.add_argument("--quick", action="store_true",
-                        help="3 scans at 30k, 1k textures, 512 maps, no sparse rig: a smoke run of under 2 minutes")
+                        help="3 scans at 30k, 1k textures, 512 maps, no sparse rig and no neighbour flow: a smoke "
+                             "run of under 2 minutes")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", module="colour")
     if args.quick:
         args.scans, args.faces, args.texture_size, args.size, args.sparse = 3, 30_000, 1024, 512, 0
+        args.no_neighbours = True
     source = "ict" if ICT.exists() else "procedural"
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -297,7 +302,7 @@ def main() -> None:
                  "--scan-faces", str(args.faces), "--texture-size", str(args.texture_size), "--frames", "5",
                  "--seed", str(args.seed), "--out", str(session), "-q")
         start = time.perf_counter()
-        result = run(session, work, args.size, args.sparse)
+        result = run(session, work, args.size, args.sparse, not args.no_neighbours)
         result["total_seconds"] = time.perf_counter() - start
     result["summary"] = summarise(result)
     result.update(source=source, size=args.size, seed=None if args.session else args.seed)
