@@ -1,7 +1,7 @@
 """The maps stage against the truth: swimming, colour, normals, the diffuse set's PCA error, time and memory.
 
     python benchmarks/bench_maps.py                   # ICT session: 6 scans at 200k triangles, 2k textures and maps
-    python benchmarks/bench_maps.py --quick           # 3 scans at 50k, 1k textures, 512 maps: under 2 minutes
+    python benchmarks/bench_maps.py --quick           # 3 scans at 20k, 512 textures and maps: about 2 minutes
     python benchmarks/bench_maps.py --session DIR     # an existing session (its truth/)
     python benchmarks/bench_maps.py --json            # one JSON object
 
@@ -284,13 +284,13 @@ def main() -> None:
     parser.add_argument("--sparse", type=int, default=40, help="markers of the sparse rig (default 40; 0: none)")
     parser.add_argument("--no-neighbours", action="store_true", help="skip the actor aligned with --flow neighbours")
     parser.add_argument("--quick", action="store_true",
-                        help="3 scans at 30k, 1k textures, 512 maps, no sparse rig and no neighbour flow: a smoke "
-                             "run of under 2 minutes")
+                        help="3 scans at 20k, 512 textures and maps, no sparse rig and no neighbour flow: a smoke "
+                             "run of about 2 minutes")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", module="colour")
     if args.quick:
-        args.scans, args.faces, args.texture_size, args.size, args.sparse = 3, 30_000, 1024, 512, 0
+        args.scans, args.faces, args.texture_size, args.size, args.sparse = 3, 20_000, 512, 512, 0
         args.no_neighbours = True
     source = "ict" if ICT.exists() else "procedural"
     with tempfile.TemporaryDirectory() as tmp:

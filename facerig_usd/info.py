@@ -26,7 +26,8 @@ def summarize(path: str | Path) -> dict:
         "metersPerUnit": UsdGeom.GetStageMetersPerUnit(stage),
         "upAxis": str(UsdGeom.GetStageUpAxis(stage)),
         "timeCodesPerSecond": stage.GetTimeCodesPerSecond(),
-        "layers": [], "scans": [], "aligned": [], "blendShapes": {}, "regions": {}, "pcaBases": [], "takes": [],
+        "layers": [], "scans": [], "aligned": [], "mapSets": [], "blendShapes": {}, "regions": {}, "pcaBases": [],
+        "takes": [],
     }
     for sub in stage.GetRootLayer().subLayerPaths:
         prov = layer_provenance(Path(stage.GetRootLayer().ComputeAbsolutePath(sub))) or {}
@@ -42,6 +43,10 @@ def summarize(path: str | Path) -> dict:
         if prim.HasAPI("FaceRigAlignmentAPI"):
             summary["aligned"].append({"path": str(prim.GetPath()),
                                        "meanResidual": prim.GetAttribute("faceRig:alignment:meanResidual").Get()})
+        if prim.HasAPI("FaceRigMapSetAPI"):
+            summary["mapSets"].append({"path": str(prim.GetPath()), "size": prim.GetAttribute("faceRig:maps:size").Get(),
+                                       "tiles": list(prim.GetAttribute("faceRig:maps:tiles").Get() or []),
+                                       "coverage": prim.GetAttribute("faceRig:maps:coverageFraction").Get()})
         if prim.IsA(UsdGeom.Mesh):
             names = UsdSkel.BindingAPI(prim).GetBlendShapesAttr().Get()
             if names:
@@ -76,6 +81,11 @@ def _text(s: dict) -> str:
     if s["aligned"]:
         lines.append(f"  aligned shapes: {len(s['aligned'])} (" + ", ".join(
             f"{Path(a['path']).name} {a['meanResidual']:.3f}" for a in s["aligned"]) + " mean residual)")
+    if s["mapSets"]:
+        first = s["mapSets"][0]
+        lines.append(f"  map sets: {len(s['mapSets'])} at {first['size']} texels, UDIM tiles "
+                     f"{', '.join(map(str, first['tiles']))} (" + ", ".join(
+                         f"{Path(m['path']).name} {m['coverage']:.0%} seen" for m in s["mapSets"]) + ")")
     for mesh, names in s["blendShapes"].items():
         lines.append(f"  blendshapes on {mesh}: {len(names)} ({', '.join(names)})")
     for mesh, names in s["regions"].items():

@@ -86,6 +86,10 @@ def test_maps_writes_every_map_a_layer_and_a_material(actor_copy, small_session,
         # visibility of an open surface: Y00's coefficient within (0, 2 pi Y00], most of the skin near the top
         assert (shao[:, 0] > 0).all() and (shao[:, 0] <= 2 * np.pi * 0.282095 + 1e-3).all()
         assert np.median(shao[:, 0]) > 0.8 * 2 * np.pi * 0.282095
+    assert main(["info", str(actor_copy), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert sorted((Path(m["path"]).name, m["size"], m["tiles"]) for m in info["mapSets"]) == [
+        ("neutral", 128, [1001]), ("smile", 128, [1001])]
     # the neutral is its own reference; the smile's exposure is matched to it
     assert report["scans"][0]["exposure_gains"] == [1.0, 1.0, 1.0]
     smile = read_image(actor_copy / "textures" / "maps" / "smile" / "diffuse.exr", "diffuse")
