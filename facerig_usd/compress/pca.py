@@ -110,8 +110,10 @@ def reconstruct(mean: np.ndarray, basis: np.ndarray, weights: np.ndarray, masks:
     (regional weights (S, K, R) with ``masks`` (R, T)); (S, T)."""
     if masks is None:
         return mean + weights @ basis
-    per_texel = np.einsum("skr,rt->skt", weights, masks)
-    return mean + np.einsum("skt,kt->st", per_texel, basis)
+    out = np.zeros((len(weights), basis.shape[1])) + mean
+    for k in range(len(basis)):   # a component at a time: (S, T) at most in memory, never (S, K, T)
+        out += (weights[:, k, :] @ masks) * basis[k]
+    return out
 
 
 def captured_energy(values: np.ndarray, total: float) -> float:
