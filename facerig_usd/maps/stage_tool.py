@@ -26,6 +26,7 @@ from facerig_usd.files import read_image, write_image
 from facerig_usd.geometry.raster import udim_tiles
 from facerig_usd.maps.bake import (MapSettings, ScanSurfaceMaps, TileMaps, bake_tile, crop_window, decode_texture,
                                    shape_sh_occlusion)
+from facerig_usd.maps.normals import encode_normals
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import TEMP_MARK, actor_lock, open_actor, write_layer
 
@@ -196,7 +197,7 @@ def _write_scan(actor_dir: Path, name: str, tile_maps: list[TileMaps], crops: di
         try:
             for maps in tile_maps:
                 column, row = crops[maps.tile]
-                images = {"diffuse": (maps.diffuse, True), "normal": (0.5 * maps.normal + 0.5, True),
+                images = {"diffuse": (maps.diffuse, True), "normal": (encode_normals(maps.normal), True),
                           "ao": (maps.ao, True), "curvature": (maps.curvature, True),
                           "coverage": (maps.coverage.astype(np.float32), True)}
                 for key, (pixels, half) in images.items():
