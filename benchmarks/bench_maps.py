@@ -12,8 +12,9 @@ Per scan, against the session's ``truth/``:
   from (the texel's closest scan point through the aligned mesh, its true rig UV from ``scan_vertex_rig_uv``)
   and the texel's own: mean and p95, for the actor aligned without the texture (``align --no-texture``),
   with its flow to the neutral (the default) and with the talk's flow to the 5 nearest scans by curvature and
-  the neutral (``align --flow neighbours``); and the same on a sparse rig of ``--sparse`` markers (the
-  others' dots are left painted, unlabelled), where the dots alone leave the skin sliding between them.
+  the neutral (``align --flow neighbours``); and the same on a sparse rig of ``--sparse`` markers (given as
+  each scan's labelled marker positions, as a capture system reports them; the textures keep all the dots),
+  where the markers alone leave the skin sliding between them.
 - **colour**: CIEDE2000 (colour-science) of the stage's de-lit diffuse against
   ``truth/scans/<scan>_diffuse_rig_uv.exr`` on the face where the scan was seen, after one gain per channel
   for the whole session (fitted on the neutral: what a colour chart in the capture does; no geometry tells the
@@ -65,7 +66,7 @@ def _timed_maps(actor: Path, scan: str, size: int) -> tuple[float, float]:
 
 def _sparse_session(session: Path, out: Path, keep: int) -> Path:
     """A copy of ``session`` whose rig has ``keep`` of its markers (farthest-point sampled on the neutral,
-    the rigid ones among them kept rigid)."""
+    the rigid ones among them kept rigid), each scan given their true positions as labelled markers."""
     import shutil
 
     from facerig_usd.geometry.mesh import read_mesh
@@ -85,6 +86,14 @@ def _sparse_session(session: Path, out: Path, keep: int) -> Path:
     manifest = json.loads((out / "session.json").read_text())
     manifest["rig"]["rigid_markers"] = [n for n in manifest["rig"].get("rigid_markers", []) if n in kept]
     manifest["takes"] = []
+    # the kept markers' positions as the capture system's labelled markers: a 40-marker capture has 40 dots, but
+    # the textures still show all 130, and left to find the dots the labelling would meet 90 that are no site's
+    for scan in manifest["scans"]:
+        truth = np.load(session / "truth" / "scans" / f"{scan['name']}.npz", allow_pickle=False)
+        positions = {str(n): [float(x) for x in p] for n, p in zip(truth["marker_names"], truth["markers_scan"])
+                     if str(n) in kept}
+        (out / "truth" / f"{scan['name']}_sparse_markers.json").write_text(json.dumps(positions))
+        scan["markers"] = f"truth/{scan['name']}_sparse_markers.json"
     (out / "session.json").write_text(json.dumps(manifest, indent=2))
     return out
 
