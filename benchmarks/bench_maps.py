@@ -165,6 +165,7 @@ def run(session: Path, work: Path, size: int, sparse: int, neighbours: bool = Tr
     import colour
 
     from facerig_usd.actor import read_rig
+    from facerig_usd.align.rigid import apply
     from facerig_usd.files import read_image
     from facerig_usd.geometry.closest import ScanPoints
     from facerig_usd.geometry.projection import sample_image
@@ -220,7 +221,6 @@ def run(session: Path, work: Path, size: int, sparse: int, neighbours: bool = Tr
         true_diffuse = _resized(read_image(session / "truth" / "scans" / f"{name}_diffuse_rig_uv.exr", "truth"), size)
         # the lit projection, for the colour before de-lighting: the same closest points the stage uses
         aligned, transforms = meshes["flow"]
-        from facerig_usd.align.rigid import apply
         scan = ScanPoints(apply(transforms[name], truth.points), truth.triangles)
         tri, bary, _ = scan.closest(big.positions(aligned[name], rig.triangles))
         texture = decode_texture(read_image(session / "scans" / f"{name}.png", "texture"), "srgb")

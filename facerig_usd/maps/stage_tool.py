@@ -156,12 +156,9 @@ def make_maps(actor_dir: Path | str, *, scans: list[str] | None = None, settings
 def _site_uv(rig, tile: int) -> np.ndarray:
     """The marker sites' UVs within ``tile`` (its unit square)."""
     origin = np.array([(tile - 1001) % 10, (tile - 1001) // 10], float)
-    corner_vertex = rig.triangles.ravel()
-    uv = rig.corner_uv.reshape(-1, 2)
-    first = {}
-    for corner, vertex in enumerate(corner_vertex.tolist()):
-        first.setdefault(vertex, corner)
-    site_uv = np.array([uv[first[v]] for v in rig.sites if v in first]).reshape(-1, 2) - origin
+    vertices, first = np.unique(rig.triangles.ravel(), return_index=True)   # each vertex's first corner
+    corners = first[np.searchsorted(vertices, rig.sites)]
+    site_uv = rig.corner_uv.reshape(-1, 2)[corners] - origin
     return site_uv[((site_uv >= 0) & (site_uv <= 1)).all(1)]
 
 
