@@ -1,22 +1,29 @@
-"""Compression's PCA at the talk's scale: quality against the truncated SVD, regional against global weights,
-BC7 after the basis is quantised, and the time of each PCA against numpy's SVD and a randomized SVD.
+"""Compression: the PCA's quality against the truncated SVD and regional against global weights (part 1, on
+the ICT expressions' albedo), then ``facerig compress`` itself at the talk's scale (part 2: 70 map sets at 2k),
+timed as a process of its own with its peak memory, its output read back from the DDS files.
 
-    python benchmarks/bench_compress.py              # every ICT expression's albedo at 1k (24 shapes, 72 rows)
-    python benchmarks/bench_compress.py --quick      # 256 texels a side: seconds
+    python benchmarks/bench_compress.py              # part 1 at 1k (24 shapes), part 2: 70 shapes at 2k
+    python benchmarks/bench_compress.py --quick      # part 1 at 256, part 2: 12 shapes at 512 (under 2 min)
     python benchmarks/bench_compress.py --json       # one JSON object
 
-The maps: the synthetic actor's true albedo in rig UVs (``SkinTexture.albedo``: pores, painted dots, and per
-expression the wrinkles and blood flow its strain makes), for the neutral and every expression the ICT head
-offers as a scan (24; the procedural head's 5 without it), the neutral as the mean. The PCA's rows are (shape, colour channel): the
-talk's "SVD will solve all 210 columns" for 70 maps. Errors are Frobenius norms over the layout's texels.
-The compression stage itself (reading map sets, writing BC7 bases into USD) is not built yet; this measures
-the algorithms it will run (``facerig_usd.compress.pca``, ``facerig_usd.compress.bc7``).
+Part 1's maps: the synthetic actor's true albedo in rig UVs (``SkinTexture.albedo``: pores, painted dots, and
+per expression the wrinkles and blood flow its strain makes), the neutral as the mean; rows are (shape, colour
+channel), the talk's "SVD will solve all 210 columns" for 70 maps; errors are Frobenius norms over the layout.
+
+Part 2's map sets (``facerig_usd.samples.mapsets``, the maps stage's layout): per shape the true albedo, the
+true tangent-space normal map of its skin detail (pores and strain wrinkles 0.05 mm deep) and the AO of its
+deformed rig mesh (Embree, per vertex, interpolated), for the neutral, every ICT expression and pairs of them
+up to 70. ``bc7_*`` compare the diffuse rebuilt from the DDS files with the same PCA rebuilt in floats (what
+BC7 and the 8-bit quantisation cost); ``total_*`` the rebuilt diffuse with the original maps (the PCA's
+truncation too). At the same scale, the Gram PCA of the diffuse rows is timed against one Gram-matrix
+eigendecomposition, numpy's SVD and a randomized SVD of the same rows.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -156,17 +163,187 @@ def run(size: int, limit: int | None) -> dict:
     return out
 
 
+def _talk_actor(folder: Path, shapes: int, size: int, say) -> tuple[Path, list[str]]:
+    """An ingested actor (the ICT rig, or the procedural one without it) with ``shapes`` map sets of ``size``;
+    one already made in ``folder`` with the same shapes and size is used again (``made.json`` says which)."""
+    made = folder / "made.json"
+    if made.exists():
+        record = json.loads(made.read_text())
+        if record.get("shapes") == shapes and record.get("size") == size:
+            say(f"the map sets made before in {folder}")
+            return folder / "actor", record["names"]
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    import itertools
+    import subprocess
+
+    from facerig_usd.geometry.raster import interpolate
+    from facerig_usd.maps.bake import crop_window
+    from facerig_usd.maps.normals import encode_normals
+    from facerig_usd.maps.occlusion import Occluder, ambient_occlusion
+    from facerig_usd.geometry.mesh import vertex_normals
+    from facerig_usd.samples.heads import ict_head, procedural_head
+    from facerig_usd.samples.make import make_session
+    from facerig_usd.samples.mapsets import write_map_set
+    from facerig_usd.samples.scans import SkinTexture, true_normal_map
+
+    source = "ict" if ICT.exists() else "procedural"
+    session = folder / "session"
+    make_session(session, source=source, ict_dir=ICT if ICT.exists() else None, scans=2, scan_faces=2000,
+                 texture_size=64, frames=5)
+    actor = folder / "actor"
+    subprocess.run([sys.executable, "-m", "facerig_usd.cli", "ingest", str(session), "-o", str(actor), "-q"],
+                   check=True, capture_output=True)
+    head = ict_head(ICT) if ICT.exists() else procedural_head()
+    skin = SkinTexture(head, size, seed=0)
+    singles = [(n, head.expressions[n]) for n in sorted(head.expressions)]
+    pairs = [(f"{a}+{b}", {k: 0.7 * v for k, v in (head.expressions[a] | head.expressions[b]).items()})
+             for (a, _), (b, _) in itertools.combinations(singles, 2)]
+    rng = np.random.default_rng(0)
+    chosen = [("neutral", {})] + singles[: shapes - 1]
+    if len(chosen) < shapes:
+        picks = rng.choice(len(pairs), shapes - len(chosen), replace=False)
+        chosen += [pairs[i] for i in sorted(picks)]
+    corner_of = {int(v): i for i, v in enumerate(head.triangles.ravel())}   # a vertex's last corner
+    site_uv = head.tri_uv.reshape(-1, 2)[[corner_of[int(v)] for v in head.marker_vertices if int(v) in corner_of]]
+    column, row = crop_window(site_uv, size, size // 2)
+    crop = (column, row, size // 2, size // 2)
+    names = []
+    for index, (name, weights) in enumerate(chosen):
+        offsets = head.expression_offsets(weights)
+        points = head.vertices + offsets
+        albedo = skin.albedo(offsets)
+        normal = encode_normals(true_normal_map(head, offsets, skin.height(offsets, 0.05), skin.ids, skin.bary))
+        occlusion = ambient_occlusion(Occluder(points, head.triangles), points,
+                                      vertex_normals(points, head.triangles), rays=16)
+        ao = interpolate(skin.ids, skin.bary, occlusion[head.triangles][..., None])
+        ao[skin.ids < 0] = 1.0
+        write_map_set(actor, name.replace("+", "_"), albedo, normal, ao, crop, half=True)
+        names.append(name.replace("+", "_"))
+        say(f"map set {index + 1}/{len(chosen)}: {name}")
+    made.write_text(json.dumps({"shapes": shapes, "size": size, "names": names}))
+    return actor, names
+
+
+_PEAK_WRAPPER = ("import atexit, sys\n"
+                 "from facerig_usd.cli import main\n"
+                 "atexit.register(lambda: sys.stderr.write(next(l for l in open('/proc/self/status')"
+                 " if l.startswith('VmHWM'))))\n"
+                 "sys.exit(main(sys.argv[1:]))\n")
+"""Runs the CLI and reports its own peak resident memory: VmHWM belongs to the process's memory map, which exec
+makes anew, while ru_maxrss (self or children) keeps the high-water mark of the forking benchmark's image."""
+
+
+def run_stage(shapes: int, size: int, say, workdir: Path | None = None) -> dict:
+    """``facerig compress`` on ``shapes`` map sets of ``size``, in a process of its own; its output read back.
+    ``workdir`` keeps the map sets for the next run (they take 20 s each at 2k to make)."""
+    import subprocess
+
+    import colour
+
+    from facerig_usd.compress.decode import load_basis
+    from facerig_usd.compress.pca import gram_pca, regional_fit
+    from facerig_usd.compress.textures import resize
+    from facerig_usd.files import read_image
+    from facerig_usd.stage import open_actor
+
+    out: dict = {"stage_shapes": shapes, "stage_size": size}
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        actor, names = _talk_actor(Path(workdir or Path(tmp) / "work"), shapes, size, say)
+        out["stage_make_seconds"] = time.perf_counter() - t
+        say("facerig compress")
+        t = time.perf_counter()
+        done = subprocess.run([sys.executable, "-c", _PEAK_WRAPPER, "compress", str(actor), "--json", "-q"],
+                              capture_output=True, text=True)
+        out["seconds"] = time.perf_counter() - t
+        if done.returncode:
+            raise SystemExit(f"facerig compress failed: {done.stderr}")
+        peak_kb = int(done.stderr.strip().splitlines()[-1].split()[1])
+        out["peak_gb"] = peak_kb * 1024 / 1e9
+        result = json.loads(done.stdout)
+        out["texture_mb"] = result["memory"]["total_mib"]
+        out["texture_bytes"] = result["memory"]["total_bytes"]
+        out["within_budget"] = result["memory"]["within_budget"]
+        out["captured_energy"] = {k: b["captured_energy"] for k, b in result["bases"].items()}
+        out["components"] = {k: b["components"] for k, b in result["bases"].items()}
+
+        say("read back")
+        stage = open_actor(actor, load_payloads=False)
+        basis = load_basis(stage.GetPrimAtPath("/Actor/Compression/Diffuse"))
+        zoom = basis.size
+        truth = np.stack([resize(read_image(actor / "textures" / "maps" / n / "diffuse_crop.exr", n), zoom)
+                          for n in names])                                         # (S, z, z, 3)
+        rows = (truth - basis.mean[None]).transpose(0, 3, 1, 2).reshape(len(names) * 3, -1).astype(np.float32)
+        blocks = lambda: (rows[:, i:i + (1 << 16)] for i in range(0, rows.shape[1], 1 << 16))  # noqa: E731
+        k = out["components"]["diffuse"]
+        t = time.perf_counter()
+        gram = np.zeros((len(rows), len(rows)))
+        for block in blocks():
+            gram += block @ block.T                  # float32 products summed in float64, as gram_pca does
+        np.linalg.eigh(gram)
+        out["gram_seconds"] = time.perf_counter() - t
+        t = time.perf_counter()
+        basis_of, _, _ = gram_pca(blocks, len(rows), k)
+        float_basis = np.concatenate([basis_of(b) for b in blocks()], axis=1)
+        out["pca_seconds"] = time.perf_counter() - t
+        t = time.perf_counter()
+        np.linalg.svd(rows, full_matrices=False, compute_uv=False)
+        out["svd_seconds"] = time.perf_counter() - t
+        t = time.perf_counter()
+        randomized_svd(rows, k)
+        out["randomized_svd_seconds"] = time.perf_counter() - t
+        weights, _ = regional_fit(rows, float_basis, basis.masks)
+        in_floats = np.empty_like(truth)
+        for s_index in range(len(names)):
+            for c in range(3):
+                w = weights[3 * s_index + c]                                     # (K, R)
+                in_floats[s_index, ..., c] = (basis.mean[..., c].ravel() + (
+                    np.einsum("kr,rt->kt", w, basis.masks) * float_basis).sum(0)).reshape(zoom, zoom)
+        from_files = np.stack([basis.shape_map(n) for n in names])
+
+        def psnr(a, b):
+            return float(10 * np.log10(1.0 / max(((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2).mean(), 1e-20)))
+
+        def de2000(a, b):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+
+                def lab(rgb):
+                    return colour.XYZ_to_Lab(colour.RGB_to_XYZ(np.clip(rgb, 0, 1), "sRGB",
+                                                               apply_cctf_decoding=False))
+                return float(colour.delta_E(lab(a[:, ::4, ::4]), lab(b[:, ::4, ::4]), method="CIE 2000").mean())
+        out["bc7_psnr_db"] = psnr(from_files, in_floats)
+        out["bc7_de2000_mean"] = de2000(from_files, in_floats)
+        out["total_psnr_db"] = psnr(from_files, truth)
+        out["total_de2000_mean"] = de2000(from_files, truth)
+        out["pca_psnr_db"] = psnr(in_floats, truth)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=1024, help="texels a side of the maps (default 1024)")
     parser.add_argument("--shapes", type=int, default=None, help="at most this many expressions (default all)")
-    parser.add_argument("--quick", action="store_true", help="256 texels a side")
+    parser.add_argument("--quick", action="store_true", help="part 1 at 256 texels, part 2: 12 map sets at 512")
+    parser.add_argument("--stage-shapes", type=int, default=None, help="part 2's map sets (default 70)")
+    parser.add_argument("--stage-size", type=int, default=None, help="part 2's map size (default 2048)")
+    parser.add_argument("--no-stage", action="store_true", help="part 1 only")
+    parser.add_argument("--workdir", type=Path, default=None,
+                        help="keep part 2's map sets here and use them again (default: a temporary folder)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", module="colour")   # it warns on import that matplotlib is missing
+    say = (lambda m: None) if args.json else (lambda m: print(f"  ... {m}", file=sys.stderr, flush=True))
     result = run(256 if args.quick else args.size, args.shapes)
+    stage = None if args.no_stage else run_stage(args.stage_shapes or (12 if args.quick else 70),
+                                                 args.stage_size or (512 if args.quick else 2048), say,
+                                                 args.workdir)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(result | {"algorithms_peak_gb": result["peak_gb"], "algorithms_bc7_psnr_db":
+                                   result["bc7_psnr_db"], "algorithms_bc7_de2000_mean": result["bc7_de2000_mean"],
+                                   "algorithms_svd_seconds": result["svd_seconds"],
+                                   "algorithms_pca_seconds": result["pca_seconds"]} | (stage or {}), indent=2))
         return
     print(f"{result['shapes']} shapes x 3 channels = {result['rows']} rows of {result['texels']:,} texels "
           f"({result['size']} a side)")
@@ -182,6 +359,21 @@ def main() -> None:
           + f" (all: {result['regional_over_global_total']:.3f})")
     print(f"  BC7 of the basis: {result['bc7_psnr_db']:.1f} dB, CIEDE2000 {result['bc7_de2000_mean']:.3f} against the "
           f"unquantised reconstruction; {result['bc7_basis_mb']:.2f} MB of DDS; peak {result['peak_gb']:.2f} GB")
+    if stage is None:
+        return
+    print(f"facerig compress: {stage['stage_shapes']} map sets at {stage['stage_size']} (made in "
+          f"{stage['stage_make_seconds']:.0f} s)")
+    print(f"  whole stage {stage['seconds']:.1f} s, peak {stage['peak_gb']:.2f} GB; components "
+          + ", ".join(f"{k} {v} ({stage['captured_energy'][k]:.1%})" for k, v in stage["components"].items()))
+    print(f"  texture memory {stage['texture_mb']:.3f} MiB ({'within' if stage['within_budget'] else 'OVER'} "
+          "the talk's 8.7)")
+    print(f"  diffuse from the DDS files against the same PCA in floats: {stage['bc7_psnr_db']:.1f} dB, CIEDE2000 "
+          f"{stage['bc7_de2000_mean']:.3f}; against the maps: {stage['total_psnr_db']:.1f} dB, CIEDE2000 "
+          f"{stage['total_de2000_mean']:.3f} (the PCA in floats: {stage['pca_psnr_db']:.1f} dB)")
+    print(f"  on those rows: Gram PCA {stage['pca_seconds']:.2f} s = {stage['pca_seconds'] / stage['gram_seconds']:.2f}"
+          f" x one Gram eigendecomposition ({stage['gram_seconds']:.2f} s); numpy SVD {stage['svd_seconds']:.1f} s "
+          f"({stage['svd_seconds'] / stage['pca_seconds']:.0f}x), randomized SVD {stage['randomized_svd_seconds']:.2f}"
+          f" s ({stage['randomized_svd_seconds'] / stage['pca_seconds']:.1f}x)")
 
 
 if __name__ == "__main__":

@@ -186,6 +186,33 @@ def _cmd_maps(args: argparse.Namespace) -> int:
     return 1 if problems else 0
 
 
+def _cmd_compress(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from facerig_usd.compress.stage_tool import CompressSettings, compress_actor
+
+    given = {key: value for key, value in (("diffuse_components", args.diffuse_components or args.components),
+                                           ("normal_components", args.normal_components or args.components),
+                                           ("ao_components", args.ao_components or args.components)) if value}
+    settings = dataclasses.replace(CompressSettings(), base_size=args.base_size, diffuse_size=args.diffuse_size,
+                                   normal_size=args.normal_size, mask_size=args.mask_size, **given)
+    with _outside(args), _progress(args) as progress:
+        result = compress_actor(args.actor, settings, explicit_components=frozenset(k.split("_")[0] for k in given),
+                                progress=progress)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    for key, basis in result["bases"].items():
+        worst = max(basis["rms_error"].values())
+        print(f"{key}: {basis['components']} components, {basis['captured_energy']:.1%} of the energy, worst "
+              f"shape's RMS error {worst:.4f} (the maps' RMS offset {basis['rms_data']:.4f})")
+    from facerig_usd.compress.budget import MemoryRow, MemoryTable
+
+    table = MemoryTable([MemoryRow(**row) for row in result["memory"]["rows"]])
+    print(table.text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerig",
@@ -335,6 +362,35 @@ def build_parser() -> argparse.ArgumentParser:
     maps.add_argument("--no-delight", action="store_true", help="keep the capture's lighting in the diffuse")
     maps.add_argument("--json", action="store_true", help="print each scan's maps and statistics as JSON")
     maps.set_defaults(run=_cmd_maps)
+
+    compress = sub.add_parser(
+        "compress", parents=[outside, quiet], help="regional PCA of the map sets into BC7 textures, with the memory table",
+        description="The talk's Step 2: every scan's diffuse, normal and AO maps (from `facerig maps`) as offsets "
+                    "from the neutral, in the zoom window cut from the face's centre; per channel a PCA of the "
+                    "rows (shape x colour channel), the components quantised per component, four to an RGBA "
+                    "texture, BC7 (DDS, full mips); each shape's least-squares weights per region (the rig's "
+                    "region masks, rasterized); regular maps of the neutral (diffuse in sRGB; normal with the AO "
+                    "in alpha). Writes textures/compress/ and layers/compress.usda, and prints the memory table "
+                    "against the talk's 8.7 MB. Nothing is written when a map is missing, of another size or "
+                    "channel count, or holds a NaN.")
+    compress.add_argument("actor", type=Path, help="actor folder")
+    compress.add_argument("--components", type=_finite(int, 1), default=None,
+                          help="components of every channel (default 12, the talk's; lowered to the rows there "
+                               "are when not given)")
+    for key in ("diffuse", "normal", "ao"):
+        compress.add_argument(f"--{key}-components", type=_finite(int, 1), default=None,
+                              help=f"components of the {key} basis (overrides --components)")
+    compress.add_argument("--base-size", type=_finite(int, 4), default=1024,
+                          help="texels a side of the regular (whole UV) maps (default 1024)")
+    compress.add_argument("--diffuse-size", type=_finite(int, 4), default=1024,
+                          help="texels a side of the zoomed diffuse components (default 1024)")
+    compress.add_argument("--normal-size", type=_finite(int, 4), default=512,
+                          help="texels a side of the zoomed normal and AO components (default 512)")
+    compress.add_argument("--mask-size", type=_finite(int, 4), default=64,
+                          help="texels a side of the region masks over the zoom window (default 64: the talk's "
+                               "budget leaves them 35 KB)")
+    compress.add_argument("--json", action="store_true", help="print the statistics and the memory table as JSON")
+    compress.set_defaults(run=_cmd_compress)
     return parser
 
 

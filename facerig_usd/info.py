@@ -59,6 +59,10 @@ def summarize(path: str | Path) -> dict:
                 "components": prim.GetAttribute("componentCount").Get(),
                 "regions": prim.GetAttribute("regionCount").Get(),
                 "resolution": list(prim.GetAttribute("resolution").Get()),
+                "capturedEnergy": prim.GetAttribute("capturedEnergy").Get(),
+                "encoding": prim.GetAttribute("encoding").Get(),
+                "shapes": len(prim.GetAttribute("shapeNames").Get() or []),
+                "worstShapeError": max(prim.GetAttribute("shapeErrors").Get() or [0.0]),
             })
         if prim.IsA(UsdSkel.Animation):
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "blendShapeWeights",
@@ -66,8 +70,21 @@ def summarize(path: str | Path) -> dict:
         if prim.GetTypeName() == "FaceRigTextureWeights":
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "textureWeights",
                                      "frames": _frame_range(prim.GetAttribute("weights"))})
+    summary["memory"] = _memory(stage)
     summary["text"] = _text(summary)
     return summary
+
+
+def _memory(stage: Usd.Stage) -> dict | None:
+    """The talk's memory table of the BC7 textures (None without any; an error string where one is unreadable)."""
+    from facerig_usd.compress.budget import actor_memory_table
+    from facerig_usd.errors import FaceRigError
+
+    try:
+        table = actor_memory_table(stage)
+    except FaceRigError as exc:
+        return {"error": str(exc)}
+    return table.as_dict() | {"text": table.text()} if table.rows else None
 
 
 def _text(s: dict) -> str:
@@ -92,7 +109,15 @@ def _text(s: dict) -> str:
         lines.append(f"  regions on {mesh}: {len(names)} ({', '.join(names)})")
     for b in s["pcaBases"]:
         lines.append(f"  PCA basis {b['channel']}: {b['components']} components x {b['regions']} regions at "
-                     f"{b['resolution'][0]}x{b['resolution'][1]} ({b['path']})")
+                     f"{b['resolution'][0]}x{b['resolution'][1]}, {b['encoding']}, "
+                     f"{(b['capturedEnergy'] or 0):.1%} of the energy from {b['shapes']} shapes, worst shape RMS "
+                     f"error {b['worstShapeError']:.4f} ({b['path']})")
+    memory = s.get("memory")
+    if memory and "error" in memory:
+        lines.append(f"  texture memory: {memory['error']}")
+    elif memory:
+        lines.append("  texture memory (the talk's slide):")
+        lines.extend("    " + line for line in memory["text"].splitlines())
     for t in s["takes"]:
         frames = f"frames {t['frames'][0]:g}-{t['frames'][1]:g}" if t["frames"] else "no time samples"
         lines.append(f"  take {t['path']}: {t['kind']}, {frames}")

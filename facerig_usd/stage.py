@@ -29,8 +29,10 @@ import json
 import os
 import re
 import secrets
-from collections.abc import Iterator, Mapping
+import shutil
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
+from typing import TypeVar
 
 from pxr import Gf, Sdf, Tf, Usd, UsdGeom
 
@@ -42,7 +44,9 @@ from facerig_usd.schema import SCHEMA_VERSION
 __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", "create_actor", "open_actor",
            "actor_dir_of", "resolve_inside", "write_layer", "write_asset_layer", "layer_provenance", "is_current",
            "file_sha256", "stage_layer_path", "actor_lock", "outside_allowed", "allowed_roots", "check_inside",
-           "is_actor", "stale_leftovers"]
+           "is_actor", "stale_leftovers", "replace_folder"]
+
+T = TypeVar("T")
 
 ROOT_LAYER = "actor.usda"
 ACTOR_PRIM = "/Actor"
@@ -64,6 +68,32 @@ def outside_allowed(allowed: bool = True) -> Iterator[None]:
         yield
     finally:
         _allow_outside.reset(token)
+
+
+def replace_folder(folder: Path, write_files: Callable[[Path], None], then: Callable[[], T]) -> T:
+    """Replace ``folder`` whole: ``write_files`` fills a fresh folder beside it (temporary names of this process's
+    own), which is swapped for the old one; then ``then`` runs (it writes the layer that names the files) and
+    its result is returned. A failure in either leaves the old folder as it was. Call with the actor's lock held."""
+    folder = Path(folder)
+    token = f"{os.getpid()}-{secrets.token_hex(4)}"
+    fresh = folder.parent / f".{folder.name}.{token}{TEMP_MARK}"
+    old = folder.parent / f".{folder.name}.{token}.old{TEMP_MARK}"
+    try:
+        fresh.mkdir(parents=True)
+        write_files(fresh)
+        if folder.exists():
+            os.replace(folder, old)
+        os.replace(fresh, folder)
+        try:
+            return then()
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            if old.exists():
+                os.replace(old, folder)
+            raise
+    finally:
+        shutil.rmtree(fresh, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def is_actor(folder: Path) -> bool:

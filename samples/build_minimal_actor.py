@@ -17,6 +17,7 @@ import numpy as np
 import facerig_usd  # noqa: F401  (registers the schema before pxr opens a stage)
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, UsdSkel, Vt
 
+from facerig_usd.compress.bc7 import write_dds
 from facerig_usd.files import write_image
 from facerig_usd.stage import create_actor, write_asset_layer, write_layer
 
@@ -72,6 +73,11 @@ def _write_textures(actor: Path) -> None:
     }
     for name, pixels in images.items():
         write_image(actor / "textures" / name, pixels)
+    # the AO basis as `facerig compress` writes one: BC7 DDS, components four to an RGBA texture
+    write_dds(actor / "textures" / "ao_mean.dds", np.full((TEXTURE_SIZE, TEXTURE_SIZE, 4), 200, np.uint8))
+    codes = np.random.default_rng(0).integers(0, 256, (TEXTURE_SIZE, TEXTURE_SIZE, 4)).astype(np.uint8)
+    codes[..., 2:] = 0
+    write_dds(actor / "textures" / "ao_pca_0.dds", codes)
 
 
 def build(actor: Path) -> Path:
@@ -198,6 +204,24 @@ def build(actor: Path) -> Path:
         basis.GetAttribute("encoding").Set("rgba8")
         basis.GetAttribute("resolution").Set(Gf.Vec2i(TEXTURE_SIZE, TEXTURE_SIZE))
         basis.GetAttribute("capturedEnergy").Set(0.93)
+        ao = stage.DefinePrim("/Actor/Textures/ao", "FaceRigPCABasis")
+        ao.GetAttribute("channel").Set("ao")
+        ao.GetAttribute("meanTexture").Set(Sdf.AssetPath("../textures/ao_mean.dds"))
+        ao.GetAttribute("meanChannels").Set(["r"])
+        ao.GetAttribute("basisTextures").Set([Sdf.AssetPath("../textures/ao_pca_0.dds")])
+        ao.GetAttribute("componentsPerTexture").Set(4)
+        ao.GetAttribute("componentCount").Set(2)
+        ao.GetAttribute("sampleChannels").Set(1)
+        ao.GetAttribute("regionCount").Set(2)
+        ao.GetAttribute("regionNames").Set(list(regions))
+        ao.GetAttribute("regionComponentCounts").Set([2, 2])
+        ao.GetAttribute("quantizeScale").Set([0.2, 0.1])
+        ao.GetAttribute("quantizeBias").Set([-0.1, -0.05])
+        ao.GetAttribute("encoding").Set("bc7")
+        ao.GetAttribute("resolution").Set(Gf.Vec2i(TEXTURE_SIZE, TEXTURE_SIZE))
+        ao.GetAttribute("capturedEnergy").Set(0.97)
+        ao.GetAttribute("shapeNames").Set(list(EXPRESSIONS))
+        ao.GetAttribute("shapeWeights").Set([0, 0, 0, 0, 1, 0.5, 0.2, 0.1])   # (shape, channel, region, component)
 
     # solve: settings, blendshape weights and texture weights of a three-frame take
     with write_layer(actor, "solve") as stage:

@@ -97,3 +97,52 @@ def test_dds_round_trip_through_both_decoders_within_bc7_s_error(tmp_path):
         mips += 1
     spec.close()
     assert mips == 9
+
+
+def test_an_srgb_dds_reads_the_same_through_both_decoders(tmp_path):
+    from facerig_usd.compress.bc7 import dds_info, read_dds, write_dds
+
+    y, x = np.mgrid[0:64, 0:64] / 63.0
+    shade = 0.6 + 0.3 * np.sin(6 * x) * np.cos(4 * y)                   # a skin-like colour, lit smoothly
+    image = np.stack([200 * shade, 140 * shade, 110 * shade, np.full_like(x, 255)], -1).astype(np.uint8)
+    write_dds(tmp_path / "base.dds", image, srgb=True)
+    info = dds_info(tmp_path / "base.dds")
+    assert (info.width, info.height, info.mips, info.format_name) == (64, 64, 7, "BC7_UNORM_SRGB")
+    oiio, t2d = read_dds(tmp_path / "base.dds", "oiio"), read_dds(tmp_path / "base.dds", "texture2ddecoder")
+    np.testing.assert_array_equal(oiio, t2d)
+    assert np.sqrt(((oiio.astype(float) - image) ** 2).mean()) < 2.0
+
+
+def test_a_truncated_dds_is_refused_by_name(tmp_path):
+    from facerig_usd.compress.bc7 import dds_info, write_dds
+    from facerig_usd.errors import FaceRigError
+
+    write_dds(tmp_path / "t.dds", np.zeros((16, 16, 4), np.uint8))
+    data = (tmp_path / "t.dds").read_bytes()
+    (tmp_path / "t.dds").write_bytes(data[:-40])
+    with pytest.raises(FaceRigError, match=r"t\.dds: 328 bytes of blocks, 368 needed for 16 x 16 with 5 mips"):
+        dds_info(tmp_path / "t.dds")
+
+
+def test_sampling_a_window_is_what_a_gpu_reads():
+    from facerig_usd.compress.textures import sample_window
+
+    image = np.arange(64, dtype=np.float32).reshape(8, 8, 1)
+    np.testing.assert_allclose(sample_window(image, (0, 0, 1, 1), 8), image)   # the whole square: itself
+    # the top-left quarter at twice the texels: texel centres fall between source texels, bilinear, clamped
+    quarter = sample_window(image, (0, 0.5, 0.5, 1), 8)[..., 0]
+    assert quarter[0, 0] == image[0, 0, 0]                                     # clamped at the edge
+    np.testing.assert_allclose(quarter[1, 1], 0.5625 * 0 + 0.1875 * 1 + 0.1875 * 8 + 0.0625 * 9)
+
+
+def test_region_masks_are_a_partition_of_unity_even_between_islands():
+    from conftest import flat_grid
+
+    from facerig_usd.compress.textures import region_masks
+
+    _, triangles, grid_uv = flat_grid(6, 1.0)
+    uv = grid_uv * 0.5 + 0.25                      # an island in the middle, gutters around it
+    weights = np.stack([uv[:, 0], 1 - uv[:, 0]], 1)
+    masks = region_masks(uv[triangles], triangles, weights, (0, 0, 1, 1), 16)
+    np.testing.assert_allclose(masks.sum(-1), 1.0, atol=1e-6)
+    assert masks[8, 0, 0] == pytest.approx(masks[8, 4, 0], abs=0.05)   # the gutter takes the nearest island texel

@@ -21,6 +21,10 @@ EXPECTED = {
     "bad_weight_bounds.usda": {"faceRig:WeightBounds.WeightOutOfBounds"},
     "bad_pca_basis_count.usda": {"faceRig:PCABasis.BasisCountMismatch"},
     "bad_pca_unknown_region.usda": {"faceRig:PCABasis.UnknownRegion"},
+    "bad_pca_bc7_missing.usda": {"faceRig:TextureExists.MissingTexture",
+                                  "usdUtilsValidators:MissingReferenceValidator.UnresolvableDependency"},
+    "bad_pca_bc7_size.usda": {"faceRig:TextureResolution.ResolutionMismatch"},
+    "bad_pca_shape_weights.usda": {"faceRig:PCABasis.ShapeWeightsLengthMismatch"},
     "bad_texture_weights_length.usda": {"faceRig:TextureWeights.WeightsLengthMismatch"},
     # OpenUSD's own MissingReferenceValidator sees the missing file too.
     "bad_texture_missing.usda": {"faceRig:TextureExists.MissingTexture",

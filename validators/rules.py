@@ -207,14 +207,17 @@ def _region_names_on_stage(stage: Usd.Stage) -> set[str]:
 
 
 def check_pca_basis(prim: Usd.Prim, time_range=None) -> list:
-    """A PCA basis has componentCount basis textures, regionCount regions that exist, and per-component arrays."""
+    """A PCA basis has a basis texture per componentsPerTexture components, regionCount regions that exist,
+    per-component arrays, and sample channels x regions x components weights per shape."""
     components = prim.GetAttribute("componentCount").Get()
     regions = prim.GetAttribute("regionCount").Get()
     textures = prim.GetAttribute("basisTextures").Get() or []
+    per_texture = max(1, prim.GetAttribute("componentsPerTexture").Get() or 1)
     findings = []
-    if len(textures) != components:
+    if len(textures) != -(-components // per_texture):
         findings.append(_finding("BasisCountMismatch", prim,
-                                 f"{len(textures)} basisTextures for componentCount {components}"))
+                                 f"{len(textures)} basisTextures for componentCount {components} at "
+                                 f"{per_texture} per texture"))
     names = list(prim.GetAttribute("regionNames").Get() or [])
     if len(names) != regions:
         findings.append(_finding("RegionCountMismatch", prim, f"{len(names)} regionNames for regionCount {regions}"))
@@ -232,6 +235,17 @@ def check_pca_basis(prim: Usd.Prim, time_range=None) -> list:
     if missing:
         findings.append(_finding("UnknownRegion", prim,
                                  f"regionNames {missing} are not FaceRigRegionAPI instances on any prim"))
+    channels = prim.GetAttribute("sampleChannels").Get() or 1
+    shapes = prim.GetAttribute("shapeNames").Get() or []
+    weights = prim.GetAttribute("shapeWeights").Get() or []
+    if (shapes or weights) and len(weights) != len(shapes) * channels * regions * components:
+        findings.append(_finding("ShapeWeightsLengthMismatch", prim,
+                                 f"{len(weights)} shapeWeights for {len(shapes)} shapes x {channels} sample channels "
+                                 f"x {regions} regions x {components} components"))
+    mean_channels = prim.GetAttribute("meanChannels").Get() or []
+    if mean_channels and len(mean_channels) != channels:
+        findings.append(_finding("MeanChannelsMismatch", prim,
+                                 f"{len(mean_channels)} meanChannels for {channels} sample channels"))
     return findings
 
 
@@ -241,13 +255,15 @@ def check_texture_weights(prim: Usd.Prim, time_range=None) -> list:
     basis = prim.GetStage().GetPrimAtPath(targets[0]) if targets else None
     if not basis or basis.GetTypeName() != "FaceRigPCABasis":
         return [_finding("MissingBasis", prim, f"basis {list(map(str, targets)) or 'unset'} is not a FaceRigPCABasis")]
-    expected = basis.GetAttribute("componentCount").Get() * basis.GetAttribute("regionCount").Get()
+    channels = basis.GetAttribute("sampleChannels").Get() or 1
+    expected = channels * basis.GetAttribute("componentCount").Get() * basis.GetAttribute("regionCount").Get()
     attr = prim.GetAttribute("weights")
     for time in _sample_times(attr):
         weights = attr.Get(time) or []
         if len(weights) != expected:
             return [_finding("WeightsLengthMismatch", prim,
                              f"{_frame(time)}: {len(weights)} weights, but {basis.GetPath()} has "
+                             f"{channels} sample channel{'s' if channels > 1 else ''} x "
                              f"{basis.GetAttribute('regionCount').Get()} regions x "
                              f"{basis.GetAttribute('componentCount').Get()} components = {expected}")]
     return []
@@ -318,12 +334,15 @@ def _image_size(path: str) -> tuple[int, int] | None:
 
 
 def check_texture_resolution(prim: Usd.Prim, time_range=None) -> list:
-    """Every mean and basis texture of a PCA basis has the basis's declared resolution."""
-    declared = tuple(prim.GetAttribute("resolution").Get() or (0, 0))
-    if declared == (0, 0):
-        return []
+    """Every basis texture of a PCA basis has the basis's declared resolution, and its mean the mean's
+    (meanResolution, or the same)."""
+    declared_basis = tuple(prim.GetAttribute("resolution").Get() or (0, 0))
+    declared_mean = tuple(prim.GetAttribute("meanResolution").Get() or (0, 0))
     findings = []
-    for attr_name in ("meanTexture", "basisTextures"):
+    for attr_name, declared in (("meanTexture", declared_mean if declared_mean != (0, 0) else declared_basis),
+                                ("basisTextures", declared_basis)):
+        if declared == (0, 0):
+            continue
         for asset in _asset_paths(prim.GetAttribute(attr_name)):
             if not asset.resolvedPath:
                 continue  # MissingTexture reports it

@@ -13,10 +13,14 @@ import numpy as np
 
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["quantize", "dequantize", "mip_chain", "encode_bc7", "write_dds", "read_dds", "dds_bytes",
-           "DXGI_FORMAT_BC7_UNORM"]
+__all__ = ["quantize", "dequantize", "mip_chain", "encode_bc7", "decode_bc7", "write_dds", "read_dds", "dds_bytes",
+           "dds_info", "DdsInfo", "level_bytes", "DXGI_FORMAT_BC7_UNORM", "DXGI_FORMAT_BC7_UNORM_SRGB", "HEADER_BYTES"]
 
 DXGI_FORMAT_BC7_UNORM = 98
+DXGI_FORMAT_BC7_UNORM_SRGB = 99
+"""The GPU decodes this one's colour from sRGB before it filters (the diffuse base); the PCA bases are linear."""
+HEADER_BYTES = 148
+"""``DDS `` magic, DDS_HEADER (124) and DDS_HEADER_DXT10 (20): what a file holds besides its blocks."""
 _DDSD = 0x1 | 0x2 | 0x4 | 0x1000 | 0x20000 | 0x80000      # CAPS HEIGHT WIDTH PIXELFORMAT MIPMAPCOUNT LINEARSIZE
 _DDSCAPS = 0x1000 | 0x400000 | 0x8                         # TEXTURE MIPMAP COMPLEX
 _DDPF_FOURCC = 0x4
@@ -49,34 +53,54 @@ def mip_chain(image: np.ndarray) -> list[np.ndarray]:
     return levels
 
 
-def encode_bc7(rgba: np.ndarray) -> bytes:
-    """BC7 blocks of one (H, W, 4) uint8 level (padded to whole 4 x 4 blocks by repeating its edge)."""
+def encode_bc7(rgba: np.ndarray, perceptual: bool = False) -> bytes:
+    """BC7 blocks of one (H, W, 4) uint8 level (padded to whole 4 x 4 blocks by repeating its edge). Channels
+    weigh the same unless ``perceptual`` (etcpak's default, R 128 G 64 B 16 A 32, meant for colour): the PCA
+    bases and masks are data, where green is no more important than alpha; the uniform weights measured 3.7
+    codes RMS per channel on uncorrelated channels, against 2.3 to 5.4 with the perceptual ones."""
     import etcpak
 
     h, w = rgba.shape[:2]
     ph, pw = -h % 4, -w % 4
     padded = np.pad(rgba, ((0, ph), (0, pw), (0, 0)), mode="edge") if ph or pw else rgba
-    return etcpak.compress_bc7(np.ascontiguousarray(padded).tobytes(), padded.shape[1], padded.shape[0])
+    params = etcpak.BC7CompressBlockParams()
+    if perceptual:
+        params.init_perceptual_weights()
+    else:
+        params.init_linear_weights()
+    return etcpak.compress_bc7(np.ascontiguousarray(padded).tobytes(), padded.shape[1], padded.shape[0], params)
 
 
-def dds_bytes(rgba: np.ndarray) -> bytes:
-    """A DDS file (DX10 header, BC7_UNORM, full mip chain) of an (H, W, 4) uint8 image."""
+def decode_bc7(blocks: bytes, width: int, height: int) -> np.ndarray:
+    """(H, W, 4) uint8 RGBA of one level's BC7 blocks, by texture2ddecoder (which returns BGRA)."""
+    import texture2ddecoder
+
+    w4, h4 = (width + 3) // 4 * 4, (height + 3) // 4 * 4
+    bgra = np.frombuffer(texture2ddecoder.decode_bc7(blocks[:w4 * h4], w4, h4), np.uint8).reshape(h4, w4, 4)
+    return np.ascontiguousarray(bgra[:height, :width][..., [2, 1, 0, 3]])
+
+
+def dds_bytes(rgba: np.ndarray, *, srgb: bool = False) -> bytes:
+    """A DDS file (DX10 header, BC7_UNORM or with ``srgb`` BC7_UNORM_SRGB, full mip chain) of an (H, W, 4)
+    uint8 image. The mips of an sRGB image are averaged as stored codes, as most texture tools do; an sRGB
+    image is a colour, encoded with the perceptual channel weights."""
     if rgba.ndim != 3 or rgba.shape[2] != 4 or rgba.dtype != np.uint8:
         raise ValueError("dds_bytes takes an (H, W, 4) uint8 image")
     h, w = rgba.shape[:2]
     levels = mip_chain(rgba)
-    blocks = [encode_bc7(level) for level in levels]
+    blocks = [encode_bc7(level, perceptual=srgb) for level in levels]
     pixel_format = struct.pack("<II4sIIIII", 32, _DDPF_FOURCC, b"DX10", 0, 0, 0, 0, 0)
     header = struct.pack("<IIIIIII", 124, _DDSD, h, w, len(blocks[0]), 0, len(levels)) + b"\0" * 44
     header += pixel_format + struct.pack("<IIIII", _DDSCAPS, 0, 0, 0, 0)
-    dx10 = struct.pack("<IIIII", DXGI_FORMAT_BC7_UNORM, 3, 0, 1, 0)
+    dx10 = struct.pack("<IIIII", DXGI_FORMAT_BC7_UNORM_SRGB if srgb else DXGI_FORMAT_BC7_UNORM, 3, 0, 1, 0)
     return b"DDS " + header + dx10 + b"".join(blocks)
 
 
-def write_dds(path: Path | str, rgba: np.ndarray) -> int:
-    """Write :func:`dds_bytes` through a temporary file and a rename; returns the file's size in bytes."""
+def write_dds(path: Path | str, rgba: np.ndarray | bytes, *, srgb: bool = False) -> int:
+    """Write :func:`dds_bytes` of ``rgba`` (or a DDS file's bytes already made) through a temporary file and a
+    rename; returns the file's size in bytes."""
     path = Path(path)
-    data = dds_bytes(rgba)
+    data = rgba if isinstance(rgba, bytes) else dds_bytes(rgba, srgb=srgb)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.facerig-tmp.dds"
     try:
@@ -103,15 +127,48 @@ def read_dds(path: Path | str, decoder: str = "oiio") -> np.ndarray:
         if pixels.shape[2] == 3:
             pixels = np.concatenate([pixels, np.full(pixels.shape[:2] + (1,), 255, np.uint8)], axis=2)
         return pixels
-    import texture2ddecoder
-
+    info = dds_info(path)
     data = path.read_bytes()
-    if data[:4] != b"DDS " or data[84:88] != b"DX10":
+    return decode_bc7(data[HEADER_BYTES:], info.width, info.height)
+
+
+class DdsInfo:
+    """What a BC7 DDS file's header says: size, mip count, DXGI format, and the bytes of its blocks."""
+
+    def __init__(self, width: int, height: int, mips: int, dxgi_format: int, payload_bytes: int) -> None:
+        self.width, self.height, self.mips = width, height, mips
+        self.dxgi_format, self.payload_bytes = dxgi_format, payload_bytes
+
+    @property
+    def format_name(self) -> str:
+        return "BC7_UNORM_SRGB" if self.dxgi_format == DXGI_FORMAT_BC7_UNORM_SRGB else "BC7_UNORM"
+
+
+def level_bytes(width: int, height: int, mips: int) -> int:
+    """The BC7 blocks of a full chain of ``mips`` levels (16 bytes per 4 x 4 block, at least one a level)."""
+    total = 0
+    for level in range(mips):
+        w, h = max(1, width >> level), max(1, height >> level)
+        total += ((w + 3) // 4) * ((h + 3) // 4) * 16
+    return total
+
+
+def dds_info(path: Path | str) -> DdsInfo:
+    """The header of a BC7 DDS file with a DX10 header, checked against the file's length."""
+    path = Path(path)
+    with open(path, "rb") as handle:
+        head = handle.read(HEADER_BYTES)
+        handle.seek(0, os.SEEK_END)
+        length = handle.tell()
+    if len(head) < HEADER_BYTES or head[:4] != b"DDS " or head[84:88] != b"DX10":
         raise FaceRigError(f"{path}: not a DDS file with a DX10 header")
-    h, w = struct.unpack("<II", data[12:20])
-    if struct.unpack("<I", data[128:132])[0] != DXGI_FORMAT_BC7_UNORM:
-        raise FaceRigError(f"{path}: not BC7_UNORM")
-    size = ((w + 3) // 4) * ((h + 3) // 4) * 16
-    bgra = np.frombuffer(texture2ddecoder.decode_bc7(data[148:148 + size], (w + 3) // 4 * 4, (h + 3) // 4 * 4),
-                         np.uint8).reshape((h + 3) // 4 * 4, (w + 3) // 4 * 4, 4)[:h, :w]
-    return np.ascontiguousarray(bgra[..., [2, 1, 0, 3]])
+    h, w = struct.unpack("<II", head[12:20])
+    mips = max(1, struct.unpack("<I", head[28:32])[0])
+    dxgi = struct.unpack("<I", head[128:132])[0]
+    if dxgi not in (DXGI_FORMAT_BC7_UNORM, DXGI_FORMAT_BC7_UNORM_SRGB):
+        raise FaceRigError(f"{path}: DXGI format {dxgi}, not BC7_UNORM (98) or BC7_UNORM_SRGB (99)")
+    payload = length - HEADER_BYTES
+    if payload < level_bytes(w, h, mips):
+        raise FaceRigError(f"{path}: {payload} bytes of blocks, {level_bytes(w, h, mips)} needed for {w} x {h} "
+                           f"with {mips} mips (truncated?)")
+    return DdsInfo(w, h, mips, dxgi, payload)

@@ -10,10 +10,7 @@ of the others.
 """
 from __future__ import annotations
 
-import os
-import secrets
 from concurrent.futures import ThreadPoolExecutor
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +25,7 @@ from facerig_usd.maps.bake import (MapSettings, ScanSurfaceMaps, TileMaps, bake_
                                    shape_sh_occlusion)
 from facerig_usd.maps.normals import encode_normals
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.stage import TEMP_MARK, actor_lock, open_actor, write_layer
+from facerig_usd.stage import actor_lock, open_actor, replace_folder, write_layer
 
 __all__ = ["MAPS", "make_maps", "maps_folder", "map_file"]
 
@@ -186,37 +183,21 @@ def _write_scan(actor_dir: Path, name: str, tile_maps: list[TileMaps], crops: di
                 scan_path: Sdf.Path) -> dict:
     """Write one scan's map files into a fresh folder, swap it for the old one, then write its layer; a
     failure puts the old folder back."""
-    folder = maps_folder(actor_dir, name)
-    fresh = folder.parent / f".{name}.{os.getpid()}-{secrets.token_hex(4)}{TEMP_MARK}"
-    old = folder.parent / f".{name}.{os.getpid()}-{secrets.token_hex(4)}.old{TEMP_MARK}"
     crop = settings.crop_size
+
+    def write_files(fresh: Path) -> None:
+        for maps in tile_maps:
+            column, row = crops[maps.tile]
+            images = {"diffuse": maps.diffuse, "normal": encode_normals(maps.normal), "ao": maps.ao,
+                      "curvature": maps.curvature, "coverage": maps.coverage.astype(np.float32)}
+            for key, pixels in images.items():
+                write_image(fresh / map_file(key, maps.tile, tiles), pixels, half=True)
+                if key in CROPPED:
+                    write_image(fresh / map_file(key, maps.tile, tiles, crop=True),
+                                pixels[row:row + crop, column:column + crop], half=True)
     with actor_lock(actor_dir):
-        try:
-            for maps in tile_maps:
-                column, row = crops[maps.tile]
-                images = {"diffuse": (maps.diffuse, True), "normal": (encode_normals(maps.normal), True),
-                          "ao": (maps.ao, True), "curvature": (maps.curvature, True),
-                          "coverage": (maps.coverage.astype(np.float32), True)}
-                for key, (pixels, half) in images.items():
-                    write_image(fresh / map_file(key, maps.tile, tiles), pixels, half=half)
-                    if key in CROPPED:
-                        write_image(fresh / map_file(key, maps.tile, tiles, crop=True),
-                                    pixels[row:row + crop, column:column + crop], half=half)
-            if folder.exists():
-                os.replace(folder, old)
-            os.replace(fresh, folder)
-            try:
-                stats = _write_layer(actor_dir, name, tile_maps, crops, tiles, shao, settings, parameters,
-                                     scan_path)
-            except BaseException:
-                shutil.rmtree(folder, ignore_errors=True)
-                if old.exists():
-                    os.replace(old, folder)
-                raise
-        finally:
-            shutil.rmtree(fresh, ignore_errors=True)
-            shutil.rmtree(old, ignore_errors=True)
-    return stats
+        return replace_folder(maps_folder(actor_dir, name), write_files, lambda: _write_layer(
+            actor_dir, name, tile_maps, crops, tiles, shao, settings, parameters, scan_path))
 
 
 def _write_layer(actor_dir: Path, name: str, tile_maps: list[TileMaps], crops: dict[int, tuple[int, int]],
