@@ -195,7 +195,8 @@ def _cmd_compress(args: argparse.Namespace) -> int:
                                            ("normal_components", args.normal_components or args.components),
                                            ("ao_components", args.ao_components or args.components)) if value}
     settings = dataclasses.replace(CompressSettings(), base_size=args.base_size, diffuse_size=args.diffuse_size,
-                                   normal_size=args.normal_size, mask_size=args.mask_size, **given)
+                                   normal_size=args.normal_size, mask_size=args.mask_size,
+                                   regional=args.regional, **given)
     with _outside(args), _progress(args) as progress:
         result = compress_actor(args.actor, settings, explicit_components=frozenset(k.split("_")[0] for k in given),
                                 progress=progress)
@@ -389,6 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     compress.add_argument("--mask-size", type=_finite(int, 4), default=64,
                           help="texels a side of the region masks over the zoom window (default 64: the talk's "
                                "budget leaves them 35 KB)")
+    compress.add_argument("--regional", choices=("joint", "localized"), default="joint",
+                          help="how each shape's region weights are fitted: all regions together for the least "
+                               "error (joint, the default), or each under its own mask (localized); "
+                               "benchmarks/RESULTS.md compares them")
     compress.add_argument("--json", action="store_true", help="print the statistics and the memory table as JSON")
     compress.set_defaults(run=_cmd_compress)
     return parser

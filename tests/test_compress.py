@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facerig_usd.compress.pca import gram_pca, iterative_pca, project, reconstruct, regional_weights
+from facerig_usd.compress.pca import (gram_pca, iterative_pca, project, reconstruct, regional_fit,
+                                      regional_weights)
 
 
 def _shapes(count: int = 20, texels: int = 3000, rank: int = 30, seed: int = 0) -> np.ndarray:
@@ -58,15 +59,20 @@ def test_regional_weights_keep_one_region_s_change_out_of_the_others():
     assert np.abs(global_rebuilt[1, 1000:]).max() > 0.1   # the global weights smear it over both
 
 
-def test_regional_weights_are_never_worse_than_global_at_the_same_basis():
+@pytest.mark.parametrize("method", ["joint", "localized"])
+def test_regional_weights_are_never_worse_than_global_at_the_same_basis(method):
     data = _shapes(count=12, texels=1500, seed=5)
     rng = np.random.default_rng(1)
     soft = rng.random((4, 1500))
     masks = soft / soft.sum(0)                              # a partition of unity, as the rig's regions
     basis, _ = iterative_pca(data, 6)
-    regional = np.linalg.norm(data - reconstruct(0, basis, regional_weights(data, basis, masks), masks))
+    weights, residual = regional_fit(data, basis, masks, chunk=400, method=method)
+    rebuilt_error = data - reconstruct(0, basis, weights, masks)
+    np.testing.assert_allclose(residual, (rebuilt_error ** 2).sum(1), rtol=1e-8)   # the residual it reports
     global_error = np.linalg.norm(data - reconstruct(0, basis, project(data, basis)))
-    assert regional <= global_error + 1e-9
+    assert np.linalg.norm(rebuilt_error) <= global_error + 1e-9
+    with pytest.raises(ValueError, match="unknown regional method 'nearest'"):
+        regional_fit(data, basis, masks, method="nearest")
 
 
 def test_dds_round_trip_through_both_decoders_within_bc7_s_error(tmp_path):

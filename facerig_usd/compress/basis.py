@@ -45,11 +45,11 @@ def bc7_round_trip(rgba: np.ndarray, srgb: bool = False) -> tuple[bytes, np.ndar
     return data, decode_bc7(data[HEADER_BYTES:], rgba.shape[1], rgba.shape[0])
 
 
-def fit_channel(rows: np.ndarray, size: int, masks: np.ndarray, components: int,
+def fit_channel(rows: np.ndarray, size: int, masks: np.ndarray, components: int, *, method: str = "joint",
                 say: Callable[[str], None] | None = None) -> ChannelBasis:
     """The regional PCA of ``rows`` (N, size * size; may be a memory map, read ``BLOCK_TEXELS`` at a time) with
     ``masks`` (R, size * size) as the shader sees them, ``components`` kept (fewer when the rows have less
-    rank)."""
+    rank); ``method`` the regional fit's (:data:`~facerig_usd.compress.pca.REGIONAL_METHODS`)."""
     say = say or (lambda what: None)
     texels = rows.shape[1]
 
@@ -77,6 +77,6 @@ def fit_channel(rows: np.ndarray, size: int, masks: np.ndarray, components: int,
     seen_basis = dequantize(unpack_components(decoded, len(basis)), scale, bias)
     seen_basis = seen_basis.reshape(texels, len(basis)).T
     say("regional weights")
-    weights, residual = regional_fit(rows, seen_basis, masks, BLOCK_TEXELS)
+    weights, residual = regional_fit(rows, seen_basis, masks, BLOCK_TEXELS, method)
     return ChannelBasis(seen_basis, files, scale, bias, weights, values, captured_energy(values, energy.sum()),
                         residual, energy)

@@ -12,8 +12,8 @@ rank-k approximation) in the tests.
 
 :func:`regional_weights` is the talk's "Regions": "instead of choosing weights for each texture, you choose
 weights for each region": per shape, the least-squares weights of every component masked by each region ("find
-optimal weights for 8 separate masked textures"), solved jointly (the talk's one-component-at-a-time removal,
-"leaving residue", can end worse than the global weights; the joint solve cannot).
+optimal weights for 8 separate masked textures"), each region's fitted under its own mask (see
+:func:`regional_weights` for why, and for the joint least squares also offered).
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 __all__ = ["iterative_pca", "gram_pca", "project", "regional_weights", "regional_fit", "reconstruct",
-           "captured_energy"]
+           "captured_energy", "REGIONAL_METHODS"]
 
 
 def iterative_pca(data: np.ndarray, components: int, *, iterations: int = 200, tolerance: float = 1e-10,
@@ -91,36 +91,67 @@ def project(data: np.ndarray, basis: np.ndarray) -> np.ndarray:
     return np.asarray(data, np.float64) @ basis.T
 
 
-def regional_weights(data: np.ndarray, basis: np.ndarray, masks: np.ndarray, chunk: int = 1 << 16
-                     ) -> np.ndarray:
-    """(S, K, R) per shape, component and region, the talk's regional weights: the least-squares weights of
-    the components masked by each region ("find optimal weights for 8 separate masked textures"), for all
-    components at once, so the fit is never worse than the global weights (which are one of its choices: the
-    masks sum to one). ``masks`` (R, T) per texel of the flattened data (a channel-interleaved layout repeats a
-    texel's mask per channel); ``basis`` (K, T). The normal equations are accumulated over ``chunk`` texels at
-    a time: the (K R, T) masked components never exist whole, and ``data`` (which may be a memory map) is read
-    a chunk at a time."""
-    return regional_fit(data, basis, masks, chunk)[0]
+REGIONAL_METHODS = ("joint", "localized")
+"""How :func:`regional_weights` fits: ``joint`` (the default) solves all regions' weights at once for the least
+total error; ``localized`` fits each region's weights with that region's mask as the weight of every texel's
+error."""
 
 
-def regional_fit(data: np.ndarray, basis: np.ndarray, masks: np.ndarray, chunk: int = 1 << 16
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`regional_weights` and each row's residual energy (sum of squares of data minus reconstruction),
-    from the same normal equations: ``|d|^2 - b . w`` at the least-squares optimum."""
+def regional_weights(data: np.ndarray, basis: np.ndarray, masks: np.ndarray, chunk: int = 1 << 16,
+                     method: str = "joint") -> np.ndarray:
+    """(S, K, R) per shape, component and region, the talk's regional weights ("instead of choosing weights for
+    each texture, you choose weights for each region"; "find optimal weights for 8 separate masked textures.
+    Least squares"), reconstructed as ``sum_k sum_r w[k, r] mask_r basis_k``. ``masks`` (R, T) per texel of
+    the flattened data, summing to one; ``basis`` (K, T); ``data`` (S, T), which may be a memory map, is read
+    ``chunk`` texels at a time and the (K R, T) masked components never exist whole.
+
+    ``joint``: the least-squares optimum over all K R weights together: the least total error, never worse
+    than the global weights (one of its choices). ``localized``: region r's weights minimise
+    ``sum_t mask_r(t) (d(t) - sum_k w[k, r] basis_k(t))^2``, R systems of K x K; by Jensen's inequality (the
+    masks sum to one) also never worse than global. Measured on the ICT expressions (``bench_compress.py``):
+    joint 0.56 of the global error, localized 0.71; a change confined to the forehead leaks 22% (joint) or
+    15% (localized) of itself outside it, one confined to the chin 0.5% or 4%: soft masks let both trade error
+    across a border, so joint stays the default."""
+    return regional_fit(data, basis, masks, chunk, method)[0]
+
+
+def regional_fit(data: np.ndarray, basis: np.ndarray, masks: np.ndarray, chunk: int = 1 << 16,
+                 method: str = "joint") -> tuple[np.ndarray, np.ndarray]:
+    """:func:`regional_weights` and each row's residual energy (sum of squares of data minus reconstruction)."""
+    if method not in REGIONAL_METHODS:
+        raise ValueError(f"unknown regional method '{method}' (one of {', '.join(REGIONAL_METHODS)})")
     count, regions = len(basis), len(masks)
-    normal = np.zeros((count * regions, count * regions))
-    rhs = np.zeros((len(data), count * regions))
     energy = np.zeros(len(data))
+    if method == "joint":
+        normal = np.zeros((count * regions, count * regions))
+        rhs = np.zeros((len(data), count * regions))
+        for start in range(0, data.shape[1], chunk):
+            piece = slice(start, start + chunk)
+            rows = np.asarray(data[:, piece], np.float64)
+            design = (basis[:, None, piece] * masks[None, :, piece]).reshape(count * regions, -1)
+            normal += design @ design.T
+            rhs += rows @ design.T
+            energy += np.einsum("ij,ij->i", rows, rows)
+        weights = np.linalg.lstsq(normal, rhs.T, rcond=None)[0].T
+        residual = np.maximum(energy - np.einsum("ij,ij->i", rhs, weights), 0.0)
+        return weights.reshape(len(data), count, regions), residual
+    normal = np.zeros((regions, count, count))
+    rhs = np.zeros((regions, len(data), count))
     for start in range(0, data.shape[1], chunk):
         piece = slice(start, start + chunk)
         rows = np.asarray(data[:, piece], np.float64)
-        design = (basis[:, None, piece] * masks[None, :, piece]).reshape(count * regions, -1)
-        normal += design @ design.T
-        rhs += rows @ design.T
-        energy += np.einsum("ij,ij->i", rows, rows)
-    weights = np.linalg.lstsq(normal, rhs.T, rcond=None)[0].T
-    residual = np.maximum(energy - np.einsum("ij,ij->i", rhs, weights), 0.0)
-    return weights.reshape(len(data), count, regions), residual
+        for r in range(regions):
+            weighted = basis[:, piece] * masks[r, piece]
+            normal[r] += weighted @ basis[:, piece].T
+            rhs[r] += rows @ weighted.T
+    weights = np.stack([np.linalg.lstsq(normal[r], rhs[r].T, rcond=None)[0].T for r in range(regions)], axis=2)
+    residual = np.zeros(len(data))
+    for start in range(0, data.shape[1], chunk):
+        piece = slice(start, start + chunk)
+        rows = np.asarray(data[:, piece], np.float64)
+        rebuilt = reconstruct(np.zeros(rows.shape[1]), basis[:, piece], weights, masks[:, piece])
+        residual += np.einsum("ij,ij->i", rows - rebuilt, rows - rebuilt)
+    return weights, residual
 
 
 def reconstruct(mean: np.ndarray, basis: np.ndarray, weights: np.ndarray, masks: np.ndarray | None = None

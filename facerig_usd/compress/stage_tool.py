@@ -56,6 +56,7 @@ class CompressSettings:
     diffuse_size: int = 1024
     normal_size: int = 512
     mask_size: int = 64
+    regional: str = "joint"
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -158,7 +159,7 @@ def compress_actor(actor_dir: Path | str, settings: CompressSettings | None = No
             progress.item(key, 3, "PCA")
             seen_masks = resize(mask_seen, size).reshape(-1, len(regions)).T.astype(np.float64)
             rows[key].flush()
-            bases[key] = fit_channel(rows[key], size, seen_masks, counts[key],
+            bases[key] = fit_channel(rows[key], size, seen_masks, counts[key], method=settings.regional,
                                      say=lambda what, key=key: progress.step(key, what))
             if not len(bases[key].basis):
                 progress.note(f"{key}: every scan's map is the neutral's: no components")
