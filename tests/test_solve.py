@@ -1,0 +1,69 @@
+"""The mocap solve's least squares: the talk's Cases 1 to 4, and agreement with scipy's NNLS and BVLS."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear, nnls
+
+from facerig_usd.solve.nnls import bounded_frames, nnls_frames, objective, six_channel
+
+
+def _solve(shapes: list[list[float]], target: list[float], channels: int = 3, bounded: bool = False):
+    matrix = np.array(shapes, float).T                      # (3, S): one column per shape's joint offset
+    b = np.array(target, float)[:, None]
+    if channels == 6:
+        matrix = six_channel(matrix.T[:, None, :]).T        # each shape's offset as [+x, -x, +y, -y, +z, -z]
+        b = six_channel(b.T[:, None, :]).T
+    return (bounded_frames(matrix, b) if bounded else nnls_frames(matrix, b))[:, 0]
+
+
+def test_case_1_two_shapes_make_the_offset():
+    np.testing.assert_allclose(_solve([[0, 5, 0], [1, 0, 0]], [1, 5, 0]), [1, 1], atol=1e-9)
+
+
+def test_case_2_no_negative_eyebrow():
+    """A0 = [0,5,0], A1 = [1,5,0], B = [1,0,0]: least squares says x = -1, y = 1; NNLS keeps both near 0."""
+    weights = _solve([[0, 5, 0], [1, 5, 0]], [1, 0, 0])
+    np.testing.assert_allclose(weights, [0.0, 1 / 26], atol=1e-9)   # y's best alone: (1 - y)^2 + 25 y^2
+
+
+def test_case_3_clamped_or_bounded_at_one():
+    shapes, target = [[0, 5, 0], [1, 5, 0], [0.1, 0, 0]], [1, 0, 0]
+    np.testing.assert_allclose(_solve(shapes, target), [0, 0, 10], atol=1e-9)          # NNLS alone: z = 10
+    assert np.clip(_solve(shapes, target), 0, 1)[2] == 1.0                              # the talk's clamp
+    bounded = _solve(shapes, target, bounded=True)
+    np.testing.assert_allclose(bounded, [0, 0.9 / 26, 1.0], atol=1e-9)   # z at the bound, y takes the rest
+
+
+def test_case_4_opposing_shapes_cancel_only_in_three_channels():
+    """A0 = [0,5,0] (brow up), A1 = [1,-5,0] (brow down): x = y = 1 makes [1,0,0] in xyz; in 6 channels the
+    two can not cancel, and the brows stay (nearly) still."""
+    shapes, target = [[0, 5, 0], [1, -5, 0]], [1, 0, 0]
+    np.testing.assert_allclose(_solve(shapes, target), [1, 1], atol=1e-9)
+    np.testing.assert_allclose(six_channel(np.array([[[0, 5, 0], [1, -5, 0]]], float)),
+                               [[0, 0, 5, 0, 0, 0, 1, 0, 0, 5, 0, 0]])
+    np.testing.assert_allclose(_solve(shapes, target, channels=6), [0, 1 / 26], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_many_frames_agree_with_scipy(seed):
+    rng = np.random.default_rng(seed)
+    matrix = six_channel(rng.standard_normal((20, 3, 12)).transpose(2, 0, 1)).T       # (120, 12)
+    truth = np.clip(rng.standard_normal((12, 300)) * 0.5, 0, None)
+    targets = matrix @ truth + 0.05 * rng.standard_normal((120, 300))
+    ours = nnls_frames(matrix, targets)
+    reference = np.stack([nnls(matrix, targets[:, f])[0] for f in range(300)], axis=1)
+    gap = (objective(matrix, ours, targets) - objective(matrix, reference, targets)) / objective(
+        matrix, reference, targets)
+    assert np.abs(gap).max() < 1e-9 and (ours >= 0).all()
+    bounded = bounded_frames(matrix, targets, 1.0)
+    bvls = np.stack([lsq_linear(matrix, targets[:, f], bounds=(0, 1), method="bvls").x for f in range(60)], axis=1)
+    gap = (objective(matrix, bounded[:, :60], targets[:, :60]) - objective(matrix, bvls, targets[:, :60])) / \
+        objective(matrix, bvls, targets[:, :60])
+    assert gap.max() < 1e-9 and bounded.min() >= 0 and bounded.max() <= 1
+
+
+def test_dependent_shapes_still_solve():
+    matrix = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])       # shapes 0 and 1 are the same
+    weights = nnls_frames(matrix, np.array([[2.0], [1.0]]))
+    np.testing.assert_allclose(matrix @ weights, [[2.0], [1.0]], atol=1e-6)
