@@ -124,11 +124,11 @@ def run(size: int, limit: int | None) -> dict:
     out["regional_over_global_per_region"] = per_region
     out["regional_over_global_worst"] = max(per_region)
     out["regional_over_global_total"] = float(np.linalg.norm(regional_error) / np.linalg.norm(global_error))
-    joint = regional_weights(data, basis, region_masks, method="joint")
-    joint_error = data - reconstruct(0.0, basis, joint, region_masks)
-    out["joint_over_global_total"] = float(np.linalg.norm(joint_error) / np.linalg.norm(global_error))
-    out["joint_over_global_per_region"] = [
-        float(np.sqrt(((joint_error ** 2) * region_masks[r]).sum()) / np.sqrt(((global_error ** 2)
+    localized = regional_weights(data, basis, region_masks, method="localized")
+    localized_error = data - reconstruct(0.0, basis, localized, region_masks)
+    out["localized_over_global_total"] = float(np.linalg.norm(localized_error) / np.linalg.norm(global_error))
+    out["localized_over_global_per_region"] = [
+        float(np.sqrt(((localized_error ** 2) * region_masks[r]).sum()) / np.sqrt(((global_error ** 2)
               * region_masks[r]).sum())) for r in range(len(region_masks))]
 
     # the talk's FACS 02 / FACS 27 case: shapes that move one region only (the largest shape's change kept to
@@ -142,17 +142,17 @@ def run(size: int, limit: int | None) -> dict:
     a_of, _, _ = gram_pca(a_blocks, len(augmented), 12)
     a_basis = np.concatenate([a_of(b) for b in a_blocks()], axis=1)
     a_regional = regional_weights(augmented, a_basis, region_masks)[-2:]
-    a_joint = regional_weights(augmented, a_basis, region_masks, method="joint")[-2:]
+    a_localized = regional_weights(augmented, a_basis, region_masks, method="localized")[-2:]
     leaks = {}
     for i, r in enumerate(ends):
         row = confined[i]
         away, near = region_masks[r] < 0.05, region_masks[r] > 0.5
         regional_row = reconstruct(0.0, a_basis, a_regional[i:i + 1], region_masks)[0]
-        joint_row = reconstruct(0.0, a_basis, a_joint[i:i + 1], region_masks)[0]
+        localized_row = reconstruct(0.0, a_basis, a_localized[i:i + 1], region_masks)[0]
         global_row = project(row[None], a_basis)[0] @ a_basis
         inside = np.sqrt((row[near] ** 2).mean())
         leaks[r] = {"regional": float(np.sqrt((regional_row[away] ** 2).mean()) / inside),
-                    "joint": float(np.sqrt((joint_row[away] ** 2).mean()) / inside),
+                    "localized": float(np.sqrt((localized_row[away] ** 2).mean()) / inside),
                     "global": float(np.sqrt((global_row[away] ** 2).mean()) / inside)}
     out["one_region_leak"] = leaks
     out["one_region_leak_regional_worst"] = max(v["regional"] for v in leaks.values())
@@ -390,11 +390,12 @@ def main() -> None:
     print("  regional / global error per region: " + ", ".join(f"{r:.3f}" for r in
                                                               result["regional_over_global_per_region"])
           + f" (all: {result['regional_over_global_total']:.3f})")
-    print("  the joint least squares instead: " + ", ".join(f"{r:.3f}" for r in result["joint_over_global_per_region"])
-          + f" (all: {result['joint_over_global_total']:.3f})")
+    print("  each region fitted under its own mask instead (--regional localized): " + ", ".join(
+        f"{r:.3f}" for r in result["localized_over_global_per_region"])
+          + f" (all: {result['localized_over_global_total']:.3f})")
     print("  one region's change (the talk's FACS 02 / 27, forehead / chin) leaking outside it, RMS over RMS "
           "inside: regional " + ", ".join(f"{v['regional']:.4f}" for v in result["one_region_leak"].values())
-          + ", joint " + ", ".join(f"{v['joint']:.4f}" for v in result["one_region_leak"].values())
+          + ", localized " + ", ".join(f"{v['localized']:.4f}" for v in result["one_region_leak"].values())
           + ", global " + ", ".join(f"{v['global']:.4f}" for v in result["one_region_leak"].values()))
     print(f"  BC7 of the basis: {result['bc7_psnr_db']:.1f} dB, CIEDE2000 {result['bc7_de2000_mean']:.3f} against the "
           f"unquantised reconstruction; {result['bc7_basis_mb']:.2f} MB of DDS; peak {result['peak_gb']:.2f} GB")
