@@ -67,6 +67,13 @@ def summarize(path: str | Path) -> dict:
         if prim.IsA(UsdSkel.Animation):
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "blendShapeWeights",
                                      "frames": _frame_range(UsdSkel.Animation(prim).GetBlendShapeWeightsAttr())})
+        if prim.GetTypeName() == "FaceRigLocatorSet" and prim.HasAttribute("faceRig:take:framesPerSecond"):
+            positions = prim.GetAttribute("positions")
+            summary["takes"].append({"path": str(prim.GetPath()), "kind": "mocap",
+                                     "frames": _frame_range(positions),
+                                     "frameCount": positions.GetNumTimeSamples(),
+                                     "framesPerSecond": prim.GetAttribute("faceRig:take:framesPerSecond").Get(),
+                                     "markers": len(prim.GetAttribute("names").Get() or [])})
         if prim.GetTypeName() == "FaceRigTextureWeights":
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "textureWeights",
                                      "frames": _frame_range(prim.GetAttribute("weights"))})
@@ -120,5 +127,8 @@ def _text(s: dict) -> str:
         lines.extend("    " + line for line in memory["text"].splitlines())
     for t in s["takes"]:
         frames = f"frames {t['frames'][0]:g}-{t['frames'][1]:g}" if t["frames"] else "no time samples"
+        if t["kind"] == "mocap":
+            frames = (f"{t['frameCount']} frames at {t['framesPerSecond']:g} frames/s (time codes "
+                      f"{t['frames'][0]:g}-{t['frames'][1]:g}), {t['markers']} markers") if t["frames"] else frames
         lines.append(f"  take {t['path']}: {t['kind']}, {frames}")
     return "\n".join(lines)

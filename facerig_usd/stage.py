@@ -255,14 +255,15 @@ def create_actor(actor_dir: Path, actor: str, *, meters_per_unit: float = 0.001,
         raise FaceRigError(f"upAxis must be 'Y' or 'Z', not '{up_axis}'")
     layer = Sdf.Layer.CreateAnonymous(".usda")
     _set_stage_metadata(layer, up_axis, meters_per_unit, fps)
+    kept: list[str] = []
     if root_path.exists():
         try:
             existing = Sdf.Layer.FindOrOpen(str(root_path))
         except Tf.ErrorException:
             existing = None  # a truncated root from a killed run: replaced whole
         if existing is not None:  # held in a name: the list editor expires with its layer
-            layer.subLayerPaths = [p for p in existing.subLayerPaths]
-    stage = Usd.Stage.Open(layer)
+            kept = [p for p in existing.subLayerPaths]
+    stage = Usd.Stage.Open(layer)   # before the sublayers: relative to an anonymous layer, they would not resolve
     prim = UsdGeom.Xform.Define(stage, ACTOR_PRIM).GetPrim()
     Usd.ModelAPI(prim).SetKind("component")
     prim.ApplyAPI("FaceRigCaptureSessionAPI")
@@ -274,6 +275,8 @@ def create_actor(actor_dir: Path, actor: str, *, meters_per_unit: float = 0.001,
     if manifest is not None:
         prim.GetAttribute("faceRig:manifest").Set(Sdf.AssetPath(
             os.path.relpath(Path(manifest).resolve(), actor_dir).replace(os.sep, "/")))
+    del prim, stage                 # no stage recomposes when the sublayers come back
+    layer.subLayerPaths = kept
     with actor_lock(actor_dir):
         _atomic_export(layer, root_path)
     return root_path

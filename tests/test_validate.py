@@ -25,6 +25,7 @@ EXPECTED = {
                                   "usdUtilsValidators:MissingReferenceValidator.UnresolvableDependency"},
     "bad_pca_bc7_size.usda": {"faceRig:TextureResolution.ResolutionMismatch"},
     "bad_pca_shape_weights.usda": {"faceRig:PCABasis.ShapeWeightsLengthMismatch"},
+    "bad_uniform_time_samples.usda": {"faceRig:UniformTimeSamples.TimeSampledUniform"},
     "bad_texture_weights_length.usda": {"faceRig:TextureWeights.WeightsLengthMismatch"},
     # OpenUSD's own MissingReferenceValidator sees the missing file too.
     "bad_texture_missing.usda": {"faceRig:TextureExists.MissingTexture",

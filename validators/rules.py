@@ -573,6 +573,19 @@ def check_shapes(stage: Usd.Stage, time_range=None) -> list:
     return []
 
 
+def check_uniform_time_samples(prim: Usd.Prim, time_range=None) -> list:
+    """An attribute the prim's schemas declare uniform (one value for all time) has no time samples."""
+    definition = prim.GetPrimDefinition()
+    findings = []
+    for attr in prim.GetAttributes():
+        spec = definition.GetAttributeDefinition(attr.GetName())
+        if spec and spec.GetVariability() == Sdf.VariabilityUniform and attr.GetNumTimeSamples():
+            findings.append(_finding("TimeSampledUniform", prim,
+                                     f"{attr.GetName()} is uniform in the schema but has {attr.GetNumTimeSamples()} "
+                                     "time samples (readers take its default and ignore them)"))
+    return findings
+
+
 RULES: tuple[Rule, ...] = (
     Rule("RegionPartition", check_region_partition.__doc__, check_region_partition, schema_types=("UsdGeomMesh",)),
     Rule("BlendShapeTargets", check_blendshape_targets.__doc__, check_blendshape_targets,
@@ -600,6 +613,7 @@ RULES: tuple[Rule, ...] = (
     Rule("AlignmentQuality", check_alignment_quality.__doc__, check_alignment_quality,
          schema_types=("UsdGeomMesh",)),
     Rule("MapSet", check_map_set.__doc__, check_map_set, schema_types=("UsdGeomScope",)),
+    Rule("UniformTimeSamples", check_uniform_time_samples.__doc__, check_uniform_time_samples),
 )
 
 KEYWORD = "faceRig"

@@ -171,7 +171,30 @@ def _c3d_declared_frames(path: Path) -> tuple[int, int] | None:
     return frames, (data_start - 1) * 512 + frames * (points * 4 + analog) * size
 
 
-def _read_take(take: TakeEntry, rig_markers: dict[str, int], scale: float) -> _Take:
+def _take_scale(point, take: TakeEntry, session_units: str, path: Path) -> float:
+    """mm per unit of a take: its own POINT:UNITS (what the mocap system wrote), else the manifest's units for
+    the take, else the session's; a take whose file and manifest entry disagree is refused."""
+    stated = None
+    if "UNITS" in point and len(point["UNITS"]["value"]):
+        stated = str(point["UNITS"]["value"][0]).strip().lower() or None
+    if stated is not None and stated not in UNITS_TO_MM:
+        raise FaceRigError(f"{path}: take '{take.name}' is in '{stated}' (POINT:UNITS), which is none of "
+                           f"{', '.join(UNITS_TO_MM)}")
+    if stated and take.units and stated != take.units:
+        raise FaceRigError(f"{path}: take '{take.name}' is in {stated} (POINT:UNITS) but the manifest says "
+                           f"{take.units}")
+    return UNITS_TO_MM[stated or take.units or session_units]
+
+
+def _rig_label(label: str, rig_markers: dict[str, int]) -> str:
+    """A C3D label as the rig names it: a subject prefix (Vicon's ``Subject:m000``) stripped when the rest is
+    a rig marker and the whole is not."""
+    if label not in rig_markers and ":" in label and label.rsplit(":", 1)[1] in rig_markers:
+        return label.rsplit(":", 1)[1]
+    return label
+
+
+def _read_take(take: TakeEntry, rig_markers: dict[str, int], session_units: str) -> _Take:
     import ezc3d
 
     path = regular_file(take.c3d, f"take '{take.name}'")
@@ -186,7 +209,7 @@ def _read_take(take: TakeEntry, rig_markers: dict[str, int], scale: float) -> _T
         key = "LABELS" if block == 1 else f"LABELS{block}"
         if key not in point:
             break
-        names += [str(n).strip() for n in point[key]["value"]]
+        names += [_rig_label(str(n).strip(), rig_markers) for n in point[key]["value"]]
         block += 1
     data = np.asarray(c3d["data"]["points"], dtype=np.float64)
     count = data.shape[1]
@@ -210,6 +233,7 @@ def _read_take(take: TakeEntry, rig_markers: dict[str, int], scale: float) -> _T
     if not known:
         raise FaceRigError(f"{path}: take '{take.name}' shares no marker with the rig (its labels: "
                            f"{', '.join(names[:5])}{', ...' if len(names) > 5 else ''})")
+    scale = _take_scale(point, take, session_units, path)
     positions = data[:3].transpose(2, 1, 0) * scale        # (frames, markers, 3)
     if "meta_points" in c3d["data"]:
         residual = np.asarray(c3d["data"]["meta_points"]["residuals"])[0].T  # (frames, markers)
@@ -287,7 +311,7 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
     check_output_folder(actor_dir, overwrite)
     scale = UNITS_TO_MM[session.units]
     rig = _read_rig(session, scale)
-    takes = [_read_take(take, rig.markers, scale) for take in session.takes]
+    takes = [_read_take(take, rig.markers, session.units) for take in session.takes]
     problems: list[str] = []
     ingested: list[tuple[ScanEntry, dict]] = []
     scans = sorted(session.scans, key=lambda s: not s.neutral)   # the neutral first: without it, nothing
@@ -377,7 +401,9 @@ def _write_ingest_layer(actor_dir: Path, session: Session, ingested: list[tuple[
             prim.CreateAttribute("faceRig:take:framesPerSecond", Sdf.ValueTypeNames.Double, True,
                                  Sdf.VariabilityUniform).Set(float(take.fps))
             positions, confidence = prim.GetAttribute("positions"), prim.GetAttribute("confidence")
+            per_frame = stage.GetTimeCodesPerSecond() / take.fps   # the take's frames in the stage's time codes
             for frame, frame_points in enumerate(take.points):
                 seen = np.isfinite(frame_points).all(1)
-                positions.Set(Vt.Vec3fArray.FromNumpy(np.nan_to_num(frame_points).astype(np.float32)), frame)
-                confidence.Set(Vt.FloatArray.FromNumpy(seen.astype(np.float32)), frame)
+                time = frame * per_frame
+                positions.Set(Vt.Vec3fArray.FromNumpy(np.nan_to_num(frame_points).astype(np.float32)), time)
+                confidence.Set(Vt.FloatArray.FromNumpy(seen.astype(np.float32)), time)

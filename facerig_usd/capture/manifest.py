@@ -65,7 +65,8 @@ SESSION_SCHEMA: dict = {
             "type": "array",
             "items": {
                 "type": "object", "additionalProperties": False, "required": ["name", "c3d"],
-                "properties": {"name": _name, "c3d": _path, "fps": {"type": "number", "exclusiveMinimum": 0}},
+                "properties": {"name": _name, "c3d": _path, "fps": {"type": "number", "exclusiveMinimum": 0},
+                               "units": {"enum": list(UNITS_TO_MM)}},
             },
         },
     },
@@ -88,6 +89,7 @@ class TakeEntry:
     name: str
     c3d: Path
     fps: float | None   # None: the C3D's own rate
+    units: str | None = None   # None: the C3D's own POINT:UNITS, else the session's
 
 
 @dataclass
@@ -197,7 +199,7 @@ def read_manifest(path: Path | str, *, allow_outside: bool = False) -> Session:
     names = [s.name for s in scans]
     if len(set(names)) != len(names):
         raise FaceRigError(f"{path}: scan name '{next(n for n in names if names.count(n) > 1)}' is used twice")
-    takes = [TakeEntry(t["name"], files(f"takes[{i}].c3d", t["c3d"]), t.get("fps"))
+    takes = [TakeEntry(t["name"], files(f"takes[{i}].c3d", t["c3d"]), t.get("fps"), t.get("units"))
              for i, t in enumerate(data.get("takes", []))]
     take_names = [t.name for t in takes]
     if len(set(take_names)) != len(take_names):

@@ -59,7 +59,8 @@ def marker_trajectories(head: SourceHead, shapes: list[str], weights: np.ndarray
 
 
 def write_c3d(path: Path, names: list[str], positions: np.ndarray, fps: float) -> None:
-    """Write (frames, markers, 3) positions in mm as a C3D file; NaN frames become occluded samples."""
+    """Write (frames, markers, 3) positions in mm as a C3D file; NaN samples become occluded ones (residual
+    -1, position 0, as the C3D format marks them)."""
     import ezc3d
 
     c3d = ezc3d.c3d()
@@ -67,6 +68,10 @@ def write_c3d(path: Path, names: list[str], positions: np.ndarray, fps: float) -
     c3d["parameters"]["POINT"]["LABELS"]["value"] = list(names)
     c3d["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
     points = np.ones((4, positions.shape[1], positions.shape[0]))
-    points[:3] = np.transpose(positions, (2, 1, 0))
+    points[:3] = np.nan_to_num(np.transpose(positions, (2, 1, 0)))
     c3d["data"]["points"] = points
+    # the C3D convention for a sample the cameras lost: residual -1 (readers other than ezc3d ignore NaN)
+    occluded = ~np.isfinite(positions).all(-1).T                               # (markers, frames)
+    c3d["data"]["meta_points"] = {"residuals": np.where(occluded, -1.0, 0.0)[None],
+                                  "camera_masks": np.zeros((7,) + occluded.shape, bool)}
     c3d.write(str(path))
