@@ -67,3 +67,46 @@ def test_dependent_shapes_still_solve():
     matrix = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])       # shapes 0 and 1 are the same
     weights = nnls_frames(matrix, np.array([[2.0], [1.0]]))
     np.testing.assert_allclose(matrix @ weights, [[2.0], [1.0]], atol=1e-6)
+
+
+def _rotation(rng) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+def test_head_motion_ignores_gaps_and_a_slid_marker():
+    from facerig_usd.solve.head import head_motion, remove_head_motion
+
+    rng = np.random.default_rng(7)
+    rest = rng.normal(0, 60, (8, 3))                     # skull and nose-bridge markers, mm
+    frames, truth = [], []
+    for _ in range(20):
+        t = np.eye(4)
+        t[:3, :3] = _rotation(rng)
+        t[:3, 3] = rng.normal(0, 100, 3)
+        truth.append(t)
+        frames.append(rest @ t[:3, :3].T + t[:3, 3] + rng.normal(0, 0.05, rest.shape))
+    frames, truth = np.array(frames), np.array(truth)
+    frames[5:9, 2] = np.nan                               # a gap
+    frames[:, 6] += [6.0, -3.0, 2.0]                      # a marker that slid 7 mm on the skin
+    found, weights = head_motion(rest, frames)
+    rotation_error = np.degrees(np.arccos(np.clip((np.einsum("fij,fij->f", found[:, :3, :3], truth[:, :3, :3])
+                                                   - 1) / 2, -1, 1)))
+    assert rotation_error.max() < 0.2
+    assert np.abs(found[:, :3, 3] - truth[:, :3, 3]).max() < 0.3
+    assert (weights[:, 6] == 0).all() and (weights[5:9, 2] == 0).all()
+    back = remove_head_motion(frames, found)
+    keep = np.isfinite(back).all(-1)
+    keep[:, 6] = False
+    assert np.abs(back[keep] - np.broadcast_to(rest, back.shape)[keep]).max() < 0.3
+
+
+def test_a_frame_with_too_few_rigid_markers_has_no_pose():
+    from facerig_usd.solve.head import head_motion
+
+    rest = np.array([[0, 0, 0], [50, 0, 0], [0, 50, 0], [0, 0, 50]], float)
+    frames = np.stack([rest, rest])
+    frames[1, :2] = np.nan
+    found, _ = head_motion(rest, frames)
+    np.testing.assert_allclose(found[0], np.eye(4), atol=1e-9)
+    assert np.isnan(found[1]).all()
