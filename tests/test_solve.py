@@ -110,3 +110,32 @@ def test_a_frame_with_too_few_rigid_markers_has_no_pose():
     found, _ = head_motion(rest, frames)
     np.testing.assert_allclose(found[0], np.eye(4), atol=1e-9)
     assert np.isnan(found[1]).all()
+
+
+def test_short_gaps_are_filled_and_long_ones_and_the_ends_left():
+    from facerig_usd.solve.frames import fill_gaps
+
+    t = np.arange(60) / 30.0
+    path = np.stack([np.sin(t), np.cos(2 * t), t ** 2], -1)[:, None, :].repeat(2, axis=1)   # (60, 2, 3)
+    holed = path.copy()
+    holed[10:15, 0] = np.nan           # a short gap: filled
+    holed[20:45, 0] = np.nan           # a long one: left
+    holed[:3, 1] = np.nan              # the take's start: left
+    out, filled = fill_gaps(holed, max_gap=10)
+    np.testing.assert_allclose(out[10:15, 0], path[10:15, 0], atol=2e-3)
+    assert filled[10:15, 0].all() and not filled[20:45, 0].any() and not filled[:3, 1].any()
+    assert np.isnan(out[20:45, 0]).all() and np.isnan(out[:3, 1]).all()
+    np.testing.assert_array_equal(out[~np.isnan(holed)], holed[~np.isnan(holed)])
+
+
+def test_texture_weights_blend_as_the_shapes_do():
+    from facerig_usd.solve.frames import texture_weights
+
+    rng = np.random.default_rng(3)
+    per_shape = {n: rng.standard_normal((3, 8, 12)) for n in ("neutral", "smile", "jawOpen")}
+    blend = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, 0.25]])
+    out = texture_weights(per_shape, "neutral", blend, ["smile", "jawOpen"])
+    np.testing.assert_allclose(out[0], per_shape["neutral"])
+    np.testing.assert_allclose(out[1], per_shape["smile"])
+    np.testing.assert_allclose(out[2], 0.25 * per_shape["neutral"] + 0.5 * per_shape["smile"]
+                               + 0.25 * per_shape["jawOpen"])
