@@ -390,7 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
     compress.add_argument("--mask-size", type=_finite(int, 4), default=64,
                           help="texels a side of the region masks over the zoom window (default 64: the talk's "
                                "budget leaves them 35 KB)")
-    compress.add_argument("--regional", choices=("joint", "localized"), default="joint",
+    from facerig_usd.compress.pca import REGIONAL_METHODS
+
+    compress.add_argument("--regional", choices=REGIONAL_METHODS, default=REGIONAL_METHODS[0],
                           help="how each shape's region weights are fitted: all regions together for the least "
                                "error (joint, the default), or each under its own mask (localized); "
                                "benchmarks/RESULTS.md compares them")

@@ -25,7 +25,7 @@ BLOCK_TEXELS = 1 << 16
 class ChannelBasis:
     """A fitted basis: ``basis`` (K, T) the decoded components (what the shader samples), ``files`` the DDS
     bytes of each RGBA texture, ``scale``/``bias`` (K,) the dequantisation, ``weights`` (rows, K, R),
-    ``eigenvalues`` (K,), ``captured`` the share of the rows' energy the components hold, ``residual`` (rows,)
+    ``captured`` the share of the rows' energy the components hold, ``residual`` (rows,)
     each row's energy left after the regional fit through the decoded textures, ``energy`` (rows,) each row's."""
 
     basis: np.ndarray
@@ -33,7 +33,6 @@ class ChannelBasis:
     scale: np.ndarray
     bias: np.ndarray
     weights: np.ndarray
-    eigenvalues: np.ndarray
     captured: float
     residual: np.ndarray
     energy: np.ndarray
@@ -64,8 +63,8 @@ def fit_channel(rows: np.ndarray, size: int, masks: np.ndarray, components: int,
         block = np.asarray(block, np.float64)
         energy += np.einsum("ij,ij->i", block, block)
     if not len(basis):   # every row zero: the channel does not animate
-        return ChannelBasis(basis, [], np.zeros(0), np.zeros(0), np.zeros((len(rows), 0, len(masks))), values,
-                            1.0, energy, energy)
+        return ChannelBasis(basis, [], np.zeros(0), np.zeros(0), np.zeros((len(rows), 0, len(masks))), 1.0,
+                            energy, energy)
     say("BC7")
     planes = basis.T.reshape(size, size, len(basis))
     codes, scale, bias = quantize(planes)
@@ -78,5 +77,5 @@ def fit_channel(rows: np.ndarray, size: int, masks: np.ndarray, components: int,
     seen_basis = seen_basis.reshape(texels, len(basis)).T
     say("regional weights")
     weights, residual = regional_fit(rows, seen_basis, masks, BLOCK_TEXELS, method)
-    return ChannelBasis(seen_basis, files, scale, bias, weights, values, captured_energy(values, energy.sum()),
+    return ChannelBasis(seen_basis, files, scale, bias, weights, captured_energy(values, energy.sum()),
                         residual, energy)

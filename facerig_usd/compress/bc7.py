@@ -56,8 +56,7 @@ def mip_chain(image: np.ndarray) -> list[np.ndarray]:
 def encode_bc7(rgba: np.ndarray, perceptual: bool = False) -> bytes:
     """BC7 blocks of one (H, W, 4) uint8 level (padded to whole 4 x 4 blocks by repeating its edge). Channels
     weigh the same unless ``perceptual`` (etcpak's default, R 128 G 64 B 16 A 32, meant for colour): the PCA
-    bases and masks are data, where green is no more important than alpha; the uniform weights measured 3.7
-    codes RMS per channel on uncorrelated channels, against 2.3 to 5.4 with the perceptual ones."""
+    bases and masks are data, where green is no more important than alpha (HISTORY.md compares the two)."""
     import etcpak
 
     h, w = rgba.shape[:2]

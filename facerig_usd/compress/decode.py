@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd
 
+from facerig_usd.actor import RIG_MESH
 from facerig_usd.compress.bc7 import read_dds
 from facerig_usd.compress.textures import resize, sample_window, srgb_decode_codes, unpack_components
 from facerig_usd.errors import FaceRigError
@@ -73,10 +74,9 @@ def load_basis(prim: Usd.Prim, decoder: str = "oiio") -> LoadedBasis:
     basis = planes.reshape(-1, count).T
     regions = list(prim.GetAttribute("regionNames").Get())
     mask_planes = []
-    stage = prim.GetStage()
-    head = next((p for p in stage.Traverse() if p.HasAttribute(f"faceRegion:{regions[0]}:maskTexture")), None)
-    if head is None:
-        raise FaceRigError(f"{where}: no prim holds the mask texture of region '{regions[0]}'")
+    head = prim.GetStage().GetPrimAtPath(RIG_MESH)
+    if not head or not head.HasAttribute(f"faceRegion:{regions[0]}:maskTexture"):
+        raise FaceRigError(f"{where}: {RIG_MESH} holds no mask texture of region '{regions[0]}'")
     cache: dict[str, np.ndarray] = {}
     for region in regions:
         path = _path(head.GetAttribute(f"faceRegion:{region}:maskTexture").Get(), f"region '{region}'")

@@ -63,7 +63,7 @@ def gram_pca(blocks: Callable[[], Iterable[np.ndarray]], shapes: int, components
     basis (called with the blocks in the same order), the (K,) eigenvalues, and the (S, K) weights of each
     shape (its projections on the basis). The first pass accumulates the Gram matrix ``G = D D^T``; its
     eigenvectors ``U`` give the basis ``D^T U / sqrt(lambda)``, made block by block. Float32 blocks (the maps
-    as stored) are multiplied in float32 and summed in float64: 3.5 times faster than converting each block,
+    as stored) are multiplied in float32 and summed in float64, faster than converting each block (HISTORY.md),
     and a block's 65536 texels lose no digit the 8-bit textures keep."""
     gram = np.zeros((shapes, shapes))
     for block in blocks():

@@ -35,13 +35,13 @@ from facerig_usd.compress.textures import (crop_window_uv, pack_components, regi
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import image_spec, read_image
 from facerig_usd.geometry.raster import udim_tiles
+from facerig_usd.maps.stage_tool import ATTRIBUTES, CROPPED, MAPS
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import TEMP_MARK, actor_lock, open_actor, replace_folder, write_layer
 
 __all__ = ["CompressSettings", "COMPRESSION", "compress_actor", "compress_folder"]
 
 COMPRESSION = "/Actor/Compression"
-MAPS = "/Actor/Maps"
 CHANNELS = ("r", "g", "b", "a")
 
 
@@ -183,10 +183,14 @@ def compress_actor(actor_dir: Path | str, settings: CompressSettings | None = No
             "memory": table.as_dict()}
 
 
+def _shape_errors(basis: ChannelBasis, shapes: list[str]) -> np.ndarray:
+    """(S,) each shape's RMS error over its texels and sample channels, from the fit's residual energies."""
+    per_row = basis.residual / basis.basis.shape[1]
+    return np.sqrt(per_row.reshape(len(shapes), -1).mean(1))
+
+
 def _stats(basis: ChannelBasis, shapes: list[str], counts: dict, key: str) -> dict:
-    per_row = np.sqrt(basis.residual / basis.basis.shape[1])
-    channels = len(per_row) // len(shapes)
-    per_shape = np.sqrt((per_row.reshape(len(shapes), channels) ** 2).mean(1))
+    per_shape = _shape_errors(basis, shapes)
     return {"components": int(len(basis.basis)), "asked": counts[key], "captured_energy": basis.captured,
             "rms_error": {s: float(e) for s, e in zip(shapes, per_shape)},
             "rms_data": float(np.sqrt(basis.energy.sum() / basis.energy.size / basis.basis.shape[1]))}
@@ -222,9 +226,10 @@ def _map_sets(stage: Usd.Stage) -> dict[str, _MapSet]:
         if not prim.HasAPI("FaceRigMapSetAPI"):
             continue
         files = {}
-        for key, attribute in (("diffuse", "diffuse"), ("normal", "normal"), ("ao", "ambientOcclusion"),
-                               ("diffuse_crop", "diffuseCrop"), ("normal_crop", "normalCrop"),
-                               ("ao_crop", "ambientOcclusionCrop")):
+        for attribute, name, crop in ATTRIBUTES:
+            if name not in CROPPED:
+                continue
+            key = f"{name}_crop" if crop else name
             asset = prim.GetAttribute(f"faceRig:maps:{attribute}").Get()
             if asset is None or not asset.path:
                 raise FaceRigError(f"{prim.GetPath()}: the map set names no {attribute} map")
@@ -288,16 +293,15 @@ def _write(actor_dir: Path, files: dict[str, bytes], bases: dict[str, ChannelBas
             write_dds(fresh / name, data)
     with actor_lock(actor_dir):
         return replace_folder(compress_folder(actor_dir), write_files, lambda: _write_layer(
-            actor_dir, files, bases, shapes, regions, window, settings, tile, parameters))
+            actor_dir, bases, shapes, regions, window, settings, tile, parameters))
 
 
 def _asset(name: str) -> Sdf.AssetPath:
     return Sdf.AssetPath(f"../textures/compress/{name}")
 
 
-def _write_layer(actor_dir: Path, files: dict[str, bytes], bases: dict[str, ChannelBasis], shapes: list[str],
-                 regions: list[str], window: tuple, settings: CompressSettings, tile: int,
-                 parameters: dict) -> Path:
+def _write_layer(actor_dir: Path, bases: dict[str, ChannelBasis], shapes: list[str], regions: list[str],
+                 window: tuple, settings: CompressSettings, tile: int, parameters: dict) -> Path:
     window4 = Gf.Vec4f(*map(float, window))
     layout = {"diffuse": ("Diffuse", "diffuse_base.dds", ["r", "g", "b"], "sRGB", settings.diffuse_size, 3),
               "normal": ("Normal", "normal_base.dds", ["r", "g", "b"], "raw", settings.normal_size, 3),
@@ -332,9 +336,8 @@ def _write_layer(actor_dir: Path, files: dict[str, bytes], bases: dict[str, Chan
             # (rows, K, R) -> (shape, channel, region, component), region-major as FaceRigTextureWeights
             weights = basis.weights.transpose(0, 2, 1).reshape(len(shapes), channels, len(regions), count)
             prim.GetAttribute("shapeWeights").Set(Vt.FloatArray.FromNumpy(weights.reshape(-1).astype(np.float32)))
-            per_row = basis.residual / basis.basis.shape[1]
-            errors = np.sqrt(per_row.reshape(len(shapes), channels).mean(1))
-            prim.GetAttribute("shapeErrors").Set(Vt.FloatArray.FromNumpy(errors.astype(np.float32)))
+            prim.GetAttribute("shapeErrors").Set(Vt.FloatArray.FromNumpy(
+                _shape_errors(basis, shapes).astype(np.float32)))
         mesh = out.OverridePrim(RIG_MESH)
         for r, name in enumerate(regions):
             mesh.CreateAttribute(f"faceRegion:{name}:maskTexture", Sdf.ValueTypeNames.Asset,

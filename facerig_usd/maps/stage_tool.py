@@ -27,11 +27,15 @@ from facerig_usd.maps.normals import encode_normals
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import actor_lock, open_actor, replace_folder, write_layer
 
-__all__ = ["MAPS", "make_maps", "maps_folder", "map_file"]
+__all__ = ["MAPS", "ATTRIBUTES", "CROPPED", "make_maps", "maps_folder", "map_file"]
 
 MAPS = "/Actor/Maps"
 MAP_NAMES = ("diffuse", "normal", "ao", "curvature", "coverage")
 CROPPED = ("diffuse", "normal", "ao")
+ATTRIBUTES = (("diffuse", "diffuse", False), ("normal", "normal", False), ("ambientOcclusion", "ao", False),
+              ("curvature", "curvature", False), ("coverage", "coverage", False), ("diffuseCrop", "diffuse", True),
+              ("normalCrop", "normal", True), ("ambientOcclusionCrop", "ao", True))
+"""The map set's asset attributes (``faceRig:maps:<attribute>``): the map each names, and whether it is the crop."""
 UV_SLACK = 1e-3
 """How far past [0, 1] a scan's UVs may reach (exporters round) before the scan is refused."""
 
@@ -216,10 +220,7 @@ def _write_layer(actor_dir: Path, name: str, tile_maps: list[TileMaps], crops: d
         prim.ApplyAPI("FaceRigMapSetAPI")
         prim.GetRelationship("faceRig:maps:sourceScan").SetTargets([scan_path])
         prim.GetRelationship("faceRig:maps:alignedMesh").SetTargets([Sdf.Path(f"{ALIGNED}/{name}")])
-        for attribute, key, crop in (("diffuse", "diffuse", False), ("normal", "normal", False),
-                                     ("ambientOcclusion", "ao", False), ("curvature", "curvature", False),
-                                     ("coverage", "coverage", False), ("diffuseCrop", "diffuse", True),
-                                     ("normalCrop", "normal", True), ("ambientOcclusionCrop", "ao", True)):
+        for attribute, key, crop in ATTRIBUTES:
             prim.GetAttribute(f"faceRig:maps:{attribute}").Set(Sdf.AssetPath(_asset(name, key, tiles, crop)))
         prim.GetAttribute("faceRig:maps:size").Set(settings.size)
         prim.GetAttribute("faceRig:maps:crop").Set(Gf.Vec4i(column, row, settings.crop_size, settings.crop_size))

@@ -9,7 +9,7 @@ import numpy as np
 from pxr import Gf, Sdf, UsdGeom, Vt
 
 from facerig_usd.files import write_image
-from facerig_usd.maps.stage_tool import MAPS, maps_folder
+from facerig_usd.maps.stage_tool import ATTRIBUTES, CROPPED, MAPS, maps_folder
 from facerig_usd.stage import write_layer
 
 __all__ = ["write_map_set"]
@@ -30,10 +30,11 @@ def write_map_set(actor_dir: Path, scan: str, diffuse: np.ndarray, normal: np.nd
     with write_layer(actor_dir, "maps", part=scan, parameters={"made_by": "samples.mapsets"}) as out:
         prim = UsdGeom.Scope.Define(out, f"{MAPS}/{scan}").GetPrim()
         prim.ApplyAPI("FaceRigMapSetAPI")
-        for attribute, key in (("diffuse", "diffuse"), ("normal", "normal"), ("ambientOcclusion", "ao"),
-                               ("diffuseCrop", "diffuse_crop"), ("normalCrop", "normal_crop"),
-                               ("ambientOcclusionCrop", "ao_crop")):
-            prim.GetAttribute(f"faceRig:maps:{attribute}").Set(Sdf.AssetPath(f"../../textures/maps/{scan}/{key}.exr"))
+        for attribute, key, cropped in ATTRIBUTES:
+            if key in CROPPED:   # compression reads these; curvature and coverage are not made here
+                name = f"{key}_crop" if cropped else key
+                prim.GetAttribute(f"faceRig:maps:{attribute}").Set(
+                    Sdf.AssetPath(f"../../textures/maps/{scan}/{name}.exr"))
         prim.GetAttribute("faceRig:maps:size").Set(int(diffuse.shape[0]))
         prim.GetAttribute("faceRig:maps:crop").Set(Gf.Vec4i(*map(int, crop)))
         prim.GetAttribute("faceRig:maps:tiles").Set(Vt.IntArray([1001]))

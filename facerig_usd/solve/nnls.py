@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["six_channel", "nnls_frames", "bounded_frames", "objective", "SOLVE_METHODS"]
-
-SOLVE_METHODS = ("nnls", "boundedLeastSquares", "leastSquares")
+__all__ = ["six_channel", "nnls_frames", "bounded_frames", "objective"]
 
 
 def six_channel(offsets: np.ndarray) -> np.ndarray:
@@ -117,10 +115,16 @@ def nnls_frames(matrix: np.ndarray, targets: np.ndarray, *, stride: int = 8, tol
                         max_iterations=max_iterations)
 
 
+def _threshold(gram: np.ndarray, rhs: np.ndarray, tolerance: float) -> float:
+    """How far below zero a weight or multiplier may be and still count as feasible: ``tolerance`` of the
+    problem's largest entry."""
+    return tolerance * max(float(np.abs(rhs).max(initial=0.0)), float(np.abs(gram).max(initial=0.0)), 1e-300)
+
+
 def _nnls_normal(gram: np.ndarray, rhs: np.ndarray, allowed: np.ndarray, *, stride: int, tolerance: float,
                  max_iterations: int) -> np.ndarray:
     frames = rhs.shape[1]
-    scale = tolerance * max(float(np.abs(rhs).max(initial=0.0)), float(np.abs(gram).max(initial=0.0)), 1e-300)
+    scale = _threshold(gram, rhs, tolerance)
     keys = np.arange(0, frames, max(1, stride))
     start = np.zeros((rhs.shape[0], len(keys)), bool)
     key_weights = _bpp(gram, rhs[:, keys], start, allowed[:, keys], scale, max_iterations)
@@ -140,7 +144,7 @@ def bounded_frames(matrix: np.ndarray, targets: np.ndarray, upper: float = 1.0, 
     gram = matrix.T @ matrix
     rhs = matrix.T @ targets
     at_upper = np.zeros(rhs.shape, bool)
-    scale = tolerance * max(float(np.abs(rhs).max(initial=0.0)), float(np.abs(gram).max(initial=0.0)), 1e-300)
+    scale = _threshold(gram, rhs, tolerance)
     weights = np.zeros_like(rhs)
     for _ in range(rhs.shape[0] + 1):
         fixed = at_upper * upper
