@@ -2,14 +2,24 @@
 rows, 70 shapes; "do this for each region separately (8 times)"), against a per-frame loop of
 ``scipy.optimize.nnls`` on the same region problems, in the same run.
 
-    python benchmarks/bench_solve.py            # 4000 frames
-    python benchmarks/bench_solve.py --quick    # 1000 frames
+    python benchmarks/bench_solve.py            # 4000 frames; the ICT take 1800 frames
+    python benchmarks/bench_solve.py --quick    # 1000 frames; the ICT take 600 frames
     python benchmarks/bench_solve.py --json
 
-The problem is synthetic (the solve stage is not built yet): 150 joints in 8 regions; each of 70 shapes moves
+Part 1, speed. The problem is synthetic: 150 joints in 8 regions; each of 70 shapes moves
 the joints of one region, or of two neighbouring ones, by smooth random offsets; a take's weights are smooth
 curves in [0, 1], sparse (each shape active about a third of the time), and the joints' offsets carry 0.1 mm
 of noise. Each region's problem: its joints' 6-channel offsets (rows) against the shapes that move them.
+
+Part 2, accuracy (skipped without ``../shared/data/ict-facekit``): the ICT-FaceKit head as the rig, its 53 real
+shapes as the blendshapes (what an actor with a scan per shape and a perfect alignment has: the solver alone,
+not the alignment), its 150 marker sites and 8 painted regions; a take made as ``facerig samples make`` makes
+them (smooth co-activated weight curves, antagonists included; rigid head motion; 0.2 mm noise per axis;
+short gaps) solved by :func:`facerig_usd.solve.take.solve_take` as ``facerig solve`` does (head motion, gap
+filling, per region). The weight error is each shape's regional weights averaged by the energy of its offsets
+in each region, against the truth; the marker residual is the solved rig's markers against the take, as a
+ratio to the noise's mean length (0.2 mm x sqrt(8/pi) = 0.319 mm). Then the same take with 10% of its samples
+dropped in gaps of 3-10 frames and 1% of them thrown 5 mm off.
 """
 from __future__ import annotations
 
@@ -86,13 +96,81 @@ def run(frames: int) -> dict:
             "weight_rmse_synthetic": float(np.sqrt(((np.clip(solved, 0, 1) - truth) ** 2).mean()))}
 
 
+def _effective_weights(rig, weights: np.ndarray) -> np.ndarray:
+    """(F, S) each shape's regional weights (F, R, S) averaged by the energy of its offsets in each region."""
+    energy = np.stack([(rig.offsets[:, rig.site_region == r] ** 2).sum((1, 2))
+                       for r in range(len(rig.region_names))])                 # (R, S)
+    return np.einsum("frs,rs->fs", weights, energy) / np.maximum(energy.sum(0), 1e-300)
+
+
+def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
+    from facerig_usd.samples.heads import ict_head
+    from facerig_usd.samples.mocap import marker_trajectories, weight_curves
+    from facerig_usd.solve.take import SolveRig, solve_take
+
+    try:
+        head = ict_head(ict_dir)
+    except Exception as exc:          # no ICT-FaceKit here: the accuracy part is skipped, said in the output
+        return {"skipped": str(exc)}
+    names = sorted(head.shapes)
+    mv = head.marker_vertices
+    rig = SolveRig(head.marker_names, head.vertices[mv], head.rigid, names,
+                   np.stack([head.shapes[n][mv] for n in names]), [f"region{r}" for r in range(head.region_weights.shape[1])],
+                   head.region_weights[mv])
+    rng = np.random.default_rng([7, 1000])
+    truth = weight_curves(names, frames, rng)
+    clean, _ = marker_trajectories(head, [head.shapes[n] for n in names], truth, rng, noise_mm=0.2, gap_count=4)
+    noise = 0.2 * np.sqrt(8 / np.pi)
+    harsh = clean.copy()
+    bad = np.random.default_rng(8)
+    count, dropped = clean.shape[0] * clean.shape[1], 0
+    while dropped < 0.1 * count:
+        m, start, length = bad.integers(clean.shape[1]), bad.integers(frames), bad.integers(3, 11)
+        dropped += int(np.isfinite(harsh[start:start + length, m, 0]).sum())
+        harsh[start:start + length, m] = np.nan
+    thrown = (bad.random(clean.shape[:2]) < 0.01) & np.isfinite(harsh).all(-1)
+    direction = bad.normal(size=clean.shape)
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    harsh[thrown] += 5.0 * direction[thrown]
+    rows = []
+    for channels in ("sixChannel", "threeChannel"):
+        for method in ("nnls", "boundedLeastSquares"):
+            row = {"channels": channels, "method": method}
+            for label, take in (("clean", clean), ("gaps_outliers", harsh)):
+                t = time.perf_counter()
+                solution = solve_take(rig, take, channels=channels, method=method)
+                seconds = time.perf_counter() - t
+                error = _effective_weights(rig, solution.weights) - truth
+                residual = solution.residual[np.isfinite(solution.residual)]
+                row[label] = {"weight_rmse": float(np.sqrt(np.mean(error ** 2))),
+                              "marker_residual_mm": float(residual.mean()),
+                              "marker_residual_over_noise": float(residual.mean() / noise),
+                              "outliers_found": int(solution.outliers.sum()),
+                              "outliers_thrown_found": int((solution.outliers & thrown).sum()),
+                              "frames_per_second": frames / seconds}
+            row["gaps_outliers_over_clean"] = row["gaps_outliers"]["weight_rmse"] / row["clean"]["weight_rmse"]
+            rows.append(row)
+    return {"frames": frames, "shapes": len(names), "markers": len(mv), "rigid_markers": int(head.rigid.sum()),
+            "noise_mm_per_axis": 0.2, "noise_mean_mm": noise, "outliers_thrown": int(thrown.sum()),
+            "dropped_fraction": dropped / count, "rows": rows}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=4000)
     parser.add_argument("--quick", action="store_true", help="1000 frames")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
+                        "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
     args = parser.parse_args()
     result = run(1000 if args.quick else args.frames)
+    result["accuracy"] = accuracy(600 if args.quick else 1800, args.ict_dir)
+    default = next((r for r in result["accuracy"].get("rows", []) if r["channels"] == "sixChannel"
+                    and r["method"] == "nnls"), None)
+    if default:      # the issue's keys, for the default solve (the talk's: six channels, NNLS clamped)
+        result.update(weight_rmse=default["clean"]["weight_rmse"],
+                      marker_residual_mm=default["clean"]["marker_residual_mm"],
+                      weight_rmse_gaps_outliers=default["gaps_outliers"]["weight_rmse"])
     if args.json:
         print(json.dumps(result, indent=2))
         return
@@ -101,6 +179,22 @@ def main() -> None:
     print(f"  nnls_frames {result['frames_per_second']:,.0f} frames/s; scipy's loop "
           f"{result['scipy_frames_per_second']:,.0f} frames/s; {result['speedup_vs_scipy']:.1f}x; objective gap "
           f"{result['max_rel_objective_gap']:.1e}; weight RMSE {result['weight_rmse_synthetic']:.4f}")
+    acc = result["accuracy"]
+    if "skipped" in acc:
+        print(f"accuracy: skipped ({acc['skipped']})")
+        return
+    print(f"accuracy: ICT-FaceKit rig, {acc['shapes']} shapes, {acc['markers']} markers ({acc['rigid_markers']} "
+          f"rigid), {acc['frames']} frames, noise {acc['noise_mm_per_axis']} mm per axis (mean "
+          f"{acc['noise_mean_mm']:.3f} mm); gaps {acc['dropped_fraction']:.1%} of the samples, "
+          f"{acc['outliers_thrown']} outliers of 5 mm")
+    print(f"  {'channels':<13} {'method':<20} {'weight RMSE':>11} {'residual mm':>11} {'/noise':>6} "
+          f"{'RMSE gaps+outl.':>15} {'ratio':>5} {'outliers found':>14} {'frames/s':>8}")
+    for row in acc["rows"]:
+        c, h = row["clean"], row["gaps_outliers"]
+        print(f"  {row['channels']:<13} {row['method']:<20} {c['weight_rmse']:>11.4f} "
+              f"{c['marker_residual_mm']:>11.3f} {c['marker_residual_over_noise']:>6.2f} {h['weight_rmse']:>15.4f} "
+              f"{row['gaps_outliers_over_clean']:>5.2f} {h['outliers_thrown_found']:>6}/{acc['outliers_thrown']:<7} "
+              f"{c['frames_per_second']:>8,.0f}")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
 __all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
-           "read_aligned", "region_instances", "corner_uv", "triangulate", "set_mesh"]
+           "read_aligned", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
 RIG = "/Actor/Rig"
 RIG_MESH = "/Actor/Rig/Head"
@@ -180,6 +180,23 @@ def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:
 def region_instances(prim: Usd.Prim) -> list[str]:
     """The names of the FaceRigRegionAPI instances applied to a prim."""
     return [name.split(":", 1)[1] for name in prim.GetAppliedSchemas() if name.startswith("FaceRigRegionAPI:")]
+
+
+def region_vertex_weights(stage: Usd.Stage, vertex_count: int) -> tuple[list[str], np.ndarray]:
+    """The rig's regions and their (V, R) vertex weights; FaceRigError when it has none or a region's weights
+    do not cover the rig's vertices."""
+    head = stage.GetPrimAtPath(RIG_MESH)
+    regions = region_instances(head) if head else []
+    if not regions:
+        raise FaceRigError(f"{RIG_MESH}: the rig has no regions (FaceRigRegionAPI); run `facerig regions` first")
+    columns = []
+    for region in regions:
+        weights = np.asarray(head.GetAttribute(f"faceRegion:{region}:vertexWeights").Get() or [], np.float64)
+        if len(weights) != vertex_count:
+            raise FaceRigError(f"{RIG_MESH}: region '{region}' has {len(weights)} vertexWeights for the rig's "
+                               f"{vertex_count} vertices")
+        columns.append(weights)
+    return regions, np.stack(columns, axis=1)
 
 
 def set_mesh(mesh: UsdGeom.Mesh, points: np.ndarray, faces: np.ndarray, uv=None, uv_index=None,

@@ -214,6 +214,32 @@ def _cmd_compress(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_solve(args: argparse.Namespace) -> int:
+    from facerig_usd.solve.stage_tool import SolveSettings, solve_actor
+
+    settings = SolveSettings(channels=args.channels, method=args.method, weight_max=args.weight_max,
+                             excluded=tuple(args.exclude or ()), max_gap=args.max_gap)
+    with _outside(args), _progress(args) as progress:
+        result = solve_actor(args.actor, settings, takes=args.takes, force=args.force, progress=progress)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for name, take in result["takes"].items():
+            if take.get("status") == "current":
+                print(f"{name}: current, not solved again")
+                continue
+            rate = "" if take["resampling"] == "none" else \
+                (f", {take['take_fps']:g} frames/s {take['resampling']} to the stage's {take['stage_fps']:g}")
+            print(f"{name}: {take['frames']} frames ({take['frame_range'][0]:g}-{take['frame_range'][1]:g}){rate}; "
+                  f"marker residual mean {take['residual_mean_mm']:.3f} mm, p95 {take['residual_p95_mm']:.3f} mm, "
+                  f"max {take['residual_max_mm']:.3f} mm; {take['filled_samples']} samples filled, "
+                  f"{take['outlier_samples']} outliers and {take['unsolved_samples']} unsolved left out"
+                  + (f"; no trajectory for {', '.join(take['missing_markers'])}" if take["missing_markers"] else ""))
+    for problem in result["problems"]:
+        print(f"facerig: error: {problem}", file=sys.stderr)
+    return 1 if result["problems"] else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerig",
@@ -398,6 +424,40 @@ def build_parser() -> argparse.ArgumentParser:
                                "benchmarks/RESULTS.md compares them")
     compress.add_argument("--json", action="store_true", help="print the statistics and the memory table as JSON")
     compress.set_defaults(run=_cmd_compress)
+
+    solve = sub.add_parser(
+        "solve", parents=[outside, quiet], help="drive the rig with the mocap takes: blendshape weights per region by NNLS",
+        description="The talk's Part 3: per frame the head's rigid motion found on the rigid markers and taken out "
+                    "(robustly), short gaps filled, every marker's offset from the rig's rest in 6 channels "
+                    "[+x,-x,+y,-y,+z,-z], and per region the non-negative weights of the shapes (defined by their "
+                    "joint offsets) that best make it, at most --weight-max. Writes layers/regional.usda (each "
+                    "blendshape split by the region weights) and layers/solve/<take>.usda per take: a UsdSkel "
+                    "SkelAnimation (head motion, joint trajectories, regional blendShapeWeights), the solver's "
+                    "settings and residuals, and per-region PCA texture weights when the actor is compressed. A "
+                    "take recorded at a multiple of the stage's rate is decimated, at a fraction of it "
+                    "interpolated. A take that cannot be solved is named and the others solved; the exit status "
+                    "is then 1. Takes whose inputs and settings did not change are skipped.")
+    solve.add_argument("actor", type=Path, help="actor folder")
+    solve.add_argument("--takes", nargs="+", metavar="TAKE", help="solve only these takes (default: all)")
+    from facerig_usd.solve.take import CHANNEL_MODES, METHODS
+
+    solve.add_argument("--channels", choices=CHANNEL_MODES, default=CHANNEL_MODES[0],
+                       help="joint offsets as 6 one-sided channels per joint, so opposing shapes cannot cancel "
+                            "(sixChannel, the talk's), or plain xyz (threeChannel); benchmarks/RESULTS.md compares them")
+    solve.add_argument("--method", choices=METHODS, default=METHODS[0],
+                       help="nnls: non-negative least squares clamped at --weight-max (the talk's); "
+                            "boundedLeastSquares: the bound inside the solve; leastSquares: unconstrained, then "
+                            "clamped (for comparison)")
+    solve.add_argument("--weight-max", type=_finite(float, 0.0, above=True), default=1.0,
+                       help="largest blendshape weight (default 1)")
+    solve.add_argument("--exclude", nargs="+", metavar="SHAPE",
+                       help="blendshapes left out of the solve (their weights stay 0)")
+    solve.add_argument("--max-gap", type=_finite(int, 0), default=10,
+                       help="fill gaps in a marker's trajectory up to this many take frames (default 10); longer "
+                            "ones leave the marker out of those frames")
+    solve.add_argument("--force", action="store_true", help="solve takes again even when nothing changed")
+    solve.add_argument("--json", action="store_true", help="print each take's result as JSON")
+    solve.set_defaults(run=_cmd_solve)
     return parser
 
 

@@ -65,8 +65,21 @@ def summarize(path: str | Path) -> dict:
                 "worstShapeError": max(prim.GetAttribute("shapeErrors").Get() or [0.0]),
             })
         if prim.IsA(UsdSkel.Animation):
-            summary["takes"].append({"path": str(prim.GetPath()), "kind": "blendShapeWeights",
-                                     "frames": _frame_range(UsdSkel.Animation(prim).GetBlendShapeWeightsAttr())})
+            entry = {"path": str(prim.GetPath()), "kind": "blendShapeWeights",
+                     "frames": _frame_range(UsdSkel.Animation(prim).GetBlendShapeWeightsAttr())}
+            settings = prim.GetParent().GetChild("Settings") if prim.GetParent() else None
+            if settings and settings.GetTypeName() == "FaceRigSolverSettings":
+                mm = (UsdGeom.GetStageMetersPerUnit(stage) or 0.001) * 1000.0
+                entry["solve"] = {
+                    "method": settings.GetAttribute("method").Get(),
+                    "channelMode": settings.GetAttribute("channelMode").Get(),
+                    "resampling": settings.GetAttribute("resampling").Get(),
+                    "takeFramesPerSecond": settings.GetAttribute("takeFramesPerSecond").Get(),
+                    **{f"residual{key}Mm": (settings.GetAttribute(f"residual{key}").Get() or 0.0) * mm
+                       for key in ("Mean", "P95", "Max")},
+                    "outlierSamples": settings.GetAttribute("outlierSamples").Get(),
+                    "filledSamples": settings.GetAttribute("filledSamples").Get()}
+            summary["takes"].append(entry)
         if prim.GetTypeName() == "FaceRigLocatorSet" and prim.HasAttribute("faceRig:take:framesPerSecond"):
             positions = prim.GetAttribute("positions")
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "mocap",
@@ -111,7 +124,9 @@ def _text(s: dict) -> str:
                      f"{', '.join(map(str, first['tiles']))} (" + ", ".join(
                          f"{Path(m['path']).name} {m['coverage']:.0%} seen" for m in s["mapSets"]) + ")")
     for mesh, names in s["blendShapes"].items():
-        lines.append(f"  blendshapes on {mesh}: {len(names)} ({', '.join(names)})")
+        whole = [n for n in names if "__" not in n]      # <shape>__<region>: the solve's regional split
+        regional = f", and {len(names) - len(whole)} regional (<shape>__<region>)" if len(whole) < len(names) else ""
+        lines.append(f"  blendshapes on {mesh}: {len(whole)} ({', '.join(whole)}){regional}")
     for mesh, names in s["regions"].items():
         lines.append(f"  regions on {mesh}: {len(names)} ({', '.join(names)})")
     for b in s["pcaBases"]:
@@ -130,5 +145,13 @@ def _text(s: dict) -> str:
         if t["kind"] == "mocap":
             frames = (f"{t['frameCount']} frames at {t['framesPerSecond']:g} frames/s (time codes "
                       f"{t['frames'][0]:g}-{t['frames'][1]:g}), {t['markers']} markers") if t["frames"] else frames
+        solve = t.get("solve")
+        if solve:
+            frames += (f"; {solve['method']} ({solve['channelMode']}), marker residual mean "
+                       f"{solve['residualMeanMm']:.3f} mm, p95 {solve['residualP95Mm']:.3f} mm, max "
+                       f"{solve['residualMaxMm']:.3f} mm, {solve['filledSamples']} samples filled, "
+                       f"{solve['outlierSamples']} outliers left out"
+                       + (f", {solve['takeFramesPerSecond']:g} frames/s {solve['resampling']}"
+                          if solve["resampling"] != "none" else ""))
         lines.append(f"  take {t['path']}: {t['kind']}, {frames}")
     return "\n".join(lines)

@@ -300,3 +300,30 @@ def test_align_maps_compress_validate_on_a_small_actor(small_session, tmp_path, 
         truth = resize(read_image(actor / "textures" / "maps" / scan / "diffuse_crop.exr", "crop"), 64)
         error = np.sqrt(((basis.shape_map(scan) - truth) ** 2).mean())
         assert error < 0.02, (scan, error)
+    # and the solve's texture weights: every frame's per-region PCA weights blend the shapes' as the solve's
+    # regional shape weights say (the neutral's where no shape acts)
+    assert main(["solve", str(actor), "-q"]) == 0
+    assert main(["validate", str(actor)]) == 0, capsys.readouterr().out
+    from pxr import Usd, UsdSkel
+
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    texture = stage.GetPrimAtPath("/Actor/Solve/take01/Diffuse")
+    assert texture.GetTypeName() == "FaceRigTextureWeights"
+    anim = UsdSkel.Animation(stage.GetPrimAtPath("/Actor/Solve/take01/Animation"))
+    prim = stage.GetPrimAtPath("/Actor/Compression/Diffuse")
+    regions = list(prim.GetAttribute("regionNames").Get())
+    count, channels = prim.GetAttribute("componentCount").Get(), prim.GetAttribute("sampleChannels").Get()
+    shapes = list(prim.GetAttribute("shapeNames").Get())
+    per_shape = np.asarray(prim.GetAttribute("shapeWeights").Get()).reshape(len(shapes), channels, len(regions), count)
+    solved_regions = list(stage.GetPrimAtPath("/Actor/Solve/take01/Settings").GetAttribute("regions").Get())
+    names = list(anim.GetBlendShapesAttr().Get())
+    for time in (0.0, 10.0):
+        weights = np.asarray(anim.GetBlendShapeWeightsAttr().Get(time))
+        expected = per_shape[shapes.index("neutral")].copy()
+        for name, w in zip(names, weights):
+            shape, region = name.split("__")
+            r = regions.index(region)
+            expected[:, r] += w * (per_shape[shapes.index(shape), :, r] - per_shape[shapes.index("neutral"), :, r])
+        assert len(solved_regions) == len(regions)
+        np.testing.assert_allclose(np.asarray(texture.GetAttribute("weights").Get(time)), expected.reshape(-1),
+                                   rtol=1e-4, atol=1e-5)

@@ -129,7 +129,9 @@ def test_take_truth_reproduces_the_markers(session):
     import ezc3d
 
     points = np.asarray(ezc3d.c3d(str(session / "mocap" / "take01.c3d"))["data"]["points"])[:3].transpose(2, 1, 0)
-    deltas = np.stack([head.shapes[str(n)][head.marker_vertices] for n in truth["shape_names"]])
+    # the takes play the scanned expressions, the actor's shapes
+    deltas = np.stack([head.expression_offsets(head.expressions[str(n)])[head.marker_vertices]
+                       for n in truth["shape_names"]])
     local = head.vertices[head.marker_vertices][None] + np.einsum("fs,smk->fmk", truth["weights"], deltas)
     motion = truth["head_to_capture"]
     expected = np.einsum("fij,fmj->fmi", motion[:, :3, :3], local) + motion[:, None, :3, 3]

@@ -139,3 +139,31 @@ def test_texture_weights_blend_as_the_shapes_do():
     np.testing.assert_allclose(out[1], per_shape["smile"])
     np.testing.assert_allclose(out[2], 0.25 * per_shape["neutral"] + 0.5 * per_shape["smile"]
                                + 0.25 * per_shape["jawOpen"])
+
+
+def test_texture_weights_per_region_follow_each_region_s_shape_weights():
+    from facerig_usd.solve.frames import texture_weights
+
+    rng = np.random.default_rng(4)
+    per_shape = {n: rng.standard_normal((3, 2, 5)) for n in ("neutral", "smile")}
+    blend = np.array([[[1.0], [0.0]], [[0.25], [0.75]]])           # (F, R, S): region 0 smiles in frame 0
+    out = texture_weights(per_shape, "neutral", blend, ["smile"])
+    np.testing.assert_allclose(out[0, :, 0], per_shape["smile"][:, 0])
+    np.testing.assert_allclose(out[0, :, 1], per_shape["neutral"][:, 1])
+    np.testing.assert_allclose(out[1, :, 1], 0.25 * per_shape["neutral"][:, 1] + 0.75 * per_shape["smile"][:, 1])
+
+
+def test_residual_spikes_are_found_and_lasting_errors_are_not():
+    from facerig_usd.solve.frames import spikes
+
+    rng = np.random.default_rng(5)
+    residual = np.abs(rng.normal(0, 0.2, (200, 6)))
+    residual[50, 1] += 5.0                  # a reflection for one frame
+    residual[120:121, 3] += 4.0
+    residual[60:100, 2] += 3.0              # a shape the rig can not make, for 40 frames
+    residual[10, 4] = np.nan
+    found = spikes(residual, floor=0.25)
+    assert found[50, 1] and found[120, 3]
+    assert not found[60:100, 2][5:-5].any()       # inside the lasting error: its neighbours are as large
+    assert not found[10, 4]
+    assert found.sum() <= 6                         # the two spikes and at most the lasting error's edges

@@ -169,8 +169,11 @@ def check_animation_weights(prim: Usd.Prim, time_range=None) -> list:
     return []
 
 
-def _solver_bounds(stage: Usd.Stage) -> tuple[float, float, Sdf.Path] | None:
-    for prim in stage.Traverse():
+def _solver_bounds(animation: Usd.Prim) -> tuple[float, float, Sdf.Path] | None:
+    """The bounds of the solve that wrote ``animation``: its sibling FaceRigSolverSettings (a solved take's
+    Settings), else the first on the stage."""
+    siblings = animation.GetParent().GetChildren() if animation.GetParent() else []
+    for prim in list(siblings) + list(animation.GetStage().Traverse()):
         if prim.GetTypeName() == "FaceRigSolverSettings":
             return (prim.GetAttribute("weightMin").Get(), prim.GetAttribute("weightMax").Get(), prim.GetPath())
     return None
@@ -178,7 +181,7 @@ def _solver_bounds(stage: Usd.Stage) -> tuple[float, float, Sdf.Path] | None:
 
 def check_weight_bounds(prim: Usd.Prim, time_range=None) -> list:
     """Solved blendshape weights stay within the bounds of the stage's FaceRigSolverSettings."""
-    bounds = _solver_bounds(prim.GetStage())
+    bounds = _solver_bounds(prim)
     if bounds is None:
         return []
     low, high, settings = bounds

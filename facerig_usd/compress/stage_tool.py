@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from facerig_usd.actor import RIG_MESH, neutral_scan_name, read_aligned, read_rig, region_instances, scan_prims
+from facerig_usd.actor import (RIG_MESH, neutral_scan_name, read_aligned, read_rig, region_vertex_weights,
+                              scan_prims)
 from facerig_usd.compress.basis import ChannelBasis, bc7_round_trip, fit_channel
 from facerig_usd.compress.bc7 import write_dds
 from facerig_usd.compress.budget import actor_memory_table
@@ -90,18 +91,7 @@ def compress_actor(actor_dir: Path | str, settings: CompressSettings | None = No
     if len(tiles) > 1:
         raise FaceRigError(f"{RIG_MESH}: the rig's UVs span UDIM tiles {', '.join(map(str, tiles))}; the "
                            "compression zooms into one tile's square and does not yet pack a layout of several")
-    head = stage.GetPrimAtPath(RIG_MESH)
-    regions = region_instances(head)
-    if not regions:
-        raise FaceRigError(f"{RIG_MESH}: the rig has no regions (FaceRigRegionAPI); run `facerig regions` first")
-    columns = []
-    for region in regions:
-        weights = np.asarray(head.GetAttribute(f"faceRegion:{region}:vertexWeights").Get() or [], np.float64)
-        if len(weights) != len(rig.points):
-            raise FaceRigError(f"{RIG_MESH}: region '{region}' has {len(weights)} vertexWeights for the rig's "
-                               f"{len(rig.points)} vertices")
-        columns.append(weights)
-    vertex_weights = np.stack(columns, axis=1)
+    regions, vertex_weights = region_vertex_weights(stage, len(rig.points))
     map_sets = _map_sets(stage)
     shapes = _shapes(stage, map_sets)
     first = map_sets[shapes[0]]

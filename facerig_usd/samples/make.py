@@ -150,17 +150,24 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
                              "expression": name, "facs": head.facs.get(name, []), "neutral": name == "neutral"})
         del scan, albedo
 
-    shape_names = sorted(head.shapes)
+    # takes are played on the scanned expressions, the shapes the actor's rig will have, so that the solve's
+    # weights have a truth to meet; the source shapes' weights they make are kept too
+    take_shapes = expression_names[1:]
+    take_offsets = [head.expression_offsets(head.expressions[name]) for name in take_shapes]
+    source_names = sorted(head.shapes)
+    source_of = np.array([[head.expressions[e].get(n, 0.0) for n in source_names] for e in take_shapes])
     take_entries = []
     for take in range(takes):
         say(f"take {take + 1}/{takes}")
         take_rng = np.random.default_rng([seed, 1000 + take])
-        weights = weight_curves(shape_names, frames, take_rng)
-        positions, head_motion = marker_trajectories(head, shape_names, weights, take_rng)
+        weights = weight_curves(take_shapes, frames, take_rng)
+        positions, head_motion = marker_trajectories(head, take_offsets, weights, take_rng)
         write_c3d(out / "mocap" / f"take{take + 1:02d}.c3d", head.marker_names, positions, fps)
-        np.savez_compressed(out / "truth" / "takes" / f"take{take + 1:02d}.npz", shape_names=np.asarray(shape_names),
-                            weights=weights, head_to_capture=head_motion,
-                            marker_names=np.asarray(head.marker_names))
+        np.savez_compressed(out / "truth" / "takes" / f"take{take + 1:02d}.npz",
+                            shape_names=np.asarray(take_shapes, dtype=str), weights=weights,
+                            source_shape_names=np.asarray(source_names, dtype=str),
+                            source_weights=weights @ source_of.reshape(len(take_shapes), len(source_names)),
+                            head_to_capture=head_motion, marker_names=np.asarray(head.marker_names))
         take_entries.append({"name": f"take{take + 1:02d}", "c3d": f"mocap/take{take + 1:02d}.c3d", "fps": fps})
 
     manifest = {

@@ -32,13 +32,15 @@ def weight_curves(shapes: list[str], frames: int, rng: np.random.Generator) -> n
     return np.clip(weights, 0, 1)
 
 
-def marker_trajectories(head: SourceHead, shapes: list[str], weights: np.ndarray, rng: np.random.Generator,
+def marker_trajectories(head: SourceHead, offsets: list[np.ndarray], weights: np.ndarray, rng: np.random.Generator,
                         noise_mm: float = 0.2, gap_count: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """(frames, markers, 3) positions in mm (blendshape deformation, rigid head motion, noise, NaN gaps) and
-    the (frames, 4, 4) head motion, rig space to capture space, column-vector convention."""
+    """(frames, markers, 3) positions in mm (the weighted sum of ``offsets``, one (V, 3) array per column of
+    ``weights``, rigid head motion, noise, NaN gaps) and the (frames, 4, 4) head motion, rig space to capture
+    space, column-vector convention."""
     frames = len(weights)
     sites = head.vertices[head.marker_vertices]
-    deltas = np.stack([head.shapes[name][head.marker_vertices] for name in shapes])   # (S, M, 3)
+    deltas = np.stack([shape[head.marker_vertices] for shape in offsets]) if len(offsets) else \
+        np.zeros((0, len(sites), 3))   # (S, M, 3)
     local = sites[None] + np.einsum("fs,smk->fmk", weights, deltas)
     t = np.arange(frames) / 30.0
     yaw = np.radians(6.0) * np.sin(2 * np.pi * 0.15 * t + rng.uniform(0, 6))

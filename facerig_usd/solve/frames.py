@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-__all__ = ["fill_gaps", "texture_weights"]
+__all__ = ["fill_gaps", "spikes", "texture_weights"]
 
 
 def fill_gaps(positions: np.ndarray, max_gap: int = 10) -> tuple[np.ndarray, np.ndarray]:
@@ -40,15 +40,38 @@ def fill_gaps(positions: np.ndarray, max_gap: int = 10) -> tuple[np.ndarray, np.
     return out, filled
 
 
+def spikes(residual: np.ndarray, *, window: int = 5, scale: float = 6.0, floor: float = 0.0) -> np.ndarray:
+    """(F, M) the samples whose residual (F, M) (the distance of a marker to where the solved rig puts it) jumps
+    above its neighbours' in time: more than the median of the ``window`` frames around it by ``scale`` robust
+    standard deviations of that marker's jumps (1.4826 times their median) and by ``floor``. A reflection or a
+    swapped label lasts a frame or two; a shape the rig cannot make, or one marker that sits off its site, lasts
+    as long as the expression, and raises the median with it. NaN residuals are never spikes."""
+    residual = np.asarray(residual, np.float64)
+    half = window // 2
+    padded = np.pad(residual, ((half, half), (0, 0)), constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, window, axis=0)      # (F, M, window)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)      # a marker whose window is all gap
+        jump = residual - np.nanmedian(windows, axis=-1)
+        spread = 1.4826 * np.nanmedian(np.abs(jump), axis=0)                        # (M,)
+    return np.isfinite(jump) & (jump > np.maximum(scale * np.nan_to_num(spread), floor))
+
+
 def texture_weights(shape_weights: dict[str, np.ndarray], neutral: str, blend: np.ndarray,
                     names: list[str]) -> np.ndarray:
-    """(F, ...) a take's PCA texture weights: the neutral's regional weights plus, for every blendshape, its
+    """(F, C, R, K) a take's PCA texture weights: the neutral's regional weights plus, for every blendshape, its
     frame weight times its own minus the neutral's (the maps blend as the shapes do). ``shape_weights`` from
-    FaceRigPCABasis.shapeWeights per shape (each (C, R, K)), ``blend`` (F, S) the solved weights of
-    ``names``; a shape without maps adds nothing."""
+    FaceRigPCABasis.shapeWeights per shape (each (C, R, K)); ``blend`` the solved weights of ``names``, (F, S)
+    for the whole face or (F, R, S) per region (region r's texture weights follow region r's shape weights);
+    a shape without maps adds nothing."""
     base = np.asarray(shape_weights[neutral], np.float64)
+    blend = np.asarray(blend, np.float64)
+    if blend.ndim == 2:
+        blend = np.broadcast_to(blend[:, None, :], (len(blend), base.shape[1], blend.shape[1]))
     out = np.broadcast_to(base, (len(blend),) + base.shape).copy()
     for s, name in enumerate(names):
         if name in shape_weights and name != neutral:
-            out += np.asarray(blend[:, s], np.float64)[:, None, None, None] * (shape_weights[name] - base)
+            out += np.einsum("fr,crk->fcrk", blend[:, :, s], shape_weights[name] - base)
     return out

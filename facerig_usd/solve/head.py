@@ -20,9 +20,10 @@ MIN_RIGID_MARKERS = 3
 def _weighted_procrustes(rest: np.ndarray, frames: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(F, 4, 4) column-vector rigid transforms minimising sum_m w_fm |T_f rest_m - frames_fm|^2."""
     w = weights / np.maximum(weights.sum(1, keepdims=True), 1e-300)            # (F, M)
-    mu_s = w @ rest                                                             # (F, 3)
+    rest = np.broadcast_to(rest, frames.shape)                                  # (F, M, 3)
+    mu_s = np.einsum("fm,fmc->fc", w, rest)
     mu_t = np.einsum("fm,fmc->fc", w, frames)
-    s = rest[None] - mu_s[:, None]
+    s = rest - mu_s[:, None]
     t = frames - mu_t[:, None]
     covariance = np.einsum("fm,fmi,fmj->fij", w, t, s)
     u, _, vt = np.linalg.svd(covariance)
@@ -39,12 +40,13 @@ def _weighted_procrustes(rest: np.ndarray, frames: np.ndarray, weights: np.ndarr
 def head_motion(rest: np.ndarray, frames: np.ndarray, confidence: np.ndarray | None = None, *,
                 iterations: int = 8, tukey: float = 4.685, floor_mm: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """(F, 4, 4) the head's transform per frame (rig rest -> frame) and (F, M) each marker's final weight.
-    ``rest`` (M, 3) the rigid markers on the rig, ``frames`` (F, M, 3) in the take (NaN in a gap),
+    ``rest`` (M, 3) the rigid markers on the rig (or (F, M, 3): where the rig puts them in each frame),
+    ``frames`` (F, M, 3) in the take (NaN in a gap),
     ``confidence`` (F, M) in [0, 1] (default: 1 where finite). Residuals are scaled by the frame's median
     absolute residual / 0.6745, at least ``floor_mm`` (the markers' noise: a perfect fit is no reason to
     distrust them all). A frame with fewer than :data:`MIN_RIGID_MARKERS` confident markers gets NaN."""
     frames = np.asarray(frames, np.float64)
-    rest = np.asarray(rest, np.float64)
+    rest = np.broadcast_to(np.asarray(rest, np.float64), frames.shape)
     seen = np.isfinite(frames).all(-1)
     base = seen.astype(np.float64) if confidence is None else np.where(seen, np.asarray(confidence, np.float64), 0)
     points = np.where(seen[..., None], frames, 0.0)
@@ -53,17 +55,17 @@ def head_motion(rest: np.ndarray, frames: np.ndarray, confidence: np.ndarray | N
     transforms = np.full((len(frames), 4, 4), np.nan)
     if not enough.any():
         return transforms, weights * 0
-    pts, w0 = points[enough], base[enough]
+    pts, w0, rest = points[enough], base[enough], rest[enough]
     w = w0.copy()
     current = _weighted_procrustes(rest, pts, w)
     for _ in range(3):   # a trimmed start, as align's rigid fit: the half with the smallest residuals
-        moved = np.einsum("fij,mj->fmi", current[:, :3, :3], rest) + current[:, None, :3, 3]
+        moved = np.einsum("fij,fmj->fmi", current[:, :3, :3], rest) + current[:, None, :3, 3]
         residual = np.where(w0 > 0, np.linalg.norm(moved - pts, axis=-1), np.nan)
         keep = residual <= np.maximum(np.nanmedian(residual, axis=1, keepdims=True), 0.0)
         keep |= (np.nan_to_num(residual, nan=np.inf).argsort(1).argsort(1) < MIN_RIGID_MARKERS)
         current = _weighted_procrustes(rest, pts, w0 * keep)
     for _ in range(iterations):
-        moved = np.einsum("fij,mj->fmi", current[:, :3, :3], rest) + current[:, None, :3, 3]
+        moved = np.einsum("fij,fmj->fmi", current[:, :3, :3], rest) + current[:, None, :3, 3]
         residual = np.linalg.norm(moved - pts, axis=-1)
         masked = np.where(w0 > 0, residual, np.nan)
         scale = np.maximum(np.nanmedian(masked, axis=1) / 0.6745, floor_mm)[:, None]

@@ -1,0 +1,440 @@
+"""``facerig solve ACTOR``: the adapter between the actor stage and the mocap solve of :mod:`.take`.
+
+It reads the rig's marker and joint sites, its regions, the aligned shapes' joint offsets
+(FaceRigShapeJointsAPI) and every mocap take ingest stored (``/Actor/Mocap/<take>``, a time-sampled
+FaceRigLocatorSet, confidence 0 in gaps), and writes:
+
+- ``layers/regional.usda``: every blendshape split by the rig's region weights into ``<shape>__<region>``
+  (offsets times the region's vertex weight), bound to the rig mesh beside the whole shapes, so that the
+  per-region weights of the talk ("do this for each region separately") are what UsdSkel evaluates; the
+  regions sum to one, so equal weights in every region give the whole shape back;
+- ``layers/solve/<take>.usda`` per take (composed by ``layers/solve.usda``): ``/Actor/Solve/<take>/Animation``
+  (a SkelAnimation of the rig's skeleton: the head joint carries the head's rigid motion, every marker joint
+  its trajectory in the head's frame, every joint site where the solved shapes put it; the regional
+  ``blendShapeWeights``), ``Settings`` (FaceRigSolverSettings: what was used and the residuals) and, when the
+  actor is compressed, ``Diffuse``/``Normal``/``AO`` (FaceRigTextureWeights: every frame's per-region PCA
+  weights). The skeleton's variant set ``take`` picks the take it plays.
+
+A take that cannot be solved is named with its frame or marker and the others still solved (exit 1); nothing
+of it is written.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+
+from facerig_usd.actor import (MOCAP, RIG_MESH, SKELETON, neutral_scan_name, read_rig, region_vertex_weights,
+                               scan_prims)
+from facerig_usd.align.shapes import SHAPE_OFFSET_EPSILON
+from facerig_usd.errors import FaceRigError
+from facerig_usd.progress import Progress, quiet
+from facerig_usd.solve.frames import texture_weights
+from facerig_usd.solve.take import CHANNEL_MODES, METHODS, SolveRig, TakeSolution, UnsolvableTake, evaluate_sites, \
+    solve_take
+from facerig_usd.stage import actor_lock, is_current, open_actor, write_layer
+
+__all__ = ["SolveSettings", "solve_actor", "read_takes", "SOLVE", "REGIONAL_SEPARATOR"]
+
+SOLVE = "/Actor/Solve"
+COMPRESSION = "/Actor/Compression"
+REGIONAL_SEPARATOR = "__"
+"""A regional blendshape is named ``<shape>__<region>``."""
+
+
+@dataclass(frozen=True)
+class SolveSettings:
+    """The solve's parameters (recorded in each take's layer, so that an unchanged take is skipped)."""
+
+    channels: str = "sixChannel"
+    method: str = "nnls"
+    weight_max: float = 1.0
+    excluded: tuple[str, ...] = ()
+    max_gap: int = 10
+
+    def __post_init__(self) -> None:
+        if self.channels not in CHANNEL_MODES:
+            raise FaceRigError(f"channel mode must be one of {', '.join(CHANNEL_MODES)}, not '{self.channels}'")
+        if self.method not in METHODS:
+            raise FaceRigError(f"method must be one of {', '.join(METHODS)}, not '{self.method}'")
+
+
+@dataclass
+class _Take:
+    name: str
+    path: Sdf.Path
+    fps: float
+    times: np.ndarray                 # (F,) stage time codes of the take's frames
+    positions: np.ndarray             # (F, M, 3) per rig site, NaN where unseen
+    missing: list[str] = field(default_factory=list)
+    unknown: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Rig:
+    joints: list[str]
+    joint_rest: np.ndarray            # (J, 3), J = 1 + sites + joint sites (the skeleton's order)
+    joint_offsets: np.ndarray         # (S, J, 3)
+    joint_region_weights: np.ndarray  # (J, R)
+    sites: SolveRig
+    shapes: list[str]
+    targets: list[Sdf.Path]
+    regions: list[str]
+    vertex_weights: np.ndarray        # (V, R)
+    neutral: str | None
+
+
+def _read_rig(stage: Usd.Stage) -> _Rig:
+    rig = read_rig(stage)
+    head = stage.GetPrimAtPath(RIG_MESH)
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
+    if not skeleton:
+        raise FaceRigError(f"{SKELETON}: no skeleton (run `facerig align`: it writes the joint rig)")
+    joints = list(skeleton.GetJointsAttr().Get() or [])
+    expected = ["head"] + [f"head/{n}" for n in rig.site_names + rig.joint_names]
+    if joints != expected:
+        raise FaceRigError(f"{SKELETON}: its joints are not the rig's marker and joint sites (the rig changed "
+                           "since it was aligned; run `facerig align` again)")
+    rest = np.array([np.asarray(m.ExtractTranslation()) for m in skeleton.GetRestTransformsAttr().Get()])
+    binding = UsdSkel.BindingAPI(head)
+    names = list(binding.GetBlendShapesAttr().Get() or [])
+    targets = list(binding.GetBlendShapeTargetsRel().GetTargets())
+    shapes, paths, offsets = [], [], []
+    for name, target in zip(names, targets):
+        prim = stage.GetPrimAtPath(target)
+        if prim and prim.HasAttribute("faceRig:regional:shape"):
+            continue
+        if not prim or not prim.HasAPI("FaceRigShapeJointsAPI"):
+            raise FaceRigError(f"{target}: blendshape '{name}' has no joint offsets (FaceRigShapeJointsAPI); "
+                               "the solve defines shapes by joints (run `facerig align` again)")
+        values = np.asarray(prim.GetAttribute("faceRig:shape:jointOffsets").Get() or [], np.float64)
+        if values.shape != (len(joints), 3) or not np.isfinite(values).all():
+            raise FaceRigError(f"{target}: blendshape '{name}' has {len(values)} joint offsets for the skeleton's "
+                               f"{len(joints)} joints" if values.shape[:1] != (len(joints),) else
+                               f"{target}: blendshape '{name}' has a joint offset that is not finite")
+        shapes.append(name)
+        paths.append(target)
+        offsets.append(values)
+    if not shapes:
+        raise FaceRigError(f"{RIG_MESH}: the rig has no blendshapes to solve for (run `facerig align`)")
+    regions, vertex_weights = region_vertex_weights(stage, len(rig.points))
+    joint_vertices = np.concatenate([[rig.sites[0] if len(rig.sites) else 0], rig.sites, rig.joint_vertices])
+    joint_region = vertex_weights[joint_vertices]
+    joint_region[0] = 0.0                  # the head joint is the root: no shape moves it
+    offsets = np.stack(offsets)
+    site_joints = np.arange(1, 1 + len(rig.sites))
+    sites = SolveRig(rig.site_names, rest[site_joints], rig.rigid, shapes, offsets[:, site_joints], regions,
+                     joint_region[site_joints])
+    return _Rig(joints, rest, offsets, joint_region, sites, shapes, paths, regions, vertex_weights,
+                neutral_scan_name(scan_prims(stage)))
+
+
+def read_takes(stage: Usd.Stage, site_names: list[str]) -> tuple[list[_Take], list[str]]:
+    """Every mocap take as positions per rig site; and the problems of takes that cannot be read (each named
+    with its marker and frame)."""
+    mocap = stage.GetPrimAtPath(MOCAP)
+    takes, problems = [], []
+    index = {name: i for i, name in enumerate(site_names)}
+    for prim in mocap.GetChildren() if mocap else []:
+        if prim.GetTypeName() != "FaceRigLocatorSet":
+            continue
+        try:
+            takes.append(_read_take(prim, index))
+        except UnsolvableTake as exc:
+            problems.append(f"take '{prim.GetName()}' ({prim.GetPath()}): {exc}")
+    return takes, problems
+
+
+def _read_take(prim: Usd.Prim, index: dict[str, int]) -> _Take:
+    names = list(prim.GetAttribute("names").Get() or [])
+    positions_attr, confidence_attr = prim.GetAttribute("positions"), prim.GetAttribute("confidence")
+    times = np.asarray(positions_attr.GetTimeSamples(), np.float64)
+    if not len(times):
+        raise UnsolvableTake("no time-sampled positions: it is not a take")
+    shared = [n for n in names if n in index]
+    if not shared:
+        raise UnsolvableTake(f"none of its {len(names)} markers ({', '.join(names[:5])}"
+                             f"{', ...' if len(names) > 5 else ''}) is one of the rig's marker sites")
+    columns = np.array([index.get(n, -1) for n in names])
+    out = np.full((len(times), len(index), 3), np.nan)
+    stage_fps = prim.GetStage().GetTimeCodesPerSecond()
+    fps_attr = prim.GetAttribute("faceRig:take:framesPerSecond")
+    fps = float(fps_attr.Get()) if fps_attr and fps_attr.HasAuthoredValue() else stage_fps
+    for f, t in enumerate(times):
+        points = np.asarray(positions_attr.Get(t), np.float64)
+        confidence = confidence_attr.Get(t) if confidence_attr.HasAuthoredValue() else None
+        confidence = np.ones(len(points)) if confidence is None else np.asarray(confidence, np.float64)
+        if points.shape != (len(names), 3) or len(confidence) != len(names):
+            raise UnsolvableTake(f"frame {_frame_label(t)}: {len(points)} positions and {len(confidence)} "
+                                 f"confidences for its {len(names)} markers")
+        seen = confidence > 0
+        bad = np.flatnonzero(seen & ~np.isfinite(points).all(1))
+        if len(bad):
+            raise UnsolvableTake(f"frame {_frame_label(t)}: marker '{names[bad[0]]}' is not finite "
+                                 f"({points[bad[0]].tolist()}) but has confidence {confidence[bad[0]]:g}")
+        keep = seen & (columns >= 0)
+        out[f, columns[keep]] = points[keep]
+    missing = [n for n in index if n not in set(names)]
+    unknown = [n for n in names if n not in index]
+    return _Take(prim.GetName(), prim.GetPath(), fps, times, out, missing, unknown)
+
+
+def _frame_label(time_code: float) -> str:
+    return f"{time_code:g}"
+
+
+def _resampling(take: _Take, stage_fps: float) -> tuple[str, int]:
+    """How the take's frames become the stage's: ("none" | "decimated" | "interpolated", factor)."""
+    ratio = take.fps / stage_fps
+    if abs(ratio - 1) < 1e-9:
+        return "none", 1
+    if ratio > 1 and abs(ratio - round(ratio)) < 1e-6:
+        return "decimated", int(round(ratio))
+    if ratio < 1 and abs(1 / ratio - round(1 / ratio)) < 1e-6:
+        return "interpolated", int(round(1 / ratio))
+    raise UnsolvableTake(f"recorded at {take.fps:g} frames/s, which does not divide the stage's {stage_fps:g} "
+                         "time codes per second nor they it; resample the take to a rate that does (for example "
+                         f"{stage_fps:g} or {2 * stage_fps:g} frames/s) before ingest")
+
+
+def _slerp_interpolate(times: np.ndarray, transforms: np.ndarray, out_times: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation, Slerp
+
+    rotations = Slerp(times, Rotation.from_matrix(transforms[:, :3, :3]))(out_times).as_matrix()
+    out = np.tile(np.eye(4), (len(out_times), 1, 1))
+    out[:, :3, :3] = rotations
+    for c in range(3):
+        out[:, c, 3] = np.interp(out_times, times, transforms[:, c, 3])
+    return out
+
+
+def _linear(times: np.ndarray, values: np.ndarray, out_times: np.ndarray) -> np.ndarray:
+    flat = values.reshape(len(times), -1)
+    position = np.interp(out_times, times, np.arange(len(times), dtype=np.float64))
+    low = np.floor(position).astype(int)
+    high = np.minimum(low + 1, len(times) - 1)
+    frac = (position - low)[:, None]
+    return ((1 - frac) * flat[low] + frac * flat[high]).reshape((len(out_times),) + values.shape[1:])
+
+
+def _regional_names(shapes: list[str], regions: list[str]) -> list[str]:
+    return [f"{shape}{REGIONAL_SEPARATOR}{region}" for region in regions for shape in shapes]
+
+
+def _write_regional(actor_dir: Path, stage: Usd.Stage, rig: _Rig) -> list[str]:
+    """``layers/regional.usda``: every blendshape split by the region weights, bound beside the whole ones."""
+    names = _regional_names(rig.shapes, rig.regions)
+    clash = sorted(set(names) & set(rig.shapes))
+    if clash:
+        raise FaceRigError(f"{RIG_MESH}: blendshape '{clash[0]}' has the name of a regional shape "
+                           f"(<shape>{REGIONAL_SEPARATOR}<region>); rename the scan")
+    parameters = {"epsilon": SHAPE_OFFSET_EPSILON}
+    if is_current(actor_dir, "regional", parameters=parameters):
+        return names
+    with write_layer(actor_dir, "regional", parameters=parameters) as out:
+        head = out.OverridePrim(RIG_MESH)
+        targets = []
+        for shape, source in zip(rig.shapes, rig.targets):
+            blend = UsdSkel.BlendShape(stage.GetPrimAtPath(source))
+            offsets = np.asarray(blend.GetOffsetsAttr().Get(), np.float64)
+            normals = np.asarray(blend.GetNormalOffsetsAttr().Get() or np.zeros_like(offsets), np.float64)
+            indices = np.asarray(blend.GetPointIndicesAttr().Get(), np.int64)
+            for r, region in enumerate(rig.regions):
+                weight = rig.vertex_weights[indices, r][:, None]
+                part = offsets * weight
+                keep = np.linalg.norm(part, axis=1) > SHAPE_OFFSET_EPSILON
+                regional = UsdSkel.BlendShape.Define(out, f"{RIG_MESH}/{shape}{REGIONAL_SEPARATOR}{region}")
+                regional.GetOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(part[keep].astype(np.float32)))
+                regional.GetPointIndicesAttr().Set(Vt.IntArray.FromNumpy(indices[keep].astype(np.int32)))
+                regional.GetNormalOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(
+                    (normals[keep] * weight[keep]).astype(np.float32)))
+                prim = regional.GetPrim()
+                prim.CreateAttribute("faceRig:regional:shape", Sdf.ValueTypeNames.Token, True,
+                                     Sdf.VariabilityUniform).Set(shape)
+                prim.CreateAttribute("faceRig:regional:region", Sdf.ValueTypeNames.Token, True,
+                                     Sdf.VariabilityUniform).Set(region)
+                targets.append((f"{shape}{REGIONAL_SEPARATOR}{region}", regional.GetPath()))
+        order = {name: i for i, name in enumerate(names)}
+        targets.sort(key=lambda item: order[item[0]])
+        binding = UsdSkel.BindingAPI.Apply(head)
+        binding.CreateBlendShapesAttr().Set(list(rig.shapes) + [n for n, _ in targets])
+        binding.CreateBlendShapeTargetsRel().SetTargets(list(rig.targets) + [p for _, p in targets])
+    return names
+
+
+def _texture_bases(stage: Usd.Stage, rig: _Rig) -> dict[str, dict]:
+    """Every PCA basis of the compression with each shape's (C, R, K) weights, regions in the rig's order."""
+    out = {}
+    group = stage.GetPrimAtPath(COMPRESSION)
+    for prim in group.GetChildren() if group else []:
+        if prim.GetTypeName() != "FaceRigPCABasis":
+            continue
+        names = list(prim.GetAttribute("shapeNames").Get() or [])
+        regions = list(prim.GetAttribute("regionNames").Get() or [])
+        channels = int(prim.GetAttribute("sampleChannels").Get() or 1)
+        count = int(prim.GetAttribute("componentCount").Get() or 0)
+        values = np.asarray(prim.GetAttribute("shapeWeights").Get() or [], np.float64)
+        if rig.neutral not in names or sorted(regions) != sorted(rig.regions) or \
+                len(values) != len(names) * channels * len(regions) * count:
+            raise FaceRigError(f"{prim.GetPath()}: its shapes or regions are not the rig's (compressed before the "
+                               "rig changed; run `facerig compress` again)")
+        per_shape = values.reshape(len(names), channels, len(regions), count)
+        order = [regions.index(r) for r in rig.regions]
+        out[prim.GetName()] = {"path": prim.GetPath(), "regions": regions,
+                               "weights": {n: per_shape[i][:, order] for i, n in enumerate(names)}}
+    return out
+
+
+def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *, takes: list[str] | None = None,
+                force: bool = False, progress: Progress | None = None) -> dict:
+    """Solve the actor's mocap takes; returns each take's result and the problems (takes not solved)."""
+    actor_dir = Path(actor_dir).resolve()
+    settings = settings or SolveSettings()
+    progress = progress or quiet()
+    with actor_lock(actor_dir):
+        stage = open_actor(actor_dir, load_payloads=False)
+        rig = _read_rig(stage)
+        unknown = sorted(set(settings.excluded) - set(rig.shapes))
+        if unknown:
+            raise FaceRigError(f"{RIG_MESH}: --exclude names '{unknown[0]}', which is none of the rig's "
+                               f"blendshapes ({', '.join(rig.shapes)})")
+        all_takes, problems = read_takes(stage, rig.sites.site_names)
+        known = {t.name for t in all_takes} | {p.split("'")[1] for p in problems}
+        if takes:
+            missing = [t for t in takes if t not in known]
+            if missing:
+                raise FaceRigError(f"{MOCAP}: no take '{missing[0]}' (the actor's takes: "
+                                   f"{', '.join(sorted(known)) or 'none'})")
+            all_takes = [t for t in all_takes if t.name in takes]
+            problems = [p for p in problems if p.split("'")[1] in takes]
+        if not all_takes and not problems:
+            raise FaceRigError(f"{MOCAP}: the actor has no mocap takes to solve (the session's takes[])")
+        regional = _write_regional(actor_dir, stage, rig)
+        stage = open_actor(actor_dir, load_payloads=False)
+        bases = _texture_bases(stage, rig)
+        results = {}
+        for take in all_takes:
+            parameters = {**asdict(settings), "take": take.name}
+            if not force and is_current(actor_dir, "solve", parameters=parameters, part=take.name):
+                results[take.name] = {"status": "current"}
+                progress.note(f"{take.name}: current (its inputs and settings did not change); --force to solve "
+                              "it again")
+                continue
+            progress.item(take.name, 3, f"solve {len(take.times)} frames")
+            started = time.perf_counter()
+            try:
+                mode, factor = _resampling(take, stage.GetTimeCodesPerSecond())
+                excluded = np.array([s in settings.excluded for s in rig.shapes])
+                solution = solve_take(rig.sites, take.positions, channels=settings.channels,
+                                      method=settings.method, weight_max=settings.weight_max, excluded=excluded,
+                                      max_gap=settings.max_gap)
+            except UnsolvableTake as exc:
+                problems.append(f"take '{take.name}' ({take.path}): {exc}")
+                progress.finish(take.name, "not solved")
+                continue
+            progress.step(take.name, "write the animation")
+            summary = _write_take(actor_dir, stage, rig, take, solution, settings, parameters, regional, bases,
+                                  mode, factor)
+            summary["seconds"] = time.perf_counter() - started
+            results[take.name] = summary
+            progress.finish(take.name, f"{summary['frames']} frames, residual mean {summary['residual_mean_mm']:.3f}"
+                                       f" mm, p95 {summary['residual_p95_mm']:.3f} mm")
+    return {"actor": str(actor_dir), "takes": results, "problems": problems}
+
+
+def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solution: TakeSolution,
+                settings: SolveSettings, parameters: dict, regional: list[str], bases: dict, mode: str,
+                factor: int) -> dict:
+    mm = (UsdGeom.GetStageMetersPerUnit(stage) or 0.001) * 1000.0
+    residual = solution.residual
+    seen_residual = residual[np.isfinite(residual)]
+    joint_all = SolveRig(rig.joints, rig.joint_rest, np.zeros(len(rig.joints), bool), rig.shapes,
+                         rig.joint_offsets, rig.regions, rig.joint_region_weights)
+    joints = evaluate_sites(joint_all, solution.weights)                       # (F, J, 3) in the head's frame
+    sites = slice(1, 1 + len(rig.sites.site_names))
+    measured = np.isfinite(solution.local).all(-1)
+    joints[:, sites] = np.where(measured[..., None], solution.local, joints[:, sites])
+    joints[:, 0] = 0.0
+    head, weights, times = solution.head, solution.weights, take.times
+    if mode == "decimated":
+        keep = np.flatnonzero(np.abs(times - np.round(times)) < 1e-6)
+        head, weights, joints, times = head[keep], weights[keep], joints[keep], np.round(times[keep])
+    elif mode == "interpolated":
+        out_times = np.arange(np.ceil(times[0]), np.floor(times[-1]) + 1)
+        head = _slerp_interpolate(times, head, out_times)
+        weights = _linear(times, weights, out_times)
+        joints = _linear(times, joints, out_times)
+        times = out_times
+    path = f"{SOLVE}/{take.name}"
+    summary = {
+        "frames": int(len(times)), "take_frames": int(len(take.times)), "take_fps": take.fps,
+        "stage_fps": stage.GetTimeCodesPerSecond(), "resampling": mode, "factor": factor,
+        "frame_range": [float(times[0]), float(times[-1])],
+        "residual_mean_mm": float(seen_residual.mean() * mm) if len(seen_residual) else float("nan"),
+        "residual_p95_mm": float(np.percentile(seen_residual, 95) * mm) if len(seen_residual) else float("nan"),
+        "residual_max_mm": float(seen_residual.max() * mm) if len(seen_residual) else float("nan"),
+        "filled_samples": int(solution.filled.sum()), "unsolved_samples": int((~measured & ~solution.outliers).sum()),
+        "outlier_samples": int(solution.outliers.sum()),
+        "missing_markers": take.missing, "unknown_markers": take.unknown,
+        "nonzero_weights": float((weights > 0).mean()), "animation": f"{path}/Animation",
+        "texture_weights": sorted(bases),
+    }
+    with write_layer(actor_dir, "solve", parameters=parameters, part=take.name) as out:
+        UsdGeom.Scope.Define(out, SOLVE)
+        UsdGeom.Scope.Define(out, path)
+        animation = UsdSkel.Animation.Define(out, f"{path}/Animation")
+        animation.GetJointsAttr().Set(rig.joints)
+        animation.GetBlendShapesAttr().Set(regional)
+        animation.GetScalesAttr().Set(Vt.Vec3hArray(len(rig.joints), Gf.Vec3h(1, 1, 1)))
+        translations, rotations = animation.GetTranslationsAttr(), animation.GetRotationsAttr()
+        blend = animation.GetBlendShapeWeightsAttr()
+        identity = np.tile([1.0, 0.0, 0.0, 0.0], (len(rig.joints), 1))
+        from scipy.spatial.transform import Rotation
+
+        head_quat = Rotation.from_matrix(head[:, :3, :3]).as_quat()             # (x, y, z, w)
+        for f, t in enumerate(times):
+            moved = joints[f].copy()
+            moved[0] = head[f, :3, 3]
+            translations.Set(Vt.Vec3fArray.FromNumpy(moved.astype(np.float32)), float(t))
+            quats = identity.copy()
+            quats[0] = [head_quat[f, 3], *head_quat[f, :3]]
+            rotations.Set(Vt.QuatfArray([Gf.Quatf(*map(float, q)) for q in quats]), float(t))
+            blend.Set(Vt.FloatArray.FromNumpy(weights[f].reshape(-1).astype(np.float32)), float(t))
+        solver = out.DefinePrim(f"{path}/Settings", "FaceRigSolverSettings")
+        solver.GetAttribute("channelMode").Set(settings.channels)
+        solver.GetAttribute("method").Set(settings.method)
+        solver.GetAttribute("excludedShapes").Set(list(settings.excluded))
+        solver.GetAttribute("weightMin").Set(0.0)
+        solver.GetAttribute("weightMax").Set(float(settings.weight_max))
+        solver.GetRelationship("skeleton").SetTargets([Sdf.Path(SKELETON)])
+        solver.GetRelationship("take").SetTargets([take.path])
+        solver.GetAttribute("regions").Set(rig.regions)
+        solver.GetAttribute("takeFramesPerSecond").Set(float(take.fps))
+        solver.GetAttribute("resampling").Set(mode)
+        solver.GetAttribute("maxGapFrames").Set(int(settings.max_gap))
+        solver.GetAttribute("filledSamples").Set(summary["filled_samples"])
+        solver.GetAttribute("unsolvedSamples").Set(summary["unsolved_samples"])
+        solver.GetAttribute("outlierSamples").Set(summary["outlier_samples"])
+        solver.GetAttribute("missingMarkers").Set(take.missing)
+        for key in ("mean", "p95", "max"):
+            value = summary[f"residual_{key}_mm"] / mm
+            solver.GetAttribute(f"residual{key.capitalize() if key != 'p95' else 'P95'}").Set(float(value))
+        for name, basis in bases.items():
+            prim = out.DefinePrim(f"{path}/{name}", "FaceRigTextureWeights")
+            prim.GetRelationship("basis").SetTargets([basis["path"]])
+            per_frame = texture_weights(basis["weights"], rig.neutral, weights, rig.shapes)   # (F, C, R, K)
+            back = [rig.regions.index(r) for r in basis["regions"]]                     # the basis's order
+            attr = prim.GetAttribute("weights")
+            for f, t in enumerate(times):
+                attr.Set(Vt.FloatArray.FromNumpy(per_frame[f][:, back].reshape(-1).astype(np.float32)), float(t))
+        skeleton = out.OverridePrim(SKELETON)
+        UsdSkel.BindingAPI.Apply(skeleton)
+        variants = skeleton.GetVariantSets().AddVariantSet("take")
+        variants.AddVariant(take.name)
+        variants.SetVariantSelection(take.name)
+        with variants.GetVariantEditContext():
+            skeleton.CreateRelationship("skel:animationSource").SetTargets([animation.GetPath()])
+    return summary

@@ -1,0 +1,232 @@
+"""`facerig solve` on a real aligned actor: takes recovered, UsdSkel's own evaluation against the take, resampling,
+bad takes refused by name, reruns skipped."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd, UsdGeom, UsdSkel, Vt
+
+from facerig_usd.cli import main
+from facerig_usd.solve.stage_tool import _read_rig
+
+pytestmark = pytest.mark.slow   # aligns an actor once per module
+
+
+@pytest.fixture(scope="module")
+def aligned(tmp_path_factory) -> tuple[Path, Path]:
+    from facerig_usd.samples.make import make_session
+
+    root = tmp_path_factory.mktemp("solve")
+    make_session(root / "session", scans=4, scan_faces=6000, texture_size=256, frames=60, seed=3)
+    assert main(["ingest", str(root / "session"), "-o", str(root / "actor"), "-q"]) == 0
+    assert main(["align", str(root / "actor"), "-q"]) == 0
+    return root / "session", root / "actor"
+
+
+@pytest.fixture
+def actor(aligned, tmp_path) -> Path:
+    """A copy of the aligned actor beside a copy of its session (the actor points at the session's files)."""
+    shutil.copytree(aligned[0], tmp_path / aligned[0].name)
+    target = tmp_path / aligned[1].name
+    shutil.copytree(aligned[1], target)
+    return target
+
+
+def _open(actor: Path) -> Usd.Stage:
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    stage.Reload()
+    return stage
+
+
+def _add_take(actor: Path, name: str, names: list[str], positions: np.ndarray, fps: float,
+              confidence: np.ndarray | None = None) -> None:
+    """Author a mocap take into the actor's ingest layer as ingest does (a time-sampled FaceRigLocatorSet)."""
+    layer = Sdf.Layer.FindOrOpen(str(actor / "layers" / "ingest.usda"))
+    stage = Usd.Stage.Open(layer)
+    prim = stage.DefinePrim(f"/Actor/Mocap/{name}", "FaceRigLocatorSet")
+    prim.GetAttribute("names").Set(names)
+    prim.CreateAttribute("faceRig:take:framesPerSecond", Sdf.ValueTypeNames.Double, True,
+                         Sdf.VariabilityUniform).Set(float(fps))
+    per_frame = stage.GetTimeCodesPerSecond() / fps
+    seen = np.isfinite(positions).all(-1) if confidence is None else confidence > 0
+    conf = seen.astype(np.float32) if confidence is None else confidence.astype(np.float32)
+    for f in range(len(positions)):
+        prim.GetAttribute("positions").Set(Vt.Vec3fArray.FromNumpy(positions[f].astype(np.float32)), f * per_frame)
+        prim.GetAttribute("confidence").Set(Vt.FloatArray.FromNumpy(conf[f]), f * per_frame)
+    layer.Save()
+
+
+def _known_take(actor: Path, weights: np.ndarray, seed: int = 0) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """Marker positions made by the rig's own shapes (joint offsets) with ``weights`` (F, S) and a head motion."""
+    rig = _read_rig(_open(actor))
+    local = rig.sites.rest[None] + np.einsum("fs,smk->fmk", weights, rig.sites.offsets)
+    rng = np.random.default_rng(seed)
+    angles = rng.uniform(-0.1, 0.1, (len(weights), 3))
+    from scipy.spatial.transform import Rotation
+
+    rotation = Rotation.from_euler("xyz", angles).as_matrix()
+    shift = rng.uniform(-20, 20, (len(weights), 3))
+    moved = np.einsum("fij,fmj->fmi", rotation, local) + shift[:, None]
+    return rig.sites.site_names, moved, weights
+
+
+def _solved_weights(stage: Usd.Stage, take: str) -> tuple[np.ndarray, list[str], list[str]]:
+    anim = UsdSkel.Animation(stage.GetPrimAtPath(f"/Actor/Solve/{take}/Animation"))
+    regions = list(stage.GetPrimAtPath(f"/Actor/Solve/{take}/Settings").GetAttribute("regions").Get())
+    names = list(anim.GetBlendShapesAttr().Get())
+    attr = anim.GetBlendShapeWeightsAttr()
+    times = attr.GetTimeSamples()
+    values = np.array([attr.Get(t) for t in times]).reshape(len(times), len(regions), -1)
+    return values, [n.split("__")[0] for n in names[:values.shape[2]]], regions
+
+
+def test_a_take_made_from_the_rig_s_own_shapes_is_recovered_in_every_region(actor, capsys):
+    rig = _read_rig(_open(actor))
+    rng = np.random.default_rng(1)
+    truth = np.clip(rng.uniform(-0.3, 1.0, (30, len(rig.shapes))), 0, 1)
+    names, positions, _ = _known_take(actor, truth)
+    _add_take(actor, "known", names, positions, 30)
+    assert main(["solve", str(actor), "--takes", "known", "--channels", "threeChannel", "-q"]) == 0
+    weights, shapes, _ = _solved_weights(_open(actor), "known")
+    order = [shapes.index(n) for n in rig.shapes]
+    moved = np.stack([np.abs(rig.sites.offsets[:, rig.sites.site_region == r]).max((1, 2))
+                      for r in range(len(rig.regions))])                  # (R, S): what a region can see
+    error = np.abs(weights[:, :, order] - truth[:, None])[:, moved > 0.5]
+    assert error.max() < 5e-3
+
+
+def test_one_shape_at_a_time_is_recovered_in_both_channel_modes(actor):
+    from facerig_usd.solve.take import solve_take
+
+    rig = _read_rig(_open(actor)).sites
+    for s in range(len(rig.shape_names)):
+        truth = np.zeros((10, len(rig.shape_names)))
+        truth[:, s] = np.linspace(0, 1, 10)
+        _, positions, _ = _known_take(actor, truth, seed=s)
+        strong = [r for r in range(len(rig.region_names))
+                  if np.abs(rig.offsets[s][rig.site_region == r]).max(initial=0) > 0.5]
+        assert strong
+        for channels in ("sixChannel", "threeChannel"):
+            solved = solve_take(rig, positions, channels=channels).weights
+            np.testing.assert_allclose(solved[:, strong], truth[:, None].repeat(len(strong), 1)[:, :, :], atol=2e-3)
+
+
+def _skinned_markers(stage: Usd.Stage, time: float) -> np.ndarray:
+    """The rig's marker vertices at ``time`` as UsdSkel evaluates the skeleton's bound animation: blendshapes
+    (BlendShapeQuery) and then skinning (the skinning query of UsdSkel.Cache)."""
+    cache = UsdSkel.Cache()
+    root = UsdSkel.Root(stage.GetPrimAtPath("/Actor/Rig"))
+    cache.Populate(root, Usd.PrimDefaultPredicate)
+    mesh = stage.GetPrimAtPath("/Actor/Rig/Head")
+    skinning = cache.GetSkinningQuery(mesh)
+    skeleton = cache.GetSkelQuery(UsdSkel.Skeleton(stage.GetPrimAtPath("/Actor/Rig/Skeleton")))
+    animation = skeleton.GetAnimQuery()
+    blend = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(mesh))
+    points = Vt.Vec3fArray(UsdGeom.Mesh(mesh).GetPointsAttr().Get())
+    weights = skinning.GetBlendShapeMapper().Remap(animation.ComputeBlendShapeWeights(time))
+    sub_weights, shape_index, sub_index = blend.ComputeSubShapeWeights(weights)
+    assert blend.ComputeDeformedPoints(sub_weights, shape_index, sub_index, blend.ComputeBlendShapePointIndices(),
+                                       blend.ComputeSubShapePointOffsets(), points)
+    assert skinning.ComputeSkinnedPoints(skeleton.ComputeSkinningTransforms(time), points, time)
+    sites = np.asarray(stage.GetPrimAtPath("/Actor/Rig/Markers").GetAttribute("vertexIndices").Get())
+    return np.asarray(points, np.float64)[sites]
+
+
+def test_usdskel_puts_the_markers_where_the_take_has_them(aligned, actor, capsys):
+    assert main(["solve", str(actor), "--json", "-q"]) == 0
+    import json
+
+    result = json.loads(capsys.readouterr().out)["takes"]["take01"]
+    stage = _open(actor)
+    take = stage.GetPrimAtPath("/Actor/Mocap/take01")
+    names = list(stage.GetPrimAtPath("/Actor/Rig/Markers").GetAttribute("names").Get())
+    columns = [list(take.GetAttribute("names").Get()).index(n) for n in names]
+    distances = []
+    for time in (0, 17, 33, 59):
+        skinned = _skinned_markers(stage, time)
+        seen = np.asarray(take.GetAttribute("confidence").Get(time))[columns] > 0
+        captured = np.asarray(take.GetAttribute("positions").Get(time), np.float64)[columns]
+        distances.append(np.linalg.norm(skinned - captured, axis=1)[seen])
+    distances = np.concatenate(distances)
+    noise = 0.2 * np.sqrt(8 / np.pi)        # mean length of the take's 0.2 mm-per-axis noise
+    assert distances.mean() < 1.5 * noise
+    assert abs(distances.mean() - result["residual_mean_mm"]) < 0.1   # the reported residual is UsdSkel's
+    assert main(["validate", str(actor)]) == 0
+
+
+def test_rates_are_decimated_or_interpolated_and_one_that_does_not_divide_is_named(actor, capsys):
+    rig = _read_rig(_open(actor))
+    truth = np.tile(np.linspace(0, 1, 12)[:, None], (1, len(rig.shapes))) * 0.5
+    names, positions, _ = _known_take(actor, truth)
+    _add_take(actor, "fast", names, positions, 60)
+    _add_take(actor, "slow", names, positions, 15)
+    _add_take(actor, "odd", names, positions, 25)
+    assert main(["solve", str(actor), "--takes", "fast", "slow", "odd", "--json", "-q"]) == 1
+    import json
+
+    captured = capsys.readouterr()
+    takes = json.loads(captured.out)["takes"]
+    assert takes["fast"]["resampling"] == "decimated" and takes["fast"]["frames"] == 6
+    assert takes["slow"]["resampling"] == "interpolated" and takes["slow"]["frames"] == 23
+    assert takes["slow"]["frame_range"] == [0.0, 22.0]
+    assert ("take 'odd' (/Actor/Mocap/odd): recorded at 25 frames/s, which does not divide the stage's 30 time "
+            "codes per second") in captured.err
+    assert not (actor / "layers" / "solve" / "odd.usda").exists()
+    stage = _open(actor)
+    slow = UsdSkel.Animation(stage.GetPrimAtPath("/Actor/Solve/slow/Animation"))
+    assert slow.GetBlendShapeWeightsAttr().GetTimeSamples() == [float(t) for t in range(23)]
+    assert stage.GetPrimAtPath("/Actor/Solve/slow/Settings").GetAttribute("resampling").Get() == "interpolated"
+
+
+def test_bad_takes_are_named_with_their_frame_and_marker_and_the_rest_solved(actor, capsys):
+    rig = _read_rig(_open(actor))
+    names, positions, _ = _known_take(actor, np.full((8, len(rig.shapes)), 0.2))
+    headless = positions.copy()
+    headless[3:5, rig.sites.rigid] = np.nan            # every rigid marker lost in frames 3 and 4
+    _add_take(actor, "headless", names, headless, 30)
+    broken = positions.copy()
+    broken[2, 5] = np.nan
+    _add_take(actor, "broken", names, broken, 30, confidence=np.ones(broken.shape[:2]))
+    _add_take(actor, "strangers", [f"Other:{n}" for n in names], positions, 30)
+    assert main(["solve", str(actor), "-q"]) == 1
+    err = capsys.readouterr().err
+    rigid = ", ".join(n for n, r in zip(names, rig.sites.rigid) if r)
+    assert f"take 'headless' (/Actor/Mocap/headless): frames 3, 4: fewer than 3 of the rigid markers ({rigid}) " \
+           "seen, so the head cannot be placed" in err
+    assert f"take 'broken' (/Actor/Mocap/broken): frame 2: marker '{names[5]}' is not finite" in err
+    assert "take 'strangers' (/Actor/Mocap/strangers): none of its" in err
+    solved = sorted(p.name for p in (actor / "layers" / "solve").iterdir())
+    assert solved == ["take01.usda"]
+
+
+def test_a_rerun_skips_what_is_current_and_force_solves_again(actor, capsys):
+    assert main(["solve", str(actor), "-q"]) == 0
+    capsys.readouterr()
+    before = (actor / "layers" / "solve" / "take01.usda").stat().st_mtime_ns
+    assert main(["solve", str(actor), "-q"]) == 0
+    assert "take01: current, not solved again" in capsys.readouterr().out
+    assert (actor / "layers" / "solve" / "take01.usda").stat().st_mtime_ns == before
+    assert main(["solve", str(actor), "-q", "--method", "boundedLeastSquares"]) == 0
+    assert (actor / "layers" / "solve" / "take01.usda").stat().st_mtime_ns != before
+
+
+def test_unknown_excluded_shapes_and_takes_are_refused(actor, capsys):
+    assert main(["solve", str(actor), "--exclude", "noSuchShape", "-q"]) == 2
+    assert "--exclude names 'noSuchShape', which is none of the rig's blendshapes" in capsys.readouterr().err
+    assert main(["solve", str(actor), "--takes", "take99", "-q"]) == 2
+    assert "no take 'take99' (the actor's takes: take01)" in capsys.readouterr().err
+    assert not (actor / "layers" / "solve").exists()
+
+
+def test_an_excluded_shape_stays_at_zero(actor):
+    rig = _read_rig(_open(actor))
+    assert main(["solve", str(actor), "--exclude", rig.shapes[0], "-q"]) == 0
+    weights, shapes, _ = _solved_weights(_open(actor), "take01")
+    assert not weights[:, :, shapes.index(rig.shapes[0])].any()
+    assert weights[:, :, [shapes.index(n) for n in rig.shapes[1:]]].any()
+    stage = _open(actor)
+    assert list(stage.GetPrimAtPath("/Actor/Solve/take01/Settings").GetAttribute("excludedShapes").Get()) == \
+        [rig.shapes[0]]
