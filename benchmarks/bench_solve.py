@@ -104,13 +104,14 @@ def _effective_weights(rig, weights: np.ndarray) -> np.ndarray:
 
 
 def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
+    from facerig_usd.errors import FaceRigError
     from facerig_usd.samples.heads import ict_head
     from facerig_usd.samples.mocap import marker_trajectories, weight_curves
     from facerig_usd.solve.take import SolveRig, solve_take
 
     try:
         head = ict_head(ict_dir)
-    except Exception as exc:          # no ICT-FaceKit here: the accuracy part is skipped, said in the output
+    except FaceRigError as exc:          # no ICT-FaceKit here: the accuracy part is skipped, said in the output
         return {"skipped": str(exc)}
     names = sorted(head.shapes)
     mv = head.marker_vertices

@@ -17,7 +17,7 @@ from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
 __all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
-           "read_aligned", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
+           "read_aligned", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
 RIG = "/Actor/Rig"
 RIG_MESH = "/Actor/Rig/Head"
@@ -175,6 +175,11 @@ def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:
     group = stage.GetPrimAtPath(ALIGNED)
     return {p.GetName(): np.asarray(UsdGeom.Mesh(p).GetPointsAttr().Get(), dtype=np.float64)
             for p in (group.GetChildren() if group else []) if p.HasAPI("FaceRigAlignmentAPI")}
+
+
+def mm_per_unit(stage: Usd.Stage) -> float:
+    """Millimetres per stage unit (metersPerUnit; 1 mm when unauthored, the actors' own unit)."""
+    return (UsdGeom.GetStageMetersPerUnit(stage) or 0.001) * 1000.0
 
 
 def region_instances(prim: Usd.Prim) -> list[str]:

@@ -6,7 +6,7 @@ from pathlib import Path
 from pxr import Usd, UsdGeom, UsdSkel
 
 from facerig_usd.stage import layer_provenance, open_actor
-from facerig_usd.actor import region_instances
+from facerig_usd.actor import mm_per_unit, region_instances
 
 __all__ = ["summarize"]
 
@@ -69,7 +69,7 @@ def summarize(path: str | Path) -> dict:
                      "frames": _frame_range(UsdSkel.Animation(prim).GetBlendShapeWeightsAttr())}
             settings = prim.GetParent().GetChild("Settings") if prim.GetParent() else None
             if settings and settings.GetTypeName() == "FaceRigSolverSettings":
-                mm = (UsdGeom.GetStageMetersPerUnit(stage) or 0.001) * 1000.0
+                mm = mm_per_unit(stage)
                 entry["solve"] = {
                     "method": settings.GetAttribute("method").Get(),
                     "channelMode": settings.GetAttribute("channelMode").Get(),

@@ -111,7 +111,7 @@ def test_one_shape_at_a_time_is_recovered_in_both_channel_modes(actor):
         assert strong
         for channels in ("sixChannel", "threeChannel"):
             solved = solve_take(rig, positions, channels=channels).weights
-            np.testing.assert_allclose(solved[:, strong], truth[:, None].repeat(len(strong), 1)[:, :, :], atol=2e-3)
+            np.testing.assert_allclose(solved[:, strong], truth[:, None].repeat(len(strong), 1), atol=2e-3)
 
 
 def _skinned_markers(stage: Usd.Stage, time: float) -> np.ndarray:

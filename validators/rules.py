@@ -6,6 +6,8 @@ offending prims. A finding's identifier is ``faceRig:<Rule>.<ErrorName>``, as Op
 """
 from __future__ import annotations
 
+import itertools
+
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -173,7 +175,7 @@ def _solver_bounds(animation: Usd.Prim) -> tuple[float, float, Sdf.Path] | None:
     """The bounds of the solve that wrote ``animation``: its sibling FaceRigSolverSettings (a solved take's
     Settings), else the first on the stage."""
     siblings = animation.GetParent().GetChildren() if animation.GetParent() else []
-    for prim in list(siblings) + list(animation.GetStage().Traverse()):
+    for prim in itertools.chain(siblings, animation.GetStage().Traverse()):
         if prim.GetTypeName() == "FaceRigSolverSettings":
             return (prim.GetAttribute("weightMin").Get(), prim.GetAttribute("weightMax").Get(), prim.GetPath())
     return None

@@ -3,6 +3,8 @@ frame's PCA texture weights from its blendshape weights (the talk's "animate by 
 constants)")."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.interpolate import CubicSpline
 
@@ -50,8 +52,6 @@ def spikes(residual: np.ndarray, *, window: int = 5, scale: float = 6.0, floor: 
     half = window // 2
     padded = np.pad(residual, ((half, half), (0, 0)), constant_values=np.nan)
     windows = np.lib.stride_tricks.sliding_window_view(padded, window, axis=0)      # (F, M, window)
-    import warnings
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)      # a marker whose window is all gap
         jump = residual - np.nanmedian(windows, axis=-1)

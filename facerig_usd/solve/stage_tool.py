@@ -26,9 +26,10 @@ from pathlib import Path
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+from scipy.spatial.transform import Rotation, Slerp
 
-from facerig_usd.actor import (MOCAP, RIG_MESH, SKELETON, neutral_scan_name, read_rig, region_vertex_weights,
-                               scan_prims)
+from facerig_usd.actor import (MOCAP, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_rig,
+                               region_vertex_weights, scan_prims)
 from facerig_usd.align.shapes import SHAPE_OFFSET_EPSILON
 from facerig_usd.errors import FaceRigError
 from facerig_usd.progress import Progress, quiet
@@ -132,11 +133,11 @@ def _read_rig(stage: Usd.Stage) -> _Rig:
                 neutral_scan_name(scan_prims(stage)))
 
 
-def read_takes(stage: Usd.Stage, site_names: list[str]) -> tuple[list[_Take], list[str]]:
-    """Every mocap take as positions per rig site; and the problems of takes that cannot be read (each named
-    with its marker and frame)."""
+def read_takes(stage: Usd.Stage, site_names: list[str]) -> tuple[list[_Take], dict[str, str]]:
+    """Every mocap take as positions per rig site; and by take name the problem of each take that cannot be
+    read (named with its marker and frame)."""
     mocap = stage.GetPrimAtPath(MOCAP)
-    takes, problems = [], []
+    takes, problems = [], {}
     index = {name: i for i, name in enumerate(site_names)}
     for prim in mocap.GetChildren() if mocap else []:
         if prim.GetTypeName() != "FaceRigLocatorSet":
@@ -144,7 +145,7 @@ def read_takes(stage: Usd.Stage, site_names: list[str]) -> tuple[list[_Take], li
         try:
             takes.append(_read_take(prim, index))
         except UnsolvableTake as exc:
-            problems.append(f"take '{prim.GetName()}' ({prim.GetPath()}): {exc}")
+            problems[prim.GetName()] = f"take '{prim.GetName()}' ({prim.GetPath()}): {exc}"
     return takes, problems
 
 
@@ -201,8 +202,6 @@ def _resampling(take: _Take, stage_fps: float) -> tuple[str, int]:
 
 
 def _slerp_interpolate(times: np.ndarray, transforms: np.ndarray, out_times: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation, Slerp
-
     rotations = Slerp(times, Rotation.from_matrix(transforms[:, :3, :3]))(out_times).as_matrix()
     out = np.tile(np.eye(4), (len(out_times), 1, 1))
     out[:, :3, :3] = rotations
@@ -236,13 +235,15 @@ def _write_regional(actor_dir: Path, stage: Usd.Stage, rig: _Rig) -> list[str]:
         return names
     with write_layer(actor_dir, "regional", parameters=parameters) as out:
         head = out.OverridePrim(RIG_MESH)
-        targets = []
-        for shape, source in zip(rig.shapes, rig.targets):
+        sources = []
+        for source in rig.targets:
             blend = UsdSkel.BlendShape(stage.GetPrimAtPath(source))
             offsets = np.asarray(blend.GetOffsetsAttr().Get(), np.float64)
             normals = np.asarray(blend.GetNormalOffsetsAttr().Get() or np.zeros_like(offsets), np.float64)
-            indices = np.asarray(blend.GetPointIndicesAttr().Get(), np.int64)
-            for r, region in enumerate(rig.regions):
+            sources.append((offsets, normals, np.asarray(blend.GetPointIndicesAttr().Get(), np.int64)))
+        targets = []
+        for r, region in enumerate(rig.regions):
+            for shape, (offsets, normals, indices) in zip(rig.shapes, sources):
                 weight = rig.vertex_weights[indices, r][:, None]
                 part = offsets * weight
                 keep = np.linalg.norm(part, axis=1) > SHAPE_OFFSET_EPSILON
@@ -256,12 +257,10 @@ def _write_regional(actor_dir: Path, stage: Usd.Stage, rig: _Rig) -> list[str]:
                                      Sdf.VariabilityUniform).Set(shape)
                 prim.CreateAttribute("faceRig:regional:region", Sdf.ValueTypeNames.Token, True,
                                      Sdf.VariabilityUniform).Set(region)
-                targets.append((f"{shape}{REGIONAL_SEPARATOR}{region}", regional.GetPath()))
-        order = {name: i for i, name in enumerate(names)}
-        targets.sort(key=lambda item: order[item[0]])
+                targets.append(regional.GetPath())
         binding = UsdSkel.BindingAPI.Apply(head)
-        binding.CreateBlendShapesAttr().Set(list(rig.shapes) + [n for n, _ in targets])
-        binding.CreateBlendShapeTargetsRel().SetTargets(list(rig.targets) + [p for _, p in targets])
+        binding.CreateBlendShapesAttr().Set(list(rig.shapes) + names)
+        binding.CreateBlendShapeTargetsRel().SetTargets(list(rig.targets) + targets)
     return names
 
 
@@ -302,18 +301,17 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             raise FaceRigError(f"{RIG_MESH}: --exclude names '{unknown[0]}', which is none of the rig's "
                                f"blendshapes ({', '.join(rig.shapes)})")
         all_takes, problems = read_takes(stage, rig.sites.site_names)
-        known = {t.name for t in all_takes} | {p.split("'")[1] for p in problems}
+        known = {t.name for t in all_takes} | set(problems)
         if takes:
             missing = [t for t in takes if t not in known]
             if missing:
                 raise FaceRigError(f"{MOCAP}: no take '{missing[0]}' (the actor's takes: "
                                    f"{', '.join(sorted(known)) or 'none'})")
             all_takes = [t for t in all_takes if t.name in takes]
-            problems = [p for p in problems if p.split("'")[1] in takes]
+            problems = {name: text for name, text in problems.items() if name in takes}
         if not all_takes and not problems:
             raise FaceRigError(f"{MOCAP}: the actor has no mocap takes to solve (the session's takes[])")
         regional = _write_regional(actor_dir, stage, rig)
-        stage = open_actor(actor_dir, load_payloads=False)
         bases = _texture_bases(stage, rig)
         results = {}
         for take in all_takes:
@@ -332,7 +330,7 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
                                       method=settings.method, weight_max=settings.weight_max, excluded=excluded,
                                       max_gap=settings.max_gap)
             except UnsolvableTake as exc:
-                problems.append(f"take '{take.name}' ({take.path}): {exc}")
+                problems[take.name] = f"take '{take.name}' ({take.path}): {exc}"
                 progress.finish(take.name, "not solved")
                 continue
             progress.step(take.name, "write the animation")
@@ -342,13 +340,13 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             results[take.name] = summary
             progress.finish(take.name, f"{summary['frames']} frames, residual mean {summary['residual_mean_mm']:.3f}"
                                        f" mm, p95 {summary['residual_p95_mm']:.3f} mm")
-    return {"actor": str(actor_dir), "takes": results, "problems": problems}
+    return {"actor": str(actor_dir), "takes": results, "problems": list(problems.values())}
 
 
 def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solution: TakeSolution,
                 settings: SolveSettings, parameters: dict, regional: list[str], bases: dict, mode: str,
                 factor: int) -> dict:
-    mm = (UsdGeom.GetStageMetersPerUnit(stage) or 0.001) * 1000.0
+    mm = mm_per_unit(stage)
     residual = solution.residual
     seen_residual = residual[np.isfinite(residual)]
     joint_all = SolveRig(rig.joints, rig.joint_rest, np.zeros(len(rig.joints), bool), rig.shapes,
@@ -391,17 +389,14 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         animation.GetScalesAttr().Set(Vt.Vec3hArray(len(rig.joints), Gf.Vec3h(1, 1, 1)))
         translations, rotations = animation.GetTranslationsAttr(), animation.GetRotationsAttr()
         blend = animation.GetBlendShapeWeightsAttr()
-        identity = np.tile([1.0, 0.0, 0.0, 0.0], (len(rig.joints), 1))
-        from scipy.spatial.transform import Rotation
-
-        head_quat = Rotation.from_matrix(head[:, :3, :3]).as_quat()             # (x, y, z, w)
+        # (x, y, z, w), as scipy writes them and VtQuatfArray holds them; every joint but the head unrotated
+        quats = np.tile(np.float32([0.0, 0.0, 0.0, 1.0]), (len(times), len(rig.joints), 1))
+        quats[:, 0] = Rotation.from_matrix(head[:, :3, :3]).as_quat()
         for f, t in enumerate(times):
             moved = joints[f].copy()
             moved[0] = head[f, :3, 3]
             translations.Set(Vt.Vec3fArray.FromNumpy(moved.astype(np.float32)), float(t))
-            quats = identity.copy()
-            quats[0] = [head_quat[f, 3], *head_quat[f, :3]]
-            rotations.Set(Vt.QuatfArray([Gf.Quatf(*map(float, q)) for q in quats]), float(t))
+            rotations.Set(Vt.QuatfArray.FromNumpy(quats[f]), float(t))
             blend.Set(Vt.FloatArray.FromNumpy(weights[f].reshape(-1).astype(np.float32)), float(t))
         solver = out.DefinePrim(f"{path}/Settings", "FaceRigSolverSettings")
         solver.GetAttribute("channelMode").Set(settings.channels)

@@ -9,7 +9,7 @@ its rows out of its frames' systems: frames that miss the same markers share one
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -41,7 +41,7 @@ class SolveRig:
     offsets: np.ndarray
     region_names: list[str]
     region_weights: np.ndarray
-    site_region: np.ndarray = field(default=None)
+    site_region: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.site_region is None:
