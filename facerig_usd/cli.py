@@ -55,15 +55,36 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         stage = open_actor(args.stage)
         findings = validate_stage(stage, only_facerig=args.facerig_only)
     errors = sum(f.severity == "error" for f in findings)
+    renders, over = None, []
+    if args.render:
+        from facerig_usd.render.stage_tool import compare_renders
+
+        with _outside(args):
+            renders = compare_renders(args.stage, frame=args.frame)
+        if args.max_flip is not None:
+            over = [f"{frame} {method}: FLIP {diff['flip']:.4f} over --max-flip {args.max_flip:g}"
+                    for frame, methods in renders.items() for method, diff in methods.items()
+                    if diff["flip"] > args.max_flip]
     if args.json:
-        print(json.dumps({"stage": str(args.stage), "errors": errors, "findings": [f.as_dict() for f in findings]},
-                         indent=2))
+        document = {"stage": str(args.stage), "errors": errors, "findings": [f.as_dict() for f in findings]}
+        if renders is not None:
+            document["renders"] = renders
+            document["render_failures"] = over
+        print(json.dumps(document, indent=2))
     else:
         for finding in findings:
             print(finding)
         warnings = len(findings) - errors
         print(f"{args.stage}: {errors} error(s), {warnings} warning(s)" if findings else f"{args.stage}: valid")
-    return 1 if errors else 0
+        for frame, methods in (renders or {}).items():
+            print(f"{frame}: image diffs against the reference, inside the skin mask")
+            print(f"  {'approximation':<18} {'FLIP':>7} {'PSNR dB':>8} {'dE00 mean':>10} {'dE00 p95':>9}  sheet")
+            for method, diff in methods.items():
+                print(f"  {method:<18} {diff['flip']:7.4f} {diff['psnr']:8.2f} {diff['de2000_mean']:10.3f} "
+                      f"{diff['de2000_p95']:9.3f}  {diff.get('sheet', '')}")
+        for line in over:
+            print(f"facerig: error: {line}", file=sys.stderr)
+    return 1 if errors or over else 0
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -240,6 +261,28 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     return 1 if result["problems"] else 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from facerig_usd.render.stage_tool import RenderSettings, render_actor
+
+    both = not (args.reference or args.realtime)
+    settings = RenderSettings(frame=args.frame, width=args.size[0], height=args.size[1], spp=args.spp,
+                              seed=args.seed, boundary=args.boundary, approximations=tuple(args.approximations),
+                              use_shao=not args.no_shao, reference=both or args.reference,
+                              realtime=both or args.realtime)
+    with _outside(args), _progress(args) as progress:
+        result = render_actor(args.actor, settings, progress=progress)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        reference = "" if "reference_seconds" not in result else (
+            "; reference from the cache" if result["reference_cached"] else
+            f"; reference {result['reference_seconds']:.1f} s ({result.get('variant', '')})")
+        timings = ", ".join(f"{k} {v:.1f} ms" for k, v in result["realtime_ms"].items())
+        print(f"{result['name']}: {result['triangles']} triangles from {result['source']}{reference}"
+              + (f"; realtime {timings}" if timings else "") + f"; images in renders/{result['name']}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerig",
@@ -262,6 +305,13 @@ def build_parser() -> argparse.ArgumentParser:
     validate.add_argument("stage", help="actor folder or .usd/.usda/.usdc file")
     validate.add_argument("--json", action="store_true", help="print one JSON object for machines")
     validate.add_argument("--facerig-only", action="store_true", help="run only the FaceRig rules")
+    validate.add_argument("--render", action="store_true",
+                          help="also compare every frame facerig render wrote: each realtime approximation against "
+                               "the Mitsuba reference inside the skin mask (FLIP, PSNR, CIEDE2000 mean and p95), "
+                               "with a sheet renders/<frame>/sheet_<approximation>.png (reference | realtime | FLIP)")
+    validate.add_argument("--frame", type=_finite(float), help="with --render: only this frame")
+    validate.add_argument("--max-flip", type=_finite(float, 0.0),
+                          help="with --render: exit 1 when an approximation's mean FLIP is above this")
     validate.set_defaults(run=_cmd_validate)
 
     info = sub.add_parser("info", parents=[outside], help="summarise an actor: scans, shapes, regions, PCA bases, takes",
@@ -458,6 +508,36 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--force", action="store_true", help="solve takes again even when nothing changed")
     solve.add_argument("--json", action="store_true", help="print each take's result as JSON")
     solve.set_defaults(run=_cmd_solve)
+
+    from facerig_usd.render.realtime import APPROXIMATIONS
+    from facerig_usd.render.reference import BOUNDARIES
+
+    render = sub.add_parser(
+        "render", parents=[outside, quiet], help="render a frame by the Mitsuba reference and the realtime shaders",
+        description="The talk's Part 4. One frame (default: the aligned neutral at rest; --frame: the rig at "
+                    "that time code of the take bound to its skeleton) with the neutral's maps, the camera and "
+                    "the four lights of /Actor/Render (made in front of the face and written when absent): the "
+                    "Mitsuba 3 reference (brute-force subsurface scattering of skin1; cached by its inputs' "
+                    "hashes) and the project's GLSL shaders on a headless OpenGL 4.5 context, one image per "
+                    "approximation. Writes renders/<frame>/*.exr (linear RGBA) and layers/render/<frame>.usda. "
+                    "Compare them with facerig validate --render.")
+    render.add_argument("actor", type=Path, help="actor folder")
+    render.add_argument("--frame", type=_finite(float), help="time code to render (default: the neutral at rest)")
+    render.add_argument("--reference", action="store_true", help="render the reference (default: both)")
+    render.add_argument("--realtime", action="store_true", help="render the realtime images (default: both)")
+    render.add_argument("--spp", type=_finite(int, 1), default=64, help="reference samples per pixel (default 64)")
+    render.add_argument("--seed", type=_finite(int, 0), default=0, help="reference sampler seed (default 0)")
+    render.add_argument("--size", type=_finite(int, 8), nargs=2, default=(256, 256), metavar=("W", "H"),
+                        help="image size in pixels (default 256 256)")
+    render.add_argument("--boundary", choices=BOUNDARIES, default=BOUNDARIES[0],
+                        help="the reference's skin boundary: index_matched (default: emitter sampling in the "
+                             "medium, 10x less noise) or rough (GGX dielectric, IOR 1.4, its reflection taken out)")
+    render.add_argument("--approximations", nargs="+", choices=tuple(APPROXIMATIONS), default=tuple(APPROXIMATIONS),
+                        help="realtime approximations to draw (default: all)")
+    render.add_argument("--no-shao", action="store_true",
+                        help="leave the unshadowed lights unoccluded (no SH ambient occlusion)")
+    render.add_argument("--json", action="store_true", help="print what was rendered as JSON")
+    render.set_defaults(run=_cmd_render)
     return parser
 
 

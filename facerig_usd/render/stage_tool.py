@@ -1,0 +1,397 @@
+"""``facerig render ACTOR``: one frame of the actor through the Mitsuba reference and the realtime shaders, and
+``facerig validate --render``: the image diffs between them.
+
+Reads the aligned neutral (or, with ``--frame``, the rig at that time code as UsdSkel evaluates the skeleton's
+bound animation: its blendshape weights through ``BlendShapeQuery``, in the head's frame), the neutral's maps
+(diffuse and tangent-space normal; a layout in UDIM tiles is packed side by side into one atlas for both
+renderers) and its per-vertex SH visibility. The camera and the four lights are read from ``/Actor/Render`` when
+the stage has them (a ``UsdGeom.Camera`` and ``UsdLux.SphereLight`` prims with ``treatAsPoint``; a light's
+W/sr are ``inputs:intensity`` times ``inputs:color``; ``UsdLux.ShadowAPI``'s ``inputs:shadow:enable`` marks the
+realtime side's shadow-mapped light), otherwise made in front of the face and written, so that a DCC sees the
+same scene. Writes ``renders/<frame>/reference.exr`` and ``realtime_<approximation>.exr`` (linear RGBA), and one
+layer per rendered frame, ``layers/render/<frame>.usda``, recording what was rendered. Reference renders are
+cached in ``renders/cache/`` under the hash of everything they depend on.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdSkel, Vt
+
+from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_aligned,
+                               read_rig, scan_prims)
+from facerig_usd.errors import FaceRigError
+from facerig_usd.files import read_image, write_image
+from facerig_usd.progress import Progress, quiet
+from facerig_usd.render.realtime import APPROXIMATIONS, approximation, render_realtime
+from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
+from facerig_usd.render.scene import Camera, PointLight, RenderMesh, digest, four_lights, frame_camera, render_mesh
+from facerig_usd.stage import open_actor, write_layer
+
+__all__ = ["RENDER", "RenderSettings", "render_actor", "compare_renders", "frame_name"]
+
+RENDER = "/Actor/Render"
+MAPS = "/Actor/Maps"
+LIGHT_NAMES = ("Key", "Fill", "Rim", "Under")
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """What to render: the frame (None: the neutral at rest), image size, samples per pixel and seed of the
+    reference, its boundary, the realtime approximations and whether their unshadowed lights use SH-AO."""
+
+    frame: float | None = None
+    width: int = 256
+    height: int = 256
+    spp: int = 64
+    seed: int = 0
+    boundary: str = "index_matched"
+    approximations: tuple[str, ...] = tuple(APPROXIMATIONS)
+    use_shao: bool = True
+    reference: bool = True
+    realtime: bool = True
+
+    def __post_init__(self) -> None:
+        if self.boundary not in BOUNDARIES:
+            raise FaceRigError(f"boundary must be one of {', '.join(BOUNDARIES)}, not '{self.boundary}'")
+        for name in self.approximations:
+            approximation(name)
+
+
+def frame_name(frame: float | None) -> str:
+    """The folder and layer part of a frame: ``rest``, ``frame0012``, ``frame0012_5``."""
+    if frame is None:
+        return "rest"
+    whole = int(np.floor(frame))
+    fraction = frame - whole
+    return f"frame{whole:04d}" + (f"_{str(round(fraction, 4))[2:]}" if fraction else "")
+
+
+@dataclass
+class _Scene:
+    mesh: RenderMesh
+    albedo: np.ndarray
+    normal_map: np.ndarray | None
+    camera: Camera
+    lights: list[PointLight]
+    source: str
+    extra: dict = field(default_factory=dict)
+
+
+def _neutral(stage: Usd.Stage) -> str:
+    prims = scan_prims(stage)
+    name = neutral_scan_name(prims)
+    if name is None:
+        raise FaceRigError(f"{stage.GetRootLayer().identifier}: no neutral scan under /Actor/Capture")
+    return name
+
+
+def _packed_maps(stage: Usd.Stage, actor_dir: Path, neutral: str, corner_uv: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The neutral's diffuse and normal maps, the tiles of a UDIM layout side by side, and the UVs into that."""
+    prim = stage.GetPrimAtPath(f"{MAPS}/{neutral}")
+    if not prim or not prim.GetAttribute("faceRig:maps:diffuse").Get():
+        raise FaceRigError(f"{actor_dir}: no maps for the neutral scan '{neutral}' at {MAPS}/{neutral} "
+                           "(run facerig maps)")
+    tiles = list(prim.GetAttribute("faceRig:maps:tiles").Get() or [1001])
+    images = {}
+    for key in ("diffuse", "normal"):
+        asset = prim.GetAttribute(f"faceRig:maps:{key}").Get()
+        pattern = asset.resolvedPath or asset.path
+        if "<UDIM>" in asset.path:
+            layer = prim.GetAttribute(f"faceRig:maps:{key}").GetPropertyStack()[0].layer
+            pattern = layer.ComputeAbsolutePath(asset.path)
+        files = [Path(pattern.replace("<UDIM>", str(tile))) for tile in tiles]
+        missing = [str(f) for f in files if not f.exists()]
+        if missing:
+            raise FaceRigError(f"{prim.GetPath()}: faceRig:maps:{key} names {', '.join(missing)}, which does not "
+                               "exist (run facerig maps again)")
+        images[key] = np.concatenate([read_image(f, f"{prim.GetPath()} {key}") for f in files], axis=1)
+    # the normal map stays as stored (0.5 n + 0.5): the shader decodes it
+    uv = np.asarray(corner_uv, np.float64).copy()
+    tile_of = (1001 + np.floor(uv[..., 0]).astype(int) + 10 * np.floor(uv[..., 1]).astype(int))
+    triangle_tile = tile_of.min(axis=1)
+    unknown = sorted(set(triangle_tile.tolist()) - set(tiles))
+    if unknown:
+        raise FaceRigError(f"{RIG_MESH}: UVs in tile(s) {unknown} that the maps at {prim.GetPath()} do not have "
+                           f"(they have {tiles})")
+    column = np.searchsorted(np.asarray(tiles), triangle_tile)
+    local = uv - np.floor(uv.min(axis=1, keepdims=True))
+    uv[..., 0] = (column[:, None] + np.clip(local[..., 0], 0.0, 1.0)) / len(tiles)
+    uv[..., 1] = np.clip(local[..., 1], 0.0, 1.0)
+    return images["diffuse"], images["normal"], uv
+
+
+def _frame_points(stage: Usd.Stage, rest: np.ndarray, frame: float) -> tuple[np.ndarray, str]:
+    """The rig mesh at ``frame``: the skeleton's bound animation's blendshape weights through BlendShapeQuery."""
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
+    source = UsdSkel.BindingAPI(skeleton.GetPrim()).GetAnimationSourceRel().GetTargets() if skeleton else []
+    if not source:
+        raise FaceRigError(f"{stage.GetRootLayer().identifier}: no animation bound to {SKELETON} for frame "
+                           f"{frame:g} (run facerig solve)")
+    animation = UsdSkel.Animation(stage.GetPrimAtPath(source[0]))
+    samples = animation.GetBlendShapeWeightsAttr().GetTimeSamples() if animation else []
+    if not samples:
+        raise FaceRigError(f"{source[0]}: no blendShapeWeights to render frame {frame:g} from")
+    if not samples[0] <= frame <= samples[-1]:
+        raise FaceRigError(f"frame {frame:g} is outside the take at {source[0]} (frames {samples[0]:g}-"
+                           f"{samples[-1]:g})")
+    mesh = stage.GetPrimAtPath(RIG_MESH)
+    cache = UsdSkel.Cache()
+    cache.Populate(UsdSkel.Root(stage.GetPrimAtPath("/Actor/Rig")), Usd.PrimDefaultPredicate)
+    skinning = cache.GetSkinningQuery(mesh)
+    query = cache.GetSkelQuery(skeleton).GetAnimQuery()
+    weights = skinning.GetBlendShapeMapper().Remap(query.ComputeBlendShapeWeights(frame))
+    blend = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(mesh))
+    points = Vt.Vec3fArray.FromNumpy(np.asarray(rest, np.float32))
+    sub_weights, shape_index, sub_index = blend.ComputeSubShapeWeights(weights)
+    blend.ComputeDeformedPoints(sub_weights, shape_index, sub_index, blend.ComputeBlendShapePointIndices(),
+                                blend.ComputeSubShapePointOffsets(), points)
+    return np.asarray(points, np.float64), str(source[0])
+
+
+def _read_camera(stage: Usd.Stage) -> Camera | None:
+    prim = stage.GetPrimAtPath(f"{RENDER}/Camera")
+    if not prim or not prim.IsA(UsdGeom.Camera):
+        return None
+    camera = UsdGeom.Camera(prim)
+    gf = camera.GetCamera(Usd.TimeCode.Default())
+    matrix = np.asarray(gf.transform, np.float64).T          # Gf matrices are row-vector: transpose
+    position = matrix[:3, 3]
+    forward = -matrix[:3, 2]
+    up = matrix[:3, 1]
+    distance = float(prim.GetAttribute("faceRig:render:targetDistance").Get() or 1.0)
+    size = prim.GetAttribute("faceRig:render:resolution").Get() or Gf.Vec2i(256, 256)
+    fov = float(gf.GetFieldOfView(Gf.Camera.FOVVertical))
+    return Camera(tuple(position), tuple(position + forward * distance), tuple(up), fov, int(size[0]), int(size[1]))
+
+
+def _read_lights(stage: Usd.Stage) -> list[PointLight] | None:
+    lights = []
+    for name in LIGHT_NAMES:
+        prim = stage.GetPrimAtPath(f"{RENDER}/Lights/{name}")
+        if not prim:
+            continue
+        light = UsdLux.SphereLight(prim)
+        matrix = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())).T
+        colour = np.asarray(light.GetColorAttr().Get() or (1, 1, 1), np.float64)
+        intensity = float(light.GetIntensityAttr().Get() or 0.0)
+        shadowed = bool(UsdLux.ShadowAPI(prim).GetShadowEnableAttr().Get()) if prim.HasAPI(UsdLux.ShadowAPI) \
+            else False
+        lights.append(PointLight(tuple(matrix[:3, 3]), tuple(colour * intensity), shadowed))
+    return lights or None
+
+
+def _author_camera_and_lights(out: Usd.Stage, camera: Camera, lights: list[PointLight]) -> None:
+    UsdGeom.Scope.Define(out, RENDER)
+    usd_camera = UsdGeom.Camera.Define(out, f"{RENDER}/Camera")
+    view = camera.view()
+    to_world = np.linalg.inv(view)
+    usd_camera.MakeMatrixXform().Set(Gf.Matrix4d(to_world.T.tolist()))
+    aperture = 24.0
+    usd_camera.CreateVerticalApertureAttr(aperture)
+    usd_camera.CreateHorizontalApertureAttr(aperture * camera.width / camera.height)
+    usd_camera.CreateFocalLengthAttr(aperture / (2.0 * np.tan(np.radians(camera.fov_y) / 2.0)))
+    distance = float(np.linalg.norm(np.subtract(camera.target, camera.position)))
+    usd_camera.CreateClippingRangeAttr(Gf.Vec2f(distance * 0.01, distance * 10.0))
+    prim = usd_camera.GetPrim()
+    prim.CreateAttribute("faceRig:render:targetDistance", Sdf.ValueTypeNames.Double).Set(distance)
+    prim.CreateAttribute("faceRig:render:resolution", Sdf.ValueTypeNames.Int2).Set(Gf.Vec2i(camera.width,
+                                                                                           camera.height))
+    UsdGeom.Scope.Define(out, f"{RENDER}/Lights")
+    for name, light in zip(LIGHT_NAMES, lights):
+        usd_light = UsdLux.SphereLight.Define(out, f"{RENDER}/Lights/{name}")
+        usd_light.CreateTreatAsPointAttr(True)
+        usd_light.CreateRadiusAttr(0.0)
+        intensity = np.asarray(light.intensity, np.float64)
+        peak = float(intensity.max())
+        usd_light.CreateIntensityAttr(peak)
+        usd_light.CreateColorAttr(Gf.Vec3f(*(intensity / peak if peak > 0 else np.ones(3))))
+        usd_light.AddTranslateOp().Set(Gf.Vec3d(*map(float, light.position)))
+        shadow = UsdLux.ShadowAPI.Apply(usd_light.GetPrim())
+        shadow.CreateShadowEnableAttr(bool(light.shadowed))
+
+
+def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scene:
+    rig = read_rig(stage)
+    if rig.corner_uv is None:
+        raise FaceRigError(f"{RIG_MESH}: the rig mesh has no UVs (primvars:st); the renderers need them")
+    aligned = read_aligned(stage)
+    neutral = _neutral(stage)
+    if neutral not in aligned:
+        raise FaceRigError(f"{actor_dir}: the neutral scan '{neutral}' is not aligned (run facerig align)")
+    rest = aligned[neutral]
+    albedo, normal_map, uv = _packed_maps(stage, actor_dir, neutral, rig.corner_uv)
+    shao_primvar = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(f"/Actor/Aligned/{neutral}")).GetPrimvar("faceRig:shao")
+    shao = np.asarray(shao_primvar.Get(), np.float64).reshape(-1, 9) if shao_primvar and shao_primvar.HasValue() \
+        else None
+    if shao is not None and len(shao) != len(rest):
+        shao = None
+    points, source = (rest, f"/Actor/Aligned/{neutral}") if settings.frame is None else \
+        _frame_points(stage, rest, settings.frame)
+    mesh = render_mesh(points, rig.triangles, uv, shao=shao, mm_per_unit=mm_per_unit(stage))
+    face = rest[rig.sites] if len(rig.sites) else rest
+    camera, lights = _read_camera(stage), _read_lights(stage)
+    if camera is None or lights is None:
+        # made here, then read back as the stage will store them, so a later run keys the same cached render
+        scratch = Usd.Stage.CreateInMemory()
+        _author_camera_and_lights(scratch, camera or frame_camera(face, size=(settings.width, settings.height),
+                                                                  margin=1.05), lights or four_lights(face))
+        camera, lights = _read_camera(scratch), _read_lights(scratch)
+    if (camera.width, camera.height) != (settings.width, settings.height):
+        camera = Camera(camera.position, camera.target, camera.up, camera.fov_y, settings.width, settings.height)
+    return _Scene(mesh, albedo, normal_map, camera, lights, source)
+
+
+def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, *,
+                 progress: Progress | None = None) -> dict:
+    """Render one frame of the actor by the reference and/or the realtime approximations; returns what was
+    rendered (files, seconds, milliseconds) as a dict, also recorded in ``layers/render/<frame>.usda``."""
+    import mitsuba
+
+    settings = settings or RenderSettings()
+    progress = progress or quiet()
+    actor_dir = Path(actor_dir).resolve()
+    stage = open_actor(actor_dir)
+    scene = _scene(stage, actor_dir, settings)
+    name = frame_name(settings.frame)
+    folder = actor_dir / "renders" / name
+    folder.mkdir(parents=True, exist_ok=True)
+    result: dict = {"frame": settings.frame, "name": name, "source": scene.source, "settings": asdict(settings),
+                    "triangles": scene.mesh.triangle_count, "files": {}, "realtime_ms": {}}
+    if settings.reference:
+        key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
+                     settings.spp, settings.seed, settings.boundary, mitsuba.__version__)
+        cached = actor_dir / "renders" / "cache" / f"{key[:32]}.exr"
+        if cached.exists():
+            rgba = _read_rgba(cached)
+            result.update(reference_seconds=0.0, reference_cached=True)
+        else:
+            passes = max(1, min(8, settings.spp // 16)) * (1 if settings.boundary == "index_matched" else 2)
+            progress.item("reference", passes, f"{name}: {settings.spp} spp, {scene.camera.width}x"
+                                               f"{scene.camera.height}")
+            image = render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp,
+                                     seed=settings.seed, boundary=settings.boundary,
+                                     progress=lambda what, done: progress.step("reference", f"{what} {done:.0%}"))
+            progress.finish("reference", f"{image.variant}, {image.seconds:.1f} s")
+            rgba = np.dstack([image.diffuse, image.alpha])
+            write_image(cached, rgba, channel_names=["R", "G", "B", "A"])
+            result.update(reference_seconds=image.seconds, reference_cached=False, variant=image.variant)
+        write_image(folder / "reference.exr", rgba, channel_names=["R", "G", "B", "A"])
+        result["files"]["reference"] = f"renders/{name}/reference.exr"
+    if settings.realtime:
+        reflectance = slab_reflectance(boundary=settings.boundary)
+        progress.item("realtime", len(settings.approximations), name)
+        for method_name in settings.approximations:
+            method = approximation(method_name)
+            render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method,   # warm-up: compile
+                            normal_map=scene.normal_map, use_shao=settings.use_shao, reflectance=reflectance)
+            image = render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method,
+                                    normal_map=scene.normal_map, use_shao=settings.use_shao,
+                                    reflectance=reflectance)
+            write_image(folder / f"realtime_{method_name}.exr", np.dstack([image.image, image.alpha]),
+                        channel_names=["R", "G", "B", "A"])
+            result["files"][method_name] = f"renders/{name}/realtime_{method_name}.exr"
+            result["realtime_ms"][method_name] = image.milliseconds
+            progress.step("realtime", f"{method_name} {image.milliseconds:.0f} ms")
+        progress.finish("realtime", ", ".join(settings.approximations))
+    _keep_earlier_images(stage, actor_dir, name, result)
+    _write_render_layer(actor_dir, scene, name, settings, result)
+    return result
+
+
+def _keep_earlier_images(stage: Usd.Stage, actor_dir: Path, name: str, result: dict) -> None:
+    """A run of only --reference or only --realtime keeps the record of the other's images, where they are."""
+    prim = stage.GetPrimAtPath(f"{RENDER}/Frames/{name}")
+    if not prim:
+        return
+    for attribute in prim.GetAttributes():
+        key = attribute.GetName()
+        if key == "faceRig:render:reference":
+            method = "reference"
+        elif key.startswith("faceRig:render:realtime:"):
+            method = key.rsplit(":", 1)[1]
+        else:
+            continue
+        relative = f"renders/{name}/" + ("reference.exr" if method == "reference" else f"realtime_{method}.exr")
+        if method not in result["files"] and (actor_dir / relative).exists():
+            result["files"][method] = relative
+
+
+def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: RenderSettings, result: dict) -> None:
+    parameters = {"settings": json.loads(json.dumps(asdict(settings)))}
+    with write_layer(actor_dir, "render", part=name, parameters=parameters) as out:
+        _author_camera_and_lights(out, scene.camera, scene.lights)
+        UsdGeom.Scope.Define(out, f"{RENDER}/Frames")
+        prim = UsdGeom.Scope.Define(out, f"{RENDER}/Frames/{name}").GetPrim()
+        prim.CreateAttribute("faceRig:render:frame", Sdf.ValueTypeNames.Double).Set(
+            float("nan") if settings.frame is None else float(settings.frame))
+        prim.CreateAttribute("faceRig:render:source", Sdf.ValueTypeNames.String).Set(scene.source)
+        prim.CreateAttribute("faceRig:render:samplesPerPixel", Sdf.ValueTypeNames.Int).Set(settings.spp)
+        prim.CreateAttribute("faceRig:render:seed", Sdf.ValueTypeNames.Int).Set(settings.seed)
+        prim.CreateAttribute("faceRig:render:boundary", Sdf.ValueTypeNames.Token).Set(settings.boundary)
+        prim.CreateAttribute("faceRig:render:useShao", Sdf.ValueTypeNames.Bool).Set(settings.use_shao)
+        for key, relative in result["files"].items():
+            attribute = "reference" if key == "reference" else f"realtime:{key}"
+            prim.CreateAttribute(f"faceRig:render:{attribute}", Sdf.ValueTypeNames.Asset).Set(
+                Sdf.AssetPath(f"../../{relative}"))
+        if "reference_seconds" in result:
+            prim.CreateAttribute("faceRig:render:referenceSeconds", Sdf.ValueTypeNames.Double).Set(
+                float(result["reference_seconds"]))
+
+
+def _read_rgba(path: Path) -> np.ndarray:
+    import OpenImageIO as oiio
+
+    buffer = oiio.ImageBuf(str(path))
+    pixels = buffer.get_pixels(oiio.FLOAT)
+    if pixels is None or pixels.ndim != 3 or pixels.shape[2] < 4:
+        raise FaceRigError(f"{path}: not an RGBA image")
+    return np.asarray(pixels, np.float32)
+
+
+def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_sheets: bool = True) -> dict:
+    """The image diffs of every rendered frame (or one): per approximation FLIP, PSNR and CIEDE2000 against the
+    reference inside the skin mask, with a sheet ``renders/<frame>/sheet_<approximation>.png``."""
+    from facerig_usd.render.compare import compare_images, skin_mask, write_sheet
+
+    actor_dir = Path(actor_dir).resolve()
+    stage = open_actor(actor_dir)
+    frames = stage.GetPrimAtPath(f"{RENDER}/Frames")
+    if not frames:
+        raise FaceRigError(f"{actor_dir}: nothing rendered yet (run facerig render)")
+    wanted = None if frame is None else frame_name(frame)
+    report = {}
+    for prim in frames.GetChildren():
+        if wanted and prim.GetName() != wanted:
+            continue
+        reference_attr = prim.GetAttribute("faceRig:render:reference")
+        if not reference_attr or not reference_attr.Get():
+            raise FaceRigError(f"{prim.GetPath()}: no reference image (run facerig render --reference)")
+        reference = _read_rgba(Path(reference_attr.Get().resolvedPath))
+        entry = {}
+        for attribute in prim.GetAttributes():
+            key = attribute.GetName()
+            if not key.startswith("faceRig:render:realtime:"):
+                continue
+            method = key.rsplit(":", 1)[1]
+            realtime = _read_rgba(Path(attribute.Get().resolvedPath))
+            if realtime.shape != reference.shape:
+                raise FaceRigError(f"{prim.GetPath()}: the {method} image is {realtime.shape[1]}x"
+                                   f"{realtime.shape[0]}, the reference {reference.shape[1]}x{reference.shape[0]}"
+                                   " (render both again at one size)")
+            diff = compare_images(reference[..., :3], realtime[..., :3], skin_mask(reference[..., 3],
+                                                                                    realtime[..., 3]))
+            entry[method] = diff.as_dict()
+            if write_sheets:
+                sheet = actor_dir / "renders" / prim.GetName() / f"sheet_{method}.png"
+                write_sheet(sheet, diff, title=f"{prim.GetName()}  reference | {method} | FLIP {diff.flip:.3f}")
+                entry[method]["sheet"] = str(sheet.relative_to(actor_dir))
+        if wanted is None or entry:
+            report[prim.GetName()] = entry
+    if wanted and wanted not in report:
+        raise FaceRigError(f"{actor_dir}: frame {frame:g} was not rendered (run facerig render --frame {frame:g})")
+    return report

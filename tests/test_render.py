@@ -1,0 +1,198 @@
+"""The renderers on scenes whose answers are known: the Mitsuba reference against the slab's independent Monte
+Carlo, the realtime shaders against Lambert's law and the one-pass blend's formula, both renderers against each
+other on what they must share (camera, UV orientation), and `facerig render` / `validate --render` on an actor."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from facerig_usd.cli import main
+from facerig_usd.errors import FaceRigError
+from facerig_usd.render.realtime import APPROXIMATIONS, approximation, gl_context, render_realtime
+from facerig_usd.render.reference import render_reference, slab_reflectance
+from facerig_usd.render.scene import Camera, PointLight, render_mesh
+from tests.conftest import flat_grid
+
+
+@pytest.fixture(scope="module")
+def gl():
+    try:
+        return gl_context()
+    except FaceRigError as error:     # .ci/install installs Mesa's EGL; elsewhere say why
+        pytest.skip(str(error))
+
+
+def test_the_reference_reproduces_the_slab_s_independent_monte_carlo():
+    reflectance = slab_reflectance(spp=1024)
+    np.testing.assert_allclose(reflectance, [0.4002, 0.1861, 0.0990], rtol=0.01)
+
+
+def _plane(size: float = 100.0, n: int = 21, drop_corner: bool = False):
+    points, triangles, uv = flat_grid(n, size)
+    points = points - [size / 2, size / 2, 0.0]
+    if drop_corner:   # an L: no symmetry to hide a flipped image
+        centre = points[triangles].mean(1)
+        triangles = triangles[~((centre[:, 0] > 0) & (centre[:, 1] > 0))]
+    return render_mesh(points, triangles, uv[triangles])
+
+
+def _top_camera(size: int = 64, distance: float = 300.0) -> Camera:
+    return Camera((0.0, 0.0, distance), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 25.0, size, size)
+
+
+def test_lambert_gives_the_irradiance_law_on_a_plane_shadowed_or_not(gl):
+    mesh = _plane()
+    albedo = np.full((8, 8, 3), 0.5, np.float32)
+    distance = 400.0
+    for shadowed in (False, True):      # nothing occludes the plane: its shadow map must not darken it
+        light = PointLight((0.0, 0.0, distance), (2e5, 1e5, 5e4), shadowed)
+        image = render_realtime(mesh, albedo, _top_camera(), [light], approximation("lambert"),
+                                reflectance=np.ones(3), use_shao=False)
+        centre = image.image[31:33, 31:33].mean((0, 1))
+        np.testing.assert_allclose(centre, 0.5 * np.array(light.intensity) / distance ** 2 / np.pi, rtol=0.01)
+
+
+def _tilted_normal_map(tilt: float = 0.5) -> np.ndarray:
+    n = np.array([tilt, 0.0, 1.0]) / np.hypot(tilt, 1.0)
+    return np.tile((0.5 * n + 0.5).astype(np.float32), (8, 8, 1))
+
+
+def test_the_one_pass_blend_is_lerp_of_detail_and_geometry_light_per_channel(gl):
+    mesh = _plane()
+    albedo = np.full((8, 8, 3), 0.6, np.float32)
+    camera = _top_camera()
+    lights = [PointLight((-250.0, 0.0, 250.0), (1e5, 1e5, 1e5))]
+    kwargs = dict(reflectance=np.ones(3), use_shao=False)
+    detail = render_realtime(mesh, albedo, camera, lights, approximation("lambert"),
+                             normal_map=_tilted_normal_map(), **kwargs).image
+    geometry = render_realtime(mesh, albedo, camera, lights, approximation("lambert"), **kwargs).image
+    assert abs(detail.mean() / geometry.mean() - 1.0) > 0.1            # the tilt matters under this light
+    for name in ("one_pass", "one_pass_mirror"):
+        method = approximation(name)
+        blended = render_realtime(mesh, albedo, camera, lights, method, normal_map=_tilted_normal_map(),
+                                  **kwargs).image
+        ratio = np.asarray(method.color_ratio)
+        np.testing.assert_allclose(blended, detail * (1 - ratio) + geometry * ratio, rtol=1e-4, atol=1e-7)
+
+
+def test_texture_space_diffusion_keeps_smooth_light_as_it_is(gl):
+    """Blurring light that does not vary keeps it, chart edges included (coverage-normalised blur)."""
+    mesh = _plane()
+    albedo = np.full((8, 8, 3), 0.5, np.float32)
+    lights = [PointLight((0.0, 0.0, 5e4), (1e10, 1e10, 1e10))]
+    kwargs = dict(reflectance=np.ones(3), use_shao=False)
+    lambert = render_realtime(mesh, albedo, _top_camera(), lights, approximation("lambert"), **kwargs)
+    blurred = render_realtime(mesh, albedo, _top_camera(), lights, approximation("texture_blur"), **kwargs)
+    covered = lambert.alpha > 0
+    np.testing.assert_allclose(blurred.image[covered], lambert.image[covered], rtol=0.01)
+
+
+def test_both_renderers_share_the_camera_and_the_uv_orientation(gl):
+    """An L-shaped plane whose albedo is red where v > 0.5 and green below: the same silhouette in both
+    images, and red at the top of both."""
+    mesh = _plane(drop_corner=True)
+    albedo = np.zeros((16, 16, 3), np.float32)
+    albedo[:8] = (0.8, 0.1, 0.1)    # rows 0-7: v in (0.5, 1]
+    albedo[8:] = (0.1, 0.8, 0.1)
+    camera = _top_camera(48)
+    lights = [PointLight((0.0, 0.0, 400.0), (2e5, 2e5, 2e5))]
+    reference = render_reference(mesh, albedo, camera, lights, spp=16)
+    realtime = render_realtime(mesh, albedo, camera, lights, approximation("lambert"), use_shao=False)
+    a, b = reference.alpha > 0.5, realtime.alpha > 0.5
+    assert (a & b).sum() / (a | b).sum() > 0.95
+    assert not b[8:20, 28:40].any() and b[8:20, 8:20].all()     # the missing corner is at the top right
+    for image in (reference.diffuse, realtime.image):
+        top, bottom = image[8:20, 8:20].mean((0, 1)), image[28:40, 8:20].mean((0, 1))
+        assert top[0] > 2 * top[1] and bottom[1] > 2 * bottom[0]
+
+
+def test_unknown_approximations_and_boundaries_are_refused():
+    with pytest.raises(FaceRigError, match="unknown approximation 'phong'"):
+        approximation("phong")
+    with pytest.raises(ValueError, match="boundary must be one of"):
+        render_reference(_plane(), np.ones((4, 4, 3)), _top_camera(8), [], boundary="glass")
+
+
+# --- the stage tool on a small actor -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def mapped_actor(small_session, tmp_path_factory):
+    from tests.test_maps_stage import _with_markers
+
+    root = tmp_path_factory.mktemp("render")
+    session = root / "session"
+    shutil.copytree(small_session, session)
+    _with_markers(session)
+    actor = root / "actor"
+    assert main(["ingest", str(session), "-o", str(actor), "-q"]) == 0
+    assert main(["align", str(actor), "-q"]) == 0
+    return actor
+
+
+def _with_maps(mapped_actor, tmp_path, size: int, capsys):
+    """A copy of the aligned actor (and the session beside it, which it names) with maps at ``size``."""
+    shutil.copytree(mapped_actor.parent, tmp_path / "copy")
+    actor = tmp_path / "copy" / "actor"
+    assert main(["maps", str(actor), "--size", str(size), "--ao-size", "16", "--ao-rays", "4", "-q"]) == 0
+    capsys.readouterr()
+    return actor
+
+
+@pytest.mark.slow
+def test_render_needs_the_maps_and_says_which_stage_to_run(mapped_actor, capsys):
+    assert main(["render", str(mapped_actor), "-q", "--size", "32", "32"]) == 2
+    assert "no maps for the neutral scan 'neutral' at /Actor/Maps/neutral (run facerig maps)" in \
+        capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path, capsys):
+    actor = _with_maps(mapped_actor, tmp_path, 128, capsys)
+    assert main(["render", str(actor), "-q", "--size", "48", "48", "--spp", "16", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result["files"]) == {"reference", *APPROXIMATIONS}
+    assert not result["reference_cached"]
+    for relative in result["files"].values():
+        assert (actor / relative).exists()
+    # the camera and lights are on the stage, and what is read back renders the same
+    assert main(["render", str(actor), "-q", "--size", "48", "48", "--spp", "16", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["reference_cached"]
+    from pxr import Usd, UsdLux
+
+    stage = Usd.Stage.Open(str(actor / "actor.usda"))
+    assert stage.GetPrimAtPath("/Actor/Render/Camera").GetTypeName() == "Camera"
+    key = stage.GetPrimAtPath("/Actor/Render/Lights/Key")
+    assert key.IsA(UsdLux.SphereLight) and UsdLux.ShadowAPI(key).GetShadowEnableAttr().Get()
+    assert stage.GetPrimAtPath("/Actor/Render/Frames/rest").GetAttribute("faceRig:render:samplesPerPixel").Get() == 16
+
+    assert main(["validate", "--render", str(actor), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["errors"] == 0
+    for name in APPROXIMATIONS:
+        diff = report["renders"]["rest"][name]
+        assert 0.0 < diff["flip"] < 1.0 and diff["pixels"] > 100
+        assert (actor / diff["sheet"]).exists()
+    assert main(["validate", "--render", str(actor), "--max-flip", "0"]) == 1
+    assert "rest lambert: FLIP" in capsys.readouterr().err
+    # the realtime images alone again: the reference stays on record
+    assert main(["render", str(actor), "-q", "--size", "48", "48", "--realtime", "--approximations", "lambert"]) == 0
+    capsys.readouterr()
+    assert main(["validate", "--render", str(actor), "--json"]) == 0
+    assert set(json.loads(capsys.readouterr().out)["renders"]["rest"]) == set(APPROXIMATIONS)
+
+
+@pytest.mark.slow
+def test_a_frame_needs_a_solved_take_and_must_be_inside_it(gl, mapped_actor, tmp_path, capsys):
+    actor = _with_maps(mapped_actor, tmp_path, 64, capsys)
+    assert main(["render", str(actor), "-q", "--frame", "3", "--realtime"]) == 2
+    assert "no animation bound to /Actor/Rig/Skeleton for frame 3 (run facerig solve)" in capsys.readouterr().err
+    assert main(["solve", str(actor), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["render", str(actor), "-q", "--frame", "500", "--realtime"]) == 2
+    assert "frame 500 is outside the take at /Actor/Solve/take01/Animation (frames 0-19)" in capsys.readouterr().err
+    assert main(["render", str(actor), "-q", "--frame", "10", "--realtime", "--size", "32", "32", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["source"] == "/Actor/Solve/take01/Animation"
