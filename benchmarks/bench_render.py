@@ -1,23 +1,30 @@
-"""The skin approximations against the Mitsuba reference on one frame of an actor, and what each costs.
+"""The skin approximations against the Mitsuba reference, and what each costs: on a patch of skin where
+subsurface scattering shows, then on one frame of an actor.
 
-    python benchmarks/bench_render.py --actor demo/actor     # 512 x 512, 256 spp
+    python benchmarks/bench_render.py --actor demo/actor     # 512 x 512, 256 spp (the patch at 256 x 256)
     python benchmarks/bench_render.py --quick                # makes a small actor; 128 x 128, 32 spp
-    python benchmarks/bench_render.py --json
+    python benchmarks/bench_render.py --json --sheets DIR
 
-Without ``--actor`` the benchmark makes one as the tests do (``facerig samples make`` with 2 scans of 3k
-triangles and 128-texel textures, ingest, align, maps at 256). The frame is the aligned neutral with the stage's
-camera and four lights (``facerig render``'s defaults when the stage has none): the reference
-(``render_reference``, index-matched boundary, seeds 0 and 1: the second gives the noise floor, its error
-against the first), the realtime images (median frame time of 5 after a warm-up, on this machine's OpenGL:
-llvmpipe here), and per approximation the errors of ``facerig validate --render`` (FLIP, CIEDE2000 mean and
-p95, after one gain per channel). ``one_pass_fitted``: the ColorRatio that minimises the squared error against
-the reference, per channel in closed form: the one-pass image is ``(1 - r) DiffN + r DiffG`` per channel, so
-``a DiffN + b DiffG`` is fitted by least squares and ``r = b / (a + b)`` (the gain is fitted anyway).
+Part 1, the patch (:func:`facerig_usd.render.patch.skin_patch`): 40 x 40 mm of skin with bumps of 3 mm
+wavelength as geometry in the reference and as a normal map on the flat square in the realtime images, a grazing
+shadowed key light whose shadow edge crosses the middle, a dim unshadowed fill; at least 64 spp.
+Part 2, the head: without ``--actor`` the benchmark makes one (``facerig samples make`` with 2 scans of 6k
+triangles and 1024-texel textures, ingest, align, maps at 256). The frame is the aligned neutral with the
+stage's camera and four lights (``facerig render``'s defaults when the stage has none).
+
+Each: the reference (``render_reference``, index-matched boundary, seeds 0 and 1: the second gives the noise
+floor, its error against the first), the realtime images (median frame time of 5 after a warm-up, on this
+machine's OpenGL: llvmpipe here), and per approximation the errors of ``facerig validate --render`` (FLIP,
+CIEDE2000 mean and p95, after one gain per channel). ``one_pass_fitted``: the ColorRatio that minimises the
+squared error against the reference, per channel in closed form: the one-pass image is ``(1 - r) DiffN + r
+DiffG`` per channel, so ``a DiffN + b DiffG`` is fitted by least squares and ``r = b / (a + b)`` (the gain is
+fitted anyway). The top-level figures are the patch's; ``head`` holds the head's.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -36,79 +43,186 @@ def small_actor(root: Path) -> Path:
                      "--texture-size", "1024", "--out", str(session), "-q"],
                     ["ingest", str(session), "-o", str(actor), "-q"], ["align", str(actor), "-q"],
                     ["maps", str(actor), "--size", "256", "--ao-size", "64", "--ao-rays", "16", "-q"]):
-        subprocess.run(facerig + command, check=True)
+        subprocess.run(facerig + command, check=True, stdout=sys.stderr)   # stdout stays the result's
     return actor
+
+
+def measure(reference_mesh, realtime_mesh, albedo, normal_map, camera, lights, spp: int,
+            sheets: Path | None = None, prefix: str = "") -> dict:
+    """Reference (seeds 0 and 1), realtime images and their errors, the fitted ratio; sheets if asked."""
+    from facerig_usd.render.compare import compare_images, skin_mask, write_sheet
+    from facerig_usd.render.realtime import APPROXIMATIONS, approximation, render_realtime
+    from facerig_usd.render.reference import render_reference, slab_reflectance
+
+    reflectance = slab_reflectance(boundary="index_matched")
+    references = [render_reference(reference_mesh, albedo, camera, lights, spp=spp, seed=seed) for seed in (0, 1)]
+    reference = references[0]
+
+    def realtime(method):
+        draw = dict(normal_map=normal_map, reflectance=reflectance)
+        render_realtime(realtime_mesh, albedo, camera, lights, method, **draw)
+        runs = [render_realtime(realtime_mesh, albedo, camera, lights, method, **draw) for _ in range(5)]
+        return runs[0], float(np.median([r.milliseconds for r in runs]))
+
+    images, milliseconds = {}, {}
+    for name in APPROXIMATIONS:
+        images[name], milliseconds[name] = realtime(approximation(name))
+    mask = skin_mask(reference.alpha, images["lambert"].alpha)
+    detail = images["lambert"].image[mask]         # the one-pass blend at ratio 0
+    geometry = realtime(approximation("geometry", (1.0, 1.0, 1.0)))[0].image[mask]
+    target = reference.diffuse[mask]
+    fitted = []
+    for c in range(3):
+        (a, b), *_ = np.linalg.lstsq(np.column_stack([detail[:, c], geometry[:, c]]), target[:, c], rcond=None)
+        fitted.append(float(np.clip(b / (a + b), 0.0, 1.0)) if abs(a + b) > 1e-12 else 0.0)
+    images["one_pass_fitted"], milliseconds["one_pass_fitted"] = realtime(
+        approximation("one_pass_fitted", tuple(fitted)))
+    errors = {}
+    for name, image in images.items():
+        diff = compare_images(reference.diffuse, image.image, mask)
+        errors[name] = diff.as_dict()
+        if sheets:
+            write_sheet(sheets / f"{prefix}{name}.png", diff, title=f"reference | {name} | FLIP {diff.flip:.3f}")
+    noise = compare_images(reference.diffuse, references[1].diffuse, mask, match_gain=False).as_dict()
+    return {"size": camera.width, "spp": spp, "triangles": realtime_mesh.triangle_count,
+            "reference_triangles": reference_mesh.triangle_count, "variant": reference.variant,
+            "reference_seconds": reference.seconds, "realtime_ms": milliseconds,
+            "flip": {k: v["flip"] for k, v in errors.items()},
+            "de2000_mean": {k: v["de2000_mean"] for k, v in errors.items()},
+            "de2000_p95": {k: v["de2000_p95"] for k, v in errors.items()},
+            "gain": {k: v["gain"] for k, v in errors.items()},
+            "fitted_color_ratio": fitted, "noise_flip": noise["flip"], "noise_de2000_mean": noise["de2000_mean"],
+            "pixels": int(mask.sum())}
+
+
+def tessellation(mesh, albedo, normal_map, camera, lights) -> dict:
+    """Triangles, frame time and silhouette pixels off full tessellation, per tessellation mode."""
+    from facerig_usd.render.realtime import TESSELLATION, approximation, render_realtime
+
+    out = {}
+    for mode in TESSELLATION:
+        draw = dict(normal_map=normal_map, use_shao=False, tessellation=mode, max_level=4)
+        render_realtime(mesh, albedo, camera, lights, approximation("lambert"), **draw)
+        runs = [render_realtime(mesh, albedo, camera, lights, approximation("lambert"), **draw) for _ in range(3)]
+        out[mode] = {"triangles": runs[0].triangles, "ms": float(np.median([r.milliseconds for r in runs])),
+                     "cover": runs[0].alpha > 0.5}
+    full = out["everywhere"]["cover"]
+    for mode in TESSELLATION:
+        cover = out[mode].pop("cover")
+        out[mode]["silhouette_pixels_off"] = int((cover ^ full).sum())
+    return out
+
+
+def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
+    """SH-AO on the ICT-FaceKit head (nostrils, ears): the unshadowed lights with and without it against the
+    all-shadowed reference, where SH-AO changes the image by more than 5% and 30%."""
+    if not (ict_dir / "generic_neutral_mesh.obj.gz").exists():
+        return None
+    from facerig_usd.geometry.mesh import vertex_normals
+    from facerig_usd.maps.occlusion import Occluder, sh_occlusion
+    from facerig_usd.render.compare import compare_images, skin_mask
+    from facerig_usd.render.realtime import approximation, render_realtime
+    from facerig_usd.render.reference import render_reference, slab_reflectance
+    from facerig_usd.render.scene import four_lights, frame_camera, render_mesh
+    from facerig_usd.samples.heads import ict_head
+
+    head = ict_head(ict_dir)
+    points, triangles = head.vertices, head.triangles
+    shao = sh_occlusion(Occluder(points, triangles), points, vertex_normals(points, triangles), rays=128,
+                        max_distance=100.0)
+    mesh = render_mesh(points, triangles, head.tri_uv, shao=shao)
+    albedo = np.tile(np.array([0.75, 0.55, 0.45], np.float32), (16, 16, 1))
+    face = points[head.marker_vertices]
+    camera, lights = frame_camera(face, size=(size, size), margin=1.05), four_lights(face)
+    reflectance = slab_reflectance(boundary="index_matched")
+    images = {name: render_realtime(mesh, albedo, camera, lights, approximation("lambert"), use_shao=use,
+                                    reflectance=reflectance) for name, use in (("shao", True), ("no_shao", False))}
+    reference = render_reference(mesh, albedo, camera, lights, spp=spp)
+    mask = skin_mask(reference.alpha, images["shao"].alpha)
+    change = np.abs(images["shao"].image - images["no_shao"].image).sum(-1) / np.maximum(
+        images["no_shao"].image.sum(-1), 1e-9)
+    out = {"pixels": int(mask.sum())}
+    for name, image in images.items():
+        diff = compare_images(reference.diffuse, image.image, mask)
+        matched = image.image * np.asarray(diff.gain)
+        out[name] = {"flip": diff.flip}
+        for threshold in (0.05, 0.3):
+            where = mask & (change > threshold)
+            error = matched[where] - reference.diffuse[where]
+            out[name][f"changed_{int(threshold * 100)}"] = {
+                "pixels": int(where.sum()), "mean_abs_rel": float(np.abs(error).mean() / reference.diffuse[where].mean()),
+                "bias_rel": float(error.mean() / reference.diffuse[where].mean())}
+    return out
+
+
+def print_table(title: str, result: dict) -> None:
+    print(f"{title}: {result['size']} x {result['size']}, {result['spp']} spp, {result['triangles']} triangles "
+          f"(reference {result['reference_triangles']}); reference {result['reference_seconds']:.1f} s "
+          f"({result['variant']}); noise floor (seed 0 against 1): FLIP {result['noise_flip']:.4f}, dE00 mean "
+          f"{result['noise_de2000_mean']:.2f}")
+    print(f"  {'approximation':<17} {'FLIP':>7} {'dE00 mean':>10} {'dE00 p95':>9} {'ms':>7}  gain")
+    for name in result["flip"]:
+        print(f"  {name:<17} {result['flip'][name]:7.4f} {result['de2000_mean'][name]:10.3f} "
+              f"{result['de2000_p95'][name]:9.3f} {result['realtime_ms'][name]:7.1f}  "
+              + ", ".join(f"{g:.3f}" for g in result["gain"][name]))
+    print(f"  fitted ColorRatio {', '.join(f'{r:.3f}' for r in result['fitted_color_ratio'])} "
+          "(the talk's 0.233, 0.455, 0.649)")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--actor", type=Path, help="an aligned and mapped actor (default: make a small one)")
-    parser.add_argument("--quick", action="store_true", help="128 x 128 at 32 spp")
+    parser.add_argument("--quick", action="store_true", help="128 x 128 at 32 spp (the patch at 64)")
     parser.add_argument("--size", type=int, help="image size (default 512, --quick 128)")
     parser.add_argument("--spp", type=int, help="reference samples per pixel (default 256, --quick 32)")
+    parser.add_argument("--sheets", type=Path, help="write reference | realtime | FLIP sheets here")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--ict-dir", type=Path, default=Path(os.environ.get(
+        "FACERIG_ICT_DIR", Path(__file__).resolve().parents[2] / "shared" / "data" / "ict-facekit")),
+        help="the ICT-FaceKit folder for the SH-AO part (skipped where it is absent)")
     args = parser.parse_args()
     size = args.size or (128 if args.quick else 512)
     spp = args.spp or (32 if args.quick else 256)
+    if args.sheets:
+        args.sheets.mkdir(parents=True, exist_ok=True)
 
     import facerig_usd  # noqa: F401  (registers the schema)
-    from facerig_usd.render.compare import compare_images, skin_mask
-    from facerig_usd.render.realtime import APPROXIMATIONS, approximation, render_realtime
-    from facerig_usd.render.reference import render_reference, slab_reflectance
+    from facerig_usd.render.patch import skin_patch
     from facerig_usd.render.stage_tool import RenderSettings, _scene
     from facerig_usd.stage import open_actor
 
+    patch = skin_patch(size=min(size, 256))
+    result = measure(patch.reference_mesh, patch.realtime_mesh, patch.albedo, patch.normal_map, patch.camera,
+                     patch.lights, max(spp, 64), args.sheets, "patch_")
     with tempfile.TemporaryDirectory() as scratch:
         actor = args.actor or small_actor(Path(scratch))
         scene = _scene(open_actor(actor), Path(actor), RenderSettings(width=size, height=size))
-        reflectance = slab_reflectance(boundary="index_matched")
-        references = [render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=spp, seed=seed)
-                      for seed in (0, 1)]
-        reference = references[0]
-
-        def realtime(method):
-            draw = dict(normal_map=scene.normal_map, reflectance=reflectance)
-            render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method, **draw)
-            runs = [render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method, **draw)
-                    for _ in range(5)]
-            return runs[0], float(np.median([r.milliseconds for r in runs]))
-
-        images, milliseconds = {}, {}
-        for name in APPROXIMATIONS:
-            images[name], milliseconds[name] = realtime(approximation(name))
-        mask = skin_mask(reference.alpha, images["lambert"].alpha)
-        detail = images["lambert"].image[mask]         # one-pass at ratio 0
-        geometry = realtime(approximation("geometry", (1.0, 1.0, 1.0)))[0].image[mask]
-        target = reference.diffuse[mask]
-        fitted = []
-        for c in range(3):
-            (a, b), *_ = np.linalg.lstsq(np.column_stack([detail[:, c], geometry[:, c]]), target[:, c], rcond=None)
-            fitted.append(float(np.clip(b / (a + b), 0.0, 1.0)) if abs(a + b) > 1e-12 else 0.0)
-        images["one_pass_fitted"], milliseconds["one_pass_fitted"] = realtime(
-            approximation("one_pass_fitted", tuple(fitted)))
-        errors = {name: compare_images(reference.diffuse, image.image, mask).as_dict()
-                  for name, image in images.items()}
-        noise = compare_images(reference.diffuse, references[1].diffuse, mask, match_gain=False).as_dict()
-
-    result = {"size": size, "spp": spp, "triangles": scene.mesh.triangle_count, "variant": reference.variant,
-              "reference_seconds": reference.seconds, "realtime_ms": milliseconds,
-              "flip": {k: v["flip"] for k, v in errors.items()},
-              "de2000_mean": {k: v["de2000_mean"] for k, v in errors.items()},
-              "de2000_p95": {k: v["de2000_p95"] for k, v in errors.items()},
-              "gain": {k: v["gain"] for k, v in errors.items()},
-              "fitted_color_ratio": fitted, "noise_flip": noise["flip"], "noise_de2000_mean": noise["de2000_mean"],
-              "pixels": int(mask.sum())}
+        result["head"] = measure(scene.mesh, scene.mesh, scene.albedo, scene.normal_map, scene.camera,
+                                 scene.lights, spp, args.sheets, "head_")
+        result["tessellation"] = tessellation(scene.mesh, scene.albedo, scene.normal_map, scene.camera,
+                                              scene.lights)
+    result["shao_ict"] = shao_on_ict(args.ict_dir, min(size, 256), max(spp, 64))
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(f"{size} x {size}, {spp} spp, {scene.mesh.triangle_count} triangles; reference {reference.seconds:.1f} s "
-          f"({reference.variant}); noise floor (seed 0 against 1): FLIP {noise['flip']:.4f}, dE00 mean "
-          f"{noise['de2000_mean']:.2f}")
-    print(f"{'approximation':<17} {'FLIP':>7} {'dE00 mean':>10} {'dE00 p95':>9} {'ms':>7}  gain")
-    for name, error in errors.items():
-        print(f"{name:<17} {error['flip']:7.4f} {error['de2000_mean']:10.3f} {error['de2000_p95']:9.3f} "
-              f"{milliseconds[name]:7.1f}  {', '.join(f'{g:.3f}' for g in error['gain'])}")
-    print(f"fitted ColorRatio {', '.join(f'{r:.3f}' for r in fitted)} (the talk's 0.233, 0.455, 0.649)")
+    print_table("skin patch", result)
+    print_table("head", result["head"])
+    print("tessellation of the head (Phong, level 4; silhouette: pixels whose coverage differs from level 4 "
+          "everywhere)")
+    for mode, row in result["tessellation"].items():
+        print(f"  {mode:<11} {row['triangles']:>9} triangles {row['ms']:7.1f} ms  silhouette "
+              f"{row['silhouette_pixels_off']} px")
+    shao = result["shao_ict"]
+    if shao is None:
+        print(f"SH-AO on the ICT head: skipped ({args.ict_dir} absent)")
+    else:
+        print("SH-AO on the ICT head, Lambert, against the all-shadowed reference (after the gain):")
+        for name in ("shao", "no_shao"):
+            row = shao[name]
+            print(f"  {name:<8} FLIP {row['flip']:.4f}; where SH-AO changes the image by >5% "
+                  f"({row['changed_5']['pixels']} px): error {row['changed_5']['mean_abs_rel']:.3f}, bias "
+                  f"{row['changed_5']['bias_rel']:+.3f}; >30% ({row['changed_30']['pixels']} px): error "
+                  f"{row['changed_30']['mean_abs_rel']:.3f}, bias {row['changed_30']['bias_rel']:+.3f}")
     return 0
 
 

@@ -109,6 +109,60 @@ def test_both_renderers_share_the_camera_and_the_uv_orientation(gl):
         assert top[0] > 2 * top[1] and bottom[1] > 2 * bottom[0]
 
 
+def test_the_reference_ranks_the_approximations_on_a_skin_patch(gl):
+    """The talk's claims as regressions, on the patch where scattering shows (bumps as geometry in the
+    reference, as a normal map in the realtime images; a shadow edge): texture-space diffusion and the one-pass
+    blend are both closer to the reference than Lambert, for two seeds of the reference; the reference prefers
+    the mirrored blend (red the most blurred) to the talk's reading.
+    Measured at 128 x 128, 64 spp (benchmarks/RESULTS.md): FLIP lambert 0.244, texture_blur 0.236, one_pass
+    0.227, mirror 0.206; the noise floor 0.107."""
+    from facerig_usd.render.compare import compare_images, skin_mask
+    from facerig_usd.render.patch import skin_patch
+
+    patch = skin_patch(size=128)
+    reflectance = slab_reflectance(boundary="index_matched")
+    images = {name: render_realtime(patch.realtime_mesh, patch.albedo, patch.camera, patch.lights,
+                                    approximation(name), normal_map=patch.normal_map, reflectance=reflectance)
+              for name in ("lambert", "texture_blur", "one_pass", "one_pass_mirror")}
+    for seed in (0, 1):
+        reference = render_reference(patch.reference_mesh, patch.albedo, patch.camera, patch.lights, spp=64,
+                                     seed=seed)
+        mask = skin_mask(reference.alpha, images["lambert"].alpha)
+        flip = {name: compare_images(reference.diffuse, image.image, mask).flip for name, image in images.items()}
+        assert flip["texture_blur"] < flip["lambert"] and flip["one_pass"] < flip["lambert"], flip
+        assert flip["one_pass_mirror"] < flip["one_pass"], flip
+
+
+def test_adaptive_tessellation_gets_the_silhouette_of_full_tessellation_at_a_fraction_of_its_triangles(gl):
+    """A coarse icosphere (80 triangles): Phong tessellation at level 8 moves its silhouette by thousands of
+    pixels; tessellating only near the silhouette lands within a few dozen of it, with a quarter of the
+    triangles or fewer, and opens no crack (every pixel inside the silhouette covered)."""
+    import trimesh
+    from scipy.ndimage import binary_erosion, binary_fill_holes
+
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=50.0)
+    points, triangles = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    d = points / np.linalg.norm(points, axis=1, keepdims=True)
+    uv = np.column_stack([0.5 + np.arctan2(d[:, 0], d[:, 2]) / (2 * np.pi), 0.5 + np.arcsin(d[:, 1]) / np.pi])
+    mesh = render_mesh(points, triangles, uv[triangles])
+    camera = Camera((0.0, 0.0, 300.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 25.0, 256, 256)
+    lights = [PointLight((100.0, 100.0, 300.0), (1e5, 1e5, 1e5))]
+    albedo = np.full((8, 8, 3), 0.6, np.float32)
+    images = {mode: render_realtime(mesh, albedo, camera, lights, approximation("lambert"), use_shao=False,
+                                    tessellation=mode) for mode in ("off", "adaptive", "everywhere")}
+    cover = {mode: image.alpha > 0.5 for mode, image in images.items()}
+    assert images["off"].triangles == len(triangles)
+    assert images["everywhere"].triangles == len(triangles) * 8 * 8 * 1.5   # level 8: 96 triangles a patch
+    assert images["adaptive"].triangles < 0.25 * images["everywhere"].triangles
+    off_error = (cover["off"] ^ cover["everywhere"]).sum()
+    adaptive_error = (cover["adaptive"] ^ cover["everywhere"]).sum()
+    assert off_error > 2000 and adaptive_error < 0.03 * off_error, (off_error, adaptive_error)
+    inside = binary_erosion(binary_fill_holes(cover["adaptive"]), iterations=2)
+    assert cover["adaptive"][inside].all()
+    with pytest.raises(FaceRigError, match="tessellation must be one of off, adaptive, everywhere"):
+        render_realtime(mesh, albedo, camera, lights, approximation("lambert"), tessellation="some")
+
+
 def test_unknown_approximations_and_boundaries_are_refused():
     with pytest.raises(FaceRigError, match="unknown approximation 'phong'"):
         approximation("phong")

@@ -22,7 +22,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.render.scene import SKIN1_REFLECTANCE, SKIN_IOR, Camera, PointLight, RenderMesh
 
-__all__ = ["COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
+__all__ = ["TESSELLATION", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
            "Approximation", "approximation", "blur_sigma_mm", "uv_mm_per_unit", "shader_source", "gl_context",
            "render_realtime"]
 
@@ -36,6 +36,7 @@ PROFILE_WEIGHTS = np.array([[0.233, 0.455, 0.649], [0.100, 0.336, 0.344], [0.118
 """... and their RGB weights."""
 
 MODES = {"lambert": 0, "one_pass": 1, "texture_blur": 2}
+TESSELLATION = ("off", "adaptive", "everywhere")
 
 
 @dataclass(frozen=True)
@@ -138,9 +139,10 @@ def _texture(ctx, image: np.ndarray, *, mipmaps: bool = True):
 def _vertex_data(mesh: RenderMesh) -> np.ndarray:
     count = 3 * mesh.triangle_count
     shao = mesh.shao.reshape(count, 9) if mesh.shao is not None else np.zeros((count, 9))
+    border = mesh.border.reshape(count, 1) if mesh.border is not None else np.zeros((count, 1))
     return np.ascontiguousarray(np.column_stack([
         mesh.positions.reshape(count, 3), mesh.normals.reshape(count, 3), mesh.tangents.reshape(count, 3),
-        mesh.signs.reshape(count, 1), mesh.uv.reshape(count, 2), shao]).astype(np.float32))
+        mesh.signs.reshape(count, 1), mesh.uv.reshape(count, 2), shao, border]).astype(np.float32))
 
 
 def _light_matrix(light: PointLight, mesh: RenderMesh) -> np.ndarray:
@@ -161,12 +163,19 @@ def _up_for(direction: np.ndarray) -> tuple[float, float, float]:
 def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights: list[PointLight],
                     method: Approximation, *, normal_map: np.ndarray | None = None, use_shao: bool = True,
                     lightmap_size: int = 256, shadow_size: int = 2048,
-                    reflectance: np.ndarray | None = None) -> RealtimeImage:
+                    reflectance: np.ndarray | None = None, tessellation: str = "off", max_level: float = 8.0,
+                    silhouette_band: float = 0.3) -> RealtimeImage:
     """Draw the skin with one approximation; ``albedo`` and ``normal_map`` (tangent space, 0.5 n + 0.5) have row
     0 at v = 1. ``reflectance`` multiplies the albedo (default: skin1's diffuse reflectance times the boundary's
-    normal transmission, what the reference's boundary over its medium gives the albedo map)."""
+    normal transmission, what the reference's boundary over its medium gives the albedo map).
+
+    ``tessellation``: ``"off"``, ``"adaptive"`` (edges split up to ``max_level`` where a vertex is near the
+    silhouette, ``|n.v| < silhouette_band``) or ``"everywhere"`` (every edge at ``max_level``), Phong-tessellated
+    in the tessellation shaders; the image's ``triangles`` are then those the tessellator made."""
     import moderngl
 
+    if tessellation not in TESSELLATION:
+        raise FaceRigError(f"tessellation must be one of {', '.join(TESSELLATION)}, not '{tessellation}'")
     if len(lights) > 4:
         raise FaceRigError(f"the skin shader takes 4 lights; {len(lights)} given")
     ctx = gl_context()
@@ -176,20 +185,25 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
     lights = list(lights) + [PointLight((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))] * (4 - len(lights))
     data = _vertex_data(mesh)
     vbo = ctx.buffer(data.tobytes())
-    layout = "3f 3f 4f 2f 3f 3f 3f"
-    names = ["in_position", "in_normal", "in_tangent", "in_uv", "in_sh0", "in_sh1", "in_sh2"]
+    layout = "3f 3f 4f 2f 3f 3f 3f 1f"
+    names = ["in_position", "in_normal", "in_tangent", "in_uv", "in_sh0", "in_sh1", "in_sh2", "in_border"]
     released = [vbo]
 
-    def program(vertex: str, fragment: str):
-        prog = ctx.program(vertex_shader=shader_source(vertex), fragment_shader=shader_source(fragment))
+    def program(vertex: str, fragment: str, tessellated: bool = False):
+        stages = {"tess_control_shader": shader_source("skin.tesc"),
+                  "tess_evaluation_shader": shader_source("skin.tese")} if tessellated else {}
+        prog = ctx.program(vertex_shader=shader_source(vertex), fragment_shader=shader_source(fragment), **stages)
         released.append(prog)
         return prog
 
     def vao(prog, only_position: bool = False):
         if only_position:
-            array = ctx.vertex_array(prog, [(vbo, "3f 72x", "in_position")])
+            array = ctx.vertex_array(prog, [(vbo, "3f 76x", "in_position")])
         else:
-            array = ctx.vertex_array(prog, [(vbo, layout, *names)])
+            # attributes a program does not read are skipped over (ModernGL refuses to bind them)
+            used = [name for name in names if name in prog]
+            skipping = " ".join(f if name in used else f"{int(f[:-1]) * 4}x" for f, name in zip(layout.split(), names))
+            array = ctx.vertex_array(prog, [(vbo, skipping, *used)])
         released.append(array)
         return array
 
@@ -201,7 +215,9 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         released += [albedo_texture, normal_texture]
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
-        programs = {"depth": program("depth.vert", "depth.frag"), "skin": program("skin.vert", "skin.frag")}
+        tessellated = tessellation != "off"
+        programs = {"depth": program("depth.vert", "depth.frag"),
+                    "skin": program("skin_tess.vert" if tessellated else "skin.vert", "skin.frag", tessellated)}
         if method.mode == "texture_blur":
             programs["lightmap"] = program("skin.vert", "lightmap.frag")
             programs["blur"] = program("fullscreen.vert", "blur.frag")
@@ -246,7 +262,14 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         extent = np.linalg.norm(np.ptp(mesh.positions.reshape(-1, 3), axis=0))
         view_projection = camera.projection(max(distance - extent, distance * 0.01), distance + extent) @ camera.view()
         skin["view_projection"].write(view_projection.T.astype("f4").tobytes())
-        skin["uv_space"].value = 0
+        if tessellated:
+            skin["eye"].value = tuple(float(c) for c in camera.position)
+            skin["silhouette_band"].value = float(silhouette_band)
+            skin["tessellate_everywhere"].value = int(tessellation == "everywhere")
+            skin["max_level"].value = float(max_level)
+            skin["phong_alpha"].value = 0.75
+        else:
+            skin["uv_space"].value = 0
         skin["mode"].value = MODES[method.mode]
         skin["color_ratio"].value = tuple(float(c) for c in method.color_ratio)
         skin["reflectance"].value = tuple(float(c) for c in reflectance)
@@ -262,13 +285,19 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         target.use()
         ctx.viewport = (0, 0, camera.width, camera.height)
         target.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        vao(skin).render(moderngl.TRIANGLES)
+        query = ctx.query(primitives=True)
+        with query:
+            if tessellated:
+                ctx.patch_vertices = 3
+                vao(skin).render(moderngl.PATCHES)
+            else:
+                vao(skin).render(moderngl.TRIANGLES)
         ctx.finish()
         milliseconds = (time.perf_counter() - start) * 1000.0
         pixels = np.frombuffer(target.read(components=4, dtype="f4"), np.float32)
         pixels = np.flipud(pixels.reshape(camera.height, camera.width, 4))
         return RealtimeImage(np.ascontiguousarray(pixels[..., :3]), np.ascontiguousarray(pixels[..., 3]),
-                             milliseconds, mesh.triangle_count)
+                             milliseconds, int(query.primitives))
     finally:
         for thing in reversed(released):
             thing.release()

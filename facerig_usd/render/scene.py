@@ -4,7 +4,7 @@ skin's measured scattering coefficients. USD-free; :mod:`facerig_usd.render.stag
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -83,7 +83,7 @@ class RenderMesh:
     uv: np.ndarray
     shao: np.ndarray | None = None
     mm_per_unit: float = 1.0
-    extra: dict = field(default_factory=dict)
+    border: np.ndarray | None = None        # (T, 3) 1 at corners on the mesh's open border, else 0
 
     @property
     def triangle_count(self) -> int:
@@ -97,8 +97,13 @@ def render_mesh(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray
     triangles = np.asarray(triangles, np.int64)
     frames = tangent_frames(points, triangles, corner_uv)
     normals = vertex_normals(points, triangles)[triangles]
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    on_border = np.zeros(len(points), bool)
+    on_border[unique[counts == 1].ravel()] = True
     return RenderMesh(points[triangles], normals, frames.tangents, frames.signs, np.asarray(corner_uv, np.float64),
-                      None if shao is None else np.asarray(shao, np.float64)[triangles], mm_per_unit)
+                      None if shao is None else np.asarray(shao, np.float64)[triangles], mm_per_unit,
+                      on_border[triangles].astype(np.float64))
 
 
 def frame_camera(points: np.ndarray, *, size: tuple[int, int] = (256, 256), fov_y: float = 30.0,
