@@ -177,6 +177,8 @@ def main() -> int:
     parser.add_argument("--spp", type=int, help="reference samples per pixel (default 256, --quick 32)")
     parser.add_argument("--sheets", type=Path, help="write reference | realtime | FLIP sheets here")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--scalar", action="store_true",
+                        help="also time the head's reference with mitsuba's scalar_rgb variant")
     parser.add_argument("--ict-dir", type=Path, default=Path(os.environ.get(
         "FACERIG_ICT_DIR", Path(__file__).resolve().parents[2] / "shared" / "data" / "ict-facekit")),
         help="the ICT-FaceKit folder for the SH-AO part (skipped where it is absent)")
@@ -201,12 +203,22 @@ def main() -> int:
                                  scene.lights, spp, args.sheets, "head_")
         result["tessellation"] = tessellation(scene.mesh, scene.albedo, scene.normal_map, scene.camera,
                                               scene.lights)
+        if args.scalar:
+            from facerig_usd.render.reference import render_reference
+
+            scalar = render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=spp,
+                                      prefer_llvm=False)
+            result["head"]["reference_seconds_by_variant"] = {result["head"]["variant"]: result["head"][
+                "reference_seconds"], scalar.variant: scalar.seconds}
     result["shao_ict"] = shao_on_ict(args.ict_dir, min(size, 256), max(spp, 64))
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
     print_table("skin patch", result)
     print_table("head", result["head"])
+    if "reference_seconds_by_variant" in result["head"]:
+        print("  reference seconds by variant: " + ", ".join(
+            f"{k} {v:.1f} s" for k, v in result["head"]["reference_seconds_by_variant"].items()))
     print("tessellation of the head (Phong, level 4; silhouette: pixels whose coverage differs from level 4 "
           "everywhere)")
     for mode, row in result["tessellation"].items():

@@ -267,7 +267,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     both = not (args.reference or args.realtime)
     settings = RenderSettings(frame=args.frame, width=args.size[0], height=args.size[1], spp=args.spp,
                               seed=args.seed, boundary=args.boundary, approximations=tuple(args.approximations),
-                              use_shao=not args.no_shao, reference=both or args.reference,
+                              use_shao=not args.no_shao, tessellation=args.tessellation,
+                              reference=both or args.reference,
                               realtime=both or args.realtime)
     with _outside(args), _progress(args) as progress:
         result = render_actor(args.actor, settings, progress=progress)
@@ -278,8 +279,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
             "; reference from the cache" if result["reference_cached"] else
             f"; reference {result['reference_seconds']:.1f} s ({result.get('variant', '')})")
         timings = ", ".join(f"{k} {v:.1f} ms" for k, v in result["realtime_ms"].items())
+        if timings:
+            timings += f" ({result['realtime_triangles']} triangles after tessellation)"
         print(f"{result['name']}: {result['triangles']} triangles from {result['source']}{reference}"
               + (f"; realtime {timings}" if timings else "") + f"; images in renders/{result['name']}/")
+        if "variant_note" in result:
+            print(f"note: {result['variant_note']}")
     return 0
 
 
@@ -536,6 +541,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="realtime approximations to draw (default: all)")
     render.add_argument("--no-shao", action="store_true",
                         help="leave the unshadowed lights unoccluded (no SH ambient occlusion)")
+    from facerig_usd.render.realtime import TESSELLATION
+
+    render.add_argument("--tessellation", choices=TESSELLATION, default="adaptive",
+                        help="Phong tessellation in the realtime images: near the silhouette and the mesh's open "
+                             "border only (adaptive, default), every edge, or none")
     render.add_argument("--json", action="store_true", help="print what was rendered as JSON")
     render.set_defaults(run=_cmd_render)
     return parser

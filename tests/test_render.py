@@ -250,3 +250,14 @@ def test_a_frame_needs_a_solved_take_and_must_be_inside_it(gl, mapped_actor, tmp
     assert "frame 500 is outside the take at /Actor/Solve/take01/Animation (frames 0-19)" in capsys.readouterr().err
     assert main(["render", str(actor), "-q", "--frame", "10", "--realtime", "--size", "32", "32", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["source"] == "/Actor/Solve/take01/Animation"
+
+
+@pytest.mark.slow
+def test_without_libllvm_the_reference_falls_back_to_scalar_rgb_and_says_so(mapped_actor, tmp_path, capsys,
+                                                                             monkeypatch):
+    actor = _with_maps(mapped_actor, tmp_path, 64, capsys)
+    monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(tmp_path / "no-libLLVM.so"))
+    assert main(["render", str(actor), "-q", "--reference", "--size", "16", "16", "--spp", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "(scalar_rgb)" in out
+    assert "note: libLLVM was not found, so the reference rendered with mitsuba's scalar_rgb variant" in out

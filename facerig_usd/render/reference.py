@@ -62,12 +62,13 @@ def _mesh(mi, mesh: RenderMesh, bsdf, medium):
         props["interior"] = medium
     shape = mi.Mesh("head", 3 * count, count, props, True, True)
     params = mi.traverse(shape)
-    params["vertex_positions"] = mi.Float(mesh.positions.reshape(-1).astype(np.float32))
-    params["vertex_normals"] = mi.Float(mesh.normals.reshape(-1).astype(np.float32))
     uv = mesh.uv.reshape(-1, 2).astype(np.float32).copy()
     uv[:, 1] = 1.0 - uv[:, 1]        # Mitsuba's bitmaps put v = 0 on the image's first row
-    params["vertex_texcoords"] = mi.Float(uv.reshape(-1))
-    params["faces"] = mi.UInt32(np.arange(3 * count, dtype=np.uint32))
+    buffers = {"vertex_positions": mesh.positions.reshape(-1).astype(np.float32),
+               "vertex_normals": mesh.normals.reshape(-1).astype(np.float32), "vertex_texcoords": uv.reshape(-1),
+               "faces": np.arange(3 * count, dtype=np.uint32)}
+    for key, values in buffers.items():       # each buffer's own array type: JIT arrays, or scalar ones
+        params[key] = type(params[key])(values)
     params.update()
     return shape
 

@@ -26,7 +26,7 @@ from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_nam
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.render.realtime import APPROXIMATIONS, approximation, render_realtime
+from facerig_usd.render.realtime import APPROXIMATIONS, TESSELLATION, approximation, render_realtime
 from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
 from facerig_usd.render.scene import Camera, PointLight, RenderMesh, digest, four_lights, frame_camera, render_mesh
 from facerig_usd.stage import open_actor, write_layer
@@ -51,6 +51,7 @@ class RenderSettings:
     boundary: str = "index_matched"
     approximations: tuple[str, ...] = tuple(APPROXIMATIONS)
     use_shao: bool = True
+    tessellation: str = "adaptive"
     reference: bool = True
     realtime: bool = True
 
@@ -59,6 +60,8 @@ class RenderSettings:
             raise FaceRigError(f"boundary must be one of {', '.join(BOUNDARIES)}, not '{self.boundary}'")
         for name in self.approximations:
             approximation(name)
+        if self.tessellation not in TESSELLATION:
+            raise FaceRigError(f"tessellation must be one of {', '.join(TESSELLATION)}, not '{self.tessellation}'")
 
 
 def frame_name(frame: float | None) -> str:
@@ -277,6 +280,11 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
                                      seed=settings.seed, boundary=settings.boundary,
                                      progress=lambda what, done: progress.step("reference", f"{what} {done:.0%}"))
             progress.finish("reference", f"{image.variant}, {image.seconds:.1f} s")
+            if image.variant == "scalar_rgb":
+                result["variant_note"] = ("libLLVM was not found, so the reference rendered with mitsuba's "
+                                          "scalar_rgb variant (slower): install Debian's libllvm19 or set "
+                                          "DRJIT_LIBLLVM_PATH for llvm_ad_rgb")
+                progress.note(result["variant_note"])
             rgba = np.dstack([image.diffuse, image.alpha])
             write_image(cached, rgba, channel_names=["R", "G", "B", "A"])
             result.update(reference_seconds=image.seconds, reference_cached=False, variant=image.variant)
@@ -287,15 +295,15 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
         progress.item("realtime", len(settings.approximations), name)
         for method_name in settings.approximations:
             method = approximation(method_name)
-            render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method,   # warm-up: compile
-                            normal_map=scene.normal_map, use_shao=settings.use_shao, reflectance=reflectance)
-            image = render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method,
-                                    normal_map=scene.normal_map, use_shao=settings.use_shao,
-                                    reflectance=reflectance)
+            draw = dict(normal_map=scene.normal_map, use_shao=settings.use_shao, reflectance=reflectance,
+                        tessellation=settings.tessellation)
+            render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method, **draw)  # warm-up
+            image = render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method, **draw)
             write_image(folder / f"realtime_{method_name}.exr", np.dstack([image.image, image.alpha]),
                         channel_names=["R", "G", "B", "A"])
             result["files"][method_name] = f"renders/{name}/realtime_{method_name}.exr"
             result["realtime_ms"][method_name] = image.milliseconds
+            result["realtime_triangles"] = image.triangles
             progress.step("realtime", f"{method_name} {image.milliseconds:.0f} ms")
         progress.finish("realtime", ", ".join(settings.approximations))
     _keep_earlier_images(stage, actor_dir, name, result)
@@ -334,6 +342,7 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
         prim.CreateAttribute("faceRig:render:seed", Sdf.ValueTypeNames.Int).Set(settings.seed)
         prim.CreateAttribute("faceRig:render:boundary", Sdf.ValueTypeNames.Token).Set(settings.boundary)
         prim.CreateAttribute("faceRig:render:useShao", Sdf.ValueTypeNames.Bool).Set(settings.use_shao)
+        prim.CreateAttribute("faceRig:render:tessellation", Sdf.ValueTypeNames.Token).Set(settings.tessellation)
         for key, relative in result["files"].items():
             attribute = "reference" if key == "reference" else f"realtime:{key}"
             prim.CreateAttribute(f"faceRig:render:{attribute}", Sdf.ValueTypeNames.Asset).Set(
