@@ -538,7 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the reference's skin boundary: index_matched (default: emitter sampling in the "
                              "medium, 10x less noise) or rough (GGX dielectric, IOR 1.4, its reflection taken out)")
     render.add_argument("--approximations", nargs="+", choices=tuple(APPROXIMATIONS), default=tuple(APPROXIMATIONS),
-                        help="realtime approximations to draw (default: all)")
+                        metavar="NAME",
+                        help=f"realtime approximations to draw: {', '.join(APPROXIMATIONS)} (default: all)")
     render.add_argument("--no-shao", action="store_true",
                         help="leave the unshadowed lights unoccluded (no SH ambient occlusion)")
     from facerig_usd.render.realtime import TESSELLATION

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pxr import Usd, UsdGeom, UsdSkel
+from pxr import Sdf, Usd, UsdGeom, UsdSkel
 
 from facerig_usd.stage import layer_provenance, open_actor
 from facerig_usd.actor import mm_per_unit, region_instances
@@ -28,6 +28,7 @@ def summarize(path: str | Path) -> dict:
         "timeCodesPerSecond": stage.GetTimeCodesPerSecond(),
         "layers": [], "scans": [], "aligned": [], "mapSets": [], "blendShapes": {}, "regions": {}, "pcaBases": [],
         "takes": [],
+        "renders": [],
     }
     for sub in stage.GetRootLayer().subLayerPaths:
         prov = layer_provenance(Path(stage.GetRootLayer().ComputeAbsolutePath(sub))) or {}
@@ -87,6 +88,14 @@ def summarize(path: str | Path) -> dict:
                                      "frameCount": positions.GetNumTimeSamples(),
                                      "framesPerSecond": prim.GetAttribute("faceRig:take:framesPerSecond").Get(),
                                      "markers": len(prim.GetAttribute("names").Get() or [])})
+        if prim.GetParent() and prim.GetParent().GetPath() == Sdf.Path("/Actor/Render/Frames"):
+            images = sorted(a.GetName().rsplit(":", 1)[1] for a in prim.GetAttributes()
+                            if a.GetName().startswith("faceRig:render:realtime:"))
+            summary["renders"].append({
+                "frame": prim.GetName(), "source": prim.GetAttribute("faceRig:render:source").Get(),
+                "reference": bool(prim.GetAttribute("faceRig:render:reference").Get()),
+                "samplesPerPixel": prim.GetAttribute("faceRig:render:samplesPerPixel").Get(),
+                "boundary": prim.GetAttribute("faceRig:render:boundary").Get(), "realtime": images})
         if prim.GetTypeName() == "FaceRigTextureWeights":
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "textureWeights",
                                      "frames": _frame_range(prim.GetAttribute("weights"))})
@@ -154,4 +163,9 @@ def _text(s: dict) -> str:
                        + (f", {solve['takeFramesPerSecond']:g} frames/s {solve['resampling']}"
                           if solve["resampling"] != "none" else ""))
         lines.append(f"  take {t['path']}: {t['kind']}, {frames}")
+    for r in s["renders"]:
+        reference = (f"reference ({r['samplesPerPixel']} spp, {r['boundary']} boundary)" if r["reference"]
+                     else "no reference")
+        lines.append(f"  render {r['frame']} of {r['source']}: {reference}, realtime "
+                     f"{', '.join(r['realtime']) or 'none'} (facerig validate --render compares them)")
     return "\n".join(lines)
