@@ -252,7 +252,46 @@ def test_a_frame_needs_a_solved_take_and_must_be_inside_it(gl, mapped_actor, tmp
     assert main(["render", str(actor), "-q", "--frame", "500", "--realtime"]) == 2
     assert "frame 500 is outside the take at /Actor/Solve/take01/Animation (frames 0-19)" in capsys.readouterr().err
     assert main(["render", str(actor), "-q", "--frame", "10", "--realtime", "--size", "32", "32", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["source"] == "/Actor/Solve/take01/Animation"
+    result = json.loads(capsys.readouterr().out)
+    assert result["source"] == "/Actor/Solve/take01/Animation" and result["albedo"] == "maps"
+
+
+@pytest.mark.slow
+def test_a_frame_of_a_compressed_actor_is_shaded_with_its_pca_diffuse(gl, mapped_actor, tmp_path, capsys):
+    """The shaders rebuild the frame's diffuse from the components and the frame's texture weights as the
+    compressed rig's decoder does on the CPU (the reference's albedo): the two images agree."""
+    from pathlib import Path
+
+    from facerig_usd.render.compare import skin_mask
+    from facerig_usd.render.stage_tool import RenderSettings, _scene
+    from facerig_usd.stage import open_actor
+
+    actor = _with_maps(mapped_actor, tmp_path, 128, capsys)
+    assert main(["compress", str(actor), "-q", "--base-size", "64", "--diffuse-size", "64", "--normal-size", "32",
+                 "--mask-size", "16"]) == 0
+    assert main(["solve", str(actor), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["render", str(actor), "-q", "--frame", "10", "--size", "48", "48", "--spp", "8", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["albedo"] == "/Actor/Solve/take01/Diffuse"
+    from facerig_usd.compress.decode import load_basis
+
+    stage = open_actor(actor)
+    scene = _scene(stage, Path(actor), RenderSettings(frame=10.0, width=128, height=128))
+    assert scene.pca is not None and np.abs(scene.pca.weights).max() > 0
+    mean_map = load_basis(stage.GetPrimAtPath("/Actor/Compression/Diffuse")).full_map_of(np.zeros_like(
+        scene.pca.weights))         # the mean as the CPU's frame map holds it (resampled to its size)
+
+    def draw(albedo, pca=None):
+        return render_realtime(scene.mesh, albedo, scene.camera, scene.lights, approximation("lambert"),
+                               normal_map=scene.normal_map, use_shao=False, pca=pca)
+
+    shader = draw(scene.pca_mean, scene.pca).image - draw(scene.pca_mean).image
+    cpu = draw(scene.albedo).image - draw(mean_map).image
+    mask = skin_mask(draw(scene.albedo).alpha, draw(scene.albedo).alpha)
+    # what the frame's weights change, as the shaders rebuild it and as the decoder does (measured: 1.6% apart)
+    assert np.abs(cpu[mask]).mean() > 1e-4
+    assert np.abs(shader[mask] - cpu[mask]).mean() < 0.1 * np.abs(cpu[mask]).mean()
+    assert np.corrcoef(shader[mask].ravel(), cpu[mask].ravel())[0, 1] > 0.98
 
 
 @pytest.mark.slow

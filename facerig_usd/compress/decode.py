@@ -23,7 +23,7 @@ _CHANNEL = {"r": 0, "g": 1, "b": 2, "a": 3}
 @dataclass
 class LoadedBasis:
     """``mean`` (size, size, C) the mean at the zoomed texels, ``basis`` (K, size * size), ``masks`` (R, size *
-    size) sampled at the zoomed texels, ``weights`` {shape: (C, R, K)}."""
+    size) sampled at the zoomed texels, ``weights`` {shape: (C, R, K)}, ``mean_full`` the mean's whole map."""
 
     channel: str
     size: int
@@ -32,18 +32,47 @@ class LoadedBasis:
     masks: np.ndarray
     weights: dict[str, np.ndarray]
     window: tuple[float, float, float, float]
+    mean_full: np.ndarray | None = None
 
     def shape_map(self, shape: str) -> np.ndarray:
         """(size, size, C) the shape's map in the zoom window, rebuilt from the textures and its weights."""
         if shape not in self.weights:
             raise FaceRigError(f"the {self.channel} basis has no weights for shape '{shape}' "
                                f"(it has {', '.join(self.weights)})")
-        w = self.weights[shape]                                    # (C, R, K)
+        return self.map_of(self.weights[shape])
+
+    def map_of(self, w: np.ndarray) -> np.ndarray:
+        """(size, size, C) the map in the zoom window of regional weights ``w`` (C, R, K): a shape's, or a
+        solved frame's (FaceRigTextureWeights)."""
+        w = np.asarray(w, np.float64).reshape(-1, len(self.masks), len(self.basis))
         out = self.mean.reshape(-1, self.mean.shape[-1]).copy()
         for c in range(w.shape[0]):
             per_texel = np.einsum("rk,rt->kt", w[c], self.masks)     # each component's weight at each texel
             out[:, c] += (per_texel * self.basis).sum(0)
         return out.reshape(self.mean.shape)
+
+
+    def full_map_of(self, w: np.ndarray) -> np.ndarray:
+        """The whole map of regional weights ``w``: the mean, plus inside the zoom window the change the
+        components make there, sampled bilinearly as a shader does; as large as ``mean_full`` or as it takes for
+        the window to keep the components' resolution, whichever is larger."""
+        import cv2
+
+        delta = (self.map_of(w) - self.mean).astype(np.float32)
+        u0, v0, u1, v1 = self.window
+        h, w_ = self.mean_full.shape[:2]
+        scale = max(1.0, self.size / max((u1 - u0) * w_, 1e-9), self.size / max((v1 - v0) * h, 1e-9))
+        h, w_ = int(np.ceil(h * scale)), int(np.ceil(w_ * scale))
+        full = cv2.resize(np.asarray(self.mean_full, np.float32), (w_, h), interpolation=cv2.INTER_LINEAR)
+        full = full.reshape(h, w_, -1)
+        u = (np.arange(w_) + 0.5) / w_
+        v = 1.0 - (np.arange(h) + 0.5) / h
+        x = np.broadcast_to(((u - u0) / (u1 - u0) * self.size - 0.5)[None, :], (h, w_)).astype(np.float32)
+        y = np.broadcast_to(((v1 - v) / (v1 - v0) * self.size - 0.5)[:, None], (h, w_)).astype(np.float32)
+        inside = ((u >= u0) & (u <= u1))[None, :] & ((v >= v0) & (v <= v1))[:, None]
+        change = cv2.remap(delta, x, y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        full[inside] += change.reshape(h, w_, -1)[inside]
+        return full
 
 
 def _path(asset, what: str) -> Path:
@@ -88,4 +117,4 @@ def load_basis(prim: Usd.Prim, decoder: str = "oiio") -> LoadedBasis:
     shapes = list(prim.GetAttribute("shapeNames").Get() or [])
     flat = np.asarray(prim.GetAttribute("shapeWeights").Get() or [], np.float64)
     weights = dict(zip(shapes, flat.reshape(len(shapes), channels, len(regions), count))) if shapes else {}
-    return LoadedBasis(channel, size, mean, basis, masks, weights, window)
+    return LoadedBasis(channel, size, mean, basis, masks, weights, window, mean_full)

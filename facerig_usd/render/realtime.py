@@ -22,7 +22,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.render.scene import SKIN1_REFLECTANCE, SKIN_IOR, Camera, PointLight, RenderMesh
 
-__all__ = ["TESSELLATION", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
+__all__ = ["TESSELLATION", "PCADiffuse", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
            "Approximation", "approximation", "blur_sigma_mm", "uv_mm_per_unit", "shader_source", "gl_context",
            "render_realtime"]
 
@@ -63,6 +63,22 @@ def approximation(name: str, color_ratio: tuple[float, float, float] | None = No
     if name not in APPROXIMATIONS:
         raise FaceRigError(f"unknown approximation {name!r} (choose from {', '.join(APPROXIMATIONS)})")
     return APPROXIMATIONS[name]
+
+
+PCA_REGIONS, PCA_COMPONENTS = 8, 16
+"""The most regions and components per region the skin shader's reconstruction takes (skin.frag)."""
+
+
+@dataclass
+class PCADiffuse:
+    """A frame's diffuse as the compressed rig holds it: the basis's components ``basis`` (K, S, S) and region
+    masks ``masks`` (R, S, S) over the zoom ``window`` (u0, v0, u1, v1), row 0 at its top, and the frame's
+    weights ``weights`` (3, R, K); the albedo map given with it is the basis's mean."""
+
+    basis: np.ndarray
+    masks: np.ndarray
+    window: tuple[float, float, float, float]
+    weights: np.ndarray
 
 
 @dataclass
@@ -136,6 +152,24 @@ def _texture(ctx, image: np.ndarray, *, mipmaps: bool = True):
     return texture
 
 
+def _pca_textures(ctx, pca: PCADiffuse):
+    """The basis and the masks as float texture arrays (rows flipped: OpenGL's row 0 is t = 0)."""
+    import moderngl
+
+    if len(pca.basis) > PCA_COMPONENTS or len(pca.masks) > PCA_REGIONS:
+        raise FaceRigError(f"the skin shader rebuilds at most {PCA_COMPONENTS} components in {PCA_REGIONS} "
+                           f"regions; the basis has {len(pca.basis)} in {len(pca.masks)}")
+    out = []
+    for layers in (pca.basis, pca.masks):
+        layers = np.ascontiguousarray(np.asarray(layers, np.float32)[:, ::-1])
+        texture = ctx.texture_array((layers.shape[2], layers.shape[1], layers.shape[0]), 1, layers.tobytes(),
+                                    dtype="f4")
+        texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        texture.repeat_x = texture.repeat_y = False
+        out.append(texture)
+    return out
+
+
 def _vertex_data(mesh: RenderMesh) -> np.ndarray:
     count = 3 * mesh.triangle_count
     shao = mesh.shao.reshape(count, 9) if mesh.shao is not None else np.zeros((count, 9))
@@ -164,14 +198,16 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
                     method: Approximation, *, normal_map: np.ndarray | None = None, use_shao: bool = True,
                     lightmap_size: int = 256, shadow_size: int = 2048,
                     reflectance: np.ndarray | None = None, tessellation: str = "off", max_level: float = 8.0,
-                    silhouette_band: float = 0.3) -> RealtimeImage:
+                    silhouette_band: float = 0.3, pca: PCADiffuse | None = None) -> RealtimeImage:
     """Draw the skin with one approximation; ``albedo`` and ``normal_map`` (tangent space, 0.5 n + 0.5) have row
     0 at v = 1. ``reflectance`` multiplies the albedo (default: skin1's diffuse reflectance times the boundary's
     normal transmission, what the reference's boundary over its medium gives the albedo map).
 
     ``tessellation``: ``"off"``, ``"adaptive"`` (edges split up to ``max_level`` where a vertex is near the
     silhouette, ``|n.v| < silhouette_band``) or ``"everywhere"`` (every edge at ``max_level``), Phong-tessellated
-    in the tessellation shaders; the image's ``triangles`` are then those the tessellator made."""
+    in the tessellation shaders; the image's ``triangles`` are then those the tessellator made. ``pca``: the
+    albedo rebuilt per texel from the compressed rig's components and the frame's weights (``albedo`` is then
+    the basis's mean)."""
     import moderngl
 
     if tessellation not in TESSELLATION:
@@ -213,6 +249,9 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         if normal_map is None:
             normal_texture.write(np.tile(np.array([0.5, 0.5, 1.0], np.float32), (16, 1)).tobytes())
         released += [albedo_texture, normal_texture]
+        pca_textures = _pca_textures(ctx, pca if pca is not None else PCADiffuse(
+            np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), (0.0, 0.0, 1.0, 1.0), np.zeros((3, 1, 1))))
+        released += list(pca_textures)
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
         tessellated = tessellation != "off"
@@ -275,6 +314,18 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         skin["reflectance"].value = tuple(float(c) for c in reflectance)
         albedo_texture.use(location=0)
         skin["albedo_map"].value = 0
+        skin["use_pca"].value = int(pca is not None)
+        # the array samplers need units of their own even when unused: two sampler types on one unit fail the draw
+        pca_textures[0].use(location=5)
+        pca_textures[1].use(location=6)
+        skin["pca_basis"].value, skin["pca_masks"].value = 5, 6
+        if pca is not None:
+            skin["pca_window"].value = tuple(float(x) for x in pca.window)
+            skin["pca_components"].value, skin["pca_regions"].value = len(pca.basis), len(pca.masks)
+            packed = np.asarray(pca.weights, np.float32).reshape(-1)   # (3, R, K): [(c * R + r) * K + k]
+            full = np.zeros(3 * PCA_REGIONS * PCA_COMPONENTS, np.float32)
+            full[:len(packed)] = packed
+            skin["pca_weights"].write(full.tobytes())
         if blurred is not None:
             blurred.use(location=3)
             skin["blurred_irradiance"].value = 3

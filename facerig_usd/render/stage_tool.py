@@ -15,7 +15,7 @@ cached in ``renders/cache/`` under the hash of everything they depend on.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +26,7 @@ from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_nam
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.render.realtime import APPROXIMATIONS, TESSELLATION, approximation, render_realtime
+from facerig_usd.render.realtime import APPROXIMATIONS, TESSELLATION, PCADiffuse, approximation, render_realtime
 from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
 from facerig_usd.render.scene import Camera, PointLight, RenderMesh, digest, four_lights, frame_camera, render_mesh
 from facerig_usd.stage import open_actor, write_layer
@@ -76,12 +76,14 @@ def frame_name(frame: float | None) -> str:
 @dataclass
 class _Scene:
     mesh: RenderMesh
-    albedo: np.ndarray
+    albedo: np.ndarray                 # what the reference uses (and the realtime side without ``pca``)
     normal_map: np.ndarray | None
     camera: Camera
     lights: list[PointLight]
     source: str
-    extra: dict = field(default_factory=dict)
+    pca: PCADiffuse | None = None      # the frame's diffuse from the compressed rig, for the shaders
+    pca_mean: np.ndarray | None = None  # the albedo map the shaders add the components to
+    albedo_source: str = "maps"
 
 
 def _neutral(stage: Usd.Stage) -> str:
@@ -246,7 +248,42 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
         camera, lights = _read_camera(scratch), _read_lights(scratch)
     if (camera.width, camera.height) != (settings.width, settings.height):
         camera = Camera(camera.position, camera.target, camera.up, camera.fov_y, settings.width, settings.height)
-    return _Scene(mesh, albedo, normal_map, camera, lights, source)
+    scene = _Scene(mesh, albedo, normal_map, camera, lights, source)
+    if settings.frame is not None:
+        _frame_diffuse(stage, scene, neutral, source, settings.frame)
+    return scene
+
+
+def _frame_diffuse(stage: Usd.Stage, scene: _Scene, neutral: str, animation: str, frame: float) -> None:
+    """The frame's diffuse from the compressed rig, when the take has texture weights: the shaders rebuild it
+    from the components (``scene.pca``), the reference gets the same map rebuilt on the CPU."""
+    from facerig_usd.compress.decode import load_basis
+
+    weights_prim = stage.GetPrimAtPath(Sdf.Path(animation).GetParentPath().AppendChild("Diffuse"))
+    if not weights_prim or weights_prim.GetTypeName() != "FaceRigTextureWeights":
+        return
+    targets = weights_prim.GetRelationship("basis").GetTargets()
+    basis_prim = stage.GetPrimAtPath(targets[0]) if targets else None
+    if not basis_prim:
+        raise FaceRigError(f"{weights_prim.GetPath()}: its basis relationship names no FaceRigPCABasis")
+    tiles = stage.GetPrimAtPath(f"{MAPS}/{neutral}").GetAttribute("faceRig:maps:tiles").Get() or [1001]
+    if len(tiles) > 1:      # the basis's window is in tile 1001's square, the shaders' UVs in the packed atlas
+        scene.albedo_source = (f"the neutral's maps (the PCA diffuse of a layout in {len(tiles)} UDIM tiles is "
+                               "not rebuilt yet)")
+        return
+    loaded = load_basis(basis_prim)
+    count, regions = len(loaded.basis), len(loaded.masks)
+    values = np.asarray(weights_prim.GetAttribute("weights").Get(frame) or [], np.float64)
+    if len(values) != 3 * regions * count:
+        raise FaceRigError(f"{weights_prim.GetPath()}: {len(values)} weights at frame {frame:g}, not the "
+                           f"3 x {regions} x {count} of {basis_prim.GetPath()}")
+    weights = values.reshape(3, regions, count)
+    size = loaded.size
+    scene.pca = PCADiffuse(loaded.basis.reshape(count, size, size), loaded.masks.reshape(regions, size, size),
+                           loaded.window, weights)
+    scene.pca_mean = loaded.mean_full
+    scene.albedo = loaded.full_map_of(weights)
+    scene.albedo_source = str(weights_prim.GetPath())
 
 
 def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, *,
@@ -263,7 +300,8 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
     name = frame_name(settings.frame)
     folder = actor_dir / "renders" / name
     folder.mkdir(parents=True, exist_ok=True)
-    result: dict = {"frame": settings.frame, "name": name, "source": scene.source, "settings": asdict(settings),
+    result: dict = {"frame": settings.frame, "name": name, "source": scene.source, "albedo": scene.albedo_source,
+                    "settings": asdict(settings),
                     "triangles": scene.mesh.triangle_count, "files": {}, "realtime_ms": {}}
     if settings.reference:
         key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
@@ -296,9 +334,10 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
         for method_name in settings.approximations:
             method = approximation(method_name)
             draw = dict(normal_map=scene.normal_map, use_shao=settings.use_shao, reflectance=reflectance,
-                        tessellation=settings.tessellation)
-            render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method, **draw)  # warm-up
-            image = render_realtime(scene.mesh, scene.albedo, scene.camera, scene.lights, method, **draw)
+                        tessellation=settings.tessellation, pca=scene.pca)
+            albedo = scene.albedo if scene.pca is None else scene.pca_mean
+            render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)  # warm-up
+            image = render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)
             write_image(folder / f"realtime_{method_name}.exr", np.dstack([image.image, image.alpha]),
                         channel_names=["R", "G", "B", "A"])
             result["files"][method_name] = f"renders/{name}/realtime_{method_name}.exr"
@@ -338,6 +377,7 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
         prim.CreateAttribute("faceRig:render:frame", Sdf.ValueTypeNames.Double).Set(
             float("nan") if settings.frame is None else float(settings.frame))
         prim.CreateAttribute("faceRig:render:source", Sdf.ValueTypeNames.String).Set(scene.source)
+        prim.CreateAttribute("faceRig:render:albedo", Sdf.ValueTypeNames.String).Set(scene.albedo_source)
         prim.CreateAttribute("faceRig:render:samplesPerPixel", Sdf.ValueTypeNames.Int).Set(settings.spp)
         prim.CreateAttribute("faceRig:render:seed", Sdf.ValueTypeNames.Int).Set(settings.seed)
         prim.CreateAttribute("faceRig:render:boundary", Sdf.ValueTypeNames.Token).Set(settings.boundary)
