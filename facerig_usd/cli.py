@@ -241,7 +241,8 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     settings = SolveSettings(channels=args.channels, method=args.method, weight_max=args.weight_max,
                              excluded=tuple(args.exclude or ()), max_gap=args.max_gap)
     with _outside(args), _progress(args) as progress:
-        result = solve_actor(args.actor, settings, takes=args.takes, force=args.force, progress=progress)
+        result = solve_actor(args.actor, settings, takes=args.takes, force=args.force, progress=progress,
+                             joint_animations=tuple(args.joint_animation or ()))
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -510,6 +511,10 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--max-gap", type=_finite(int, 0), default=10,
                        help="fill gaps in a marker's trajectory up to this many take frames (default 10); longer "
                             "ones leave the marker out of those frames")
+    solve.add_argument("--joint-animation", nargs="+", type=Path, metavar="FILE",
+                       help="also solve these USD files' SkelAnimations of the rig's joints (head, head/<marker "
+                            "site>), animated elsewhere, each a take named after its file; SkelAnimations "
+                            "composed under /Actor/Mocap are solved as takes anyway")
     solve.add_argument("--force", action="store_true", help="solve takes again even when nothing changed")
     solve.add_argument("--json", action="store_true", help="print each take's result as JSON")
     solve.set_defaults(run=_cmd_solve)

@@ -163,6 +163,21 @@ def test_adaptive_tessellation_gets_the_silhouette_of_full_tessellation_at_a_fra
         render_realtime(mesh, albedo, camera, lights, approximation("lambert"), tessellation="some")
 
 
+def test_no_opengl_context_names_the_system_packages(monkeypatch):
+    import moderngl
+
+    from facerig_usd.render import realtime
+
+    def refuse(**_):
+        raise Exception("eglGetDisplay: no display")      # what moderngl raises without Mesa's EGL
+
+    monkeypatch.setattr(realtime, "_CONTEXT", None)
+    monkeypatch.setattr(moderngl, "create_standalone_context", refuse)
+    with pytest.raises(FaceRigError, match=r"no headless OpenGL 4.5 context \(eglGetDisplay: no display\): install "
+                                           "the system packages libegl1, libegl-mesa0 and libgl1-mesa-dri"):
+        realtime.gl_context()
+
+
 def test_unknown_approximations_and_boundaries_are_refused():
     with pytest.raises(FaceRigError, match="unknown approximation 'phong'"):
         approximation("phong")

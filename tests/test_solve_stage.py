@@ -2,6 +2,7 @@
 bad takes refused by name, reruns skipped."""
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -137,8 +138,6 @@ def _skinned_markers(stage: Usd.Stage, time: float) -> np.ndarray:
 
 def test_usdskel_puts_the_markers_where_the_take_has_them(aligned, actor, capsys):
     assert main(["solve", str(actor), "--json", "-q"]) == 0
-    import json
-
     result = json.loads(capsys.readouterr().out)["takes"]["take01"]
     stage = _open(actor)
     take = stage.GetPrimAtPath("/Actor/Mocap/take01")
@@ -165,8 +164,6 @@ def test_rates_are_decimated_or_interpolated_and_one_that_does_not_divide_is_nam
     _add_take(actor, "slow", names, positions, 15)
     _add_take(actor, "odd", names, positions, 25)
     assert main(["solve", str(actor), "--takes", "fast", "slow", "odd", "--json", "-q"]) == 1
-    import json
-
     captured = capsys.readouterr()
     takes = json.loads(captured.out)["takes"]
     assert takes["fast"]["resampling"] == "decimated" and takes["fast"]["frames"] == 6
@@ -230,3 +227,59 @@ def test_an_excluded_shape_stays_at_zero(actor):
     stage = _open(actor)
     assert list(stage.GetPrimAtPath("/Actor/Solve/take01/Settings").GetAttribute("excludedShapes").Get()) == \
         [rig.shapes[0]]
+
+
+def _joint_animation_file(path: Path, joints: list[str], transforms: np.ndarray, fps: float = 30.0) -> Path:
+    """A USD file with one SkelAnimation of ``joints`` whose local transforms are ``transforms`` (F, J, 4, 4),
+    as another tool would write the rig's joints animated elsewhere."""
+    from pxr import Gf
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stage = Usd.Stage.CreateNew(str(path))
+    stage.SetTimeCodesPerSecond(fps)
+    anim = UsdSkel.Animation.Define(stage, "/Joints")
+    anim.GetJointsAttr().Set(joints)
+    for f, frame in enumerate(transforms):
+        anim.SetTransforms(Vt.Matrix4dArray([Gf.Matrix4d(m.T.tolist()) for m in frame]), float(f))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_a_joint_animation_made_elsewhere_is_solved_like_a_mocap_take(actor, capsys):
+    """The rig's joints animated by another tool (head motion on `head`, each marker joint in the head's frame)
+    and given as a USD file: solved to the weights that made it, as a take named after the file."""
+    from scipy.spatial.transform import Rotation
+
+    rig = _read_rig(_open(actor))
+    rng = np.random.default_rng(4)
+    truth = np.clip(rng.uniform(-0.3, 1.0, (20, len(rig.shapes))), 0, 1)
+    local = rig.sites.rest[None] + np.einsum("fs,smk->fmk", truth, rig.sites.offsets)
+    head = np.tile(np.eye(4), (len(truth), 1, 1))
+    head[:, :3, :3] = Rotation.from_euler("xyz", rng.uniform(-0.1, 0.1, (len(truth), 3))).as_matrix()
+    head[:, :3, 3] = rng.uniform(-20, 20, (len(truth), 3))
+    sites = np.tile(np.eye(4), (len(truth), len(rig.sites.site_names), 1, 1))
+    sites[..., :3, 3] = local
+    joints = ["head"] + [f"head/{n}" for n in rig.sites.site_names]
+    file = _joint_animation_file(actor / "elsewhere" / "performance.usda", joints,
+                                 np.concatenate([head[:, None], sites], axis=1))
+    assert main(["solve", str(actor), "--joint-animation", str(file), "--takes", "performance",
+                 "--channels", "threeChannel", "-q", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)["takes"]["performance"]
+    assert result["frames"] == 20 and result["filled_samples"] == 0
+    weights, shapes, _ = _solved_weights(_open(actor), "performance")
+    order = [shapes.index(n) for n in rig.shapes]
+    moved = np.stack([np.abs(rig.sites.offsets[:, rig.sites.site_region == r]).max((1, 2))
+                      for r in range(len(rig.regions))])
+    assert np.abs(weights[:, :, order] - truth[:, None])[:, moved > 0.5].max() < 5e-3
+    # rerun: current; another file's joints that are not the rig's are named; a file outside is refused
+    assert main(["solve", str(actor), "--joint-animation", str(file), "--takes", "performance", "--channels",
+                 "threeChannel", "-q"]) == 0
+    assert "performance: current" in capsys.readouterr().out
+    other = _joint_animation_file(actor / "elsewhere" / "other.usda", ["root", "root/arm"],
+                                  np.tile(np.eye(4), (3, 2, 1, 1)))
+    assert main(["solve", str(actor), "--joint-animation", str(other), "--takes", "other", "-q"]) == 1
+    assert ("take 'other' (" + str(other) + ":/Joints): none of its 2 joints (root, root/arm) is one of the "
+            "rig's marker joints (head/<marker site>)") in capsys.readouterr().err
+    outside = _joint_animation_file(actor.parent / "outside.usda", joints[:2], np.tile(np.eye(4), (3, 2, 1, 1)))
+    assert main(["solve", str(actor), "--joint-animation", str(outside), "-q"]) == 2
+    assert "joint animation " + str(outside) + " lies outside the actor folder" in capsys.readouterr().err

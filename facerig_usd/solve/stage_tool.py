@@ -36,7 +36,7 @@ from facerig_usd.progress import Progress, quiet
 from facerig_usd.solve.frames import texture_weights
 from facerig_usd.solve.take import CHANNEL_MODES, METHODS, SolveRig, TakeSolution, UnsolvableTake, evaluate_sites, \
     solve_take
-from facerig_usd.stage import actor_lock, is_current, open_actor, write_layer
+from facerig_usd.stage import actor_lock, allowed_roots, check_inside, file_sha256, is_current, open_actor, write_layer
 
 __all__ = ["SolveSettings", "solve_actor", "read_takes", "SOLVE", "REGIONAL_SEPARATOR"]
 
@@ -66,12 +66,14 @@ class SolveSettings:
 @dataclass
 class _Take:
     name: str
-    path: Sdf.Path
+    path: Sdf.Path | None             # the take's prim on the actor's stage (None: read from a file)
     fps: float
     times: np.ndarray                 # (F,) stage time codes of the take's frames
     positions: np.ndarray             # (F, M, 3) per rig site, NaN where unseen
     missing: list[str] = field(default_factory=list)
     unknown: list[str] = field(default_factory=list)
+    where: str = ""                   # how messages name it: its prim path, or file and prim path
+    source_file: Path | None = None   # a joint animation read from a file (its hash keys the rerun)
 
 
 @dataclass
@@ -134,19 +136,93 @@ def _read_rig(stage: Usd.Stage) -> _Rig:
 
 
 def read_takes(stage: Usd.Stage, site_names: list[str]) -> tuple[list[_Take], dict[str, str]]:
-    """Every mocap take as positions per rig site; and by take name the problem of each take that cannot be
-    read (named with its marker and frame)."""
+    """Every mocap take as positions per rig site: the FaceRigLocatorSets ingest wrote and any SkelAnimation of
+    the rig's joints composed under /Actor/Mocap; and by take name the problem of each take that cannot be read
+    (named with its marker or joint and frame)."""
     mocap = stage.GetPrimAtPath(MOCAP)
     takes, problems = [], {}
     index = {name: i for i, name in enumerate(site_names)}
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
     for prim in mocap.GetChildren() if mocap else []:
-        if prim.GetTypeName() != "FaceRigLocatorSet":
-            continue
         try:
-            takes.append(_read_take(prim, index))
+            if prim.GetTypeName() == "FaceRigLocatorSet":
+                takes.append(_read_take(prim, index))
+            elif prim.IsA(UsdSkel.Animation):
+                takes.append(joint_animation_take(prim, index, skeleton, prim.GetName(), prim.GetPath()))
         except UnsolvableTake as exc:
             problems[prim.GetName()] = f"take '{prim.GetName()}' ({prim.GetPath()}): {exc}"
     return takes, problems
+
+
+def joint_animation_takes(path: Path, stage: Usd.Stage, site_names: list[str]
+                          ) -> tuple[list[_Take], dict[str, str]]:
+    """The SkelAnimations of a USD file (the rig's joints animated elsewhere) as takes: named after the file,
+    or ``<file>_<prim>`` where it holds several."""
+    where = str(path)
+    layer_stage = Usd.Stage.Open(str(path)) if path.exists() else None
+    if layer_stage is None:
+        raise FaceRigError(f"{where}: no such USD file (--joint-animation)")
+    animations = [p for p in layer_stage.Traverse() if p.IsA(UsdSkel.Animation)]
+    if not animations:
+        raise FaceRigError(f"{where}: holds no SkelAnimation (--joint-animation)")
+    index = {name: i for i, name in enumerate(site_names)}
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
+    takes, problems = [], {}
+    for prim in animations:
+        name = path.stem if len(animations) == 1 else f"{path.stem}_{prim.GetName()}"
+        try:
+            take = joint_animation_take(prim, index, skeleton, name, None)
+            take.where, take.source_file = f"{where}:{prim.GetPath()}", path
+            takes.append(take)
+        except UnsolvableTake as exc:
+            problems[name] = f"take '{name}' ({where}:{prim.GetPath()}): {exc}"
+    return takes, problems
+
+
+def joint_animation_take(prim: Usd.Prim, index: dict[str, int], skeleton: UsdSkel.Skeleton, name: str,
+                         path: Sdf.Path | None) -> _Take:
+    """A SkelAnimation of the rig's joints (``head``, ``head/<site>``) as a take: every marker joint's position
+    in the skeleton's space at each of its time samples, as UsdSkel composes the joints (the animation's local
+    transforms over the skeleton's rest transforms for the joints it leaves out). Joints are exact: every
+    animated marker is seen in every frame."""
+    if not skeleton:
+        raise UnsolvableTake(f"the actor has no skeleton at {SKELETON} to read joint animation against (run "
+                             "facerig align)")
+    query = UsdSkel.Cache().GetAnimQuery(prim)
+    if not query:
+        raise UnsolvableTake("not a SkelAnimation UsdSkel can read")
+    animated = list(query.GetJointOrder())
+    joints = list(skeleton.GetJointsAttr().Get() or [])
+    site_of = {f"head/{site}": i for site, i in index.items()}
+    shared = [j for j in animated if j in site_of and j in joints]
+    if not shared:
+        raise UnsolvableTake(f"none of its {len(animated)} joints ({', '.join(animated[:5])}"
+                             f"{', ...' if len(animated) > 5 else ''}) is one of the rig's marker joints "
+                             "(head/<marker site>)")
+    times = np.asarray(query.GetJointTransformTimeSamples(), np.float64)
+    if not len(times):
+        raise UnsolvableTake("no time-sampled joint transforms: it is not a take")
+    rest = skeleton.GetRestTransformsAttr().Get()
+    if rest is None or len(rest) != len(joints):
+        raise UnsolvableTake(f"{SKELETON} has {0 if rest is None else len(rest)} rest transforms for its "
+                             f"{len(joints)} joints")
+    mapper = UsdSkel.AnimMapper(animated, joints)
+    topology = UsdSkel.Topology(joints)
+    joint_index = {j: k for k, j in enumerate(joints)}
+    out = np.full((len(times), len(index), 3), np.nan)
+    for f, t in enumerate(times):
+        local = mapper.RemapTransforms(query.ComputeJointLocalTransforms(t), Vt.Matrix4dArray(rest))
+        world = UsdSkel.ConcatJointTransforms(topology, local)
+        for joint in shared:
+            position = np.asarray(world[joint_index[joint]].ExtractTranslation(), np.float64)
+            if not np.isfinite(position).all():
+                raise UnsolvableTake(f"frame {_frame_label(t)}: joint '{joint}' is not finite")
+            out[f, site_of[joint]] = position
+    fps = prim.GetStage().GetTimeCodesPerSecond()
+    animated_sites = {j.split("/", 1)[1] for j in shared}
+    missing = [n for n in index if n not in animated_sites]
+    unknown = [j for j in animated if j != "head" and j not in site_of]
+    return _Take(name, path, fps, times, out, missing, unknown, str(path) if path else "")
 
 
 def _read_take(prim: Usd.Prim, index: dict[str, int]) -> _Take:
@@ -180,7 +256,7 @@ def _read_take(prim: Usd.Prim, index: dict[str, int]) -> _Take:
         out[f, columns[keep]] = points[keep]
     missing = [n for n in index if n not in set(names)]
     unknown = [n for n in names if n not in index]
-    return _Take(prim.GetName(), prim.GetPath(), fps, times, out, missing, unknown)
+    return _Take(prim.GetName(), prim.GetPath(), fps, times, out, missing, unknown, str(prim.GetPath()))
 
 
 def _frame_label(time_code: float) -> str:
@@ -288,8 +364,10 @@ def _texture_bases(stage: Usd.Stage, rig: _Rig) -> dict[str, dict]:
 
 
 def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *, takes: list[str] | None = None,
-                force: bool = False, progress: Progress | None = None) -> dict:
-    """Solve the actor's mocap takes; returns each take's result and the problems (takes not solved)."""
+                force: bool = False, progress: Progress | None = None,
+                joint_animations: list[Path] | tuple[Path, ...] = ()) -> dict:
+    """Solve the actor's mocap takes and the ``joint_animations`` (USD files with SkelAnimations of the rig's
+    joints); returns each take's result and the problems (takes not solved)."""
     actor_dir = Path(actor_dir).resolve()
     settings = settings or SolveSettings()
     progress = progress or quiet()
@@ -301,6 +379,16 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             raise FaceRigError(f"{RIG_MESH}: --exclude names '{unknown[0]}', which is none of the rig's "
                                f"blendshapes ({', '.join(rig.shapes)})")
         all_takes, problems = read_takes(stage, rig.sites.site_names)
+        for file in joint_animations:
+            path = check_inside(file, allowed_roots(stage.GetRootLayer()), "joint animation")
+            extra, extra_problems = joint_animation_takes(path, stage, rig.sites.site_names)
+            clash = sorted(({t.name for t in extra} | set(extra_problems)) & ({t.name for t in all_takes} |
+                                                                               set(problems)))
+            if clash:
+                raise FaceRigError(f"{path}: its take '{clash[0]}' has the name of a take the actor has; rename "
+                                   "the file")
+            all_takes += extra
+            problems.update(extra_problems)
         known = {t.name for t in all_takes} | set(problems)
         if takes:
             missing = [t for t in takes if t not in known]
@@ -316,6 +404,8 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
         results = {}
         for take in all_takes:
             parameters = {**asdict(settings), "take": take.name}
+            if take.source_file is not None:
+                parameters["jointAnimation"] = {"file": str(take.source_file), "sha256": file_sha256(take.source_file)}
             if not force and is_current(actor_dir, "solve", parameters=parameters, part=take.name):
                 results[take.name] = {"status": "current"}
                 progress.note(f"{take.name}: current (its inputs and settings did not change); --force to solve "
@@ -330,7 +420,7 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
                                       method=settings.method, weight_max=settings.weight_max, excluded=excluded,
                                       max_gap=settings.max_gap)
             except UnsolvableTake as exc:
-                problems[take.name] = f"take '{take.name}' ({take.path}): {exc}"
+                problems[take.name] = f"take '{take.name}' ({take.where}): {exc}"
                 progress.finish(take.name, "not solved")
                 continue
             progress.step(take.name, "write the animation")
@@ -405,7 +495,8 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         solver.GetAttribute("weightMin").Set(0.0)
         solver.GetAttribute("weightMax").Set(float(settings.weight_max))
         solver.GetRelationship("skeleton").SetTargets([Sdf.Path(SKELETON)])
-        solver.GetRelationship("take").SetTargets([take.path])
+        if take.path is not None:
+            solver.GetRelationship("take").SetTargets([take.path])
         solver.GetAttribute("regions").Set(rig.regions)
         solver.GetAttribute("takeFramesPerSecond").Set(float(take.fps))
         solver.GetAttribute("resampling").Set(mode)
