@@ -273,8 +273,8 @@ def test_a_frame_needs_a_solved_take_and_must_be_inside_it(gl, mapped_actor, tmp
 
 @pytest.mark.slow
 def test_a_frame_of_a_compressed_actor_is_shaded_with_its_pca_diffuse(gl, mapped_actor, tmp_path, capsys):
-    """The shaders rebuild the frame's diffuse from the components and the frame's texture weights as the
-    compressed rig's decoder does on the CPU (the reference's albedo): the two images agree."""
+    """The shaders rebuild the frame's diffuse and normal map from the components and the frame's texture
+    weights as the compressed rig's decoder does on the CPU (the reference's albedo): the two images agree."""
     from pathlib import Path
 
     from facerig_usd.render.compare import skin_mask
@@ -303,10 +303,28 @@ def test_a_frame_of_a_compressed_actor_is_shaded_with_its_pca_diffuse(gl, mapped
     shader = draw(scene.pca_mean, scene.pca).image - draw(scene.pca_mean).image
     cpu = draw(scene.albedo).image - draw(mean_map).image
     mask = skin_mask(draw(scene.albedo).alpha, draw(scene.albedo).alpha)
-    # what the frame's weights change, as the shaders rebuild it and as the decoder does (measured: 1.6% apart)
+    # what the frame's weights change, as the shaders rebuild it and as the decoder does (measured: 3.7% apart,
+    # correlation 0.998)
     assert np.abs(cpu[mask]).mean() > 1e-4
     assert np.abs(shader[mask] - cpu[mask]).mean() < 0.1 * np.abs(cpu[mask]).mean()
     assert np.corrcoef(shader[mask].ravel(), cpu[mask].ravel())[0, 1] > 0.98
+    # and the normal map: the detail normal's change, rebuilt by the shaders and by the decoder (measured: 18.5%
+    # apart, correlation 0.980: its components are 32 texels across here, so the decoder's map, sampled again
+    # by the renderer, blurs the change across the window's edge over a larger share of it)
+    assert scene.pca_normal is not None
+    normals = load_basis(stage.GetPrimAtPath("/Actor/Compression/Normal"))
+    normal_cpu = normals.full_map_of(scene.pca_normal.weights)
+    normal_mean = normals.full_map_of(np.zeros_like(scene.pca_normal.weights))
+
+    def lit(normal_map, pca_normal=None):
+        return render_realtime(scene.mesh, scene.pca_mean, scene.camera, scene.lights, approximation("lambert"),
+                               normal_map=normal_map, use_shao=False, pca_normal=pca_normal).image
+
+    shader = lit(scene.pca_normal_mean, scene.pca_normal) - lit(scene.pca_normal_mean)
+    cpu = lit(normal_cpu) - lit(normal_mean)
+    assert np.abs(cpu[mask]).mean() > 1e-5
+    assert np.abs(shader[mask] - cpu[mask]).mean() < 0.3 * np.abs(cpu[mask]).mean()
+    assert np.corrcoef(shader[mask].ravel(), cpu[mask].ravel())[0, 1] > 0.95
 
 
 @pytest.mark.slow

@@ -61,8 +61,10 @@ class LoadedBasis:
         delta = (self.map_of(w) - self.mean).astype(np.float32)
         u0, v0, u1, v1 = self.window
         h, w_ = self.mean_full.shape[:2]
+        # the components' texels across the window, on their grid where the window lies on the map's texels (a
+        # crop does): sampling the map again (a renderer's bilinear filter) then changes the change least
         scale = max(1.0, self.size / max((u1 - u0) * w_, 1e-9), self.size / max((v1 - v0) * h, 1e-9))
-        h, w_ = int(np.ceil(h * scale)), int(np.ceil(w_ * scale))
+        h, w_ = int(round(h * scale)), int(round(w_ * scale))
         full = cv2.resize(np.asarray(self.mean_full, np.float32), (w_, h), interpolation=cv2.INTER_LINEAR)
         full = full.reshape(h, w_, -1)
         u = (np.arange(w_) + 0.5) / w_

@@ -22,7 +22,7 @@ import numpy as np
 from facerig_usd.errors import FaceRigError
 from facerig_usd.render.scene import SKIN1_REFLECTANCE, SKIN_IOR, Camera, PointLight, RenderMesh
 
-__all__ = ["TESSELLATION", "PCADiffuse", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
+__all__ = ["TESSELLATION", "PCAMap", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
            "Approximation", "approximation", "blur_sigma_mm", "uv_mm_per_unit", "shader_source", "gl_context",
            "render_realtime"]
 
@@ -70,10 +70,10 @@ PCA_REGIONS, PCA_COMPONENTS = 8, 16
 
 
 @dataclass
-class PCADiffuse:
-    """A frame's diffuse as the compressed rig holds it: the basis's components ``basis`` (K, S, S) and region
-    masks ``masks`` (R, S, S) over the zoom ``window`` (u0, v0, u1, v1), row 0 at its top, and the frame's
-    weights ``weights`` (3, R, K); the albedo map given with it is the basis's mean."""
+class PCAMap:
+    """A frame's map (diffuse or normal) as the compressed rig holds it: the basis's components ``basis`` (K, S,
+    S) and region masks ``masks`` (R, S, S) over the zoom ``window`` (u0, v0, u1, v1), row 0 at its top, and the
+    frame's weights ``weights`` (3, R, K); the map given with it is the basis's mean."""
 
     basis: np.ndarray
     masks: np.ndarray
@@ -152,7 +152,7 @@ def _texture(ctx, image: np.ndarray, *, mipmaps: bool = True):
     return texture
 
 
-def _pca_textures(ctx, pca: PCADiffuse):
+def _pca_textures(ctx, pca: PCAMap):
     """The basis and the masks as float texture arrays (rows flipped: OpenGL's row 0 is t = 0)."""
     import moderngl
 
@@ -164,8 +164,9 @@ def _pca_textures(ctx, pca: PCADiffuse):
         layers = np.ascontiguousarray(np.asarray(layers, np.float32)[:, ::-1])
         texture = ctx.texture_array((layers.shape[2], layers.shape[1], layers.shape[0]), 1, layers.tobytes(),
                                     dtype="f4")
-        texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
         texture.repeat_x = texture.repeat_y = False
+        texture.build_mipmaps()          # as the albedo and normal maps are: the same filtering for the change
+        texture.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         out.append(texture)
     return out
 
@@ -198,7 +199,8 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
                     method: Approximation, *, normal_map: np.ndarray | None = None, use_shao: bool = True,
                     lightmap_size: int = 256, shadow_size: int = 2048,
                     reflectance: np.ndarray | None = None, tessellation: str = "off", max_level: float = 8.0,
-                    silhouette_band: float = 0.3, pca: PCADiffuse | None = None) -> RealtimeImage:
+                    silhouette_band: float = 0.3, pca: PCAMap | None = None,
+                    pca_normal: PCAMap | None = None) -> RealtimeImage:
     """Draw the skin with one approximation; ``albedo`` and ``normal_map`` (tangent space, 0.5 n + 0.5) have row
     0 at v = 1. ``reflectance`` multiplies the albedo (default: skin1's diffuse reflectance times the boundary's
     normal transmission, what the reference's boundary over its medium gives the albedo map).
@@ -249,9 +251,14 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         if normal_map is None:
             normal_texture.write(np.tile(np.array([0.5, 0.5, 1.0], np.float32), (16, 1)).tobytes())
         released += [albedo_texture, normal_texture]
-        pca_textures = _pca_textures(ctx, pca if pca is not None else PCADiffuse(
-            np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), (0.0, 0.0, 1.0, 1.0), np.zeros((3, 1, 1))))
-        released += list(pca_textures)
+        empty = PCAMap(np.zeros((1, 1, 1)), np.zeros((1, 1, 1)), (0.0, 0.0, 1.0, 1.0), np.zeros((3, 1, 1)))
+        pca_sets = [pca or empty, pca_normal or empty]
+        pca_textures = [t for one in pca_sets for t in _pca_textures(ctx, one)]
+        released += pca_textures
+        pca_weights = np.zeros((2, 3 * PCA_REGIONS * PCA_COMPONENTS), np.float32)
+        for k, one in enumerate(pca_sets):
+            packed = np.asarray(one.weights, np.float32).reshape(-1)    # (3, R, K): [(c * R + r) * K + k]
+            pca_weights[k, :len(packed)] = packed
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
         tessellated = tessellation != "off"
@@ -290,6 +297,22 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
             prog["shadow_map"].value = 1
             normal_texture.use(location=2)
             prog["normal_map"].value = 2
+            # the array samplers need units of their own even when unused: two sampler types on one unit fail
+            # the draw
+            for unit, (name, texture) in enumerate(zip(("pca_diffuse_basis", "pca_diffuse_masks",
+                                                        "pca_normal_basis", "pca_normal_masks"), pca_textures)):
+                texture.use(location=5 + unit)
+                if name in prog:
+                    prog[name].value = 5 + unit
+            for name, values in (("use_pca", [int(pca is not None), int(pca_normal is not None)]),
+                                 ("pca_components", [len(one.basis) for one in pca_sets]),
+                                 ("pca_regions", [len(one.masks) for one in pca_sets])):
+                if name in prog:
+                    prog[name].write(np.asarray(values, "i4").tobytes())
+            if "pca_window" in prog:
+                prog["pca_window"].write(np.asarray([one.window for one in pca_sets], "f4").tobytes())
+            if "pca_weights" in prog:
+                prog["pca_weights"].write(pca_weights.tobytes())
 
         blurred = None
         if method.mode == "texture_blur":
@@ -314,18 +337,6 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         skin["reflectance"].value = tuple(float(c) for c in reflectance)
         albedo_texture.use(location=0)
         skin["albedo_map"].value = 0
-        skin["use_pca"].value = int(pca is not None)
-        # the array samplers need units of their own even when unused: two sampler types on one unit fail the draw
-        pca_textures[0].use(location=5)
-        pca_textures[1].use(location=6)
-        skin["pca_basis"].value, skin["pca_masks"].value = 5, 6
-        if pca is not None:
-            skin["pca_window"].value = tuple(float(x) for x in pca.window)
-            skin["pca_components"].value, skin["pca_regions"].value = len(pca.basis), len(pca.masks)
-            packed = np.asarray(pca.weights, np.float32).reshape(-1)   # (3, R, K): [(c * R + r) * K + k]
-            full = np.zeros(3 * PCA_REGIONS * PCA_COMPONENTS, np.float32)
-            full[:len(packed)] = packed
-            skin["pca_weights"].write(full.tobytes())
         if blurred is not None:
             blurred.use(location=3)
             skin["blurred_irradiance"].value = 3

@@ -26,7 +26,7 @@ from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_nam
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.render.realtime import APPROXIMATIONS, TESSELLATION, PCADiffuse, approximation, render_realtime
+from facerig_usd.render.realtime import APPROXIMATIONS, TESSELLATION, PCAMap, approximation, render_realtime
 from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
 from facerig_usd.render.scene import Camera, PointLight, RenderMesh, digest, four_lights, frame_camera, render_mesh
 from facerig_usd.stage import open_actor, write_layer
@@ -81,8 +81,10 @@ class _Scene:
     camera: Camera
     lights: list[PointLight]
     source: str
-    pca: PCADiffuse | None = None      # the frame's diffuse from the compressed rig, for the shaders
+    pca: PCAMap | None = None          # the frame's diffuse from the compressed rig, for the shaders
     pca_mean: np.ndarray | None = None  # the albedo map the shaders add the components to
+    pca_normal: PCAMap | None = None   # the same for the normal map
+    pca_normal_mean: np.ndarray | None = None
     albedo_source: str = "maps"
 
 
@@ -255,35 +257,39 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
 
 
 def _frame_diffuse(stage: Usd.Stage, scene: _Scene, neutral: str, animation: str, frame: float) -> None:
-    """The frame's diffuse from the compressed rig, when the take has texture weights: the shaders rebuild it
-    from the components (``scene.pca``), the reference gets the same map rebuilt on the CPU."""
+    """The frame's diffuse and normal map from the compressed rig, when the take has texture weights: the
+    shaders rebuild them from the components (``scene.pca``, ``scene.pca_normal``), the reference gets the same
+    diffuse rebuilt on the CPU (it has no normal map: its geometry is the mesh)."""
     from facerig_usd.compress.decode import load_basis
 
-    weights_prim = stage.GetPrimAtPath(Sdf.Path(animation).GetParentPath().AppendChild("Diffuse"))
-    if not weights_prim or weights_prim.GetTypeName() != "FaceRigTextureWeights":
-        return
-    targets = weights_prim.GetRelationship("basis").GetTargets()
-    basis_prim = stage.GetPrimAtPath(targets[0]) if targets else None
-    if not basis_prim:
-        raise FaceRigError(f"{weights_prim.GetPath()}: its basis relationship names no FaceRigPCABasis")
     tiles = stage.GetPrimAtPath(f"{MAPS}/{neutral}").GetAttribute("faceRig:maps:tiles").Get() or [1001]
-    if len(tiles) > 1:      # the basis's window is in tile 1001's square, the shaders' UVs in the packed atlas
-        scene.albedo_source = (f"the neutral's maps (the PCA diffuse of a layout in {len(tiles)} UDIM tiles is "
-                               "not rebuilt yet)")
-        return
-    loaded = load_basis(basis_prim)
-    count, regions = len(loaded.basis), len(loaded.masks)
-    values = np.asarray(weights_prim.GetAttribute("weights").Get(frame) or [], np.float64)
-    if len(values) != 3 * regions * count:
-        raise FaceRigError(f"{weights_prim.GetPath()}: {len(values)} weights at frame {frame:g}, not the "
-                           f"3 x {regions} x {count} of {basis_prim.GetPath()}")
-    weights = values.reshape(3, regions, count)
-    size = loaded.size
-    scene.pca = PCADiffuse(loaded.basis.reshape(count, size, size), loaded.masks.reshape(regions, size, size),
-                           loaded.window, weights)
-    scene.pca_mean = loaded.mean_full
-    scene.albedo = loaded.full_map_of(weights)
-    scene.albedo_source = str(weights_prim.GetPath())
+    for channel in ("Diffuse", "Normal"):
+        weights_prim = stage.GetPrimAtPath(Sdf.Path(animation).GetParentPath().AppendChild(channel))
+        if not weights_prim or weights_prim.GetTypeName() != "FaceRigTextureWeights":
+            continue
+        if len(tiles) > 1:      # the basis's window is in tile 1001's square, the shaders' UVs in the packed atlas
+            scene.albedo_source = (f"the neutral's maps (the PCA maps of a layout in {len(tiles)} UDIM tiles are "
+                                   "not rebuilt yet)")
+            return
+        targets = weights_prim.GetRelationship("basis").GetTargets()
+        basis_prim = stage.GetPrimAtPath(targets[0]) if targets else None
+        if not basis_prim:
+            raise FaceRigError(f"{weights_prim.GetPath()}: its basis relationship names no FaceRigPCABasis")
+        loaded = load_basis(basis_prim)
+        count, regions, size = len(loaded.basis), len(loaded.masks), loaded.size
+        values = np.asarray(weights_prim.GetAttribute("weights").Get(frame) or [], np.float64)
+        if len(values) != 3 * regions * count:
+            raise FaceRigError(f"{weights_prim.GetPath()}: {len(values)} weights at frame {frame:g}, not the "
+                               f"3 x {regions} x {count} of {basis_prim.GetPath()}")
+        weights = values.reshape(3, regions, count)
+        pca = PCAMap(loaded.basis.reshape(count, size, size), loaded.masks.reshape(regions, size, size),
+                     loaded.window, weights)
+        if channel == "Diffuse":
+            scene.pca, scene.pca_mean = pca, loaded.mean_full
+            scene.albedo = loaded.full_map_of(weights)
+            scene.albedo_source = str(weights_prim.GetPath())
+        else:
+            scene.pca_normal, scene.pca_normal_mean = pca, loaded.mean_full
 
 
 def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, *,
@@ -333,8 +339,9 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
         progress.item("realtime", len(settings.approximations), name)
         for method_name in settings.approximations:
             method = approximation(method_name)
-            draw = dict(normal_map=scene.normal_map, use_shao=settings.use_shao, reflectance=reflectance,
-                        tessellation=settings.tessellation, pca=scene.pca)
+            draw = dict(normal_map=scene.normal_map if scene.pca_normal is None else scene.pca_normal_mean,
+                        use_shao=settings.use_shao, reflectance=reflectance, tessellation=settings.tessellation,
+                        pca=scene.pca, pca_normal=scene.pca_normal)
             albedo = scene.albedo if scene.pca is None else scene.pca_mean
             render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)  # warm-up
             image = render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)

@@ -8,8 +8,41 @@ uniform int use_shao;                     // unshadowed lights dimmed by the ver
 uniform mat4 shadow_matrix;               // world -> the shadowed light's clip space
 uniform sampler2D shadow_map;
 uniform float shadow_bias;
-uniform sampler2D normal_map;             // tangent space, 0.5 n + 0.5
+uniform sampler2D normal_map;             // tangent space, 0.5 n + 0.5; with use_pca[1] the normal basis's mean
 uniform int use_normal_map;
+
+// The talk's "Reconstruction": inside a basis's zoom window a frame's map is mean + sum_r mask_r sum_k w[c, r, k]
+// basis_k, the frame's regional PCA weights (FaceRigTextureWeights) as constants; set 0 the diffuse, 1 the normal.
+const int PCA_REGIONS = 8;
+const int PCA_COMPONENTS = 16;
+uniform int use_pca[2];
+uniform sampler2DArray pca_diffuse_basis; // one layer per component, dequantised
+uniform sampler2DArray pca_diffuse_masks; // one layer per region
+uniform sampler2DArray pca_normal_basis;
+uniform sampler2DArray pca_normal_masks;
+uniform vec4 pca_window[2];               // (u0, v0, u1, v1)
+uniform int pca_components[2];
+uniform int pca_regions[2];
+uniform float pca_weights[2 * 3 * PCA_REGIONS * PCA_COMPONENTS];   // [set][(c * regions + r) * components + k]
+
+vec3 pca_change(int set, sampler2DArray basis, sampler2DArray masks, vec2 at) {
+    vec4 window = pca_window[set];
+    vec2 z = (at - window.xy) / (window.zw - window.xy);
+    if (any(lessThan(z, vec2(0.0))) || any(greaterThan(z, vec2(1.0)))) return vec3(0.0);
+    int regions = pca_regions[set];
+    int components = pca_components[set];
+    int offset = set * 3 * PCA_REGIONS * PCA_COMPONENTS;
+    float mask[PCA_REGIONS];
+    for (int r = 0; r < regions; ++r) mask[r] = texture(masks, vec3(z, float(r))).r;
+    vec3 change = vec3(0.0);
+    for (int k = 0; k < components; ++k) {
+        float b = texture(basis, vec3(z, float(k))).r;
+        for (int r = 0; r < regions; ++r)
+            for (int c = 0; c < 3; ++c)
+                change[c] += pca_weights[offset + (c * regions + r) * components + k] * mask[r] * b;
+    }
+    return change;
+}
 
 in vec3 world_position;
 in vec3 world_normal;
@@ -23,7 +56,9 @@ vec3 detail_normal(vec3 geometry) {
     if (use_normal_map == 0) return geometry;
     vec3 t = world_tangent.xyz;
     vec3 b = world_tangent.w * cross(world_normal, t);
-    vec3 n = texture(normal_map, uv).xyz * 2.0 - 1.0;
+    vec3 texel = texture(normal_map, uv).xyz;
+    if (use_pca[1] != 0) texel += pca_change(1, pca_normal_basis, pca_normal_masks, uv);
+    vec3 n = texel * 2.0 - 1.0;
     return normalize(n.x * t + n.y * b + n.z * world_normal);
 }
 
