@@ -269,6 +269,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     settings = RenderSettings(frame=args.frame, width=args.size[0], height=args.size[1], spp=args.spp,
                               seed=args.seed, boundary=args.boundary, approximations=tuple(args.approximations),
                               use_shao=not args.no_shao, tessellation=args.tessellation,
+                              tessellation_level=args.tessellation_level,
                               reference=both or args.reference,
                               realtime=both or args.realtime)
     with _outside(args), _progress(args) as progress:
@@ -552,6 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--tessellation", choices=TESSELLATION, default="adaptive",
                         help="Phong tessellation in the realtime images: near the silhouette and the mesh's open "
                              "border only (adaptive, default), every edge, or none")
+    render.add_argument("--tessellation-level", type=_finite(int, 1), default=4, metavar="N",
+                        help="the most an edge is split (default 4: on the demo head adaptive level 4 puts the "
+                             "silhouette where level 4 everywhere does, with 28%% of its triangles)")
     render.add_argument("--json", action="store_true", help="print what was rendered as JSON")
     render.set_defaults(run=_cmd_render)
     return parser

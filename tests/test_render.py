@@ -250,6 +250,12 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
         assert (actor / diff["sheet"]).exists()
     assert main(["validate", "--render", str(actor), "--max-flip", "0"]) == 1
     assert "rest lambert: FLIP" in capsys.readouterr().err
+    # an image the render layer names must be there
+    (actor / "renders" / "rest" / "realtime_lambert.exr").rename(actor / "renders" / "lambert.exr")
+    assert main(["validate", str(actor)]) == 1
+    assert ("faceRig:render:realtime:lambert: texture @../../renders/rest/realtime_lambert.exr@ does not exist"
+            in capsys.readouterr().out)
+    (actor / "renders" / "lambert.exr").rename(actor / "renders" / "rest" / "realtime_lambert.exr")
     # the realtime images alone again: the reference stays on record
     assert main(["render", str(actor), "-q", "--size", "48", "48", "--realtime", "--approximations", "lambert"]) == 0
     capsys.readouterr()

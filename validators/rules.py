@@ -282,7 +282,8 @@ _TEXTURE_ATTRIBUTES = {"faceRig:scan:sourceTexture", "meanTexture", "basisTextur
 def _texture_attributes(prim: Usd.Prim) -> Iterable[Usd.Attribute]:
     for attr in prim.GetAttributes():
         name = attr.GetName()
-        if name in _TEXTURE_ATTRIBUTES or (name.startswith("faceRegion:") and name.endswith(":maskTexture")):
+        if name in _TEXTURE_ATTRIBUTES or (name.startswith("faceRegion:") and name.endswith(":maskTexture")) or \
+                (name.startswith("faceRig:render:") and attr.GetTypeName() == Sdf.ValueTypeNames.Asset):
             yield attr
 
 
@@ -310,7 +311,7 @@ def _udim_files(attr: Usd.Attribute, asset: Sdf.AssetPath, tiles: Iterable[int] 
 
 def check_texture_exists(prim: Usd.Prim, time_range=None) -> list:
     """Every texture a FaceRig prim or a UsdShade texture reader names exists on disk (a ``<UDIM>`` path: at
-    least one tile of it)."""
+    least one tile of it), the images a render layer records included."""
     findings = []
     for attr in _texture_attributes(prim):
         for asset in _asset_paths(attr):

@@ -52,6 +52,7 @@ class RenderSettings:
     approximations: tuple[str, ...] = tuple(APPROXIMATIONS)
     use_shao: bool = True
     tessellation: str = "adaptive"
+    tessellation_level: int = 4
     reference: bool = True
     realtime: bool = True
 
@@ -341,7 +342,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
             method = approximation(method_name)
             draw = dict(normal_map=scene.normal_map if scene.pca_normal is None else scene.pca_normal_mean,
                         use_shao=settings.use_shao, reflectance=reflectance, tessellation=settings.tessellation,
-                        pca=scene.pca, pca_normal=scene.pca_normal)
+                        max_level=settings.tessellation_level, pca=scene.pca, pca_normal=scene.pca_normal)
             albedo = scene.albedo if scene.pca is None else scene.pca_mean
             render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)  # warm-up
             image = render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)
