@@ -4,7 +4,9 @@
 Reads the aligned neutral (or, with ``--frame``, the rig at that time code as UsdSkel evaluates the skeleton's
 bound animation: its blendshape weights through ``BlendShapeQuery``, in the head's frame), the neutral's maps
 (diffuse and tangent-space normal; a layout in UDIM tiles is packed side by side into one atlas for both
-renderers) and its per-vertex SH visibility. The camera and the four lights are read from ``/Actor/Render`` when
+renderers) and its per-vertex SH visibility; for a frame of a compressed actor whose take has texture weights,
+the frame's diffuse and normal map as the compressed rig holds them (rebuilt in the shaders, and the diffuse by
+the decoder for the reference). The camera and the four lights are read from ``/Actor/Render`` when
 the stage has them (a ``UsdGeom.Camera`` and ``UsdLux.SphereLight`` prims with ``treatAsPoint``; a light's
 W/sr are ``inputs:intensity`` times ``inputs:color``; ``UsdLux.ShadowAPI``'s ``inputs:shadow:enable`` marks the
 realtime side's shadow-mapped light), otherwise made in front of the face and written, so that a DCC sees the
