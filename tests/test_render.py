@@ -211,6 +211,18 @@ def _with_maps(mapped_actor, tmp_path, size: int, capsys):
     return actor
 
 
+def test_render_needs_the_aligned_shapes_and_says_which_stage_to_run(small_session, tmp_path, capsys):
+    from tests.test_maps_stage import _with_markers
+
+    session = tmp_path / "session"
+    shutil.copytree(small_session, session)
+    _with_markers(session)
+    assert main(["ingest", str(session), "-o", str(tmp_path / "actor"), "-q"]) == 0
+    assert main(["render", str(tmp_path / "actor"), "-q", "--size", "16", "16"]) == 2
+    assert "the neutral scan 'neutral' is not aligned (run facerig align)" in capsys.readouterr().err
+    assert not (tmp_path / "actor" / "renders").exists() and not (tmp_path / "actor" / "layers" / "render").exists()
+
+
 @pytest.mark.slow
 def test_render_needs_the_maps_and_says_which_stage_to_run(mapped_actor, capsys):
     assert main(["render", str(mapped_actor), "-q", "--size", "32", "32"]) == 2
