@@ -543,9 +543,11 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--boundary", choices=BOUNDARIES, default=BOUNDARIES[0],
                         help="the reference's skin boundary: index_matched (default: emitter sampling in the "
                              "medium, 10x less noise) or rough (GGX dielectric, IOR 1.4, its reflection taken out)")
-    render.add_argument("--approximations", nargs="+", choices=tuple(APPROXIMATIONS), default=tuple(APPROXIMATIONS),
-                        metavar="NAME",
-                        help=f"realtime approximations to draw: {', '.join(APPROXIMATIONS)} (default: all)")
+    names = tuple(APPROXIMATIONS) + ("material",)
+    render.add_argument("--approximations", nargs="+", choices=names, default=names, metavar="NAME",
+                        help=f"realtime approximations to draw: {', '.join(names)} (default: all; material: what "
+                             "/Actor/Render/SkinMaterial's FaceRigSkinShadingAPI says, the talk's one-pass blend "
+                             "unless a stronger layer changes it)")
     render.add_argument("--no-shao", action="store_true",
                         help="leave the unshadowed lights unoccluded (no SH ambient occlusion)")
     from facerig_usd.render.realtime import TESSELLATION

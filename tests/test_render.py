@@ -235,7 +235,7 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
     actor = _with_maps(mapped_actor, tmp_path, 128, capsys)
     assert main(["render", str(actor), "-q", "--size", "48", "48", "--spp", "16", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result["files"]) == {"reference", *APPROXIMATIONS}
+    assert set(result["files"]) == {"reference", *APPROXIMATIONS, "material"}
     assert not result["reference_cached"]
     for relative in result["files"].values():
         assert (actor / relative).exists()
@@ -252,11 +252,11 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
 
     assert main(["info", str(actor)]) == 0
     assert ("render rest of /Actor/Aligned/neutral: reference (16 spp, index_matched boundary), realtime lambert, "
-            "one_pass, one_pass_mirror, texture_blur") in capsys.readouterr().out
+            "material, one_pass, one_pass_mirror, texture_blur") in capsys.readouterr().out
     assert main(["validate", "--render", str(actor), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["errors"] == 0
-    for name in APPROXIMATIONS:
+    for name in (*APPROXIMATIONS, "material"):
         diff = report["renders"]["rest"][name]
         assert 0.0 < diff["flip"] < 1.0 and diff["pixels"] > 100
         assert (actor / diff["sheet"]).exists()
@@ -272,7 +272,39 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
     assert main(["render", str(actor), "-q", "--size", "48", "48", "--realtime", "--approximations", "lambert"]) == 0
     capsys.readouterr()
     assert main(["validate", "--render", str(actor), "--json"]) == 0
-    assert set(json.loads(capsys.readouterr().out)["renders"]["rest"]) == set(APPROXIMATIONS)
+    assert set(json.loads(capsys.readouterr().out)["renders"]["rest"]) == {*APPROXIMATIONS, "material"}
+
+
+@pytest.mark.slow
+def test_the_skin_material_says_what_ships_and_a_stronger_layer_changes_it(gl, mapped_actor, tmp_path, capsys):
+    """The render layer's /Actor/Render/SkinMaterial carries FaceRigSkinShadingAPI with the talk's fallbacks, so
+    the "material" image is the one-pass blend's; an artist's layer above the stage's own that sets Lambert
+    makes it Lambert's."""
+    from pxr import Sdf
+
+    from facerig_usd.files import read_image
+
+    actor = _with_maps(mapped_actor, tmp_path, 64, capsys)
+    render = ["render", str(actor), "-q", "--realtime", "--size", "32", "32", "--approximations", "lambert",
+              "one_pass", "material"]
+    assert main(render) == 0
+    images = actor / "renders" / "rest"
+    np.testing.assert_array_equal(read_image(images / "realtime_material.exr", "m"),
+                                  read_image(images / "realtime_one_pass.exr", "o"))
+    edits = Sdf.Layer.CreateNew(str(actor / "layers" / "artist.usda"))
+    spec = Sdf.CreatePrimInLayer(edits, "/Actor/Render/SkinMaterial")
+    spec.specifier = Sdf.SpecifierOver
+    attr = Sdf.AttributeSpec(spec, "faceRig:skin:sssApproximation", Sdf.ValueTypeNames.Token)
+    attr.default = "lambert"
+    edits.Save()
+    root = Sdf.Layer.FindOrOpen(str(actor / "actor.usda"))
+    root.subLayerPaths.insert(0, "./layers/artist.usda")       # the strongest
+    root.Save()
+    capsys.readouterr()
+    assert main(render + ["--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["material"]["mode"] == "lambert"
+    np.testing.assert_array_equal(read_image(images / "realtime_material.exr", "m"),
+                                  read_image(images / "realtime_lambert.exr", "l"))
 
 
 @pytest.mark.slow

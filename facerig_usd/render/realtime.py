@@ -46,6 +46,7 @@ class Approximation:
     name: str
     mode: str
     color_ratio: tuple[float, float, float] = COLOR_RATIO
+    lightmap_size: int = 256
 
 
 APPROXIMATIONS = {
@@ -197,7 +198,7 @@ def _up_for(direction: np.ndarray) -> tuple[float, float, float]:
 
 def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights: list[PointLight],
                     method: Approximation, *, normal_map: np.ndarray | None = None, use_shao: bool = True,
-                    lightmap_size: int = 256, shadow_size: int = 2048,
+                    lightmap_size: int | None = None, shadow_size: int = 2048,
                     reflectance: np.ndarray | None = None, tessellation: str = "off", max_level: float = 8.0,
                     silhouette_band: float = 0.3, pca: PCAMap | None = None,
                     pca_normal: PCAMap | None = None) -> RealtimeImage:
@@ -212,6 +213,7 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
     the basis's mean)."""
     import moderngl
 
+    lightmap_size = lightmap_size or method.lightmap_size
     if tessellation not in TESSELLATION:
         raise FaceRigError(f"tessellation must be one of {', '.join(TESSELLATION)}, not '{tessellation}'")
     if len(lights) > 4:

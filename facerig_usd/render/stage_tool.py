@@ -21,21 +21,27 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdSkel, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 
 from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_aligned,
                                read_rig, scan_prims)
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.render.realtime import APPROXIMATIONS, TESSELLATION, PCAMap, approximation, render_realtime
+from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approximation, PCAMap, approximation,
+                                        render_realtime)
 from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
 from facerig_usd.render.scene import Camera, PointLight, RenderMesh, digest, four_lights, frame_camera, render_mesh
 from facerig_usd.stage import open_actor, write_layer
 
-__all__ = ["RENDER", "RenderSettings", "render_actor", "compare_renders", "frame_name"]
+__all__ = ["RENDER", "SKIN_MATERIAL", "MATERIAL", "RenderSettings", "render_actor", "compare_renders", "frame_name",
+           "skin_shading"]
 
 RENDER = "/Actor/Render"
+SKIN_MATERIAL = f"{RENDER}/SkinMaterial"
+MATERIAL = "material"
+"""The approximation the skin material's FaceRigSkinShadingAPI names: what the engine would ship."""
+SHADING_MODES = {"geometryDetailBlend": "one_pass", "textureSpaceBlur": "texture_blur", "lambert": "lambert"}
 MAPS = "/Actor/Maps"
 LIGHT_NAMES = ("Key", "Fill", "Rim", "Under")
 
@@ -51,7 +57,7 @@ class RenderSettings:
     spp: int = 64
     seed: int = 0
     boundary: str = "index_matched"
-    approximations: tuple[str, ...] = tuple(APPROXIMATIONS)
+    approximations: tuple[str, ...] = tuple(APPROXIMATIONS) + (MATERIAL,)
     use_shao: bool = True
     tessellation: str = "adaptive"
     tessellation_level: int = 4
@@ -62,7 +68,8 @@ class RenderSettings:
         if self.boundary not in BOUNDARIES:
             raise FaceRigError(f"boundary must be one of {', '.join(BOUNDARIES)}, not '{self.boundary}'")
         for name in self.approximations:
-            approximation(name)
+            if name != MATERIAL:
+                approximation(name)
         if self.tessellation not in TESSELLATION:
             raise FaceRigError(f"tessellation must be one of {', '.join(TESSELLATION)}, not '{self.tessellation}'")
 
@@ -341,7 +348,10 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
         reflectance = slab_reflectance(boundary=settings.boundary)
         progress.item("realtime", len(settings.approximations), name)
         for method_name in settings.approximations:
-            method = approximation(method_name)
+            method = skin_shading(stage) if method_name == MATERIAL else approximation(method_name)
+            if method_name == MATERIAL:
+                result["material"] = {"mode": method.mode, "color_ratio": list(method.color_ratio),
+                                      "lightmap_size": method.lightmap_size}
             draw = dict(normal_map=scene.normal_map if scene.pca_normal is None else scene.pca_normal_mean,
                         use_shao=settings.use_shao, reflectance=reflectance, tessellation=settings.tessellation,
                         max_level=settings.tessellation_level, pca=scene.pca, pca_normal=scene.pca_normal)
@@ -378,10 +388,36 @@ def _keep_earlier_images(stage: Usd.Stage, actor_dir: Path, name: str, result: d
             result["files"][method] = relative
 
 
+def skin_shading(stage: Usd.Stage) -> Approximation:
+    """The approximation ``/Actor/Render/SkinMaterial``'s FaceRigSkinShadingAPI names, as composed (a stronger
+    layer's edits win; the schema's fallbacks, the talk's, where nothing is authored)."""
+    prim = stage.GetPrimAtPath(SKIN_MATERIAL)
+    scratch = Usd.Stage.CreateInMemory()      # held: a prim of a stage that is gone expires
+    if not prim or not prim.HasAPI("FaceRigSkinShadingAPI"):
+        prim = scratch.DefinePrim("/SkinMaterial", "Material")
+        prim.ApplyAPI("FaceRigSkinShadingAPI")
+    token = prim.GetAttribute("faceRig:skin:sssApproximation").Get()
+    if token not in SHADING_MODES:
+        raise FaceRigError(f"{prim.GetPath()}: faceRig:skin:sssApproximation is '{token}', not one of "
+                           f"{', '.join(SHADING_MODES)}")
+    order = int(prim.GetAttribute("faceRig:skin:shaoOrder").Get())
+    if order != 2:
+        raise FaceRigError(f"{prim.GetPath()}: faceRig:skin:shaoOrder is {order}; the shaders evaluate SH-AO of "
+                           "order 2 (nine coefficients per vertex, what the maps stage bakes)")
+    size = int(prim.GetAttribute("faceRig:skin:blurMapSize").Get())
+    if size < 8:
+        raise FaceRigError(f"{prim.GetPath()}: faceRig:skin:blurMapSize is {size}; at least 8 texels")
+    ratio = tuple(float(c) for c in prim.GetAttribute("faceRig:skin:colorRatio").Get())
+    return Approximation(MATERIAL, SHADING_MODES[token], ratio, size)
+
+
 def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: RenderSettings, result: dict) -> None:
     parameters = {"settings": json.loads(json.dumps(asdict(settings)))}
     with write_layer(actor_dir, "render", part=name, parameters=parameters) as out:
         _author_camera_and_lights(out, scene.camera, scene.lights)
+        # the skin material the engine would ship: the schema's fallbacks (the talk's) unless a stronger layer
+        # authors its FaceRigSkinShadingAPI attributes
+        UsdShade.Material.Define(out, SKIN_MATERIAL).GetPrim().ApplyAPI("FaceRigSkinShadingAPI")
         UsdGeom.Scope.Define(out, f"{RENDER}/Frames")
         prim = UsdGeom.Scope.Define(out, f"{RENDER}/Frames/{name}").GetPrim()
         prim.CreateAttribute("faceRig:render:frame", Sdf.ValueTypeNames.Double).Set(
