@@ -198,7 +198,7 @@ def main() -> int:
                      patch.lights, max(spp, 64), args.sheets, "patch_")
     with tempfile.TemporaryDirectory() as scratch:
         actor = args.actor or small_actor(Path(scratch))
-        scene = _scene(open_actor(actor), Path(actor), RenderSettings(width=size, height=size))
+        scene = _scene(open_actor(actor, load_payloads=False), Path(actor), RenderSettings(width=size, height=size))
         result["head"] = measure(scene.mesh, scene.mesh, scene.albedo, scene.normal_map, scene.camera,
                                  scene.lights, spp, args.sheets, "head_")
         result["tessellation"] = tessellation(scene.mesh, scene.albedo, scene.normal_map, scene.camera,

@@ -262,11 +262,11 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
         camera = Camera(camera.position, camera.target, camera.up, camera.fov_y, settings.width, settings.height)
     scene = _Scene(mesh, albedo, normal_map, camera, lights, source)
     if settings.frame is not None:
-        _frame_diffuse(stage, scene, neutral, source, settings.frame)
+        _frame_maps(stage, scene, neutral, source, settings.frame)
     return scene
 
 
-def _frame_diffuse(stage: Usd.Stage, scene: _Scene, neutral: str, animation: str, frame: float) -> None:
+def _frame_maps(stage: Usd.Stage, scene: _Scene, neutral: str, animation: str, frame: float) -> None:
     """The frame's diffuse and normal map from the compressed rig, when the take has texture weights: the
     shaders rebuild them from the components (``scene.pca``, ``scene.pca_normal``), the reference gets the same
     diffuse rebuilt on the CPU (it has no normal map: its geometry is the mesh)."""
@@ -311,7 +311,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
     settings = settings or RenderSettings()
     progress = progress or quiet()
     actor_dir = Path(actor_dir).resolve()
-    stage = open_actor(actor_dir)
+    stage = open_actor(actor_dir, load_payloads=False)   # the scans are not drawn: their geometry stays unloaded
     scene = _scene(stage, actor_dir, settings)
     name = frame_name(settings.frame)
     folder = actor_dir / "renders" / name
@@ -454,7 +454,7 @@ def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_
     from facerig_usd.render.compare import compare_images, skin_mask, write_sheet
 
     actor_dir = Path(actor_dir).resolve()
-    stage = open_actor(actor_dir)
+    stage = open_actor(actor_dir, load_payloads=False)   # the scans are not drawn: their geometry stays unloaded
     frames = stage.GetPrimAtPath(f"{RENDER}/Frames")
     if not frames:
         raise FaceRigError(f"{actor_dir}: nothing rendered yet (run facerig render)")
