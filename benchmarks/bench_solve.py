@@ -69,14 +69,16 @@ def run(frames: int) -> dict:
     from facerig_usd.solve.nnls import nnls_frames, objective
 
     blocks, truth = problem(frames)
-    t = time.perf_counter()
-    ours = [nnls_frames(matrix, targets) for matrix, targets, _ in blocks]
-    ours_seconds = time.perf_counter() - t
+    ours_seconds = scipy_seconds = np.inf
     sample = min(frames, 500)
-    t = time.perf_counter()
-    reference = [np.stack([nnls(matrix, targets[:, f])[0] for f in range(sample)], axis=1)
-                 for matrix, targets, _ in blocks]
-    scipy_seconds = (time.perf_counter() - t) * frames / sample
+    for _ in range(3):           # the best of three of each, interleaved, so a busy moment hits both alike
+        t = time.perf_counter()
+        ours = [nnls_frames(matrix, targets) for matrix, targets, _ in blocks]
+        ours_seconds = min(ours_seconds, time.perf_counter() - t)
+        t = time.perf_counter()
+        reference = [np.stack([nnls(matrix, targets[:, f])[0] for f in range(sample)], axis=1)
+                     for matrix, targets, _ in blocks]
+        scipy_seconds = min(scipy_seconds, (time.perf_counter() - t) * frames / sample)
     gap = 0.0
     for (matrix, targets, _), w, ref in zip(blocks, ours, reference):
         a, b = objective(matrix, w[:, :sample], targets[:, :sample]), objective(matrix, ref, targets[:, :sample])

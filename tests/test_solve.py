@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear, nnls
 
-from facerig_usd.solve.nnls import bounded_frames, nnls_frames, objective, six_channel
+from facerig_usd.solve.nnls import _PassiveSolver, bounded_frames, nnls_frames, objective, six_channel
 
 
 def _solve(shapes: list[list[float]], target: list[float], channels: int = 3, bounded: bool = False):
@@ -45,14 +45,17 @@ def test_case_4_opposing_shapes_cancel_only_in_three_channels():
     np.testing.assert_allclose(_solve(shapes, target, channels=6), [0, 1 / 26], atol=1e-9)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_many_frames_agree_with_scipy(seed):
+@pytest.mark.parametrize("seed,frames,table", [(0, 300, False), (1, 300, False), (2, 300, False), (3, 600, True)])
+def test_many_frames_agree_with_scipy(seed, frames, table):
+    """Both ways of solving the passive sets (the subset-inverse table when the take is long enough to pay for
+    it, gathered systems otherwise) reach scipy's optimum."""
     rng = np.random.default_rng(seed)
     matrix = six_channel(rng.standard_normal((20, 3, 12)).transpose(2, 0, 1)).T       # (120, 12)
-    truth = np.clip(rng.standard_normal((12, 300)) * 0.5, 0, None)
-    targets = matrix @ truth + 0.05 * rng.standard_normal((120, 300))
+    assert (_PassiveSolver(matrix.T @ matrix, frames).table is not None) == table
+    truth = np.clip(rng.standard_normal((12, frames)) * 0.5, 0, None)
+    targets = matrix @ truth + 0.05 * rng.standard_normal((120, frames))
     ours = nnls_frames(matrix, targets)
-    reference = np.stack([nnls(matrix, targets[:, f])[0] for f in range(300)], axis=1)
+    reference = np.stack([nnls(matrix, targets[:, f])[0] for f in range(frames)], axis=1)
     gap = (objective(matrix, ours, targets) - objective(matrix, reference, targets)) / objective(
         matrix, reference, targets)
     assert np.abs(gap).max() < 1e-9 and (ours >= 0).all()
@@ -63,10 +66,12 @@ def test_many_frames_agree_with_scipy(seed):
     assert gap.max() < 1e-9 and bounded.min() >= 0 and bounded.max() <= 1
 
 
-def test_dependent_shapes_still_solve():
+@pytest.mark.parametrize("frames", [1, 4])
+def test_dependent_shapes_still_solve(frames):
     matrix = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])       # shapes 0 and 1 are the same
-    weights = nnls_frames(matrix, np.array([[2.0], [1.0]]))
-    np.testing.assert_allclose(matrix @ weights, [[2.0], [1.0]], atol=1e-6)
+    assert (_PassiveSolver(matrix.T @ matrix, frames).table is not None) == (frames == 4)
+    weights = nnls_frames(matrix, np.tile([[2.0], [1.0]], frames))
+    np.testing.assert_allclose(matrix @ weights, np.tile([[2.0], [1.0]], frames), atol=1e-6)
 
 
 def _rotation(rng) -> np.ndarray:

@@ -8,9 +8,10 @@ at the end"; "could use a proper range solver"), and splits every joint offset i
 
 :func:`nnls_frames` solves all frames at once by block principal pivoting (J. Kim and H. Park, "Fast
 nonnegative matrix factorization: an active-set-like method and comparisons", SIAM J. Sci. Comput. 33(6),
-2011, Algorithm 2 with its column grouping): the normal equations ``G = A^T A`` are shared by all frames,
-frames whose passive sets agree are solved together with one Cholesky factorisation, and a frame's passive set
-starts from a solved frame near it (keyframes first), so most frames need one or two exchanges.
+2011, Algorithm 2): the normal equations ``G = A^T A`` are shared by all frames, every passive set's system is
+solved from a table of the inverses of ``G`` on all its subsets (:class:`_PassiveSolver`, where the region has
+few enough shapes), only the frames not yet optimal are looked at again, and a frame's passive set starts from
+a solved frame near it (keyframes first), so most frames need one or two exchanges.
 :func:`bounded_frames` adds the upper bound (``0 <= w <= 1``) by fixing the weights that pass it at the bound
 and solving the rest again, until the bound's multipliers agree (a box active set around the same solver).
 """
@@ -35,70 +36,121 @@ def objective(matrix: np.ndarray, weights: np.ndarray, targets: np.ndarray) -> n
     return np.einsum("ij,ij->j", residual, residual)
 
 
-def _solve_groups(gram: np.ndarray, rhs: np.ndarray, passive: np.ndarray, chunk: int = 512) -> np.ndarray:
-    """(S, F) the least-squares solution of every column on its passive set, zero elsewhere. The columns are
-    sorted by the size of their sets; each chunk's systems are gathered at the chunk's largest size (a smaller
-    set padded with identity rows) and solved by one batched LAPACK call (numpy's stacked ``solve``), not a
-    Python loop over sets: the solve's results are sparse, so the systems are much smaller than S x S. A ridge
-    of 1e-12 of G's mean diagonal keeps a set of dependent shapes solvable."""
-    count, frames = rhs.shape
-    out = np.zeros_like(rhs)
-    ridge = 1e-12 * float(np.trace(gram)) / max(count, 1) + 1e-300
-    sizes = passive.sum(0)
-    order = np.argsort(sizes, kind="stable")
-    for start in range(0, frames, chunk):
-        columns = order[start:start + chunk]
-        k = int(sizes[columns].max())
-        if k == 0:
-            continue
-        p = passive[:, columns].T                                           # (f, S)
-        # each column's passive indices first (in order), then padding that points at index 0
-        ranks = np.argsort(~p, axis=1, kind="stable")[:, :k]                # (f, k)
-        real = np.take_along_axis(p, ranks, axis=1)                          # (f, k) False where padding
-        index = np.where(real, ranks, 0)
-        both = real[:, :, None] & real[:, None, :]
-        systems = np.where(both, gram[index[:, :, None], index[:, None, :]], 0.0)
-        diagonal = np.arange(k)
-        systems[:, diagonal, diagonal] += np.where(real, ridge, 1.0)
-        right = np.where(real, rhs[index, columns[:, None]], 0.0)
-        solved = np.linalg.solve(systems, right[..., None])[..., 0]           # (f, k)
-        rows = np.where(real, index, count)                                  # padding lands in a spare row
-        block = np.zeros((len(columns), count + 1))
-        np.put_along_axis(block, rows, np.where(real, solved, 0.0), axis=1)
-        out[:, columns] = block[:, :count].T
-    return out
+class _PassiveSolver:
+    """Solves ``G_PP x_P = c_P`` for many columns at once, each on its own passive set ``P``.
+
+    With few shapes (the talk's regions have 9 to 13) it keeps the inverse of ``G_PP`` for every one of the
+    ``2^S`` subsets, built by bordering (each subset's inverse from the subset without its highest index by
+    the Schur-complement update of the block-matrix inverse, Golub and Van Loan, "Matrix Computations",
+    sec. 3.1 and 4.2), so a column's solve is one gathered matrix-vector product and the sets visited are
+    never factorised again. It does so where building the table (``2^S S^2``) costs less than solving the
+    frames (``F S^3``) and it fits in 64 MiB; otherwise each call gathers its columns' systems and solves them
+    by one batched LAPACK call. A ridge of 1e-12 of G's mean diagonal keeps a set of dependent shapes
+    solvable."""
+
+    table_bytes = 64 << 20
+
+    def __init__(self, gram: np.ndarray, frames: int) -> None:
+        self.gram = gram
+        count = gram.shape[0]
+        self.ridge = 1e-12 * float(np.trace(gram)) / max(count, 1) + 1e-300
+        size = (1 << count) * count * count * 8 if count < 40 else np.inf
+        self.table = None
+        if size <= self.table_bytes and (1 << count) <= frames * count:
+            self.table = self._subset_inverses()
+            self.powers = 1 << np.arange(count, dtype=np.int64)
+
+    def _subset_inverses(self) -> np.ndarray:
+        """(2^S, S, S): entry ``k`` the inverse of ``G`` on the subset whose bits are ``k``, zero outside it."""
+        gram, count = self.gram, self.gram.shape[0]
+        out = np.zeros((1 << count, count, count))
+        for k in range(count):
+            # the subsets without index k are done, and nothing past index k is in them
+            parents = out[: 1 << k, :k + 1, :k + 1]
+            column = gram[:k + 1, k]
+            u = parents @ column
+            schur = gram[k, k] + self.ridge - u @ column
+            u[:, k] -= 1.0
+            out[1 << k: 2 << k, :k + 1, :k + 1] = parents + u[:, :, None] * (u / schur[:, None])[:, None, :]
+        return out
+
+    def __call__(self, rhs: np.ndarray, passive: np.ndarray) -> np.ndarray:
+        """(S, F) the least-squares solution of every column on its passive set, zero elsewhere."""
+        if self.table is not None:
+            inverses = self.table[passive.T.astype(np.int64) @ self.powers]
+            return np.matmul(inverses, rhs.T[:, :, None])[:, :, 0].T
+        return self._solve_gathered(rhs, passive)
+
+    def _solve_gathered(self, rhs: np.ndarray, passive: np.ndarray, chunk: int = 512) -> np.ndarray:
+        """The columns sorted by the size of their sets; each chunk's systems gathered at the chunk's largest
+        size (a smaller set padded with identity rows) and solved by numpy's stacked ``solve``: the solve's
+        results are sparse, so the systems are much smaller than S x S."""
+        gram = self.gram
+        count, frames = rhs.shape
+        out = np.zeros_like(rhs)
+        sizes = passive.sum(0)
+        order = np.argsort(sizes, kind="stable")
+        for start in range(0, frames, chunk):
+            columns = order[start:start + chunk]
+            k = int(sizes[columns].max())
+            if k == 0:
+                continue
+            p = passive[:, columns].T                                           # (f, S)
+            # each column's passive indices first (in order), then padding that points at index 0
+            ranks = np.argsort(~p, axis=1, kind="stable")[:, :k]                # (f, k)
+            real = np.take_along_axis(p, ranks, axis=1)                          # (f, k) False where padding
+            index = np.where(real, ranks, 0)
+            both = real[:, :, None] & real[:, None, :]
+            systems = np.where(both, gram[index[:, :, None], index[:, None, :]], 0.0)
+            diagonal = np.arange(k)
+            systems[:, diagonal, diagonal] += np.where(real, self.ridge, 1.0)
+            right = np.where(real, rhs[index, columns[:, None]], 0.0)
+            solved = np.linalg.solve(systems, right[..., None])[..., 0]           # (f, k)
+            rows = np.where(real, index, count)                                  # padding lands in a spare row
+            block = np.zeros((len(columns), count + 1))
+            np.put_along_axis(block, rows, np.where(real, solved, 0.0), axis=1)
+            out[:, columns] = block[:, :count].T
+        return out
 
 
-def _bpp(gram: np.ndarray, rhs: np.ndarray, passive: np.ndarray, allowed: np.ndarray, tolerance: float,
+def _bpp(solve: _PassiveSolver, rhs: np.ndarray, passive: np.ndarray, allowed: np.ndarray, tolerance: float,
          max_iterations: int) -> np.ndarray:
     """Block principal pivoting for ``min 1/2 w^T G w - c^T w, w >= 0`` of every column of ``rhs``, the
-    variables outside ``allowed`` held at zero."""
+    variables outside ``allowed`` held at zero. Only the columns not yet feasible are looked at again."""
+    gram = solve.gram
     count, frames = rhs.shape
     passive = passive & allowed
-    x = _solve_groups(gram, rhs, passive)
+    x = solve(rhs, passive)
     y = gram @ x - rhs
     alpha = np.full(frames, 3)
     best = np.full(frames, count + 1)
+    columns = np.arange(frames)
     for _ in range(max_iterations):
-        infeasible = ((passive & (x < -tolerance)) | (~passive & (y < -tolerance))) & allowed
+        p = passive[:, columns]
+        infeasible = ((p & (x[:, columns] < -tolerance)) | (~p & (y[:, columns] < -tolerance))) & \
+            allowed[:, columns]
         counts = infeasible.sum(0)
         todo = counts > 0
         if not todo.any():
             break
-        better = todo & (counts < best)
-        best[better] = counts[better]
-        alpha[better] = 3
-        patience = todo & ~better & (alpha >= 1)
-        alpha[patience] -= 1
+        columns, infeasible, counts, p = columns[todo], infeasible[:, todo], counts[todo], p[:, todo]
+        better = counts < best[columns]
+        best[columns[better]] = counts[better]
+        chances = alpha[columns]
+        chances[better] = 3
+        patience = ~better & (chances >= 1)
+        chances[patience] -= 1
+        alpha[columns] = chances
         whole = better | patience
-        passive[:, whole] ^= infeasible[:, whole]
-        backup = np.flatnonzero(todo & ~whole)            # the single largest infeasible index: it terminates
+        p[:, whole] ^= infeasible[:, whole]
+        backup = np.flatnonzero(~whole)                   # the single largest infeasible index: it terminates
         if len(backup):
             last = count - 1 - np.argmax(infeasible[::-1, backup], axis=0)
-            passive[last, backup] ^= True
-        columns = np.flatnonzero(todo)
-        x[:, columns] = _solve_groups(gram, rhs[:, columns], passive[:, columns])
-        y[:, columns] = gram @ x[:, columns] - rhs[:, columns]
+            p[last, backup] ^= True
+        passive[:, columns] = p
+        right = rhs[:, columns]
+        x[:, columns] = solved = solve(right, p)
+        y[:, columns] = gram @ solved - right
     return np.where(passive, np.maximum(x, 0.0), 0.0)
 
 
@@ -111,8 +163,8 @@ def nnls_frames(matrix: np.ndarray, targets: np.ndarray, *, stride: int = 8, tol
     targets = np.asarray(targets, np.float64)
     gram = matrix.T @ matrix
     rhs = matrix.T @ targets
-    return _nnls_normal(gram, rhs, np.ones(rhs.shape, bool), stride=stride, tolerance=tolerance,
-                        max_iterations=max_iterations)
+    return _nnls_normal(_PassiveSolver(gram, rhs.shape[1]), rhs, np.ones(rhs.shape, bool), stride=stride,
+                        tolerance=tolerance, max_iterations=max_iterations)
 
 
 def _threshold(gram: np.ndarray, rhs: np.ndarray, tolerance: float) -> float:
@@ -121,16 +173,16 @@ def _threshold(gram: np.ndarray, rhs: np.ndarray, tolerance: float) -> float:
     return tolerance * max(float(np.abs(rhs).max(initial=0.0)), float(np.abs(gram).max(initial=0.0)), 1e-300)
 
 
-def _nnls_normal(gram: np.ndarray, rhs: np.ndarray, allowed: np.ndarray, *, stride: int, tolerance: float,
+def _nnls_normal(solve: _PassiveSolver, rhs: np.ndarray, allowed: np.ndarray, *, stride: int, tolerance: float,
                  max_iterations: int) -> np.ndarray:
     frames = rhs.shape[1]
-    scale = _threshold(gram, rhs, tolerance)
+    scale = _threshold(solve.gram, rhs, tolerance)
     keys = np.arange(0, frames, max(1, stride))
     start = np.zeros((rhs.shape[0], len(keys)), bool)
-    key_weights = _bpp(gram, rhs[:, keys], start, allowed[:, keys], scale, max_iterations)
+    key_weights = _bpp(solve, rhs[:, keys], start, allowed[:, keys], scale, max_iterations)
     nearest = np.minimum(np.arange(frames) // max(1, stride), len(keys) - 1)
     passive = (key_weights > 0)[:, nearest]
-    return _bpp(gram, rhs, passive, allowed, scale, max_iterations)
+    return _bpp(solve, rhs, passive, allowed, scale, max_iterations)
 
 
 def bounded_frames(matrix: np.ndarray, targets: np.ndarray, upper: float = 1.0, *, stride: int = 8,
@@ -146,9 +198,10 @@ def bounded_frames(matrix: np.ndarray, targets: np.ndarray, upper: float = 1.0, 
     at_upper = np.zeros(rhs.shape, bool)
     scale = _threshold(gram, rhs, tolerance)
     weights = np.zeros_like(rhs)
+    solve = _PassiveSolver(gram, rhs.shape[1])
     for _ in range(rhs.shape[0] + 1):
         fixed = at_upper * upper
-        free = _nnls_normal(gram, rhs - gram @ fixed, ~at_upper, stride=stride, tolerance=tolerance,
+        free = _nnls_normal(solve, rhs - gram @ fixed, ~at_upper, stride=stride, tolerance=tolerance,
                             max_iterations=max_iterations)
         weights = np.where(at_upper, upper, free)
         gradient = gram @ weights - rhs                       # > 0 at the bound: lowering it would help
