@@ -386,3 +386,22 @@ def test_without_libllvm_the_reference_falls_back_to_scalar_rgb_and_says_so(mapp
     out = capsys.readouterr().out
     assert "(scalar_rgb)" in out
     assert "note: libLLVM was not found, so the reference rendered with mitsuba's scalar_rgb variant" in out
+
+
+@pytest.mark.parametrize("shape", [(32, 32), (24, 40)])
+def test_compare_flip_is_flip_s_own_mean_over_the_mask(shape):
+    """The FLIP of :func:`compare_images` is flip-evaluator's per-pixel error averaged over the mask (flip returns
+    (H, W, 1): broadcast against an (H, W) mask it once averaged an (H, W, W) cube, which shrank every figure)."""
+    import flip_evaluator
+
+    from facerig_usd.render.compare import compare_images
+
+    rng = np.random.default_rng(3)
+    reference = rng.uniform(0.1, 0.9, shape + (3,))
+    realtime = np.clip(reference + rng.normal(0, 0.1, reference.shape), 0, 1)
+    mask = np.zeros(shape, bool)
+    mask[4:-4, 6:-6] = True
+    diff = compare_images(reference, realtime, mask, match_gain=False)
+    error, _, _ = flip_evaluator.evaluate(diff.reference_ldr, diff.realtime_ldr, "LDR", applyMagma=False)
+    assert diff.flip_map.shape == shape
+    assert diff.flip == pytest.approx(float(np.asarray(error)[..., 0][mask].mean()), rel=1e-6)

@@ -82,7 +82,7 @@ def compare_images(reference: np.ndarray, realtime: np.ndarray, mask: np.ndarray
     rt_ldr = _encode(realtime, exposure) * mask[..., None]
     flip_map, _, _ = flip_evaluator.evaluate(ref_ldr.astype(np.float32), rt_ldr.astype(np.float32), "LDR",
                                              applyMagma=False)
-    flip_map = np.asarray(flip_map, np.float64) * mask
+    flip_map = np.asarray(flip_map, np.float64).reshape(mask.shape) * mask    # flip returns (H, W, 1)
     flip_colour, _, _ = flip_evaluator.evaluate(ref_ldr.astype(np.float32), rt_ldr.astype(np.float32), "LDR",
                                                 computeMeanError=False)
     flip_colour = np.asarray(flip_colour, np.float32)[..., :3] * mask[..., None]
