@@ -15,7 +15,7 @@ from facerig_usd.files import image_spec, read_image
 from facerig_usd.geometry.mesh import fan_corners
 from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
-__all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "SKELETON", "CAPTURE", "ALIGNED",
+__all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
            "read_aligned", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
@@ -23,6 +23,7 @@ RIG = "/Actor/Rig"
 RIG_MESH = "/Actor/Rig/Head"
 RIG_MARKERS = "/Actor/Rig/Markers"
 RIG_JOINT_SITES = "/Actor/Rig/JointSites"
+RIG_EYES = "/Actor/Rig/Eyes"
 SKELETON = "/Actor/Rig/Skeleton"
 CAPTURE = "/Actor/Capture"
 ALIGNED = "/Actor/Aligned"

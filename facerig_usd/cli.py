@@ -77,7 +77,8 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         warnings = len(findings) - errors
         print(f"{args.stage}: {errors} error(s), {warnings} warning(s)" if findings else f"{args.stage}: valid")
         for frame, methods in (renders or {}).items():
-            print(f"{frame}: image diffs against the reference, inside the skin mask")
+            print(f"{frame}: image diffs against the reference, inside the skin mask (rows with _eyes: inside the "
+                  "eyes, no gain)")
             print(f"  {'approximation':<18} {'FLIP':>7} {'PSNR dB':>8} {'dE00 mean':>10} {'dE00 p95':>9}  sheet")
             for method, diff in methods.items():
                 print(f"  {method:<18} {diff['flip']:7.4f} {diff['psnr']:8.2f} {diff['de2000_mean']:10.3f} "
@@ -232,6 +233,27 @@ def _cmd_compress(args: argparse.Namespace) -> int:
 
     table = MemoryTable([MemoryRow(**row) for row in result["memory"]["rows"]])
     print(table.text())
+    return 0
+
+
+def _cmd_eyes(args: argparse.Namespace) -> int:
+    from facerig_usd.eyes.stage_tool import EyeSettings, make_eyes
+
+    settings = EyeSettings(size=args.size, rays=args.rays, components=args.components,
+                           joints_per_eye=args.joints_per_eye)
+    with _outside(args), _progress(args) as progress:
+        result = make_eyes(args.actor, settings, force=args.force, progress=progress)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    elif result["skipped"]:
+        print(f"{result['layer']}: current, not made again (--force to redo)")
+    else:
+        print(f"{', '.join(result['eyes'])}: AO of {len(result['shapes'])} shapes in lat-long space, "
+              f"{result['components']} components ({result['captured_energy']:.1%} of the energy, RMS error "
+              f"{result['pca_rms']:.4f}); driven by {len(result['driver_joints'])} joints' Y (RMS error "
+              f"{result['driven_rms']:.4f}; each shape left out and predicted from its joints "
+              f"{result['held_out_rms']:.4f}, against {result['unchanged_rms']:.4f} for the neutral's AO); "
+              f"{result['layer']}")
     return 0
 
 
@@ -481,6 +503,26 @@ def build_parser() -> argparse.ArgumentParser:
                                "benchmarks/RESULTS.md compares them")
     compress.add_argument("--json", action="store_true", help="print the statistics and the memory table as JSON")
     compress.set_defaults(run=_cmd_compress)
+
+    eyes = sub.add_parser(
+        "eyes", parents=[outside, quiet], help="bake the eyes' AO per shape in lat-long space, PCA it, drive it by the eyelid joints",
+        description="The talk's Eyes slides: for every aligned shape, the ambient occlusion of each eyeball (the "
+                    "sphere ingest fitted to the session's rig.eyes) under that shape's lids, in lat-long space "
+                    "around the eye; a PCA of those maps about the neutral's; and the ridge-regression linear map "
+                    "from the Y offsets of the joints around each eye to the PCA weights, so a frame's eye AO "
+                    "follows its eyelid joints. Writes textures/eyes/ and layers/eyes.usda (/Actor/Eyes/AO); "
+                    "skipped when current. Needs `facerig align`.")
+    eyes.add_argument("actor", type=Path, help="actor folder")
+    eyes.add_argument("--size", type=_finite(int, 8), default=128,
+                      help="lat-long texels across one eye (the height is half; default 128)")
+    eyes.add_argument("--rays", type=_finite(int, 1), default=64, help="AO rays per texel (default 64)")
+    eyes.add_argument("--components", type=_finite(int, 1), default=12,
+                      help="PCA components kept (default 12, the talk's; fewer where the shapes give fewer)")
+    eyes.add_argument("--joints-per-eye", type=_finite(int, 1), default=6,
+                      help="joints nearest each eye's rim whose Y drives the AO (default 6)")
+    eyes.add_argument("--force", action="store_true", help="make it again even when current")
+    eyes.add_argument("--json", action="store_true", help="print what was made as JSON")
+    eyes.set_defaults(run=_cmd_eyes)
 
     solve = sub.add_parser(
         "solve", parents=[outside, quiet], help="drive the rig with the mocap takes: blendshape weights per region by NNLS",

@@ -61,3 +61,15 @@ def session_copy(small_session, tmp_path) -> Path:
     target = tmp_path / "session"
     shutil.copytree(small_session, target)
     return target
+
+
+@pytest.fixture(scope="session")
+def gl():
+    """The headless OpenGL context the realtime renders need; skipped, saying why, where there is none."""
+    from facerig_usd.errors import FaceRigError
+    from facerig_usd.render.realtime import gl_context
+
+    try:
+        return gl_context()
+    except FaceRigError as error:     # .ci/install installs Mesa's EGL; elsewhere say why
+        pytest.skip(str(error))

@@ -10,7 +10,7 @@ import pytest
 from conftest import REPO
 
 SHARED = {"errors", "files", "geometry", "stage", "actor", "schema", "schemas", "progress"}
-STAGES = ["capture", "regions", "align", "maps", "compress", "render"]   # data-flow order; later stages come after
+STAGES = ["capture", "regions", "align", "maps", "compress", "eyes", "render"]   # data-flow order; later stages come after
 TOOLS = {"cli", "info", "validators", "exporters", "samples"}
 
 

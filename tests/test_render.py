@@ -11,18 +11,10 @@ import pytest
 
 from facerig_usd.cli import main
 from facerig_usd.errors import FaceRigError
-from facerig_usd.render.realtime import APPROXIMATIONS, approximation, gl_context, render_realtime
+from facerig_usd.render.realtime import APPROXIMATIONS, approximation, render_realtime
 from facerig_usd.render.reference import render_reference, slab_reflectance
 from facerig_usd.render.scene import Camera, PointLight, render_mesh
 from tests.conftest import flat_grid
-
-
-@pytest.fixture(scope="module")
-def gl():
-    try:
-        return gl_context()
-    except FaceRigError as error:     # .ci/install installs Mesa's EGL; elsewhere say why
-        pytest.skip(str(error))
 
 
 def test_the_reference_reproduces_the_slab_s_independent_monte_carlo():

@@ -212,8 +212,9 @@ def _region_names_on_stage(stage: Usd.Stage) -> set[str]:
 
 
 def check_pca_basis(prim: Usd.Prim, time_range=None) -> list:
-    """A PCA basis has a basis texture per componentsPerTexture components, regionCount regions that exist,
-    per-component arrays, and sample channels x regions x components weights per shape."""
+    """A PCA basis has a basis texture per componentsPerTexture components, regionCount regions that exist
+    (the rig's, unless joints drive it), per-component arrays, and sample channels x regions x components weights
+    per shape; a joint-driven one a components x joints driverMatrix."""
     components = prim.GetAttribute("componentCount").Get()
     regions = prim.GetAttribute("regionCount").Get()
     textures = prim.GetAttribute("basisTextures").Get() or []
@@ -236,7 +237,8 @@ def check_pca_basis(prim: Usd.Prim, time_range=None) -> list:
         if values is not None and len(values) not in (0, components):
             findings.append(_finding("QuantizationLengthMismatch", prim,
                                      f"{len(values)} {attr_name} values for componentCount {components}"))
-    missing = sorted(set(names) - _region_names_on_stage(prim.GetStage()))
+    driven_by_joints = bool(prim.GetAttribute("driverJoints").Get())      # the eyes: its region is its map
+    missing = [] if driven_by_joints else sorted(set(names) - _region_names_on_stage(prim.GetStage()))
     if missing:
         findings.append(_finding("UnknownRegion", prim,
                                  f"regionNames {missing} are not FaceRigRegionAPI instances on any prim"))
@@ -247,6 +249,13 @@ def check_pca_basis(prim: Usd.Prim, time_range=None) -> list:
         findings.append(_finding("ShapeWeightsLengthMismatch", prim,
                                  f"{len(weights)} shapeWeights for {len(shapes)} shapes x {channels} sample channels "
                                  f"x {regions} regions x {components} components"))
+    if driven_by_joints:
+        joints = len(prim.GetAttribute("driverJoints").Get())
+        matrix = prim.GetAttribute("driverMatrix").Get() or []
+        if len(matrix) != components * joints:
+            findings.append(_finding("DriverMatrixMismatch", prim,
+                                     f"{len(matrix)} driverMatrix values for {components} components x {joints} "
+                                     "driverJoints"))
     mean_channels = prim.GetAttribute("meanChannels").Get() or []
     if mean_channels and len(mean_channels) != channels:
         findings.append(_finding("MeanChannelsMismatch", prim,

@@ -13,17 +13,18 @@ import os
 import re
 import shutil
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, UsdGeom, UsdSkel, Vt
+from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
 
-from facerig_usd.actor import CAPTURE, MOCAP, RIG, RIG_JOINT_SITES, RIG_MARKERS, RIG_MESH, set_mesh
+from facerig_usd.actor import CAPTURE, MOCAP, RIG, RIG_EYES, RIG_JOINT_SITES, RIG_MARKERS, RIG_MESH, set_mesh
 from facerig_usd.capture.manifest import IDENTIFIER, UNITS_TO_MM, ScanEntry, Session, TakeEntry, read_manifest
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import image_spec, read_image, read_json, regular_file
 from facerig_usd.geometry.mesh import MeshData, read_mesh, triangle_edges, weld_and_clean
+from facerig_usd.geometry.sphere import eye_groups, fit_sphere
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, write_asset_layer,
                                write_layer)
@@ -39,6 +40,17 @@ class _Rig:
     markers: dict[str, int]
     joints: dict[str, int]
     regions: dict[str, np.ndarray] | None
+    eyes: list[_Eye] = field(default_factory=list)
+
+
+@dataclass
+class _Eye:
+    name: str
+    points: np.ndarray
+    triangles: np.ndarray
+    centre: np.ndarray
+    radius: float
+    fit_error: float
 
 
 @dataclass
@@ -149,7 +161,40 @@ def _read_rig(session: Session, scale: float) -> _Rig:
     if shared:
         raise FaceRigError(f"{session.rig_joints}: joint sites {', '.join(shared)} have the names of marker sites")
     regions = _read_regions(session.rig_regions, len(mesh.points)) if session.rig_regions else None
-    return _Rig(mesh, markers, joints, regions)
+    eyes = _read_eyes(session.rig_eyes, scale) if session.rig_eyes else []
+    return _Rig(mesh, markers, joints, regions, eyes)
+
+
+EYE_FIT_TOLERANCE = 0.15
+"""How far (RMS, as a fraction of its radius) an eye's vertices may lie from its fitted sphere: a cornea's
+bulge and an inset iris stay well inside it (ICT-FaceKit's eyes: 0.07)."""
+
+
+def _read_eyes(path: Path, scale: float) -> list[_Eye]:
+    """The eyeballs of ``rig.eyes``: at most two eyes, each one or more shells (sclera, iris, cornea) that
+    one sphere fits; named EyeL (+x, the actor's left) and EyeR, or Eye for a single one."""
+    mesh = read_mesh(path)
+    if len(mesh.triangles) == 0:
+        raise FaceRigError(f"{path}: the eyes mesh has no faces")
+    points = mesh.points * scale
+    groups = eye_groups(points, mesh.triangles)
+    if not groups or len(groups) > 2:
+        raise FaceRigError(f"{path}: found {len(groups)} eyes (shells that one sphere fits); rig.eyes must hold "
+                           "one or two eyeballs")
+    names = ["EyeL", "EyeR"] if len(groups) == 2 else ["Eye"]
+    eyes = []
+    for name, ids in zip(names, groups):
+        centre, radius, error = fit_sphere(points[ids])
+        if not radius > 0 or error > EYE_FIT_TOLERANCE * radius:
+            raise FaceRigError(f"{path}: {name} is no eyeball: its vertices lie {error:.3g} mm (RMS) from the "
+                               f"sphere that fits them best (radius {radius:.3g} mm), more than "
+                               f"{EYE_FIT_TOLERANCE:.0%} of it")
+        keep = np.zeros(len(points), bool)
+        keep[ids] = True
+        triangles = mesh.triangles[keep[mesh.triangles].all(1)]
+        remap = np.cumsum(keep) - 1
+        eyes.append(_Eye(name, points[ids], remap[triangles], centre, radius, error))
+    return eyes
 
 
 def _c3d_declared_frames(path: Path) -> tuple[int, int] | None:
@@ -347,7 +392,10 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
 
 def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float) -> None:
     points = rig.mesh.points
-    with write_layer(actor_dir, "rig", parameters={"mesh": str(session.rig_mesh)}) as stage:
+    parameters = {"mesh": str(session.rig_mesh)}
+    if session.rig_eyes:
+        parameters["eyes"] = str(session.rig_eyes)
+    with write_layer(actor_dir, "rig", parameters=parameters) as stage:
         UsdSkel.Root.Define(stage, RIG)
         mesh = UsdGeom.Mesh.Define(stage, RIG_MESH)
         set_mesh(mesh, points, rig.mesh.triangles, rig.mesh.uv, rig.mesh.uv_index)
@@ -365,6 +413,16 @@ def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float)
         locators.GetAttribute("rigidNames").Set(session.rigid_markers)
         if session.dot_radius is not None:
             locators.GetAttribute("dotRadius").Set(float(session.dot_radius * scale))
+        if rig.eyes:
+            UsdGeom.Scope.Define(stage, RIG_EYES)
+        for eye in rig.eyes:
+            eye_mesh = UsdGeom.Mesh.Define(stage, f"{RIG_EYES}/{eye.name}")
+            set_mesh(eye_mesh, eye.points, eye.triangles)
+            eye_prim = eye_mesh.GetPrim()
+            eye_prim.ApplyAPI("FaceRigEyeAPI")
+            eye_prim.GetAttribute("faceRig:eye:center").Set(Gf.Vec3f(*map(float, eye.centre)))
+            eye_prim.GetAttribute("faceRig:eye:radius").Set(float(eye.radius))
+            eye_prim.GetAttribute("faceRig:eye:fitError").Set(float(eye.fit_error))
         if rig.joints:
             extra = stage.DefinePrim(RIG_JOINT_SITES, "FaceRigLocatorSet")
             ids = np.asarray(list(rig.joints.values()), dtype=np.int64)

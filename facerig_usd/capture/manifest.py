@@ -44,7 +44,7 @@ SESSION_SCHEMA: dict = {
         "rig": {
             "type": "object", "additionalProperties": False, "required": ["mesh", "markers"],
             "properties": {
-                "mesh": _path, "markers": _path, "regions": _path, "joints": _path,
+                "mesh": _path, "markers": _path, "regions": _path, "joints": _path, "eyes": _path,
                 "rigid_markers": {"type": "array", "items": _name, "uniqueItems": True},
                 "dot_radius": {"type": "number", "exclusiveMinimum": 0},
             },
@@ -107,6 +107,7 @@ class Session:
     dot_radius: float | None   # manifest units; None: not given
     scans: list[ScanEntry]
     takes: list[TakeEntry]
+    rig_eyes: Path | None = None   # the eyeballs, a mesh in the rig's frame
 
 
 def _where(error) -> str:
@@ -213,4 +214,4 @@ def read_manifest(path: Path | str, *, allow_outside: bool = False) -> Session:
                    tuple(capture.get("resolution", (0, 0))), files("rig.mesh", rig["mesh"]),
                    files("rig.markers", rig["markers"]), files("rig.regions", rig.get("regions")),
                    files("rig.joints", rig.get("joints")), list(rig.get("rigid_markers", [])), dot_radius,
-                   scans, takes)
+                   scans, takes, files("rig.eyes", rig.get("eyes")))

@@ -20,7 +20,8 @@ from importlib import resources
 import numpy as np
 
 from facerig_usd.errors import FaceRigError
-from facerig_usd.render.scene import SKIN1_REFLECTANCE, SKIN_IOR, Camera, PointLight, RenderMesh
+from facerig_usd.render.scene import (SKIN1_REFLECTANCE, SKIN_IOR, Camera, PointLight, RenderEye, RenderMesh,
+                                      eye_albedo)
 
 __all__ = ["TESSELLATION", "PCAMap", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
            "Approximation", "approximation", "blur_sigma_mm", "uv_mm_per_unit", "shader_source", "gl_context",
@@ -91,6 +92,7 @@ class RealtimeImage:
     alpha: np.ndarray
     milliseconds: float
     triangles: int
+    eyes: np.ndarray | None = None          # (H, W) coverage of the eyes where they were drawn (alpha: the skin's)
 
 
 def blur_sigma_mm() -> np.ndarray:
@@ -114,10 +116,11 @@ def shader_source(name: str) -> str:
     """A shader of ``facerig_usd/render/shaders`` with its ``#include "file"`` lines replaced by the file."""
     folder = resources.files("facerig_usd.render") / "shaders"
 
-    def include(match: re.Match) -> str:
-        return (folder / match.group(1)).read_text()
+    def expand(text: str) -> str:
+        return re.sub(r'^#include "([^"]+)"\s*$', lambda match: expand((folder / match.group(1)).read_text()), text,
+                      flags=re.M)
 
-    return re.sub(r'^#include "([^"]+)"\s*$', include, (folder / name).read_text(), flags=re.M)
+    return expand((folder / name).read_text())
 
 
 _CONTEXT = None
@@ -201,7 +204,8 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
                     lightmap_size: int | None = None, shadow_size: int = 2048,
                     reflectance: np.ndarray | None = None, tessellation: str = "off", max_level: float = 8.0,
                     silhouette_band: float = 0.3, pca: PCAMap | None = None,
-                    pca_normal: PCAMap | None = None) -> RealtimeImage:
+                    pca_normal: PCAMap | None = None, eyes: list[RenderEye] | None = None,
+                    use_eye_ao: bool = True) -> RealtimeImage:
     """Draw the skin with one approximation; ``albedo`` and ``normal_map`` (tangent space, 0.5 n + 0.5) have row
     0 at v = 1. ``reflectance`` multiplies the albedo (default: skin1's diffuse reflectance times the boundary's
     normal transmission, what the reference's boundary over its medium gives the albedo map).
@@ -210,7 +214,8 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
     silhouette, ``|n.v| < silhouette_band``) or ``"everywhere"`` (every edge at ``max_level``), Phong-tessellated
     in the tessellation shaders; the image's ``triangles`` are then those the tessellator made. ``pca``: the
     albedo rebuilt per texel from the compressed rig's components and the frame's weights (``albedo`` is then
-    the basis's mean)."""
+    the basis's mean). ``eyes``: eyeballs drawn after the skin with ``eye.frag`` (their lat-long albedo, and
+    their AO on the unshadowed lights unless ``use_eye_ao`` is off); the image's ``eyes`` is where they show."""
     import moderngl
 
     lightmap_size = lightmap_size or method.lightmap_size
@@ -287,16 +292,18 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
             shadow_fbo.clear(depth=1.0)
             vao(depth, only_position=True).render(moderngl.TRIANGLES)
 
-        def set_lighting(prog) -> None:
+        def set_lighting(prog, eyes_only: bool = False) -> None:
             prog["light_position"].write(np.array([l.position for l in lights], "f4").tobytes())
             prog["light_intensity"].write(np.array([l.intensity for l in lights], "f4").tobytes())
             prog["light_shadowed"].write(np.array([1 if l.shadowed else 0 for l in lights], "i4").tobytes())
-            prog["use_shao"].value = int(bool(use_shao) and mesh.shao is not None)
             prog["shadow_matrix"].write(shadow_matrix.T.astype("f4").tobytes())
             prog["shadow_bias"].value = 2e-4
-            prog["use_normal_map"].value = int(normal_map is not None)
             shadow_texture.use(location=1)
             prog["shadow_map"].value = 1
+            if eyes_only:
+                return
+            prog["use_shao"].value = int(bool(use_shao) and mesh.shao is not None)
+            prog["use_normal_map"].value = int(normal_map is not None)
             normal_texture.use(location=2)
             prog["normal_map"].value = 2
             # the array samplers need units of their own even when unused: two sampler types on one unit fail
@@ -343,9 +350,10 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
             blurred.use(location=3)
             skin["blurred_irradiance"].value = 3
         colour = ctx.texture((camera.width, camera.height), 4, dtype="f4")
+        material = ctx.texture((camera.width, camera.height), 4, dtype="f1")
         depth_buffer = ctx.depth_renderbuffer((camera.width, camera.height))
-        target = ctx.framebuffer(color_attachments=[colour], depth_attachment=depth_buffer)
-        released += [colour, depth_buffer, target]
+        target = ctx.framebuffer(color_attachments=[colour, material], depth_attachment=depth_buffer)
+        released += [colour, material, depth_buffer, target]
         target.use()
         ctx.viewport = (0, 0, camera.width, camera.height)
         target.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -356,15 +364,52 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
                 vao(skin).render(moderngl.PATCHES)
             else:
                 vao(skin).render(moderngl.TRIANGLES)
+            if eyes:
+                _draw_eyes(ctx, eyes, program("eye.vert", "eye.frag"), view_projection, set_lighting, use_eye_ao,
+                           released)
         ctx.finish()
         milliseconds = (time.perf_counter() - start) * 1000.0
         pixels = np.frombuffer(target.read(components=4, dtype="f4"), np.float32)
         pixels = np.flipud(pixels.reshape(camera.height, camera.width, 4))
-        return RealtimeImage(np.ascontiguousarray(pixels[..., :3]), np.ascontiguousarray(pixels[..., 3]),
-                             milliseconds, int(query.primitives))
+        where_eyes = None
+        if eyes:
+            ids = np.frombuffer(target.read(components=4, attachment=1), np.uint8)
+            where_eyes = np.flipud(ids.reshape(camera.height, camera.width, 4)[..., 0]).astype(np.float32) / 255.0
+        alpha = pixels[..., 3] if where_eyes is None else pixels[..., 3] * (1.0 - where_eyes)
+        return RealtimeImage(np.ascontiguousarray(pixels[..., :3]), np.ascontiguousarray(alpha),
+                             milliseconds, int(query.primitives), where_eyes)
     finally:
         for thing in reversed(released):
             thing.release()
+
+
+def _draw_eyes(ctx, eyes: list[RenderEye], prog, view_projection: np.ndarray, set_lighting, use_eye_ao: bool,
+               released: list) -> None:
+    """Draw the eyeballs into the bound framebuffer with the skin's lights and shadow map."""
+    import moderngl
+
+    set_lighting(prog, eyes_only=True)
+    prog["view_projection"].write(view_projection.T.astype("f4").tobytes())
+    albedo = _texture(ctx, eye_albedo())
+    albedo.repeat_x = True             # longitude wraps behind the eye
+    released.append(albedo)
+    albedo.use(location=3)
+    prog["eye_albedo"].value = 3
+    for eye in eyes:
+        occlusion = _texture(ctx, (eye.ao if eye.ao is not None else np.ones((2, 4), np.float32))[..., None]
+                             .repeat(3, -1))
+        occlusion.repeat_x = True
+        released.append(occlusion)
+        occlusion.use(location=4)
+        prog["eye_occlusion"].value = 4
+        prog["use_eye_ao"].value = int(bool(use_eye_ao) and eye.ao is not None)
+        prog["eye_centre"].value = tuple(float(c) for c in eye.centre)
+        data = np.ascontiguousarray(np.column_stack([eye.positions.reshape(-1, 3), eye.normals.reshape(-1, 3)])
+                                    .astype(np.float32))
+        buffer = ctx.buffer(data.tobytes())
+        array = ctx.vertex_array(prog, [(buffer, "3f 3f", "in_position", "in_normal")])
+        released += [buffer, array]
+        array.render(moderngl.TRIANGLES)
 
 
 def _lightmap(ctx, mesh: RenderMesh, programs: dict, vao, set_lighting, size: int, released: list):

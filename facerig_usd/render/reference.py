@@ -22,7 +22,7 @@ import numpy as np
 
 from facerig_usd.render.mitsuba_setup import choose_variant
 from facerig_usd.render.scene import (SKIN1_SIGMA_A, SKIN1_SIGMA_S_PRIME, SKIN_IOR, Camera, PointLight,
-                                      RenderMesh)
+                                      RenderEye, RenderMesh, eye_albedo)
 
 __all__ = ["ReferenceImage", "BOUNDARIES", "skin_medium", "render_reference", "slab_reflectance", "ROUGHNESS"]
 
@@ -53,14 +53,14 @@ def skin_medium(mm_per_unit: float, *, sigma_s_prime: np.ndarray = SKIN1_SIGMA_S
             "albedo": {"type": "rgb", "value": albedo.tolist()}, "sample_emitters": False}
 
 
-def _mesh(mi, mesh: RenderMesh, bsdf, medium):
+def _mesh(mi, mesh: RenderMesh | RenderEye, bsdf, medium, name: str = "head"):
     """A Mitsuba mesh of the corners (one vertex per corner: the UVs may be face-varying)."""
-    count = mesh.triangle_count
+    count = len(mesh.positions)
     props = mi.Properties()
     props["bsdf"] = bsdf
     if medium is not None:
         props["interior"] = medium
-    shape = mi.Mesh("head", 3 * count, count, props, True, True)
+    shape = mi.Mesh(name, 3 * count, count, props, True, True)
     params = mi.traverse(shape)
     uv = mesh.uv.reshape(-1, 2).astype(np.float32).copy()
     uv[:, 1] = 1.0 - uv[:, 1]        # Mitsuba's bitmaps put v = 0 on the image's first row
@@ -105,9 +105,21 @@ def _lights(scene: dict, lights: list[PointLight]) -> None:
                                   "intensity": {"type": "rgb", "value": list(map(float, light.intensity))}}
 
 
+def _eyes(mi, scene: dict, eyes: list[RenderEye], reflectance) -> None:
+    """The eyeballs as diffuse surfaces: ``reflectance`` "albedo" (the eye's lat-long albedo), or a constant."""
+    if reflectance == "albedo":
+        texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(eye_albedo())), "raw": True,
+                   "wrap_mode": "repeat"}
+    else:
+        texture = {"type": "rgb", "value": [float(reflectance)] * 3}
+    for index, eye in enumerate(eyes):
+        scene[f"eye{index}"] = _mesh(mi, eye, mi.load_dict({"type": "diffuse", "reflectance": texture}), None,
+                                     name=f"eye{index}")
+
+
 def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights: list[PointLight], *,
                      spp: int = 64, seed: int = 0, boundary: str = "index_matched", roughness: float = ROUGHNESS,
-                     prefer_llvm: bool = True,
+                     prefer_llvm: bool = True, eyes: list[RenderEye] | None = None,
                      progress: Callable[[str, float], None] | None = None) -> ReferenceImage:
     """Render the skin by brute-force subsurface scattering; ``albedo`` (H, W, 3) linear, row 0 at v = 1.
 
@@ -118,7 +130,9 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
     Measured on the demo head at 64 spp: the rough boundary's pixels have 10x the noise (relative standard
     deviation 1.7-2.4 against 0.18-0.24; HISTORY.md), since a point light is then reached only by connections
     through the boundary from inside. All lights cast shadows here (the realtime side shadows only those marked
-    ``shadowed``)."""
+    ``shadowed``). ``eyes`` are diffuse surfaces with the eye's lat-long albedo; the skin's albedo is not put on
+    them, and where the boundary's reflection is taken out they are black in that pass, so they keep their own
+    light."""
     import time
 
     if boundary not in BOUNDARIES:
@@ -141,11 +155,13 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
         scene = {"type": "scene", "integrator": {"type": "volpathmis", "max_depth": -1}, "sensor": sensor,
                  "head": _mesh(mi, mesh, mi.load_dict({"type": "null"}), mi.load_dict(medium))}
         _lights(scene, lights)
+        _eyes(mi, scene, eyes or [], "albedo")
         light = _render(mi, scene, per_pass, seed, passes, report("subsurface"))
         texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(albedo)), "raw": True}
         surface = mi.load_dict({"type": "diffuse", "reflectance": texture})
         aov = {"type": "scene", "integrator": {"type": "aov", "aovs": "albedo:albedo"},
                "sensor": _sensor(mi, camera, 16), "head": _mesh(mi, mesh, surface, None)}
+        _eyes(mi, aov, eyes or [], 1.0)        # the eyes' light already holds their albedo
         pixel_albedo = np.array(mi.render(mi.load_dict(aov), seed=seed), np.float32)
         colour = pixel_albedo[..., -3:] / np.maximum(light[..., 3:4], 1e-6)     # filtered albedo over coverage
         diffuse = light[..., :3] * colour
@@ -162,6 +178,7 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
         scene = {"type": "scene", "integrator": {"type": "volpathmis", "max_depth": -1 if not black else 8},
                  "sensor": sensor, "head": _mesh(mi, mesh, bsdf, medium)}
         _lights(scene, lights)
+        _eyes(mi, scene, eyes or [], 0.0 if black else "albedo")
         images[key] = _render(mi, scene, per_pass, seed, passes, report(key))
     full, specular = images["full"], images["specular"]
     return ReferenceImage(np.maximum(full[..., :3] - specular[..., :3], 0.0), full[..., :3], specular[..., :3],

@@ -9,10 +9,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from facerig_usd.geometry.mesh import vertex_normals
+from facerig_usd.geometry.sphere import latlong_directions, latlong_uv
 from facerig_usd.geometry.tangents import tangent_frames
 
 __all__ = ["SKIN1_SIGMA_S_PRIME", "SKIN1_SIGMA_A", "SKIN1_REFLECTANCE", "SKIN_IOR", "Camera", "PointLight",
-           "RenderMesh", "render_mesh", "frame_camera", "four_lights", "digest"]
+           "RenderMesh", "render_mesh", "frame_camera", "four_lights", "digest", "RenderEye", "render_eye",
+           "eye_albedo", "IRIS_DEGREES", "PUPIL_DEGREES"]
 
 SKIN1_SIGMA_S_PRIME = np.array([0.74, 0.88, 1.01])
 """Reduced scattering of skin1 per mm (Jensen, Marschner, Levoy and Hanrahan, "A Practical Model for Subsurface
@@ -153,3 +155,44 @@ def digest(*parts) -> str:
             h.update(repr(part).encode())
         h.update(b"|")
     return h.hexdigest()
+
+
+IRIS_DEGREES = 32.0
+"""Angular radius of the iris seen from the eye's centre (a 6 mm iris on a 12 mm eyeball: asin(0.5))."""
+PUPIL_DEGREES = 11.0
+
+
+def eye_albedo(width: int = 256, height: int = 128) -> np.ndarray:
+    """(height, width, 3) a generic eye's linear albedo in the lat-long space of :mod:`facerig_usd.geometry.sphere`
+    (gazing along +z): sclera, a brown iris and the pupil, which both renderers put on the eyeballs."""
+    directions = latlong_directions(width, height)
+    angle = np.degrees(np.arccos(np.clip(directions[..., 2], -1.0, 1.0)))
+    out = np.empty(directions.shape, np.float32)
+    out[:] = (0.62, 0.58, 0.54)
+    iris = angle < IRIS_DEGREES
+    out[iris] = (0.16, 0.08, 0.04)
+    out[angle < PUPIL_DEGREES] = (0.01, 0.01, 0.01)
+    return out
+
+
+@dataclass
+class RenderEye:
+    """An eyeball by corners (T, 3, 3): positions, normals (the fitted sphere's), lat-long UVs of the corners
+    (for the reference's bitmap), the sphere, and its AO in lat-long space (H, W) or None."""
+
+    positions: np.ndarray
+    normals: np.ndarray
+    uv: np.ndarray
+    centre: np.ndarray
+    radius: float
+    ao: np.ndarray | None = None
+
+
+def render_eye(points: np.ndarray, triangles: np.ndarray, centre: np.ndarray, radius: float,
+               ao: np.ndarray | None = None) -> RenderEye:
+    """A :class:`RenderEye` of an indexed eyeball mesh; its normals point away from the sphere's centre."""
+    corners = np.asarray(points, np.float64)[np.asarray(triangles, np.int64)]
+    directions = corners - np.asarray(centre, np.float64)
+    directions /= np.maximum(np.linalg.norm(directions, axis=-1, keepdims=True), 1e-12)
+    return RenderEye(corners, directions, latlong_uv(directions), np.asarray(centre, np.float64), float(radius),
+                     None if ao is None else np.asarray(ao, np.float32))

@@ -17,7 +17,7 @@ cached in ``renders/cache/`` under the hash of everything they depend on.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,8 @@ from facerig_usd.progress import Progress, quiet
 from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approximation, PCAMap, approximation,
                                         render_realtime)
 from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
-from facerig_usd.render.scene import Camera, PointLight, RenderMesh, digest, four_lights, frame_camera, render_mesh
+from facerig_usd.render.scene import (Camera, PointLight, RenderEye, RenderMesh, digest, four_lights, frame_camera,
+                                      render_eye, render_mesh)
 from facerig_usd.stage import open_actor, write_layer
 
 __all__ = ["RENDER", "SKIN_MATERIAL", "MATERIAL", "RenderSettings", "render_actor", "compare_renders", "frame_name",
@@ -96,6 +97,8 @@ class _Scene:
     pca_normal: PCAMap | None = None   # the same for the normal map
     pca_normal_mean: np.ndarray | None = None
     albedo_source: str = "maps"
+    eyes: list[RenderEye] = field(default_factory=list)
+    eye_ao_source: str = ""                 # where the eyes' AO came from ("" without eyes)
 
 
 def _neutral(stage: Usd.Stage) -> str:
@@ -263,7 +266,69 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
     scene = _Scene(mesh, albedo, normal_map, camera, lights, source)
     if settings.frame is not None:
         _frame_maps(stage, scene, neutral, source, settings.frame)
+    _frame_eyes(stage, scene, settings.frame)
     return scene
+
+
+def _frame_eyes(stage: Usd.Stage, scene: _Scene, frame: float | None) -> None:
+    """The rig's eyeballs with their AO at the frame: the eyes basis's mean for the neutral, else its weights
+    driven by the frame's joints (FaceRigPCABasis ``driverMatrix`` on the Y offsets of ``driverJoints``)."""
+    from facerig_usd.eyes.occlusion import drive
+    from facerig_usd.eyes.stage_tool import EYE_AO, read_eyes
+
+    eyes = read_eyes(stage)
+    if not eyes:
+        return
+    basis_prim = stage.GetPrimAtPath(EYE_AO)
+    maps = None
+    if not basis_prim:
+        scene.eye_ao_source = "none (run facerig eyes)"
+    else:
+        mean, components = _eye_basis(basis_prim)
+        weights = np.zeros(len(components))
+        scene.eye_ao_source = f"{EYE_AO} mean (the neutral)"
+        if frame is not None:
+            drivers = [str(j) for j in basis_prim.GetAttribute("driverJoints").Get() or []]
+            matrix = np.asarray(basis_prim.GetAttribute("driverMatrix").Get() or [], np.float64)
+            if len(matrix) != len(components) * len(drivers):
+                raise FaceRigError(f"{EYE_AO}: driverMatrix has {len(matrix)} values, not {len(components)} x "
+                                   f"{len(drivers)}")
+            weights = drive(matrix.reshape(len(components), -1), _joint_heights(stage, scene.source, drivers, frame))
+            scene.eye_ao_source = f"{EYE_AO} driven by {len(drivers)} joints at frame {frame:g}"
+        maps = np.clip(mean + np.tensordot(weights, components, axes=1), 0.0, 1.0) if len(components) else \
+            np.clip(mean, 0.0, 1.0)
+    width = None if maps is None else maps.shape[1] // len(eyes)
+    scene.eyes = [render_eye(eye.points, eye.triangles, eye.centre, eye.radius,
+                             None if maps is None else maps[:, e * width:(e + 1) * width])
+                  for e, eye in enumerate(eyes)]
+
+
+def _eye_basis(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) mean and (K, H, W) components of the eyes' FaceRigPCABasis (EXR, four components an image)."""
+    count = int(prim.GetAttribute("componentCount").Get() or 0)
+    mean_asset = prim.GetAttribute("meanTexture").Get()
+    mean = read_image(mean_asset.resolvedPath or mean_asset.path, f"{prim.GetPath()} meanTexture")[..., 0]
+    components = np.zeros((count,) + mean.shape, np.float32)
+    for i, asset in enumerate(prim.GetAttribute("basisTextures").Get() or []):
+        image = _read_rgba(Path(asset.resolvedPath or asset.path))
+        for c in range(4):
+            if 4 * i + c < count:
+                components[4 * i + c] = image[..., c]
+    return mean.astype(np.float64), components.astype(np.float64)
+
+
+def _joint_heights(stage: Usd.Stage, animation: str, joints: list[str], frame: float) -> np.ndarray:
+    """(J,) the Y of ``joints`` at ``frame`` in the animation, less their rest Y (the skeleton's rest pose)."""
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
+    names = [str(j) for j in skeleton.GetJointsAttr().Get()]
+    rest = {n: np.asarray(m.ExtractTranslation()) for n, m in zip(names, skeleton.GetRestTransformsAttr().Get())}
+    anim = UsdSkel.Animation(stage.GetPrimAtPath(animation))
+    animated = [str(j) for j in anim.GetJointsAttr().Get()]
+    translations = np.asarray(anim.GetTranslationsAttr().Get(frame), np.float64)
+    missing = [j for j in joints if j not in animated or j not in rest]
+    if missing:
+        raise FaceRigError(f"{animation}: joint '{missing[0]}', which drives the eyes' AO, is not animated")
+    return np.array([translations[animated.index(j), 1] - rest[j][1] for j in joints])
 
 
 def _frame_maps(stage: Usd.Stage, scene: _Scene, neutral: str, animation: str, frame: float) -> None:
@@ -317,11 +382,13 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
     folder = actor_dir / "renders" / name
     folder.mkdir(parents=True, exist_ok=True)
     result: dict = {"frame": settings.frame, "name": name, "source": scene.source, "albedo": scene.albedo_source,
+                    "eyes": len(scene.eyes), "eye_ao": scene.eye_ao_source,
                     "settings": asdict(settings),
                     "triangles": scene.mesh.triangle_count, "files": {}, "realtime_ms": {}}
     if settings.reference:
         key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
-                     settings.spp, settings.seed, settings.boundary, mitsuba.__version__)
+                     settings.spp, settings.seed, settings.boundary, mitsuba.__version__,
+                     *[eye.positions for eye in scene.eyes])
         cached = actor_dir / "renders" / "cache" / f"{key[:32]}.exr"
         if cached.exists():
             rgba = _read_rgba(cached)
@@ -331,7 +398,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
             progress.item("reference", passes, f"{name}: {settings.spp} spp, {scene.camera.width}x"
                                                f"{scene.camera.height}")
             image = render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp,
-                                     seed=settings.seed, boundary=settings.boundary,
+                                     seed=settings.seed, boundary=settings.boundary, eyes=scene.eyes,
                                      progress=lambda what, done: progress.step("reference", f"{what} {done:.0%}"))
             progress.finish("reference", f"{image.variant}, {image.seconds:.1f} s")
             if image.variant == "scalar_rgb":
@@ -354,16 +421,22 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
                                       "lightmap_size": method.lightmap_size}
             draw = dict(normal_map=scene.normal_map if scene.pca_normal is None else scene.pca_normal_mean,
                         use_shao=settings.use_shao, reflectance=reflectance, tessellation=settings.tessellation,
-                        max_level=settings.tessellation_level, pca=scene.pca, pca_normal=scene.pca_normal)
+                        max_level=settings.tessellation_level, pca=scene.pca, pca_normal=scene.pca_normal,
+                        eyes=scene.eyes)
             albedo = scene.albedo if scene.pca is None else scene.pca_mean
             render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)  # warm-up
             image = render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)
-            write_image(folder / f"realtime_{method_name}.exr", np.dstack([image.image, image.alpha]),
-                        channel_names=["R", "G", "B", "A"])
+            _write_realtime(folder, method_name, image)
             result["files"][method_name] = f"renders/{name}/realtime_{method_name}.exr"
             result["realtime_ms"][method_name] = image.milliseconds
             result["realtime_triangles"] = image.triangles
             progress.step("realtime", f"{method_name} {image.milliseconds:.0f} ms")
+            if method_name == settings.approximations[0] and any(eye.ao is not None for eye in scene.eyes):
+                # the talk's "Eyes: Big thing: AO": the same image with the eyes' AO off, to compare the eyes of
+                without = f"{method_name}{NO_EYE_AO}"
+                _write_realtime(folder, without, render_realtime(scene.mesh, albedo, scene.camera, scene.lights,
+                                                                 method, use_eye_ao=False, **draw))
+                result["files"][without] = f"renders/{name}/realtime_{without}.exr"
         progress.finish("realtime", ", ".join(settings.approximations))
     _keep_earlier_images(stage, actor_dir, name, result)
     _write_render_layer(actor_dir, scene, name, settings, result)
@@ -429,6 +502,8 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
         prim.CreateAttribute("faceRig:render:boundary", Sdf.ValueTypeNames.Token).Set(settings.boundary)
         prim.CreateAttribute("faceRig:render:useShao", Sdf.ValueTypeNames.Bool).Set(settings.use_shao)
         prim.CreateAttribute("faceRig:render:tessellation", Sdf.ValueTypeNames.Token).Set(settings.tessellation)
+        if scene.eyes:
+            prim.CreateAttribute("faceRig:render:eyeOcclusion", Sdf.ValueTypeNames.String).Set(scene.eye_ao_source)
         for key, relative in result["files"].items():
             attribute = "reference" if key == "reference" else f"realtime:{key}"
             prim.CreateAttribute(f"faceRig:render:{attribute}", Sdf.ValueTypeNames.Asset).Set(
@@ -436,6 +511,17 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
         if "reference_seconds" in result:
             prim.CreateAttribute("faceRig:render:referenceSeconds", Sdf.ValueTypeNames.Double).Set(
                 float(result["reference_seconds"]))
+
+
+NO_EYE_AO = "_no_eye_ao"
+"""The suffix of the realtime image drawn with the eyes' AO off."""
+
+
+def _write_realtime(folder: Path, method: str, image) -> None:
+    """RGBA (alpha: the skin's coverage) and, where eyes were drawn, their coverage in a fifth channel."""
+    channels = [image.image, image.alpha] + ([image.eyes] if image.eyes is not None else [])
+    write_image(folder / f"realtime_{method}.exr", np.dstack(channels),
+                channel_names=["R", "G", "B", "A"] + (["eyes"] if image.eyes is not None else []))
 
 
 def _read_rgba(path: Path) -> np.ndarray:
@@ -451,6 +537,8 @@ def _read_rgba(path: Path) -> np.ndarray:
 def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_sheets: bool = True) -> dict:
     """The image diffs of every rendered frame (or one): per approximation FLIP, PSNR and CIEDE2000 against the
     reference inside the skin mask, with a sheet ``renders/<frame>/sheet_<approximation>.png``."""
+    from scipy.ndimage import binary_erosion
+
     from facerig_usd.render.compare import compare_images, skin_mask, write_sheet
 
     actor_dir = Path(actor_dir).resolve()
@@ -474,17 +562,26 @@ def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_
                 continue
             method = key.rsplit(":", 1)[1]
             realtime = _read_rgba(Path(attribute.Get().resolvedPath))
-            if realtime.shape != reference.shape:
+            if realtime.shape[:2] != reference.shape[:2]:
                 raise FaceRigError(f"{prim.GetPath()}: the {method} image is {realtime.shape[1]}x"
                                    f"{realtime.shape[0]}, the reference {reference.shape[1]}x{reference.shape[0]}"
                                    " (render both again at one size)")
-            diff = compare_images(reference[..., :3], realtime[..., :3], skin_mask(reference[..., 3],
-                                                                                    realtime[..., 3]))
-            entry[method] = diff.as_dict()
-            if write_sheets:
-                sheet = actor_dir / "renders" / prim.GetName() / f"sheet_{method}.png"
-                write_sheet(sheet, diff, title=f"{prim.GetName()}  reference | {method} | FLIP {diff.flip:.3f}")
-                entry[method]["sheet"] = str(sheet.relative_to(actor_dir))
+            compared = {}
+            if not method.endswith(NO_EYE_AO):
+                compared[method] = compare_images(reference[..., :3], realtime[..., :3],
+                                                  skin_mask(reference[..., 3], realtime[..., 3]))
+            if realtime.shape[2] > 4 and (realtime[..., 4] > 0.999).any():
+                # the eyes by themselves, with no gain: both renderers light them as the same diffuse surface
+                eyes = binary_erosion(realtime[..., 4] > 0.999, iterations=1)
+                if eyes.any():
+                    compared[f"{method.removesuffix(NO_EYE_AO)}_eyes{'_no_ao' if method.endswith(NO_EYE_AO) else ''}"] \
+                        = compare_images(reference[..., :3], realtime[..., :3], eyes, match_gain=False)
+            for key, diff in compared.items():
+                entry[key] = diff.as_dict()
+                if write_sheets:
+                    sheet = actor_dir / "renders" / prim.GetName() / f"sheet_{key}.png"
+                    write_sheet(sheet, diff, title=f"{prim.GetName()}  reference | {key} | FLIP {diff.flip:.3f}")
+                    entry[key]["sheet"] = str(sheet.relative_to(actor_dir))
         if wanted is None or entry:
             report[prim.GetName()] = entry
     if wanted and wanted not in report:

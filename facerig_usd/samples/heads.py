@@ -47,6 +47,7 @@ class SourceHead:
     hole_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # where photogrammetry fails
     rigid: np.ndarray | None = None    # (M,) marker sites on rigid anatomy (default: those no shape moves)
     joint_sites: dict[str, int] = field(default_factory=dict)  # extra joint sites without a dot (inner lips)
+    eyes: tuple[np.ndarray, np.ndarray] | None = None   # the eyeballs: points (mm) and triangles, rigid
 
     def __post_init__(self) -> None:
         if self.rigid is None:
@@ -180,6 +181,7 @@ def _read_positions_gz(path: Path) -> np.ndarray:
 
 
 ICT_FACE_HEAD_VERTICES = 11248  # face 0-9408, head and neck 9409-11247 (the model's documentation)
+ICT_EYEBALL_VERTICES = (21451, 24591)   # sclera and iris, left then right (its material groups)
 ICT_COMBINATIONS = {
     "smile": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0, "cheekSquint_L": 1.0, "cheekSquint_R": 1.0},
     "jawOpen": {"jawOpen": 1.0},
@@ -230,6 +232,11 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
             tri_uv.append([uvs[c[1]] for c in corner])
     tris, tri_uv = np.asarray(tris), np.asarray(tri_uv)
     pts = vertices[:keep] * 10.0
+    eye_lo, eye_hi = ICT_EYEBALL_VERTICES
+    eye_tris = np.asarray([[face[0][0], face[k][0], face[k + 1][0]] for face in faces
+                           if eye_lo <= min(c[0] for c in face) and max(c[0] for c in face) < eye_hi
+                           for k in range(1, len(face) - 1)]) - eye_lo
+    eyes = (vertices[eye_lo:eye_hi] * 10.0, eye_tris)
     shapes = {}
     for name in sorted({s for combo in ICT_COMBINATIONS.values() for s in combo}):
         shape_path = ict_dir / f"{name}.obj.gz"
@@ -298,4 +305,4 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
     names = [n for n, p in zip(names, painted) if p]
     markers, rigid = markers[painted], rigid[painted]
     return SourceHead("ict", pts, tris, tri_uv, names, markers, regions, shapes, dict(ICT_COMBINATIONS),
-                      dict(ICT_FACS), holes, rigid, joint_sites)
+                      dict(ICT_FACS), holes, rigid, joint_sites, eyes)

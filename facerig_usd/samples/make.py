@@ -100,6 +100,8 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
         {name: int(v) for name, v in zip(head.marker_names, head.marker_vertices)}, indent=1) + "\n")
     (out / "rig" / "joints.json").write_text(json.dumps(head.joint_sites, indent=1) + "\n")
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
+    if head.eyes is not None:
+        _write_obj(out / "rig" / "eyes.obj", head.eyes[0], head.eyes[1], None)
 
     realism = realism or (HONEST if source == "ict" else IDEAL)
     realism_rng = np.random.default_rng([seed, 2000])
@@ -177,7 +179,7 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
         "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "joints": "rig/joints.json",
                 "regions": "rig/regions.npz",
                 "rigid_markers": [n for n, r in zip(head.marker_names, head.rigid) if r],
-                "dot_radius": 1.5},
+                "dot_radius": 1.5, **({"eyes": "rig/eyes.obj"} if head.eyes is not None else {})},
         "scans": scan_entries, "takes": take_entries,
         "generator": {"source": source, "seed": seed, "scan_faces": scan_faces, "texture_size": texture_size,
                       "noise_mm": noise_mm, "realism": realism.as_dict()},

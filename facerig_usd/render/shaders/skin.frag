@@ -11,7 +11,8 @@ uniform vec3 color_ratio;
 uniform vec3 reflectance;                 // the medium's diffuse reflectance: albedo map * this
 uniform sampler2D albedo_map;             // linear; with use_pca[0] the diffuse basis's mean (its regular map)
 uniform sampler2D blurred_irradiance;     // mode 2: rgb irradiance, a coverage
-out vec4 colour;
+layout(location = 0) out vec4 colour;
+layout(location = 1) out vec4 material;   // r: 1 on the eyes, 0 on the skin
 const float PI = 3.14159265358979;
 
 vec3 albedo_at(vec2 at) {
@@ -41,4 +42,5 @@ void main() {
         light = color_ratio * diffuse_detail + (1.0 - color_ratio) * spread;
     }
     colour = vec4(albedo_at(uv) * reflectance * light / PI, 1.0);
+    material = vec4(0.0);
 }

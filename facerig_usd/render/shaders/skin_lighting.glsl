@@ -1,13 +1,7 @@
 // Shared by skin.frag and lightmap.frag (inserted after their #version line): four point lights, one shadow
 // map, the SH visibility of the unshadowed lights, and the detail normal decoded as MikkTSpace shaders do.
-const int LIGHTS = 4;
-uniform vec3 light_position[LIGHTS];
-uniform vec3 light_intensity[LIGHTS];     // W/sr: irradiance at distance d is intensity / d^2
-uniform int light_shadowed[LIGHTS];
+#include "lights.glsl"
 uniform int use_shao;                     // unshadowed lights dimmed by the vertex's SH visibility
-uniform mat4 shadow_matrix;               // world -> the shadowed light's clip space
-uniform sampler2D shadow_map;
-uniform float shadow_bias;
 uniform sampler2D normal_map;             // tangent space, 0.5 n + 0.5; with use_pca[1] the normal basis's mean
 uniform int use_normal_map;
 
@@ -62,18 +56,6 @@ vec3 detail_normal(vec3 geometry) {
     return normalize(n.x * t + n.y * b + n.z * world_normal);
 }
 
-float shadow_visibility() {
-    vec4 clip = shadow_matrix * vec4(world_position, 1.0);
-    vec3 p = clip.xyz / clip.w * 0.5 + 0.5;
-    if (p.x <= 0.0 || p.x >= 1.0 || p.y <= 0.0 || p.y >= 1.0 || p.z >= 1.0) return 1.0;
-    vec2 texel = 1.0 / vec2(textureSize(shadow_map, 0));
-    float lit = 0.0;
-    for (int i = -1; i <= 1; ++i)       // 3x3 percentage-closer filtering
-        for (int j = -1; j <= 1; ++j)
-            lit += (p.z - shadow_bias <= texture(shadow_map, p.xy + vec2(i, j) * texel).r) ? 1.0 : 0.0;
-    return lit / 9.0;
-}
-
 // SH visibility towards l over what an open plane at the normal n would see (0.5 + 0.75 cos at order 2), so an
 // unoccluded vertex keeps the whole light (the talk's SH ambient occlusion, used as a per-light shadow term).
 float sh_visibility(vec3 l, vec3 n) {
@@ -92,7 +74,7 @@ void light_terms(int i, vec3 geometry, out vec3 direction, out vec3 irradiance, 
     float d2 = dot(to_light, to_light);
     direction = to_light * inversesqrt(d2);
     irradiance = light_intensity[i] / d2;
-    if (light_shadowed[i] != 0) visibility = shadow_visibility();
+    if (light_shadowed[i] != 0) visibility = shadow_visibility(world_position);
     else if (use_shao != 0) visibility = sh_visibility(direction, geometry);
     else visibility = 1.0;
 }
