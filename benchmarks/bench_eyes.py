@@ -10,8 +10,10 @@ Skipped without ``../shared/data/ict-facekit`` (the procedural head has no eyes)
 ``facerig ingest``, ``align`` and ``eyes`` with their defaults.
 
 Part 1, the driver: each expression left out in turn, the PCA and the joints-to-weights map fitted to the others
-and its AO predicted from its own joints' Y offsets alone (what a frame between the scans gets); its RMS error
-against its baked AO, beside the error of predicting no change (the neutral's AO).
+and its AO predicted from its own joints' Y offsets alone; its RMS error against its baked AO, beside the error of
+predicting no change (the neutral's AO). Then a frame between the scans: the shape that closes the lids most at
+half weight, its AO baked on that mesh, against the AO driven by its joints (the map fitted to all shapes), the
+neutral's and that shape's maps blended half and half (what driving by shape weights gives), and no change.
 Part 2, the image: the neutral and the blink shape (the one whose lids close most) seen close up (the two eyes
 filling the frame), four lights as ``facerig render`` places them; the reference (seeds 0 and 1: the second is
 the noise floor) against the realtime eyes with their AO (driven from the shape's joints) and without, FLIP and
@@ -69,6 +71,7 @@ def main() -> None:
     from facerig_usd.actor import read_aligned, read_rig
     from facerig_usd.eyes.occlusion import drive
     from facerig_usd.eyes.stage_tool import EyeSettings, _joint_offsets, make_eyes, read_eyes
+    from facerig_usd.files import read_image
     from facerig_usd.render.compare import compare_images
     from facerig_usd.render.realtime import approximation, render_realtime
     from facerig_usd.render.reference import render_reference
@@ -95,6 +98,23 @@ def main() -> None:
         joints, _, offsets = _joint_offsets(stage, shapes, shapes[0])
         heights = offsets[:, [joints.index(j) for j in drivers], 1]
         closing = shapes[1 + int(np.argmin([made["ao_mean"][s] for s in shapes[1:]]))]
+        # a frame between the scans: the closing shape at half weight, its AO baked on that mesh as the truth
+        from facerig_usd.eyes.occlusion import eye_occlusion
+        from facerig_usd.maps.occlusion import Occluder
+
+        c = shapes.index(closing)
+        half_mesh = 0.5 * (aligned[shapes[0]] + aligned[closing])
+        size = EyeSettings().size
+        truth = np.hstack([eye_occlusion(Occluder(half_mesh, rig.triangles), e.centre, e.radius, size, size // 2)
+                           for e in eyes])
+
+        def baked(name: str) -> np.ndarray:
+            return read_image(actor / "textures" / "eyes" / "shapes" / f"{name}.exr", name)[..., 0].astype(float)
+
+        half = {"driven": mean + np.tensordot(drive(matrix, 0.5 * heights[c]), components, axes=1),
+                "shape_weights": 0.5 * (baked(shapes[0]) + baked(closing)),
+                "unchanged": baked(shapes[0])}
+        half_rms = {key: float(np.sqrt(((np.clip(v, 0, 1) - truth) ** 2).mean())) for key, v in half.items()}
         face = aligned[shapes[0]][rig.sites]
         lights = four_lights(face)
         camera = eye_camera(eyes, (256, 128))
@@ -123,7 +143,8 @@ def main() -> None:
               "components": made["components"], "captured_energy": made["captured_energy"],
               "driver_joints": len(made["driver_joints"]), "bake_seconds": bake_seconds,
               "held_out_rms": made["held_out_rms"], "unchanged_rms": made["unchanged_rms"],
-              "held_out_rms_per_shape": made["held_out_rms_per_shape"], "closing_shape": closing, "images": images}
+              "held_out_rms_per_shape": made["held_out_rms_per_shape"], "closing_shape": closing, "half_closing_rms": half_rms,
+              "images": images}
     if args.json:
         print(json.dumps(result, indent=2))
         return
@@ -134,6 +155,9 @@ def main() -> None:
           f"neutral's: {made['unchanged_rms']:.4f})")
     for name, error in made["held_out_rms_per_shape"].items():
         print(f"  {name:<12} {error:.4f}")
+    print(f"{closing} at half weight, against its AO baked on that mesh: driven by its joints "
+          f"{half_rms['driven']:.4f}, the shapes' maps blended by weight {half_rms['shape_weights']:.4f}, no change "
+          f"{half_rms['unchanged']:.4f}")
     print(f"eyes close up, {spp} spp, inside the eyes, no gain:")
     print(f"  {'shape':<12} {'pixels':>6} {'FLIP AO':>8} {'FLIP no AO':>10} {'noise':>7} {'dE AO':>6} "
           f"{'dE no AO':>8} {'mean AO/ref':>11} {'no AO/ref':>9}")
