@@ -3,7 +3,7 @@ realtime eyes closer to the Mitsuba reference.
 
     python benchmarks/bench_eyes.py             # an ICT session of 12 scans at 60k triangles; 256 spp
     python benchmarks/bench_eyes.py --quick     # 8 scans at 30k triangles; 64 spp
-    python benchmarks/bench_eyes.py --json
+    python benchmarks/bench_eyes.py --json --sheet eyes.jpg   # and a picture: reference | with AO | without
 
 Skipped without ``../shared/data/ict-facekit`` (the procedural head has no eyes). The session is made as
 ``facerig samples make --source ict`` makes it (honest realism; its eyes are the ICT-FaceKit eyeballs), then
@@ -17,7 +17,9 @@ neutral's and that shape's maps blended half and half (what driving by shape wei
 Part 2, the image: the neutral and the blink shape (the one whose lids close most) seen close up (the two eyes
 filling the frame), four lights as ``facerig render`` places them; the reference (seeds 0 and 1: the second is
 the noise floor) against the realtime eyes with their AO (driven from the shape's joints) and without, FLIP and
-CIEDE2000 inside the eyes, no gain (both renderers light the eyes as the same diffuse surface).
+CIEDE2000 inside the eyes, no gain (both renderers light the eyes as the same diffuse surface); then against a
+reference whose skin is an opaque Lambertian surface (``boundary="lambert"``), which keeps the lids' occlusion and
+interreflection but not the light that skin1 passes through them.
 """
 from __future__ import annotations
 
@@ -61,6 +63,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="8 scans at 30k triangles, 64 spp")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--spp", type=int, default=None)
+    parser.add_argument("--sheet", type=Path, default=None,
+                        help="write the close-ups as one picture: per shape, reference | with AO | without")
     parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
                         "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
     args = parser.parse_args()
@@ -118,7 +122,7 @@ def main() -> None:
         face = aligned[shapes[0]][rig.sites]
         lights = four_lights(face)
         camera = eye_camera(eyes, (256, 128))
-        images = {}
+        images, rows = {}, []
         for shape in (shapes[0], closing):
             s = shapes.index(shape)
             ao = np.clip(mean + np.tensordot(drive(matrix, heights[s]), components, axes=1), 0, 1)
@@ -129,6 +133,8 @@ def main() -> None:
             albedo = np.full((8, 8, 3), 0.7, np.float32)
             references = [render_reference(mesh, albedo, camera, lights, spp=spp, seed=seed, eyes=drawn)
                           for seed in (0, 1)]
+            # and an opaque Lambertian skin: the lids' occlusion without the light that passes through them
+            opaque = render_reference(mesh, albedo, camera, lights, spp=spp, eyes=drawn, boundary="lambert")
             with_ao = render_realtime(mesh, albedo, camera, lights, approximation("lambert"), eyes=drawn)
             without = render_realtime(mesh, albedo, camera, lights, approximation("lambert"), eyes=drawn,
                                       use_eye_ao=False)
@@ -138,7 +144,19 @@ def main() -> None:
                 diff = compare_images(references[0].diffuse, image, mask, match_gain=False)
                 row[key] = {"flip": diff.flip, "de2000_mean": diff.de2000_mean,
                             "mean_ratio": float(image[mask].mean() / references[0].diffuse[mask].mean())}
+            for key, image in (("ao", with_ao.image), ("no_ao", without.image)):
+                diff = compare_images(opaque.diffuse, image, mask, match_gain=False)
+                row[f"{key}_opaque"] = {"flip": diff.flip, "de2000_mean": diff.de2000_mean,
+                                        "mean_ratio": float(image[mask].mean() / opaque.diffuse[mask].mean())}
             images[shape] = row
+            rows.append(np.concatenate([references[0].diffuse, with_ao.image, without.image], axis=1))
+    if args.sheet:
+        from PIL import Image
+
+        picture = np.concatenate(rows, axis=0)
+        exposure = 0.9 / max(float(np.percentile(picture, 99.5)), 1e-12)
+        encoded = np.clip(picture * exposure, 0, 1) ** (1 / 2.2)
+        Image.fromarray((encoded * 255 + 0.5).astype(np.uint8)).save(args.sheet, quality=90)
     result = {"scans": scans, "scan_faces": faces, "spp": spp, "eyes": made["eyes"], "shapes": len(shapes),
               "components": made["components"], "captured_energy": made["captured_energy"],
               "driver_joints": len(made["driver_joints"]), "bake_seconds": bake_seconds,
@@ -165,6 +183,11 @@ def main() -> None:
         print(f"  {name:<12} {row['pixels']:>6} {row['ao']['flip']:>8.4f} {row['no_ao']['flip']:>10.4f} "
               f"{row['noise']['flip']:>7.4f} {row['ao']['de2000_mean']:>6.2f} {row['no_ao']['de2000_mean']:>8.2f} "
               f"{row['ao']['mean_ratio']:>11.3f} {row['no_ao']['mean_ratio']:>9.3f}")
+    print("the same against a reference of an opaque Lambertian skin:")
+    for name, row in images.items():
+        print(f"  {name:<12} {row['pixels']:>6} {row['ao_opaque']['flip']:>8.4f} {row['no_ao_opaque']['flip']:>10.4f} "
+              f"{'':>7} {row['ao_opaque']['de2000_mean']:>6.2f} {row['no_ao_opaque']['de2000_mean']:>8.2f} "
+              f"{row['ao_opaque']['mean_ratio']:>11.3f} {row['no_ao_opaque']['mean_ratio']:>9.3f}")
 
 
 if __name__ == "__main__":

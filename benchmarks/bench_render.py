@@ -115,7 +115,8 @@ def tessellation(mesh, albedo, normal_map, camera, lights) -> dict:
 
 def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     """SH-AO on the ICT-FaceKit head (nostrils, ears): the unshadowed lights with and without it against the
-    all-shadowed reference, where SH-AO changes the image by more than 5% and 30%."""
+    all-shadowed reference, where SH-AO changes the image by more than 5% and 30%; then the same against a
+    reference of an opaque Lambertian skin (``boundary="lambert"``)."""
     if not (ict_dir / "generic_neutral_mesh.obj.gz").exists():
         return None
     from facerig_usd.geometry.mesh import vertex_normals
@@ -134,24 +135,31 @@ def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     albedo = np.tile(np.array([0.75, 0.55, 0.45], np.float32), (16, 16, 1))
     face = points[head.marker_vertices]
     camera, lights = frame_camera(face, size=(size, size), margin=1.05), four_lights(face)
-    reflectance = slab_reflectance(boundary="index_matched")
-    images = {name: render_realtime(mesh, albedo, camera, lights, approximation("lambert"), use_shao=use,
-                                    reflectance=reflectance) for name, use in (("shao", True), ("no_shao", False))}
-    reference = render_reference(mesh, albedo, camera, lights, spp=spp)
-    mask = skin_mask(reference.alpha, images["shao"].alpha)
-    change = np.abs(images["shao"].image - images["no_shao"].image).sum(-1) / np.maximum(
-        images["no_shao"].image.sum(-1), 1e-9)
-    out = {"pixels": int(mask.sum())}
-    for name, image in images.items():
-        diff = compare_images(reference.diffuse, image.image, mask)
-        matched = image.image * np.asarray(diff.gain)
-        out[name] = {"flip": diff.flip}
-        for threshold in (0.05, 0.3):
-            where = mask & (change > threshold)
-            error = matched[where] - reference.diffuse[where]
-            out[name][f"changed_{int(threshold * 100)}"] = {
-                "pixels": int(where.sum()), "mean_abs_rel": float(np.abs(error).mean() / reference.diffuse[where].mean()),
-                "bias_rel": float(error.mean() / reference.diffuse[where].mean())}
+
+    def against(boundary: str, reflectance) -> dict:
+        images = {name: render_realtime(mesh, albedo, camera, lights, approximation("lambert"), use_shao=use,
+                                        reflectance=reflectance) for name, use in (("shao", True), ("no_shao", False))}
+        reference = render_reference(mesh, albedo, camera, lights, spp=spp, boundary=boundary)
+        mask = skin_mask(reference.alpha, images["shao"].alpha)
+        change = np.abs(images["shao"].image - images["no_shao"].image).sum(-1) / np.maximum(
+            images["no_shao"].image.sum(-1), 1e-9)
+        out = {"pixels": int(mask.sum())}
+        for name, image in images.items():
+            diff = compare_images(reference.diffuse, image.image, mask)
+            matched = image.image * np.asarray(diff.gain)
+            out[name] = {"flip": diff.flip}
+            for threshold in (0.05, 0.3):
+                where = mask & (change > threshold)
+                error = matched[where] - reference.diffuse[where]
+                out[name][f"changed_{int(threshold * 100)}"] = {
+                    "pixels": int(where.sum()),
+                    "mean_abs_rel": float(np.abs(error).mean() / reference.diffuse[where].mean()),
+                    "bias_rel": float(error.mean() / reference.diffuse[where].mean())}
+        return out
+
+    out = against("index_matched", slab_reflectance(boundary="index_matched"))
+    # the same against an opaque Lambertian skin: occlusion without the light that scattering brings back
+    out["lambert_reference"] = against("lambert", np.ones(3))
     return out
 
 
@@ -228,13 +236,14 @@ def main() -> int:
     if shao is None:
         print(f"SH-AO on the ICT head: skipped ({args.ict_dir} absent)")
     else:
-        print("SH-AO on the ICT head, Lambert, against the all-shadowed reference (after the gain):")
-        for name in ("shao", "no_shao"):
-            row = shao[name]
-            print(f"  {name:<8} FLIP {row['flip']:.4f}; where SH-AO changes the image by >5% "
-                  f"({row['changed_5']['pixels']} px): error {row['changed_5']['mean_abs_rel']:.3f}, bias "
-                  f"{row['changed_5']['bias_rel']:+.3f}; >30% ({row['changed_30']['pixels']} px): error "
-                  f"{row['changed_30']['mean_abs_rel']:.3f}, bias {row['changed_30']['bias_rel']:+.3f}")
+        for title, part in (("skin1", shao), ("an opaque Lambertian skin", shao["lambert_reference"])):
+            print(f"SH-AO on the ICT head, Lambert, against the all-shadowed reference of {title} (after the gain):")
+            for name in ("shao", "no_shao"):
+                row = part[name]
+                print(f"  {name:<8} FLIP {row['flip']:.4f}; where SH-AO changes the image by >5% "
+                      f"({row['changed_5']['pixels']} px): error {row['changed_5']['mean_abs_rel']:.3f}, bias "
+                      f"{row['changed_5']['bias_rel']:+.3f}; >30% ({row['changed_30']['pixels']} px): error "
+                      f"{row['changed_30']['mean_abs_rel']:.3f}, bias {row['changed_30']['bias_rel']:+.3f}")
     return 0
 
 

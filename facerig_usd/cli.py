@@ -584,7 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="image size in pixels (default 256 256)")
     render.add_argument("--boundary", choices=BOUNDARIES, default=BOUNDARIES[0],
                         help="the reference's skin boundary: index_matched (default: emitter sampling in the "
-                             "medium, 10x less noise) or rough (GGX dielectric, IOR 1.4, its reflection taken out)")
+                             "medium, 10x less noise), rough (GGX dielectric, IOR 1.4, its reflection taken out) "
+                             "or lambert (no medium: an opaque Lambertian skin, to tell occlusion from scattering)")
     names = tuple(APPROXIMATIONS) + ("material",)
     render.add_argument("--approximations", nargs="+", choices=names, default=names, metavar="NAME",
                         help=f"realtime approximations to draw: {', '.join(names)} (default: all; material: what "

@@ -27,7 +27,7 @@ def summarize(path: str | Path) -> dict:
         "upAxis": str(UsdGeom.GetStageUpAxis(stage)),
         "timeCodesPerSecond": stage.GetTimeCodesPerSecond(),
         "layers": [], "scans": [], "aligned": [], "mapSets": [], "blendShapes": {}, "regions": {}, "pcaBases": [],
-        "takes": [],
+        "eyes": [], "takes": [],
         "renders": [],
     }
     for sub in stage.GetRootLayer().subLayerPaths:
@@ -54,6 +54,11 @@ def summarize(path: str | Path) -> dict:
                 summary["blendShapes"][str(prim.GetPath())] = list(names)
             if region_instances(prim):
                 summary["regions"][str(prim.GetPath())] = region_instances(prim)
+        if prim.HasAPI("FaceRigEyeAPI"):
+            summary["eyes"].append({"path": str(prim.GetPath()),
+                                    "center": list(prim.GetAttribute("faceRig:eye:center").Get()),
+                                    "radius": prim.GetAttribute("faceRig:eye:radius").Get(),
+                                    "fitError": prim.GetAttribute("faceRig:eye:fitError").Get()})
         if prim.GetTypeName() == "FaceRigPCABasis":
             summary["pcaBases"].append({
                 "path": str(prim.GetPath()), "channel": prim.GetAttribute("channel").Get(),
@@ -64,6 +69,7 @@ def summarize(path: str | Path) -> dict:
                 "encoding": prim.GetAttribute("encoding").Get(),
                 "shapes": len(prim.GetAttribute("shapeNames").Get() or []),
                 "worstShapeError": max(prim.GetAttribute("shapeErrors").Get() or [0.0]),
+                "driverJoints": list(prim.GetAttribute("driverJoints").Get() or []),
             })
         if prim.IsA(UsdSkel.Animation):
             entry = {"path": str(prim.GetPath()), "kind": "blendShapeWeights",
@@ -138,11 +144,16 @@ def _text(s: dict) -> str:
         lines.append(f"  blendshapes on {mesh}: {len(whole)} ({', '.join(whole)}){regional}")
     for mesh, names in s["regions"].items():
         lines.append(f"  regions on {mesh}: {len(names)} ({', '.join(names)})")
+    if s["eyes"]:
+        lines.append(f"  eyes: {len(s['eyes'])} (" + ", ".join(
+            f"{Path(e['path']).name} radius {e['radius']:.2f}, sphere fit {e['fitError']:.3f} RMS" for e in s["eyes"])
+            + ")")
     for b in s["pcaBases"]:
+        driven = f", driven by {len(b['driverJoints'])} joints' Y" if b["driverJoints"] else ""
         lines.append(f"  PCA basis {b['channel']}: {b['components']} components x {b['regions']} regions at "
                      f"{b['resolution'][0]}x{b['resolution'][1]}, {b['encoding']}, "
                      f"{(b['capturedEnergy'] or 0):.1%} of the energy from {b['shapes']} shapes, worst shape RMS "
-                     f"error {b['worstShapeError']:.4f} ({b['path']})")
+                     f"error {b['worstShapeError']:.4f}{driven} ({b['path']})")
     memory = s.get("memory")
     if memory and "error" in memory:
         lines.append(f"  texture memory: {memory['error']}")

@@ -141,7 +141,7 @@ def _eyes_poking_out(session: Path, radius: float = 9.0) -> list[np.ndarray]:
     return centres
 
 
-def test_ingest_fits_the_session_s_eyes(session_copy, tmp_path):
+def test_ingest_fits_the_session_s_eyes(session_copy, tmp_path, capsys):
     from facerig_usd.eyes.stage_tool import read_eyes
     from facerig_usd.stage import open_actor
 
@@ -152,6 +152,11 @@ def test_ingest_fits_the_session_s_eyes(session_copy, tmp_path):
     for eye, centre in zip(eyes, centres):
         np.testing.assert_allclose(eye.centre, centre, atol=0.05)
         assert eye.radius == pytest.approx(9.0, rel=0.02)
+    capsys.readouterr()
+    assert main(["eyes", str(tmp_path / "actor"), "-q"]) == 2        # not aligned yet: says which stage to run
+    assert "no aligned neutral (run `facerig align` first)" in capsys.readouterr().err
+    assert not (tmp_path / "actor" / "layers" / "eyes.usda").exists()
+    assert not (tmp_path / "actor" / "textures" / "eyes").exists()
 
 
 def test_ingest_refuses_eyes_that_are_no_eyeballs(session_copy, tmp_path, capsys):
@@ -228,6 +233,10 @@ def test_eyes_bakes_compresses_and_drives_the_eye_ao_that_the_render_draws(gl, s
     report = json.loads(capsys.readouterr().out)["renders"]["rest"]
     assert {"lambert", "lambert_eyes", "lambert_eyes_no_ao"} <= set(report)
     assert report["lambert_eyes"]["pixels"] > 0 and report["lambert_eyes"]["gain"] == [1.0, 1.0, 1.0]
+
+    assert main(["info", str(actor)]) == 0
+    info = capsys.readouterr().out
+    assert "eyes: 2 (EyeL radius 9.00" in info and "driven by" in info and "(/Actor/Eyes/AO)" in info
 
     # a driver matrix that does not fit the basis is a finding, named with the prim
     from pxr import Sdf

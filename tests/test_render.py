@@ -47,6 +47,20 @@ def test_lambert_gives_the_irradiance_law_on_a_plane_shadowed_or_not(gl):
         np.testing.assert_allclose(centre, 0.5 * np.array(light.intensity) / distance ** 2 / np.pi, rtol=0.01)
 
 
+def test_the_lambertian_reference_is_the_realtime_lambert_on_a_plane(gl):
+    """``boundary="lambert"`` renders an opaque Lambertian skin: on a lone plane (no other surface to bounce
+    light back) it is the realtime Lambert with the albedo as it is, pixel for pixel within the samples' noise."""
+    mesh = _plane()
+    albedo = np.full((8, 8, 3), 0.5, np.float32)
+    light = PointLight((60.0, 0.0, 400.0), (2e5, 1e5, 5e4))
+    reference = render_reference(mesh, albedo, _top_camera(32), [light], spp=64, boundary="lambert")
+    realtime = render_realtime(mesh, albedo, _top_camera(32), [light], approximation("lambert"),
+                               reflectance=np.ones(3), use_shao=False)
+    inside = (reference.alpha > 0.999) & (realtime.alpha > 0.999)
+    np.testing.assert_allclose(reference.diffuse[inside].mean(0), realtime.image[inside].mean(0), rtol=0.01)
+    np.testing.assert_allclose(reference.diffuse[inside], realtime.image[inside], rtol=0.03)
+
+
 def _tilted_normal_map(tilt: float = 0.5) -> np.ndarray:
     n = np.array([tilt, 0.0, 1.0]) / np.hypot(tilt, 1.0)
     return np.tile((0.5 * n + 0.5).astype(np.float32), (8, 8, 1))

@@ -96,7 +96,9 @@ def _render(mi, scene_dict: dict, spp: int, seed: int, passes: int,
     return (total / passes).astype(np.float32)
 
 
-BOUNDARIES = ("index_matched", "rough")
+BOUNDARIES = ("index_matched", "rough", "lambert")
+"""The reference's skin: skin1 behind an index-matched or a rough boundary, or (``lambert``) no medium at all, a
+Lambertian surface of the albedo, which separates what occlusion does from what scattering does."""
 
 
 def _lights(scene: dict, lights: list[PointLight]) -> None:
@@ -127,6 +129,7 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
     the medium, and the albedo map applied where the light leaves the skin (post-scatter, Mitsuba's own filtered
     albedo of the pixel), which is how the realtime shaders apply it. ``"rough"``: the ``roughdielectric``
     boundary with the albedo's square root on its transmission, and its reflection rendered alone and taken out.
+    ``"lambert"``: no medium, a Lambertian surface of the albedo (``path``, every bounce): an opaque skin.
     Measured on the demo head at 64 spp: the rough boundary's pixels have 10x the noise (relative standard
     deviation 1.7-2.4 against 0.18-0.24; HISTORY.md), since a point light is then reached only by connections
     through the boundary from inside. All lights cast shadows here (the realtime side shadows only those marked
@@ -149,6 +152,15 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
     def report(key):
         return (lambda done: progress(key, done)) if progress else None
 
+    if boundary == "lambert":
+        texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(albedo)), "raw": True}
+        scene = {"type": "scene", "integrator": {"type": "path", "max_depth": -1}, "sensor": sensor,
+                 "head": _mesh(mi, mesh, mi.load_dict({"type": "diffuse", "reflectance": texture}), None)}
+        _lights(scene, lights)
+        _eyes(mi, scene, eyes or [], "albedo")
+        light = _render(mi, scene, per_pass, seed, passes, report("lambert"))
+        return ReferenceImage(light[..., :3], light[..., :3], np.zeros_like(light[..., :3]), light[..., 3], variant,
+                              time.perf_counter() - start)
     if boundary == "index_matched":
         medium = skin_medium(mesh.mm_per_unit)
         medium["sample_emitters"] = True

@@ -394,7 +394,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
             rgba = _read_rgba(cached)
             result.update(reference_seconds=0.0, reference_cached=True)
         else:
-            passes = max(1, min(8, settings.spp // 16)) * (1 if settings.boundary == "index_matched" else 2)
+            passes = max(1, min(8, settings.spp // 16)) * (2 if settings.boundary == "rough" else 1)
             progress.item("reference", passes, f"{name}: {settings.spp} spp, {scene.camera.width}x"
                                                f"{scene.camera.height}")
             image = render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp,
@@ -412,7 +412,8 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
         write_image(folder / "reference.exr", rgba, channel_names=["R", "G", "B", "A"])
         result["files"]["reference"] = f"renders/{name}/reference.exr"
     if settings.realtime:
-        reflectance = slab_reflectance(boundary=settings.boundary)
+        # what the reference's skin reflects of the albedo map: its medium's, or all of it for a Lambertian skin
+        reflectance = np.ones(3) if settings.boundary == "lambert" else slab_reflectance(boundary=settings.boundary)
         progress.item("realtime", len(settings.approximations), name)
         for method_name in settings.approximations:
             method = skin_shading(stage) if method_name == MATERIAL else approximation(method_name)
