@@ -19,7 +19,8 @@ filling the frame), four lights as ``facerig render`` places them; the reference
 the noise floor) against the realtime eyes with their AO (driven from the shape's joints) and without, FLIP and
 CIEDE2000 inside the eyes, no gain (both renderers light the eyes as the same diffuse surface); then against a
 reference whose skin is an opaque Lambertian surface (``boundary="lambert"``), which keeps the lids' occlusion and
-interreflection but not the light that skin1 passes through them.
+interreflection but not the light that skin1 passes through them. Last, a uniform sky alone (radiance 1, no
+lamps: the light ambient occlusion is made for), against both references.
 """
 from __future__ import annotations
 
@@ -148,6 +149,21 @@ def main() -> None:
                 diff = compare_images(opaque.diffuse, image, mask, match_gain=False)
                 row[f"{key}_opaque"] = {"flip": diff.flip, "de2000_mean": diff.de2000_mean,
                                         "mean_ratio": float(image[mask].mean() / opaque.diffuse[mask].mean())}
+            # the light AO is made for: a uniform sky, no lamps; against skin1 and against the opaque skin
+            sky = (1.0, 1.0, 1.0)
+            sky_ao = render_realtime(mesh, albedo, camera, [], approximation("lambert"), eyes=drawn, ambient=sky)
+            sky_without = render_realtime(mesh, albedo, camera, [], approximation("lambert"), eyes=drawn,
+                                          use_eye_ao=False, ambient=sky)
+            row["sky"] = {}
+            for boundary in ("index_matched", "lambert"):
+                sky_reference = render_reference(mesh, albedo, camera, [], spp=spp, eyes=drawn, boundary=boundary,
+                                                 ambient=sky)
+                row["sky"][boundary] = {}
+                for key, image in (("ao", sky_ao.image), ("no_ao", sky_without.image)):
+                    diff = compare_images(sky_reference.diffuse, image, mask, match_gain=False)
+                    row["sky"][boundary][key] = {
+                        "flip": diff.flip, "de2000_mean": diff.de2000_mean,
+                        "mean_ratio": float(image[mask].mean() / sky_reference.diffuse[mask].mean())}
             images[shape] = row
             rows.append(np.concatenate([references[0].diffuse, with_ao.image, without.image], axis=1))
     if args.sheet:
@@ -188,6 +204,12 @@ def main() -> None:
         print(f"  {name:<12} {row['pixels']:>6} {row['ao_opaque']['flip']:>8.4f} {row['no_ao_opaque']['flip']:>10.4f} "
               f"{'':>7} {row['ao_opaque']['de2000_mean']:>6.2f} {row['no_ao_opaque']['de2000_mean']:>8.2f} "
               f"{row['ao_opaque']['mean_ratio']:>11.3f} {row['no_ao_opaque']['mean_ratio']:>9.3f}")
+    print("under a uniform sky alone (no lamps), against skin1 and against the opaque skin:")
+    for name, row in images.items():
+        for boundary, part in row["sky"].items():
+            print(f"  {name:<12} {boundary:<13} FLIP AO {part['ao']['flip']:.4f}, no AO {part['no_ao']['flip']:.4f}; "
+                  f"dE {part['ao']['de2000_mean']:.2f} / {part['no_ao']['de2000_mean']:.2f}; mean over the reference "
+                  f"{part['ao']['mean_ratio']:.3f} / {part['no_ao']['mean_ratio']:.3f}")
 
 
 if __name__ == "__main__":

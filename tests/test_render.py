@@ -61,6 +61,29 @@ def test_the_lambertian_reference_is_the_realtime_lambert_on_a_plane(gl):
     np.testing.assert_allclose(reference.diffuse[inside], realtime.image[inside], rtol=0.03)
 
 
+def test_a_sky_lights_an_open_plane_alike_with_sh_ao_or_without(gl):
+    """A uniform environment of radiance L on a Lambertian plane gives albedo x L: in the reference, in the
+    realtime skin without SH-AO (the whole hemisphere), and with it (the plane's own SH visibility, convolved
+    with the cosine lobe in the shader)."""
+    from facerig_usd.geometry.mesh import vertex_normals
+    from facerig_usd.maps.occlusion import Occluder, sh_occlusion
+
+    points, triangles, uv = flat_grid(21, 100.0)
+    points = points - [50.0, 50.0, 0.0]
+    shao = sh_occlusion(Occluder(points, triangles), points, vertex_normals(points, triangles), rays=256)
+    mesh = render_mesh(points, triangles, uv[triangles], shao=shao)
+    albedo = np.full((8, 8, 3), 0.5, np.float32)
+    sky = (0.2, 0.1, 0.05)
+    expected = 0.5 * np.array(sky)
+    reference = render_reference(mesh, albedo, _top_camera(32), [], spp=64, boundary="lambert", ambient=sky)
+    for use_shao in (False, True):
+        realtime = render_realtime(mesh, albedo, _top_camera(32), [], approximation("lambert"),
+                                   reflectance=np.ones(3), use_shao=use_shao, ambient=sky)
+        inside = realtime.alpha > 0.999
+        np.testing.assert_allclose(realtime.image[inside].mean(0), expected, rtol=0.01)
+    np.testing.assert_allclose(reference.diffuse[inside].mean(0), expected, rtol=0.01)
+
+
 def _tilted_normal_map(tilt: float = 0.5) -> np.ndarray:
     n = np.array([tilt, 0.0, 1.0]) / np.hypot(tilt, 1.0)
     return np.tile((0.5 * n + 0.5).astype(np.float32), (8, 8, 1))

@@ -205,7 +205,8 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
                     reflectance: np.ndarray | None = None, tessellation: str = "off", max_level: float = 8.0,
                     silhouette_band: float = 0.3, pca: PCAMap | None = None,
                     pca_normal: PCAMap | None = None, eyes: list[RenderEye] | None = None,
-                    use_eye_ao: bool = True) -> RealtimeImage:
+                    use_eye_ao: bool = True, ambient: tuple[float, float, float] = (0.0, 0.0, 0.0)
+                    ) -> RealtimeImage:
     """Draw the skin with one approximation; ``albedo`` and ``normal_map`` (tangent space, 0.5 n + 0.5) have row
     0 at v = 1. ``reflectance`` multiplies the albedo (default: skin1's diffuse reflectance times the boundary's
     normal transmission, what the reference's boundary over its medium gives the albedo map).
@@ -215,7 +216,9 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
     in the tessellation shaders; the image's ``triangles`` are then those the tessellator made. ``pca``: the
     albedo rebuilt per texel from the compressed rig's components and the frame's weights (``albedo`` is then
     the basis's mean). ``eyes``: eyeballs drawn after the skin with ``eye.frag`` (their lat-long albedo, and
-    their AO on the unshadowed lights unless ``use_eye_ao`` is off); the image's ``eyes`` is where they show."""
+    their AO on the unshadowed lights unless ``use_eye_ao`` is off); the image's ``eyes`` is where they show.
+    ``ambient``: the radiance of a uniform environment (a sky), on the skin through the SH visibility (with
+    ``use_shao``) and on the eyes through their AO."""
     import moderngl
 
     lightmap_size = lightmap_size or method.lightmap_size
@@ -298,6 +301,8 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
             prog["light_shadowed"].write(np.array([1 if l.shadowed else 0 for l in lights], "i4").tobytes())
             prog["shadow_matrix"].write(shadow_matrix.T.astype("f4").tobytes())
             prog["shadow_bias"].value = 2e-4
+            if "ambient" in prog:
+                prog["ambient"].value = tuple(float(c) for c in ambient)
             shadow_texture.use(location=1)
             prog["shadow_map"].value = 1
             if eyes_only:

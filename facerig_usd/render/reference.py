@@ -101,10 +101,12 @@ BOUNDARIES = ("index_matched", "rough", "lambert")
 Lambertian surface of the albedo, which separates what occlusion does from what scattering does."""
 
 
-def _lights(scene: dict, lights: list[PointLight]) -> None:
+def _lights(scene: dict, lights: list[PointLight], ambient=(0.0, 0.0, 0.0)) -> None:
     for index, light in enumerate(lights):
         scene[f"light{index}"] = {"type": "point", "position": list(map(float, light.position)),
                                   "intensity": {"type": "rgb", "value": list(map(float, light.intensity))}}
+    if any(float(c) > 0 for c in ambient):
+        scene["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": list(map(float, ambient))}}
 
 
 def _eyes(mi, scene: dict, eyes: list[RenderEye], reflectance) -> None:
@@ -122,6 +124,7 @@ def _eyes(mi, scene: dict, eyes: list[RenderEye], reflectance) -> None:
 def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights: list[PointLight], *,
                      spp: int = 64, seed: int = 0, boundary: str = "index_matched", roughness: float = ROUGHNESS,
                      prefer_llvm: bool = True, eyes: list[RenderEye] | None = None,
+                     ambient: tuple[float, float, float] = (0.0, 0.0, 0.0),
                      progress: Callable[[str, float], None] | None = None) -> ReferenceImage:
     """Render the skin by brute-force subsurface scattering; ``albedo`` (H, W, 3) linear, row 0 at v = 1.
 
@@ -135,7 +138,8 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
     through the boundary from inside. All lights cast shadows here (the realtime side shadows only those marked
     ``shadowed``). ``eyes`` are diffuse surfaces with the eye's lat-long albedo; the skin's albedo is not put on
     them, and where the boundary's reflection is taken out they are black in that pass, so they keep their own
-    light."""
+    light. ``ambient``: a uniform environment of that radiance around the scene (a sky), as the realtime side's.
+    With a sky the reference's alpha is 1 everywhere; the realtime coverage gives the masks."""
     import time
 
     if boundary not in BOUNDARIES:
@@ -156,7 +160,7 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
         texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(albedo)), "raw": True}
         scene = {"type": "scene", "integrator": {"type": "path", "max_depth": -1}, "sensor": sensor,
                  "head": _mesh(mi, mesh, mi.load_dict({"type": "diffuse", "reflectance": texture}), None)}
-        _lights(scene, lights)
+        _lights(scene, lights, ambient)
         _eyes(mi, scene, eyes or [], "albedo")
         light = _render(mi, scene, per_pass, seed, passes, report("lambert"))
         return ReferenceImage(light[..., :3], light[..., :3], np.zeros_like(light[..., :3]), light[..., 3], variant,
@@ -166,7 +170,7 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
         medium["sample_emitters"] = True
         scene = {"type": "scene", "integrator": {"type": "volpathmis", "max_depth": -1}, "sensor": sensor,
                  "head": _mesh(mi, mesh, mi.load_dict({"type": "null"}), mi.load_dict(medium))}
-        _lights(scene, lights)
+        _lights(scene, lights, ambient)
         _eyes(mi, scene, eyes or [], "albedo")
         light = _render(mi, scene, per_pass, seed, passes, report("subsurface"))
         texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(albedo)), "raw": True}
@@ -189,7 +193,7 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
         medium = mi.load_dict(skin_medium(mesh.mm_per_unit, black=black))
         scene = {"type": "scene", "integrator": {"type": "volpathmis", "max_depth": -1 if not black else 8},
                  "sensor": sensor, "head": _mesh(mi, mesh, bsdf, medium)}
-        _lights(scene, lights)
+        _lights(scene, lights, ambient)
         _eyes(mi, scene, eyes or [], 0.0 if black else "albedo")
         images[key] = _render(mi, scene, per_pass, seed, passes, report(key))
     full, specular = images["full"], images["specular"]

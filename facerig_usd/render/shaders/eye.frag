@@ -1,7 +1,7 @@
 #version 450 core
 // The eyes (the talk's Part 4, "Eyes"): Lambert under the four lights, the shadowed one through the shadow map,
-// the others dimmed by the eye's ambient occlusion baked in lat-long space around the eyeball ("Eyes: Big
-// thing: AO"), rebuilt for the frame from its PCA components on the CPU. The albedo is in the same lat-long
+// the others and the uniform environment dimmed by the eye's ambient occlusion baked in lat-long space around
+// the eyeball ("Eyes: Big thing: AO"), rebuilt for the frame from its PCA components on the CPU. The albedo is in the same lat-long
 // space, looked up by the direction from the eye's centre, as the occlusion is.
 #include "lights.glsl"
 uniform vec3 eye_centre;
@@ -30,6 +30,7 @@ void main() {
         float visibility = light_shadowed[i] != 0 ? shadow_visibility(world_position) : ao;
         light += light_intensity[i] / d2 * visibility * max(dot(n, l), 0.0);
     }
+    light += ambient * PI * ao;           // the sky the lids and the socket leave open
     colour = vec4(texture(eye_albedo, at).rgb * light / PI, 1.0);
     material = vec4(1.0, 0.0, 0.0, 1.0);
 }

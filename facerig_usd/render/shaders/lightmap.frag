@@ -11,5 +11,5 @@ void main() {
         light_terms(i, geometry, l, e, visibility);
         total += e * visibility * max(dot(detail, l), 0.0);
     }
-    irradiance_out = vec4(total, 1.0);
+    irradiance_out = vec4(total + ambient_irradiance(detail), 1.0);
 }

@@ -7,6 +7,7 @@ uniform int light_shadowed[LIGHTS];
 uniform mat4 shadow_matrix;               // world -> the shadowed light's clip space
 uniform sampler2D shadow_map;
 uniform float shadow_bias;
+uniform vec3 ambient;                     // radiance of a uniform environment (a sky), 0: none
 
 float shadow_visibility(vec3 position) {
     vec4 clip = shadow_matrix * vec4(position, 1.0);

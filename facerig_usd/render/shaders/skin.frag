@@ -31,6 +31,8 @@ void main() {
         diffuse_detail += e * visibility * max(dot(detail, l), 0.0);
         diffuse_geometry += e * visibility * max(dot(geometry, l), 0.0);
     }
+    diffuse_detail += ambient_irradiance(detail);
+    diffuse_geometry += ambient_irradiance(geometry);
     vec3 light;
     if (mode == 0) {
         light = diffuse_detail;

@@ -68,6 +68,19 @@ float sh_visibility(vec3 l, vec3 n) {
     return clamp(v / max(open_plane, 1e-3), 0.0, 1.0);
 }
 
+// The uniform environment's irradiance at the normal n: with SH-AO the vertex's visibility convolved with the
+// cosine lobe (Ramamoorthi and Hanrahan's A_l = pi, 2 pi / 3, pi / 4), what a sky the surroundings hide leaves;
+// without it the whole upper hemisphere, pi.
+vec3 ambient_irradiance(vec3 n) {
+    if (use_shao == 0) return ambient * 3.14159265358979;
+    float e = 3.14159265358979 * 0.282095 * sh0.x
+            + 2.09439510239320 * 0.488603 * (sh0.y * n.y + sh0.z * n.z + sh1.x * n.x)
+            + 0.78539816339745 * (1.092548 * (sh1.y * n.x * n.y + sh1.z * n.y * n.z + sh2.y * n.x * n.z)
+                                  + 0.315392 * sh2.x * (3.0 * n.z * n.z - 1.0)
+                                  + 0.546274 * sh2.z * (n.x * n.x - n.y * n.y));
+    return ambient * max(e, 0.0);
+}
+
 // Each light's irradiance on a surface facing it and its visibility (shadow map, SH visibility or none).
 void light_terms(int i, vec3 geometry, out vec3 direction, out vec3 irradiance, out float visibility) {
     vec3 to_light = light_position[i] - world_position;
