@@ -116,7 +116,7 @@ def tessellation(mesh, albedo, normal_map, camera, lights) -> dict:
 def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     """SH-AO on the ICT-FaceKit head (nostrils, ears): the unshadowed lights with and without it against the
     all-shadowed reference, where SH-AO changes the image by more than 5% and 30%; then the same against a
-    reference of an opaque Lambertian skin (``boundary="lambert"``)."""
+    reference of an opaque Lambertian skin (``boundary="lambert"``), and both under a uniform sky alone."""
     if not (ict_dir / "generic_neutral_mesh.obj.gz").exists():
         return None
     from facerig_usd.geometry.mesh import vertex_normals
@@ -136,10 +136,11 @@ def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     face = points[head.marker_vertices]
     camera, lights = frame_camera(face, size=(size, size), margin=1.05), four_lights(face)
 
-    def against(boundary: str, reflectance) -> dict:
-        images = {name: render_realtime(mesh, albedo, camera, lights, approximation("lambert"), use_shao=use,
-                                        reflectance=reflectance) for name, use in (("shao", True), ("no_shao", False))}
-        reference = render_reference(mesh, albedo, camera, lights, spp=spp, boundary=boundary)
+    def against(boundary: str, reflectance, lamps=lights, sky=(0.0, 0.0, 0.0)) -> dict:
+        images = {name: render_realtime(mesh, albedo, camera, lamps, approximation("lambert"), use_shao=use,
+                                        reflectance=reflectance, ambient=sky)
+                  for name, use in (("shao", True), ("no_shao", False))}
+        reference = render_reference(mesh, albedo, camera, lamps, spp=spp, boundary=boundary, ambient=sky)
         mask = skin_mask(reference.alpha, images["shao"].alpha)
         change = np.abs(images["shao"].image - images["no_shao"].image).sum(-1) / np.maximum(
             images["no_shao"].image.sum(-1), 1e-9)
@@ -160,6 +161,9 @@ def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     out = against("index_matched", slab_reflectance(boundary="index_matched"))
     # the same against an opaque Lambertian skin: occlusion without the light that scattering brings back
     out["lambert_reference"] = against("lambert", np.ones(3))
+    # and a uniform sky alone, the light SH-AO is made for
+    out["sky"] = against("index_matched", slab_reflectance(boundary="index_matched"), [], (1.0, 1.0, 1.0))
+    out["sky_lambert_reference"] = against("lambert", np.ones(3), [], (1.0, 1.0, 1.0))
     return out
 
 
@@ -236,7 +240,9 @@ def main() -> int:
     if shao is None:
         print(f"SH-AO on the ICT head: skipped ({args.ict_dir} absent)")
     else:
-        for title, part in (("skin1", shao), ("an opaque Lambertian skin", shao["lambert_reference"])):
+        for title, part in (("skin1", shao), ("an opaque Lambertian skin", shao["lambert_reference"]),
+                            ("skin1 under a sky alone", shao["sky"]),
+                            ("an opaque skin under a sky alone", shao["sky_lambert_reference"])):
             print(f"SH-AO on the ICT head, Lambert, against the all-shadowed reference of {title} (after the gain):")
             for name in ("shao", "no_shao"):
                 row = part[name]
