@@ -75,7 +75,7 @@ def main() -> None:
         return
     from facerig_usd.actor import read_aligned, read_rig
     from facerig_usd.eyes.occlusion import drive
-    from facerig_usd.eyes.stage_tool import EyeSettings, _joint_offsets, make_eyes, read_eyes
+    from facerig_usd.eyes.stage_tool import EyeSettings, make_eyes, read_eye_basis, read_eyes, shape_joint_offsets
     from facerig_usd.files import read_image
     from facerig_usd.render.compare import compare_images
     from facerig_usd.render.realtime import approximation, render_realtime
@@ -94,13 +94,11 @@ def main() -> None:
         stage = open_actor(actor, load_payloads=False)
         eyes, aligned, rig = read_eyes(stage), read_aligned(stage), read_rig(stage)
         basis = stage.GetPrimAtPath("/Actor/Eyes/AO")
-        from facerig_usd.render.stage_tool import _eye_basis
-
-        mean, components = _eye_basis(basis)
+        mean, components = read_eye_basis(basis)
         drivers = [str(j) for j in basis.GetAttribute("driverJoints").Get()]
         matrix = np.asarray(basis.GetAttribute("driverMatrix").Get(), np.float64).reshape(len(components), -1)
         shapes = made["shapes"]
-        joints, _, offsets = _joint_offsets(stage, shapes, shapes[0])
+        joints, _, offsets = shape_joint_offsets(stage, shapes, shapes[0])
         heights = offsets[:, [joints.index(j) for j in drivers], 1]
         closing = shapes[1 + int(np.argmin([made["ao_mean"][s] for s in shapes[1:]]))]
         # a frame between the scans: the closing shape at half weight, its AO baked on that mesh as the truth
@@ -177,8 +175,8 @@ def main() -> None:
               "components": made["components"], "captured_energy": made["captured_energy"],
               "driver_joints": len(made["driver_joints"]), "bake_seconds": bake_seconds,
               "held_out_rms": made["held_out_rms"], "unchanged_rms": made["unchanged_rms"],
-              "held_out_rms_per_shape": made["held_out_rms_per_shape"], "closing_shape": closing, "half_closing_rms": half_rms,
-              "images": images}
+              "held_out_rms_per_shape": made["held_out_rms_per_shape"], "closing_shape": closing,
+              "half_closing_rms": half_rms, "images": images}
     if args.json:
         print(json.dumps(result, indent=2))
         return

@@ -505,7 +505,8 @@ def build_parser() -> argparse.ArgumentParser:
     compress.set_defaults(run=_cmd_compress)
 
     eyes = sub.add_parser(
-        "eyes", parents=[outside, quiet], help="bake the eyes' AO per shape in lat-long space, PCA it, drive it by the eyelid joints",
+        "eyes", parents=[outside, quiet],
+        help="bake the eyes' AO per shape in lat-long space, PCA it, drive it by the eyelid joints",
         description="The talk's Eyes slides: for every aligned shape, the ambient occlusion of each eyeball (the "
                     "sphere ingest fitted to the session's rig.eyes) under that shape's lids, in lat-long space "
                     "around the eye; a PCA of those maps about the neutral's; and the ridge-regression linear map "

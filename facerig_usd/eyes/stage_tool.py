@@ -22,12 +22,13 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 from facerig_usd.actor import RIG_EYES, RIG_MESH, SKELETON, neutral_scan_name, read_aligned, read_rig, scan_prims
 from facerig_usd.errors import FaceRigError
 from facerig_usd.eyes.occlusion import driver_joints, drive, eye_occlusion, eye_pca, fit_driver
-from facerig_usd.files import write_image
+from facerig_usd.files import read_image, write_image
 from facerig_usd.maps.occlusion import Occluder
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import actor_lock, is_current, open_actor, replace_folder, write_layer
 
-__all__ = ["EyeSettings", "EYES", "EyeSphere", "read_eyes", "make_eyes", "eyes_folder"]
+__all__ = ["EyeSettings", "EYES", "EYE_AO", "EyeSphere", "read_eyes", "read_eye_basis", "shape_joint_offsets",
+           "make_eyes", "eyes_folder"]
 
 EYES = "/Actor/Eyes"
 EYE_AO = f"{EYES}/AO"
@@ -81,7 +82,7 @@ def read_eyes(stage: Usd.Stage) -> list[EyeSphere]:
     return out
 
 
-def _joint_offsets(stage: Usd.Stage, shapes: list[str], neutral: str) -> tuple[list[str], np.ndarray, np.ndarray]:
+def shape_joint_offsets(stage: Usd.Stage, shapes: list[str], neutral: str) -> tuple[list[str], np.ndarray, np.ndarray]:
     """The skeleton's joints, their rest positions (J, 3) and every shape's joint offsets (S, J, 3)."""
     skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
     if not skeleton:
@@ -99,6 +100,25 @@ def _joint_offsets(stage: Usd.Stage, shapes: list[str], neutral: str) -> tuple[l
                                f"{len(joints)} joints (rerun `facerig align`)")
         offsets[s] = np.asarray(values, np.float64)
     return joints, rest, offsets
+
+
+def read_eye_basis(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) mean and (K, H, W) components of the eyes' FaceRigPCABasis (EXR, four components an image), as
+    :func:`make_eyes` writes them."""
+    import OpenImageIO as oiio
+
+    count = int(prim.GetAttribute("componentCount").Get() or 0)
+    mean_asset = prim.GetAttribute("meanTexture").Get()
+    mean = read_image(mean_asset.resolvedPath or mean_asset.path, f"{prim.GetPath()} meanTexture")[..., 0]
+    components = np.zeros((count,) + mean.shape)
+    for i, asset in enumerate(prim.GetAttribute("basisTextures").Get() or []):
+        pixels = oiio.ImageBuf(asset.resolvedPath or asset.path).get_pixels(oiio.FLOAT)
+        if pixels is None or pixels.ndim != 3 or pixels.shape[:2] != mean.shape:
+            raise FaceRigError(f"{prim.GetPath()}: basis texture @{asset.path}@ is missing or not "
+                               f"{mean.shape[1]}x{mean.shape[0]}")
+        for c in range(min(4, count - 4 * i, pixels.shape[2])):
+            components[4 * i + c] = pixels[..., c]
+    return mean.astype(np.float64), components
 
 
 def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, force: bool = False,
@@ -122,7 +142,7 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
         raise FaceRigError(f"{actor_dir}: no aligned neutral (run `facerig align` first)")
     shapes = [neutral] + sorted(n for n in aligned if n != neutral)
     rig = read_rig(stage)
-    joints, rest, offsets = _joint_offsets(stage, shapes, neutral)
+    joints, rest, offsets = shape_joint_offsets(stage, shapes, neutral)
     width, height = settings.size, settings.size // 2
 
     maps = np.zeros((len(shapes), height, width * len(eyes)), np.float32)

@@ -26,6 +26,8 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_aligned,
                                read_rig, scan_prims)
 from facerig_usd.errors import FaceRigError
+from facerig_usd.eyes.occlusion import drive
+from facerig_usd.eyes.stage_tool import EYE_AO, read_eye_basis, read_eyes
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approximation, PCAMap, approximation,
@@ -273,9 +275,6 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
 def _frame_eyes(stage: Usd.Stage, scene: _Scene, frame: float | None) -> None:
     """The rig's eyeballs with their AO at the frame: the eyes basis's mean for the neutral, else its weights
     driven by the frame's joints (FaceRigPCABasis ``driverMatrix`` on the Y offsets of ``driverJoints``)."""
-    from facerig_usd.eyes.occlusion import drive
-    from facerig_usd.eyes.stage_tool import EYE_AO, read_eyes
-
     eyes = read_eyes(stage)
     if not eyes:
         return
@@ -284,7 +283,7 @@ def _frame_eyes(stage: Usd.Stage, scene: _Scene, frame: float | None) -> None:
     if not basis_prim:
         scene.eye_ao_source = "none (run facerig eyes)"
     else:
-        mean, components = _eye_basis(basis_prim)
+        mean, components = read_eye_basis(basis_prim)
         weights = np.zeros(len(components))
         scene.eye_ao_source = f"{EYE_AO} mean (the neutral)"
         if frame is not None:
@@ -301,20 +300,6 @@ def _frame_eyes(stage: Usd.Stage, scene: _Scene, frame: float | None) -> None:
     scene.eyes = [render_eye(eye.points, eye.triangles, eye.centre, eye.radius,
                              None if maps is None else maps[:, e * width:(e + 1) * width])
                   for e, eye in enumerate(eyes)]
-
-
-def _eye_basis(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) mean and (K, H, W) components of the eyes' FaceRigPCABasis (EXR, four components an image)."""
-    count = int(prim.GetAttribute("componentCount").Get() or 0)
-    mean_asset = prim.GetAttribute("meanTexture").Get()
-    mean = read_image(mean_asset.resolvedPath or mean_asset.path, f"{prim.GetPath()} meanTexture")[..., 0]
-    components = np.zeros((count,) + mean.shape, np.float32)
-    for i, asset in enumerate(prim.GetAttribute("basisTextures").Get() or []):
-        image = _read_rgba(Path(asset.resolvedPath or asset.path))
-        for c in range(4):
-            if 4 * i + c < count:
-                components[4 * i + c] = image[..., c]
-    return mean.astype(np.float64), components.astype(np.float64)
 
 
 def _joint_heights(stage: Usd.Stage, animation: str, joints: list[str], frame: float) -> np.ndarray:
