@@ -293,7 +293,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
                               use_shao=not args.no_shao, tessellation=args.tessellation,
                               tessellation_level=args.tessellation_level,
                               reference=both or args.reference,
-                              realtime=both or args.realtime)
+                              realtime=both or args.realtime, sky=tuple(args.sky) if args.sky else None)
     with _outside(args), _progress(args) as progress:
         result = render_actor(args.actor, settings, progress=progress)
     if args.json:
@@ -583,6 +583,10 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--seed", type=_finite(int, 0), default=0, help="reference sampler seed (default 0)")
     render.add_argument("--size", type=_finite(int, 8), nargs=2, default=(256, 256), metavar=("W", "H"),
                         help="image size in pixels (default 256 256)")
+    render.add_argument("--sky", type=_finite(float, 0.0), nargs=3, default=None, metavar=("R", "G", "B"),
+                        help="a uniform environment of this radiance around the head, in both renderers (written as "
+                             "the UsdLux.DomeLight /Actor/Render/Lights/Sky; default: the stage's, else none; "
+                             "0 0 0 removes it): the light ambient occlusion is made for")
     render.add_argument("--boundary", choices=BOUNDARIES, default=BOUNDARIES[0],
                         help="the reference's skin boundary: index_matched (default: emitter sampling in the "
                              "medium, 10x less noise), rough (GGX dielectric, IOR 1.4, its reflection taken out) "

@@ -434,3 +434,35 @@ def test_compare_flip_is_flip_s_own_mean_over_the_mask(shape):
     error, _, _ = flip_evaluator.evaluate(diff.reference_ldr, diff.realtime_ldr, "LDR", applyMagma=False)
     assert diff.flip_map.shape == shape
     assert diff.flip == pytest.approx(float(np.asarray(error)[..., 0][mask].mean()), rel=1e-6)
+
+
+@pytest.mark.slow
+def test_a_sky_is_a_dome_light_on_the_stage_that_both_renderers_draw(gl, mapped_actor, tmp_path, capsys):
+    from pxr import UsdLux
+
+    from facerig_usd.render.stage_tool import SKY, RenderSettings, _scene
+    from facerig_usd.stage import open_actor
+
+    actor = _with_maps(mapped_actor, tmp_path, 64, capsys)
+    args = ["render", str(actor), "-q", "--size", "24", "24", "--spp", "4", "--approximations", "lambert", "--json"]
+    assert main(args + ["--sky", "0.2", "0.1", "0.05"]) == 0
+    assert json.loads(capsys.readouterr().out)["sky"] == pytest.approx([0.2, 0.1, 0.05])
+    stage = open_actor(actor)
+    dome = UsdLux.DomeLight(stage.GetPrimAtPath(SKY))
+    assert dome.GetIntensityAttr().Get() == pytest.approx(0.2)
+    assert tuple(dome.GetColorAttr().Get()) == pytest.approx((1.0, 0.5, 0.25))
+    assert _scene(stage, actor, RenderSettings()).sky == pytest.approx((0.2, 0.1, 0.05))   # read back
+    lit = _read_exr(actor / "renders" / "rest" / "realtime_lambert.exr")
+    assert main(args + ["--sky", "0", "0", "0"]) == 0
+    capsys.readouterr()
+    assert not open_actor(actor).GetPrimAtPath(SKY)
+    dark = _read_exr(actor / "renders" / "rest" / "realtime_lambert.exr")
+    assert (lit[..., :3] - dark[..., :3]).min() > -1e-6 and (lit[..., :3] - dark[..., :3]).max() > 1e-3
+    with pytest.raises(FaceRigError, match=r"the sky's radiance must be three finite numbers of at least 0"):
+        RenderSettings(sky=(0.1, -1.0, 0.0))
+
+
+def _read_exr(path):
+    import OpenImageIO as oiio
+
+    return np.asarray(oiio.ImageBuf(str(path)).get_pixels(oiio.FLOAT))

@@ -47,6 +47,7 @@ MATERIAL = "material"
 SHADING_MODES = {"geometryDetailBlend": "one_pass", "textureSpaceBlur": "texture_blur", "lambert": "lambert"}
 MAPS = "/Actor/Maps"
 LIGHT_NAMES = ("Key", "Fill", "Rim", "Under")
+SKY = f"{RENDER}/Lights/Sky"
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,7 @@ class RenderSettings:
     tessellation_level: int = 4
     reference: bool = True
     realtime: bool = True
+    sky: tuple[float, float, float] | None = None   # a uniform environment's radiance; None: the stage's, if any
 
     def __post_init__(self) -> None:
         if self.boundary not in BOUNDARIES:
@@ -75,6 +77,8 @@ class RenderSettings:
                 approximation(name)
         if self.tessellation not in TESSELLATION:
             raise FaceRigError(f"tessellation must be one of {', '.join(TESSELLATION)}, not '{self.tessellation}'")
+        if self.sky is not None and (len(self.sky) != 3 or not all(np.isfinite(c) and c >= 0 for c in self.sky)):
+            raise FaceRigError(f"the sky's radiance must be three finite numbers of at least 0, not {self.sky}")
 
 
 def frame_name(frame: float | None) -> str:
@@ -100,6 +104,7 @@ class _Scene:
     pca_normal_mean: np.ndarray | None = None
     albedo_source: str = "maps"
     eyes: list[RenderEye] = field(default_factory=list)
+    sky: tuple[float, float, float] = (0.0, 0.0, 0.0)   # the uniform environment's radiance (0: none)
     eye_ao_source: str = ""                 # where the eyes' AO came from ("" without eyes)
 
 
@@ -207,7 +212,22 @@ def _read_lights(stage: Usd.Stage) -> list[PointLight] | None:
     return lights or None
 
 
-def _author_camera_and_lights(out: Usd.Stage, camera: Camera, lights: list[PointLight]) -> None:
+def _read_sky(stage: Usd.Stage) -> tuple[float, float, float] | None:
+    """The radiance of ``/Actor/Render/Lights/Sky`` (a UsdLux.DomeLight without a texture: color x intensity)."""
+    prim = stage.GetPrimAtPath(SKY)
+    if not prim:
+        return None
+    if not prim.IsA(UsdLux.DomeLight):
+        raise FaceRigError(f"{SKY}: the sky must be a UsdLux.DomeLight, not a {prim.GetTypeName() or 'typeless prim'}")
+    light = UsdLux.DomeLight(prim)
+    if light.GetTextureFileAttr().Get():
+        raise FaceRigError(f"{SKY}: a textured dome is not drawn yet; the sky is a uniform colour")
+    colour = np.asarray(light.GetColorAttr().Get() or (1, 1, 1), np.float64)
+    return tuple(float(c) for c in colour * float(light.GetIntensityAttr().Get() or 0.0))
+
+
+def _author_camera_and_lights(out: Usd.Stage, camera: Camera, lights: list[PointLight],
+                              sky: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
     UsdGeom.Scope.Define(out, RENDER)
     usd_camera = UsdGeom.Camera.Define(out, f"{RENDER}/Camera")
     view = camera.view()
@@ -235,6 +255,11 @@ def _author_camera_and_lights(out: Usd.Stage, camera: Camera, lights: list[Point
         usd_light.AddTranslateOp().Set(Gf.Vec3d(*map(float, light.position)))
         shadow = UsdLux.ShadowAPI.Apply(usd_light.GetPrim())
         shadow.CreateShadowEnableAttr(bool(light.shadowed))
+    if max(sky) > 0:
+        dome = UsdLux.DomeLight.Define(out, SKY)
+        peak = float(max(sky))
+        dome.CreateIntensityAttr(peak)
+        dome.CreateColorAttr(Gf.Vec3f(*(np.asarray(sky, np.float64) / peak)))
 
 
 def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scene:
@@ -266,6 +291,8 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
     if (camera.width, camera.height) != (settings.width, settings.height):
         camera = Camera(camera.position, camera.target, camera.up, camera.fov_y, settings.width, settings.height)
     scene = _Scene(mesh, albedo, normal_map, camera, lights, source)
+    sky = settings.sky if settings.sky is not None else _read_sky(stage)
+    scene.sky = tuple(float(c) for c in (sky or (0.0, 0.0, 0.0)))
     if settings.frame is not None:
         _frame_maps(stage, scene, neutral, source, settings.frame)
     _frame_eyes(stage, scene, settings.frame)
@@ -367,12 +394,12 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
     folder = actor_dir / "renders" / name
     folder.mkdir(parents=True, exist_ok=True)
     result: dict = {"frame": settings.frame, "name": name, "source": scene.source, "albedo": scene.albedo_source,
-                    "eyes": len(scene.eyes), "eye_ao": scene.eye_ao_source,
+                    "eyes": len(scene.eyes), "eye_ao": scene.eye_ao_source, "sky": list(scene.sky),
                     "settings": asdict(settings),
                     "triangles": scene.mesh.triangle_count, "files": {}, "realtime_ms": {}}
     if settings.reference:
         key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
-                     settings.spp, settings.seed, settings.boundary, mitsuba.__version__,
+                     settings.spp, settings.seed, settings.boundary, mitsuba.__version__, repr(scene.sky),
                      *[eye.positions for eye in scene.eyes])
         cached = actor_dir / "renders" / "cache" / f"{key[:32]}.exr"
         if cached.exists():
@@ -384,6 +411,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
                                                f"{scene.camera.height}")
             image = render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp,
                                      seed=settings.seed, boundary=settings.boundary, eyes=scene.eyes,
+                                     ambient=scene.sky,
                                      progress=lambda what, done: progress.step("reference", f"{what} {done:.0%}"))
             progress.finish("reference", f"{image.variant}, {image.seconds:.1f} s")
             if image.variant == "scalar_rgb":
@@ -408,7 +436,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
             draw = dict(normal_map=scene.normal_map if scene.pca_normal is None else scene.pca_normal_mean,
                         use_shao=settings.use_shao, reflectance=reflectance, tessellation=settings.tessellation,
                         max_level=settings.tessellation_level, pca=scene.pca, pca_normal=scene.pca_normal,
-                        eyes=scene.eyes)
+                        eyes=scene.eyes, ambient=scene.sky)
             albedo = scene.albedo if scene.pca is None else scene.pca_mean
             render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)  # warm-up
             image = render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)
@@ -473,7 +501,7 @@ def skin_shading(stage: Usd.Stage) -> Approximation:
 def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: RenderSettings, result: dict) -> None:
     parameters = {"settings": json.loads(json.dumps(asdict(settings)))}
     with write_layer(actor_dir, "render", part=name, parameters=parameters) as out:
-        _author_camera_and_lights(out, scene.camera, scene.lights)
+        _author_camera_and_lights(out, scene.camera, scene.lights, scene.sky)
         # the skin material the engine would ship: the schema's fallbacks (the talk's) unless a stronger layer
         # authors its FaceRigSkinShadingAPI attributes
         UsdShade.Material.Define(out, SKIN_MATERIAL).GetPrim().ApplyAPI("FaceRigSkinShadingAPI")
