@@ -246,3 +246,26 @@ def test_eyes_bakes_compresses_and_drives_the_eye_ao_that_the_render_draws(gl, s
     layer.Save()
     assert main(["validate", str(actor)]) == 1
     assert "DriverMatrixMismatch" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_eyes_far_from_every_joint_are_refused_by_name(small_session, tmp_path, capsys):
+    from tests.test_maps_stage import _with_markers
+
+    session = tmp_path / "session"
+    shutil.copytree(small_session, session)
+    _with_markers(session)
+    points, triangles = _eyeball([0.0, 0.0, 400.0], 5.0)          # floating far in front of the face
+    _write_obj(session / "rig" / "eyes.obj", points, triangles)
+    manifest = session / "session.json"
+    data = json.loads(manifest.read_text())
+    data["rig"]["eyes"] = "rig/eyes.obj"
+    manifest.write_text(json.dumps(data))
+    actor = tmp_path / "actor"
+    assert main(["ingest", str(session), "-o", str(actor), "-q"]) == 0
+    assert main(["align", str(actor), "-q"]) == 0
+    capsys.readouterr()
+    assert main(["eyes", str(actor), "-q", "--size", "16", "--rays", "4"]) == 2
+    assert "/Actor/Rig/Eyes/Eye: no joint of /Actor/Rig/Skeleton lies within two radii of the eye" in \
+        capsys.readouterr().err
+    assert not (actor / "layers" / "eyes.usda").exists() and not (actor / "textures" / "eyes").exists()

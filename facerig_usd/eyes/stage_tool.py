@@ -143,6 +143,12 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
     shapes = [neutral] + sorted(n for n in aligned if n != neutral)
     rig = read_rig(stage)
     joints, rest, offsets = shape_joint_offsets(stage, shapes, neutral)
+    chosen = [driver_joints(rest, eye.centre, eye.radius, settings.joints_per_eye) for eye in eyes]
+    missing = [eye.name for eye, ids in zip(eyes, chosen) if not len(ids)]
+    if missing:
+        raise FaceRigError(f"{RIG_EYES}/{missing[0]}: no joint of {SKELETON} lies within two radii of the eye; "
+                           "its AO has nothing to be driven by (give the rig joint sites on the eyelids)")
+    drivers = np.concatenate(chosen)
     width, height = settings.size, settings.size // 2
 
     maps = np.zeros((len(shapes), height, width * len(eyes)), np.float32)
@@ -156,12 +162,6 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
     progress.finish("eye AO", f"{len(shapes)} shapes")
 
     mean, basis, weights, captured = eye_pca(maps.reshape(len(shapes), -1), 0, settings.components)
-    chosen = [driver_joints(rest, eye.centre, eye.radius, settings.joints_per_eye) for eye in eyes]
-    missing = [eye.name for eye, ids in zip(eyes, chosen) if not len(ids)]
-    if missing:
-        raise FaceRigError(f"{RIG_EYES}/{missing[0]}: no joint of {SKELETON} lies within two radii of the eye; "
-                           "its AO has nothing to be driven by (give the rig joint sites on the eyelids)")
-    drivers = np.concatenate(chosen)
     matrix, ridge = fit_driver(offsets[:, drivers, 1], weights)
     driven = drive(matrix, offsets[:, drivers, 1])
     rebuilt = mean + weights @ basis
