@@ -164,7 +164,8 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
     mean, basis, weights, captured = eye_pca(maps.reshape(len(shapes), -1), 0, settings.components)
     matrix, ridge = fit_driver(offsets[:, drivers, 1], weights)
     driven = drive(matrix, offsets[:, drivers, 1])
-    rebuilt = mean + weights @ basis
+    # the errors of what is stored: the mean and the components as the half-float EXRs hold them
+    rebuilt = mean.astype(np.float16) + weights @ basis.astype(np.float16).astype(np.float64)
     shape_errors = np.sqrt(((rebuilt - maps.reshape(len(shapes), -1)) ** 2).mean(1))
     driven_errors = np.sqrt(((mean + driven @ basis - maps.reshape(len(shapes), -1)) ** 2).mean(1))
     held_out = _held_out_errors(maps.reshape(len(shapes), -1), offsets[:, drivers, 1], settings.components)
