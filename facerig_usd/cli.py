@@ -79,9 +79,10 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         for frame, methods in (renders or {}).items():
             print(f"{frame}: image diffs against the reference, inside the skin mask (rows with _eyes: inside the "
                   "eyes, no gain)")
-            print(f"  {'approximation':<18} {'FLIP':>7} {'PSNR dB':>8} {'dE00 mean':>10} {'dE00 p95':>9}  sheet")
+            width = max([18] + [len(method) for method in methods])
+            print(f"  {'approximation':<{width}} {'FLIP':>7} {'PSNR dB':>8} {'dE00 mean':>10} {'dE00 p95':>9}  sheet")
             for method, diff in methods.items():
-                print(f"  {method:<18} {diff['flip']:7.4f} {diff['psnr']:8.2f} {diff['de2000_mean']:10.3f} "
+                print(f"  {method:<{width}} {diff['flip']:7.4f} {diff['psnr']:8.2f} {diff['de2000_mean']:10.3f} "
                       f"{diff['de2000_p95']:9.3f}  {diff.get('sheet', '')}")
         for line in over:
             print(f"facerig: error: {line}", file=sys.stderr)
