@@ -74,7 +74,7 @@ def main() -> None:
               f"skipped: {args.ict_dir} absent (the procedural head has no eyes)")
         return
     from facerig_usd.actor import read_aligned, read_rig
-    from facerig_usd.eyes.occlusion import drive
+    from facerig_usd.eyes.occlusion import drive, rebuild, split_eyes
     from facerig_usd.eyes.stage_tool import EyeSettings, make_eyes, read_eye_basis, read_eyes, shape_joint_offsets
     from facerig_usd.files import read_image
     from facerig_usd.render.compare import compare_images
@@ -114,7 +114,7 @@ def main() -> None:
         def baked(name: str) -> np.ndarray:
             return read_image(actor / "textures" / "eyes" / "shapes" / f"{name}.exr", name)[..., 0].astype(float)
 
-        half = {"driven": mean + np.tensordot(drive(matrix, 0.5 * heights[c]), components, axes=1),
+        half = {"driven": rebuild(mean, components, drive(matrix, 0.5 * heights[c])),
                 "shape_weights": 0.5 * (baked(shapes[0]) + baked(closing)),
                 "unchanged": baked(shapes[0])}
         half_rms = {key: float(np.sqrt(((np.clip(v, 0, 1) - truth) ** 2).mean())) for key, v in half.items()}
@@ -124,10 +124,8 @@ def main() -> None:
         images, rows = {}, []
         for shape in (shapes[0], closing):
             s = shapes.index(shape)
-            ao = np.clip(mean + np.tensordot(drive(matrix, heights[s]), components, axes=1), 0, 1)
-            width = ao.shape[1] // len(eyes)
-            drawn = [render_eye(e.points, e.triangles, e.centre, e.radius, ao[:, i * width:(i + 1) * width])
-                     for i, e in enumerate(eyes)]
+            ao = split_eyes(rebuild(mean, components, drive(matrix, heights[s])), len(eyes))
+            drawn = [render_eye(e.points, e.triangles, e.centre, e.radius, ao[i]) for i, e in enumerate(eyes)]
             mesh = render_mesh(aligned[shape], rig.triangles, rig.corner_uv)
             albedo = np.full((8, 8, 3), 0.7, np.float32)
             references = [render_reference(mesh, albedo, camera, lights, spp=spp, seed=seed, eyes=drawn)

@@ -19,7 +19,7 @@ import numpy as np
 from facerig_usd.geometry.sphere import latlong_directions
 from facerig_usd.maps.occlusion import Occluder, ambient_occlusion
 
-__all__ = ["eye_occlusion", "eye_pca", "driver_joints", "fit_driver", "drive"]
+__all__ = ["eye_occlusion", "eye_pca", "driver_joints", "fit_driver", "drive", "rebuild", "split_eyes"]
 
 
 def eye_occlusion(occluder: Occluder, centre: np.ndarray, radius: float, width: int, height: int, *,
@@ -84,3 +84,14 @@ def fit_driver(y_offsets: np.ndarray, weights: np.ndarray, ridge: float | None =
 def drive(matrix: np.ndarray, y_offsets: np.ndarray) -> np.ndarray:
     """(..., K) the PCA weights of (..., J) joint Y offsets through a :func:`fit_driver` map."""
     return np.asarray(y_offsets, np.float64) @ np.asarray(matrix, np.float64).T
+
+
+def rebuild(mean: np.ndarray, components: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The (H, W) AO map of PCA ``weights`` (K,): the (H, W) mean plus the weighted (K, H, W) components, in
+    [0, 1]."""
+    return np.clip(mean + np.tensordot(np.asarray(weights, np.float64), components, axes=1), 0.0, 1.0)
+
+
+def split_eyes(maps: np.ndarray, count: int) -> list[np.ndarray]:
+    """An (H, count W) map of the eyes side by side (as ``facerig eyes`` lays them out) as one (H, W) per eye."""
+    return np.split(np.asarray(maps), count, axis=1)

@@ -26,7 +26,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_aligned,
                                read_rig, scan_prims)
 from facerig_usd.errors import FaceRigError
-from facerig_usd.eyes.occlusion import drive
+from facerig_usd.eyes.occlusion import drive, rebuild, split_eyes
 from facerig_usd.eyes.stage_tool import EYE_AO, read_eye_basis, read_eyes
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
@@ -321,11 +321,8 @@ def _frame_eyes(stage: Usd.Stage, scene: _Scene, frame: float | None) -> None:
                                    f"{len(drivers)}")
             weights = drive(matrix.reshape(len(components), -1), _joint_heights(stage, scene.source, drivers, frame))
             scene.eye_ao_source = f"{EYE_AO} driven by {len(drivers)} joints at frame {frame:g}"
-        maps = np.clip(mean + np.tensordot(weights, components, axes=1), 0.0, 1.0) if len(components) else \
-            np.clip(mean, 0.0, 1.0)
-    width = None if maps is None else maps.shape[1] // len(eyes)
-    scene.eyes = [render_eye(eye.points, eye.triangles, eye.centre, eye.radius,
-                             None if maps is None else maps[:, e * width:(e + 1) * width])
+        maps = split_eyes(rebuild(mean, components, weights), len(eyes))
+    scene.eyes = [render_eye(eye.points, eye.triangles, eye.centre, eye.radius, None if maps is None else maps[e])
                   for e, eye in enumerate(eyes)]
 
 
