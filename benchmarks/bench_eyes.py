@@ -74,8 +74,9 @@ def main() -> None:
               f"skipped: {args.ict_dir} absent (the procedural head has no eyes)")
         return
     from facerig_usd.actor import read_aligned, read_rig
-    from facerig_usd.eyes.occlusion import drive, rebuild, split_eyes
-    from facerig_usd.eyes.stage_tool import EyeSettings, make_eyes, read_eye_basis, read_eyes, shape_joint_offsets
+    from facerig_usd.driven import drive, read_driven_basis, rebuild, shape_joint_offsets
+    from facerig_usd.eyes.occlusion import split_eyes
+    from facerig_usd.eyes.stage_tool import EyeSettings, make_eyes, read_eyes
     from facerig_usd.files import read_image
     from facerig_usd.render.compare import compare_images
     from facerig_usd.render.realtime import approximation, render_realtime
@@ -94,7 +95,7 @@ def main() -> None:
         stage = open_actor(actor, load_payloads=False)
         eyes, aligned, rig = read_eyes(stage), read_aligned(stage), read_rig(stage)
         basis = stage.GetPrimAtPath("/Actor/Eyes/AO")
-        mean, components = read_eye_basis(basis)
+        mean, components = read_driven_basis(basis)
         drivers = [str(j) for j in basis.GetAttribute("driverJoints").Get()]
         matrix = np.asarray(basis.GetAttribute("driverMatrix").Get(), np.float64).reshape(len(components), -1)
         shapes = made["shapes"]

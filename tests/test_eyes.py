@@ -11,7 +11,8 @@ import pytest
 import trimesh
 
 from facerig_usd.cli import main
-from facerig_usd.eyes.occlusion import drive, driver_joints, eye_occlusion, eye_pca, fit_driver
+from facerig_usd.driven import drive, fit_driver, pca_about_neutral
+from facerig_usd.eyes.occlusion import driver_joints, eye_occlusion
 from facerig_usd.files import read_image
 from facerig_usd.geometry.sphere import eye_groups, fit_sphere, latlong_directions, latlong_uv
 from facerig_usd.maps.occlusion import Occluder
@@ -89,7 +90,7 @@ def test_the_driver_recovers_a_linear_map_and_the_pca_rebuilds_the_maps():
     heights[0] = 0.0                                   # the neutral
     truth = rng.normal(size=(3, 4))
     maps = 0.5 + heights @ truth.T @ rng.normal(size=(3, 40)) * 0.01
-    mean, basis, weights, captured = eye_pca(maps, 0, 8)
+    mean, basis, weights, captured = pca_about_neutral(maps, 0, 8)
     assert len(basis) == 3 and captured == pytest.approx(1.0)
     np.testing.assert_allclose(mean + weights @ basis, maps, atol=1e-10)
     matrix, ridge = fit_driver(heights, weights)

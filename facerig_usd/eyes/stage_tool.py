@@ -17,18 +17,17 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
+from pxr import Usd, UsdGeom
 
-from facerig_usd.actor import RIG_EYES, RIG_MESH, SKELETON, neutral_scan_name, read_aligned, read_rig, scan_prims
+from facerig_usd.actor import RIG_EYES, SKELETON, neutral_scan_name, read_aligned, read_rig, scan_prims
 from facerig_usd.errors import FaceRigError
-from facerig_usd.eyes.occlusion import driver_joints, drive, eye_occlusion, eye_pca, fit_driver
-from facerig_usd.files import read_image, write_image
+from facerig_usd.driven import DrivenBasis, author_driven_basis, shape_joint_offsets, write_basis_files
+from facerig_usd.eyes.occlusion import driver_joints, eye_occlusion
 from facerig_usd.maps.occlusion import Occluder
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import actor_lock, is_current, open_actor, replace_folder, write_layer
 
-__all__ = ["EyeSettings", "EYES", "EYE_AO", "EyeSphere", "read_eyes", "read_eye_basis", "shape_joint_offsets",
-           "make_eyes", "eyes_folder"]
+__all__ = ["EyeSettings", "EYES", "EYE_AO", "EyeSphere", "read_eyes", "make_eyes", "eyes_folder"]
 
 EYES = "/Actor/Eyes"
 EYE_AO = f"{EYES}/AO"
@@ -82,45 +81,6 @@ def read_eyes(stage: Usd.Stage) -> list[EyeSphere]:
     return out
 
 
-def shape_joint_offsets(stage: Usd.Stage, shapes: list[str], neutral: str) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """The skeleton's joints, their rest positions (J, 3) and every shape's joint offsets (S, J, 3)."""
-    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
-    if not skeleton:
-        raise FaceRigError(f"{SKELETON}: no skeleton (run `facerig align`: it writes the joint rig)")
-    joints = [str(j) for j in skeleton.GetJointsAttr().Get()]
-    rest = np.array([np.asarray(m.ExtractTranslation()) for m in skeleton.GetRestTransformsAttr().Get()])
-    offsets = np.zeros((len(shapes), len(joints), 3))
-    for s, name in enumerate(shapes):
-        if name == neutral:
-            continue
-        prim = stage.GetPrimAtPath(f"{RIG_MESH}/{name}")
-        values = prim.GetAttribute("faceRig:shape:jointOffsets").Get() if prim else None
-        if values is None or len(values) != len(joints):
-            raise FaceRigError(f"{RIG_MESH}/{name}: blendshape '{name}' has no joint offsets for the skeleton's "
-                               f"{len(joints)} joints (rerun `facerig align`)")
-        offsets[s] = np.asarray(values, np.float64)
-    return joints, rest, offsets
-
-
-def read_eye_basis(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) mean and (K, H, W) components of the eyes' FaceRigPCABasis (EXR, four components an image), as
-    :func:`make_eyes` writes them."""
-    import OpenImageIO as oiio
-
-    count = int(prim.GetAttribute("componentCount").Get() or 0)
-    mean_asset = prim.GetAttribute("meanTexture").Get()
-    mean = read_image(mean_asset.resolvedPath or mean_asset.path, f"{prim.GetPath()} meanTexture")[..., 0]
-    components = np.zeros((count,) + mean.shape)
-    for i, asset in enumerate(prim.GetAttribute("basisTextures").Get() or []):
-        pixels = oiio.ImageBuf(asset.resolvedPath or asset.path).get_pixels(oiio.FLOAT)
-        if pixels is None or pixels.ndim != 3 or pixels.shape[:2] != mean.shape:
-            raise FaceRigError(f"{prim.GetPath()}: basis texture @{asset.path}@ is missing or not "
-                               f"{mean.shape[1]}x{mean.shape[0]}")
-        for c in range(min(4, count - 4 * i, pixels.shape[2])):
-            components[4 * i + c] = pixels[..., c]
-    return mean.astype(np.float64), components
-
-
 def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, force: bool = False,
               progress: Progress | None = None) -> dict:
     """Bake, compress and rig the actor's eye AO; returns what was made (``skipped`` when it is current)."""
@@ -161,76 +121,15 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
         progress.step("eye AO", name)
     progress.finish("eye AO", f"{len(shapes)} shapes")
 
-    mean, basis, weights, captured = eye_pca(maps.reshape(len(shapes), -1), 0, settings.components)
-    matrix, ridge = fit_driver(offsets[:, drivers, 1], weights)
-    driven = drive(matrix, offsets[:, drivers, 1])
-    # the errors of what is stored: the mean and the components as the half-float EXRs hold them
-    rebuilt = mean.astype(np.float16) + weights @ basis.astype(np.float16).astype(np.float64)
-    shape_errors = np.sqrt(((rebuilt - maps.reshape(len(shapes), -1)) ** 2).mean(1))
-    driven_errors = np.sqrt(((mean + driven @ basis - maps.reshape(len(shapes), -1)) ** 2).mean(1))
-    held_out = _held_out_errors(maps.reshape(len(shapes), -1), offsets[:, drivers, 1], settings.components)
-
-    def write_files(fresh: Path) -> None:
-        (fresh / "shapes").mkdir()
-        for s, name in enumerate(shapes):
-            write_image(fresh / "shapes" / f"{name}.exr", maps[s][..., None], half=True, channel_names=["Y"])
-        write_image(fresh / "mean.exr", mean.reshape(height, -1, 1).astype(np.float32), half=True,
-                    channel_names=["Y"])
-        for i in range(0, len(basis), 4):
-            block = np.zeros((height, width * len(eyes), 4), np.float32)
-            for c, component in enumerate(basis[i:i + 4]):
-                block[..., c] = component.reshape(height, -1)
-            write_image(fresh / f"pca_{i // 4}.exr", block, half=True)
+    basis = DrivenBasis(shapes, maps, offsets[:, drivers, 1], settings.components, [joints[j] for j in drivers])
 
     def write_stage_layer() -> Path:
         with write_layer(actor_dir, "eyes", parameters=parameters) as out:
-            UsdGeom.Scope.Define(out, EYES)
-            prim = out.DefinePrim(EYE_AO, "FaceRigPCABasis")
-            count = len(basis)
-            prim.GetAttribute("channel").Set("eyes")
-            prim.GetAttribute("meanTexture").Set(Sdf.AssetPath("../textures/eyes/mean.exr"))
-            prim.GetAttribute("basisTextures").Set(Sdf.AssetPathArray(
-                [f"../textures/eyes/pca_{i}.exr" for i in range((count + 3) // 4)]))
-            prim.GetAttribute("componentsPerTexture").Set(4)
-            prim.GetAttribute("componentCount").Set(count)
-            prim.GetAttribute("sampleChannels").Set(1)
-            prim.GetAttribute("regionCount").Set(1)
-            prim.GetAttribute("regionNames").Set(["latlong"])     # one region: the whole lat-long map
-            prim.GetAttribute("regionComponentCounts").Set(Vt.IntArray([count]))
-            prim.GetAttribute("quantizeScale").Set(Vt.FloatArray([1.0] * count))
-            prim.GetAttribute("quantizeBias").Set(Vt.FloatArray([0.0] * count))
-            prim.GetAttribute("encoding").Set("rgba16f")
-            prim.GetAttribute("resolution").Set(Gf.Vec2i(width * len(eyes), height))
-            prim.GetAttribute("capturedEnergy").Set(float(captured))
-            prim.GetAttribute("shapeNames").Set(shapes)
-            prim.GetAttribute("shapeWeights").Set(Vt.FloatArray.FromNumpy(weights.reshape(-1).astype(np.float32)))
-            prim.GetAttribute("shapeErrors").Set(Vt.FloatArray.FromNumpy(shape_errors.astype(np.float32)))
-            prim.GetAttribute("driverJoints").Set([joints[j] for j in drivers])
-            prim.GetAttribute("driverMatrix").Set(Vt.FloatArray.FromNumpy(matrix.reshape(-1).astype(np.float32)))
+            author_driven_basis(out, EYE_AO, "eyes", "latlong", "../textures/eyes", basis)
         return actor_dir / "layers" / "eyes.usda"
 
     with actor_lock(actor_dir):
-        layer = replace_folder(eyes_folder(actor_dir), write_files, write_stage_layer)
+        layer = replace_folder(eyes_folder(actor_dir), lambda fresh: write_basis_files(fresh, basis),
+                               write_stage_layer)
     return {"actor": str(actor_dir), "skipped": False, "layer": str(layer.relative_to(actor_dir)),
-            "eyes": [e.name for e in eyes], "shapes": shapes, "components": int(len(basis)),
-            "captured_energy": captured, "driver_joints": [joints[j] for j in drivers], "driver_ridge": ridge,
-            "ao_mean": {name: float(maps[s].mean()) for s, name in enumerate(shapes)},
-            "pca_rms": float(np.sqrt((shape_errors ** 2).mean())),
-            "driven_rms": float(np.sqrt((driven_errors ** 2).mean())),
-            "driven_rms_per_shape": dict(zip(shapes, map(float, driven_errors))),
-            "held_out_rms_per_shape": dict(zip(shapes[1:], map(float, held_out))),
-            "held_out_rms": float(np.sqrt((held_out ** 2).mean())) if len(held_out) else float("nan"),
-            "unchanged_rms": float(np.sqrt(((maps[1:] - maps[0]) ** 2).mean())) if len(shapes) > 1 else 0.0}
-
-
-def _held_out_errors(maps: np.ndarray, y_offsets: np.ndarray, components: int) -> np.ndarray:
-    """(S - 1,) every shape but the neutral left out in turn: the RMS error of its AO as the PCA and driver
-    fitted to the other shapes predict it from its joints alone (what a frame between the scans gets)."""
-    errors = []
-    for s in range(1, len(maps)):
-        keep = np.flatnonzero(np.arange(len(maps)) != s)
-        mean, basis, weights, _ = eye_pca(maps[keep], 0, components)
-        matrix, _ = fit_driver(y_offsets[keep], weights)
-        predicted = mean + drive(matrix, y_offsets[s]) @ basis
-        errors.append(float(np.sqrt(((predicted - maps[s]) ** 2).mean())))
-    return np.asarray(errors)
+            "eyes": [e.name for e in eyes], **basis.summary()}

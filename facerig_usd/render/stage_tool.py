@@ -26,8 +26,9 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_aligned,
                                read_rig, scan_prims)
 from facerig_usd.errors import FaceRigError
-from facerig_usd.eyes.occlusion import drive, rebuild, split_eyes
-from facerig_usd.eyes.stage_tool import EYE_AO, read_eye_basis, read_eyes
+from facerig_usd.driven import drive, driver_of, read_driven_basis, rebuild
+from facerig_usd.eyes.occlusion import split_eyes
+from facerig_usd.eyes.stage_tool import EYE_AO, read_eyes
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approximation, PCAMap, approximation,
@@ -310,23 +311,25 @@ def _frame_eyes(stage: Usd.Stage, scene: _Scene, frame: float | None) -> None:
     if not basis_prim:
         scene.eye_ao_source = "none (run facerig eyes)"
     else:
-        mean, components = read_eye_basis(basis_prim)
-        weights = np.zeros(len(components))
-        scene.eye_ao_source = f"{EYE_AO} mean (the neutral)"
-        if frame is not None:
-            drivers = [str(j) for j in basis_prim.GetAttribute("driverJoints").Get() or []]
-            matrix = np.asarray(basis_prim.GetAttribute("driverMatrix").Get() or [], np.float64)
-            if len(matrix) != len(components) * len(drivers):
-                raise FaceRigError(f"{EYE_AO}: driverMatrix has {len(matrix)} values, not {len(components)} x "
-                                   f"{len(drivers)}")
-            weights = drive(matrix.reshape(len(components), -1), _joint_heights(stage, scene.source, drivers, frame))
-            scene.eye_ao_source = f"{EYE_AO} driven by {len(drivers)} joints at frame {frame:g}"
-        maps = split_eyes(rebuild(mean, components, weights), len(eyes))
+        maps, scene.eye_ao_source = _driven_map(stage, basis_prim, scene.source, frame, "eyes'")
+        maps = split_eyes(maps, len(eyes))
     scene.eyes = [render_eye(eye.points, eye.triangles, eye.centre, eye.radius, None if maps is None else maps[e])
                   for e, eye in enumerate(eyes)]
 
 
-def _joint_heights(stage: Usd.Stage, animation: str, joints: list[str], frame: float) -> np.ndarray:
+def _driven_map(stage: Usd.Stage, basis_prim: Usd.Prim, animation: str, frame: float | None, what: str
+                ) -> tuple[np.ndarray, str]:
+    """A joint-driven basis's map at the frame (its mean, the neutral's, without one) and where it came from."""
+    mean, components = read_driven_basis(basis_prim)
+    if frame is None:
+        return rebuild(mean, components, np.zeros(len(components))), f"{basis_prim.GetPath()} mean (the neutral)"
+    drivers, matrix = driver_of(basis_prim, len(components))
+    weights = drive(matrix, _joint_heights(stage, animation, drivers, frame, what))
+    return (rebuild(mean, components, weights),
+            f"{basis_prim.GetPath()} driven by {len(drivers)} joints at frame {frame:g}")
+
+
+def _joint_heights(stage: Usd.Stage, animation: str, joints: list[str], frame: float, what: str) -> np.ndarray:
     """(J,) the Y of ``joints`` at ``frame`` in the animation, less their rest Y (the skeleton's rest pose)."""
     skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
     names = [str(j) for j in skeleton.GetJointsAttr().Get()]
@@ -336,7 +339,7 @@ def _joint_heights(stage: Usd.Stage, animation: str, joints: list[str], frame: f
     translations = np.asarray(anim.GetTranslationsAttr().Get(frame), np.float64)
     missing = [j for j in joints if j not in animated or j not in rest]
     if missing:
-        raise FaceRigError(f"{animation}: joint '{missing[0]}', which drives the eyes' AO, is not animated")
+        raise FaceRigError(f"{animation}: joint '{missing[0]}', which drives the {what} AO, is not animated")
     return np.array([translations[animated.index(j), 1] - rest[j][1] for j in joints])
 
 
