@@ -47,6 +47,16 @@ def make_actor(root: Path, ict_dir: Path, scans: int, faces: int) -> Path:
     return actor
 
 
+def save_picture(rows: list[np.ndarray], path: Path) -> None:
+    """Linear image rows stacked, exposed to their 99.5th percentile and gamma-encoded as a JPEG."""
+    from PIL import Image
+
+    picture = np.concatenate(rows, axis=0)
+    exposure = 0.9 / max(float(np.percentile(picture, 99.5)), 1e-12)
+    encoded = np.clip(picture * exposure, 0, 1) ** (1 / 2.2)
+    Image.fromarray((encoded * 255 + 0.5).astype(np.uint8)).save(path, quality=90)
+
+
 def eye_camera(eyes, size: tuple[int, int]):
     """A camera in front of the eyes, the pair filling the frame's width."""
     from facerig_usd.render.scene import Camera
@@ -164,12 +174,7 @@ def main() -> None:
             images[shape] = row
             rows.append(np.concatenate([references[0].diffuse, with_ao.image, without.image], axis=1))
     if args.sheet:
-        from PIL import Image
-
-        picture = np.concatenate(rows, axis=0)
-        exposure = 0.9 / max(float(np.percentile(picture, 99.5)), 1e-12)
-        encoded = np.clip(picture * exposure, 0, 1) ** (1 / 2.2)
-        Image.fromarray((encoded * 255 + 0.5).astype(np.uint8)).save(args.sheet, quality=90)
+        save_picture(rows, args.sheet)
     result = {"scans": scans, "scan_faces": faces, "spp": spp, "eyes": made["eyes"], "shapes": len(shapes),
               "components": made["components"], "captured_energy": made["captured_energy"],
               "driver_joints": len(made["driver_joints"]), "bake_seconds": bake_seconds,

@@ -113,17 +113,11 @@ def tessellation(mesh, albedo, normal_map, camera, lights) -> dict:
     return out
 
 
-def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
-    """SH-AO on the ICT-FaceKit head (nostrils, ears): the unshadowed lights with and without it against the
-    all-shadowed reference, where SH-AO changes the image by more than 5% and 30%; then the same against a
-    reference of an opaque Lambertian skin (``boundary="lambert"``), and both under a uniform sky alone."""
-    if not (ict_dir / "generic_neutral_mesh.obj.gz").exists():
-        return None
+def ict_scene(ict_dir: Path, size: int):
+    """The ICT-FaceKit head with its SH visibility (128 rays, out to 100 mm), framed by ``facerig render``'s camera
+    and lit by its four lamps."""
     from facerig_usd.geometry.mesh import vertex_normals
     from facerig_usd.maps.occlusion import Occluder, sh_occlusion
-    from facerig_usd.render.compare import compare_images, skin_mask
-    from facerig_usd.render.realtime import approximation, render_realtime
-    from facerig_usd.render.reference import render_reference, slab_reflectance
     from facerig_usd.render.scene import four_lights, frame_camera, render_mesh
     from facerig_usd.samples.heads import ict_head
 
@@ -131,10 +125,23 @@ def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     points, triangles = head.vertices, head.triangles
     shao = sh_occlusion(Occluder(points, triangles), points, vertex_normals(points, triangles), rays=128,
                         max_distance=100.0)
-    mesh = render_mesh(points, triangles, head.tri_uv, shao=shao)
-    albedo = np.tile(np.array([0.75, 0.55, 0.45], np.float32), (16, 16, 1))
     face = points[head.marker_vertices]
-    camera, lights = frame_camera(face, size=(size, size), margin=1.05), four_lights(face)
+    return (render_mesh(points, triangles, head.tri_uv, shao=shao), frame_camera(face, size=(size, size), margin=1.05),
+            four_lights(face))
+
+
+def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
+    """SH-AO on the ICT-FaceKit head (nostrils, ears): the unshadowed lights with and without it against the
+    all-shadowed reference, where SH-AO changes the image by more than 5% and 30%; then the same against a
+    reference of an opaque Lambertian skin (``boundary="lambert"``), and both under a uniform sky alone."""
+    if not (ict_dir / "generic_neutral_mesh.obj.gz").exists():
+        return None
+    from facerig_usd.render.compare import compare_images, skin_mask
+    from facerig_usd.render.realtime import approximation, render_realtime
+    from facerig_usd.render.reference import render_reference, slab_reflectance
+
+    mesh, camera, lights = ict_scene(ict_dir, size)
+    albedo = np.tile(np.array([0.75, 0.55, 0.45], np.float32), (16, 16, 1))
 
     def against(boundary: str, reflectance, lamps=lights, sky=(0.0, 0.0, 0.0)) -> dict:
         images = {name: render_realtime(mesh, albedo, camera, lamps, approximation("lambert"), use_shao=use,
@@ -167,6 +174,45 @@ def shao_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     return out
 
 
+def specular_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
+    """The talk's "powdered doughnut" ("unshadowed lights causing highlights", "made worse by proper physically
+    based shading") on the ICT-FaceKit head: the skin's specular reflection alone (the realtime GGX term, the
+    reference's rough boundary over a black medium: the same BRDF, so no gain), the unshadowed lights with and
+    without SH-AO against the all-shadowed reference, where SH-AO changes the specular by more than 5% and 30%;
+    seeds 0 and 1 of the reference for its noise."""
+    if not (ict_dir / "generic_neutral_mesh.obj.gz").exists():
+        return None
+    from facerig_usd.render.compare import compare_images, skin_mask
+    from facerig_usd.render.realtime import approximation, render_realtime
+    from facerig_usd.render.reference import render_specular
+
+    mesh, camera, lights = ict_scene(ict_dir, size)
+    white = np.ones((4, 4, 3), np.float32)
+    images = {name: render_realtime(mesh, white, camera, lights, approximation("lambert"), use_shao=use,
+                                    specular="only")
+              for name, use in (("shao", True), ("no_shao", False))}
+    start = time.perf_counter()
+    references = [render_specular(mesh, camera, lights, spp=spp, seed=seed) for seed in (0, 1)]
+    reference = references[0].full
+    mask = skin_mask(references[0].alpha, images["shao"].alpha)
+    change = np.abs(images["shao"].image - images["no_shao"].image).sum(-1) / np.maximum(
+        images["no_shao"].image.sum(-1), 1e-9)
+    out = {"pixels": int(mask.sum()), "reference_seconds": (time.perf_counter() - start) / 2}
+    for name, image in (("shao", images["shao"].image), ("no_shao", images["no_shao"].image),
+                        ("noise", references[1].full)):
+        diff = compare_images(reference, image, mask, match_gain=False)
+        out[name] = {"flip": diff.flip, "mean_abs_rel": float(np.abs(image[mask] - reference[mask]).mean()
+                                                              / reference[mask].mean())}
+        for threshold in (0.05, 0.3):
+            where = mask & (change > threshold)
+            error = image[where] - reference[where]
+            out[name][f"changed_{int(threshold * 100)}"] = {
+                "pixels": int(where.sum()),
+                "mean_abs_rel": float(np.abs(error).mean() / reference[where].mean()),
+                "bias_rel": float(error.mean() / reference[where].mean())}
+    return out
+
+
 def print_table(title: str, result: dict) -> None:
     print(f"{title}: {result['size']} x {result['size']}, {result['spp']} spp, {result['triangles']} triangles "
           f"(reference {result['reference_triangles']}); reference {result['reference_seconds']:.1f} s "
@@ -191,6 +237,8 @@ def main() -> int:
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--scalar", action="store_true",
                         help="also time the head's reference with mitsuba's scalar_rgb variant")
+    parser.add_argument("--ict-only", action="store_true",
+                        help="only the parts on the ICT-FaceKit head (SH-AO on the diffuse and on the specular)")
     parser.add_argument("--ict-dir", type=Path, default=Path(os.environ.get(
         "FACERIG_ICT_DIR", Path(__file__).resolve().parents[2] / "shared" / "data" / "ict-facekit")),
         help="the ICT-FaceKit folder for the SH-AO part (skipped where it is absent)")
@@ -205,6 +253,14 @@ def main() -> int:
     from facerig_usd.render.stage_tool import RenderSettings, _scene
     from facerig_usd.stage import open_actor
 
+    if args.ict_only:
+        result = {"shao_ict": shao_on_ict(args.ict_dir, min(size, 256), max(spp, 64)),
+                  "specular_ict": specular_on_ict(args.ict_dir, min(size, 256), max(spp, 64))}
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            print_ict(result, args.ict_dir)
+        return 0
     patch = skin_patch(size=min(size, 256))
     result = measure(patch.reference_mesh, patch.realtime_mesh, patch.albedo, patch.normal_map, patch.camera,
                      patch.lights, max(spp, 64), args.sheets, "patch_")
@@ -223,6 +279,7 @@ def main() -> int:
             result["head"]["reference_seconds_by_variant"] = {result["head"]["variant"]: result["head"][
                 "reference_seconds"], scalar.variant: scalar.seconds}
     result["shao_ict"] = shao_on_ict(args.ict_dir, min(size, 256), max(spp, 64))
+    result["specular_ict"] = specular_on_ict(args.ict_dir, min(size, 256), max(spp, 64))
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
@@ -236,9 +293,14 @@ def main() -> int:
     for mode, row in result["tessellation"].items():
         print(f"  {mode:<11} {row['triangles']:>9} triangles {row['ms']:7.1f} ms  silhouette "
               f"{row['silhouette_pixels_off']} px")
+    print_ict(result, args.ict_dir)
+    return 0
+
+
+def print_ict(result: dict, ict_dir: Path) -> None:
     shao = result["shao_ict"]
     if shao is None:
-        print(f"SH-AO on the ICT head: skipped ({args.ict_dir} absent)")
+        print(f"SH-AO on the ICT head: skipped ({ict_dir} absent)")
     else:
         for title, part in (("skin1", shao), ("an opaque Lambertian skin", shao["lambert_reference"]),
                             ("skin1 under a sky alone", shao["sky"]),
@@ -250,7 +312,16 @@ def main() -> int:
                       f"({row['changed_5']['pixels']} px): error {row['changed_5']['mean_abs_rel']:.3f}, bias "
                       f"{row['changed_5']['bias_rel']:+.3f}; >30% ({row['changed_30']['pixels']} px): error "
                       f"{row['changed_30']['mean_abs_rel']:.3f}, bias {row['changed_30']['bias_rel']:+.3f}")
-    return 0
+    specular = result.get("specular_ict")
+    if specular is not None:
+        print(f"the specular alone on the ICT head (GGX, no gain) against the all-shadowed reference "
+              f"({specular['pixels']} px, reference {specular['reference_seconds']:.1f} s):")
+        for name in ("shao", "no_shao", "noise"):
+            row = specular[name]
+            print(f"  {name:<8} FLIP {row['flip']:.4f}, error {row['mean_abs_rel']:.3f}; where SH-AO changes it by "
+                  f">5% ({row['changed_5']['pixels']} px): error {row['changed_5']['mean_abs_rel']:.3f}, bias "
+                  f"{row['changed_5']['bias_rel']:+.3f}; >30% ({row['changed_30']['pixels']} px): error "
+                  f"{row['changed_30']['mean_abs_rel']:.3f}, bias {row['changed_30']['bias_rel']:+.3f}")
 
 
 if __name__ == "__main__":

@@ -15,8 +15,8 @@ from facerig_usd.files import image_spec, read_image
 from facerig_usd.geometry.mesh import fan_corners
 from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
-__all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "SKELETON", "CAPTURE", "ALIGNED",
-           "MOCAP", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
+__all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
+           "MOCAP", "REGIONAL_SEPARATOR", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
            "read_aligned", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
 RIG = "/Actor/Rig"
@@ -24,10 +24,13 @@ RIG_MESH = "/Actor/Rig/Head"
 RIG_MARKERS = "/Actor/Rig/Markers"
 RIG_JOINT_SITES = "/Actor/Rig/JointSites"
 RIG_EYES = "/Actor/Rig/Eyes"
+RIG_TEETH = "/Actor/Rig/Teeth"
 SKELETON = "/Actor/Rig/Skeleton"
 CAPTURE = "/Actor/Capture"
 ALIGNED = "/Actor/Aligned"
 MOCAP = "/Actor/Mocap"
+REGIONAL_SEPARATOR = "__"
+"""Between a shape's name and a region's in the name of a regional blendshape (``smile__mouthLeft``)."""
 
 
 @dataclass

@@ -258,6 +258,30 @@ def _cmd_eyes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_teeth(args: argparse.Namespace) -> int:
+    from facerig_usd.teeth.stage_tool import TeethSettings, make_teeth
+
+    settings = TeethSettings(rays=args.rays, cone_degrees=args.cone_degrees, front=tuple(args.front),
+                             components=args.components, joints=args.joints, reach=args.reach)
+    with _outside(args), _progress(args) as progress:
+        result = make_teeth(args.actor, settings, force=args.force, progress=progress)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    elif result["skipped"]:
+        print(f"{result['layer']}: current, not made again (--force to redo)")
+    else:
+        if result["jaw_at_rest"]:
+            print(f"warning: no lower_teeth for {', '.join(result['jaw_at_rest'])} in the session: the lower teeth "
+                  "stay at rest there", file=sys.stderr)
+        print(f"{' and '.join(result['rows'])} teeth: frontal AO of {len(result['shapes'])} shapes at "
+              f"{result['vertices']} vertices, {result['components']} components ({result['captured_energy']:.1%} "
+              f"of the energy); driven by {len(result['driver_joints'])} mouth joints' Y (RMS error "
+              f"{result['driven_rms']:.4f}; each shape left out and predicted from its joints "
+              f"{result['held_out_rms']:.4f}, against {result['unchanged_rms']:.4f} for the neutral's AO); "
+              f"{result['layer']}")
+    return 0
+
+
 def _cmd_solve(args: argparse.Namespace) -> int:
     from facerig_usd.solve.stage_tool import SolveSettings, solve_actor
 
@@ -525,6 +549,32 @@ def build_parser() -> argparse.ArgumentParser:
     eyes.add_argument("--force", action="store_true", help="make it again even when current")
     eyes.add_argument("--json", action="store_true", help="print what was made as JSON")
     eyes.set_defaults(run=_cmd_eyes)
+
+    teeth = sub.add_parser(
+        "teeth", parents=[outside, quiet],
+        help="bake the teeth's AO from a light in front per shape, PCA it, drive it by the mouth joints",
+        description="The talk's Teeth slides (\"AO based on light source in front\", \"Drive with Y of mouth "
+                    "joints\"): for every aligned shape, with the lower teeth where that scan's jaw puts them "
+                    "(the session's lower_teeth), how much of a disc light in front of the face reaches each "
+                    "vertex of the teeth past the lips; a PCA of those per-vertex maps about the neutral's; and "
+                    "the ridge-regression linear map from the Y offsets of the joints nearest the incisors to the "
+                    "PCA weights. Writes layers/teeth.usda (/Actor/Teeth/AO, stored per vertex); skipped when "
+                    "current. Needs `facerig align` and the session's rig.teeth.")
+    teeth.add_argument("actor", type=Path, help="actor folder")
+    teeth.add_argument("--rays", type=_finite(int, 1), default=64, help="rays per vertex (default 64)")
+    teeth.add_argument("--cone-degrees", type=_finite(float, 0.0, above=True), default=30.0,
+                       help="half angle of the light in front, degrees (default 30)")
+    teeth.add_argument("--front", type=_finite(float), nargs=3, default=(0.0, 0.0, 1.0), metavar=("X", "Y", "Z"),
+                       help="the direction the face looks in the rig's frame (default 0 0 1)")
+    teeth.add_argument("--components", type=_finite(int, 1), default=12,
+                       help="PCA components kept (default 12, the talk's; fewer where the shapes give fewer)")
+    teeth.add_argument("--joints", type=_finite(int, 1), default=8,
+                       help="joints nearest the incisors whose Y drives the AO (default 8)")
+    teeth.add_argument("--reach", type=_finite(float, 0.0, above=True), default=30.0,
+                       help="how far from the incisors a driving joint may be, stage units (default 30)")
+    teeth.add_argument("--force", action="store_true", help="make it again even when current")
+    teeth.add_argument("--json", action="store_true", help="print what was made as JSON")
+    teeth.set_defaults(run=_cmd_teeth)
 
     solve = sub.add_parser(
         "solve", parents=[outside, quiet], help="drive the rig with the mocap takes: blendshape weights per region by NNLS",

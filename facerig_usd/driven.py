@@ -24,7 +24,8 @@ from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
 
 __all__ = ["pca_about_neutral", "fit_driver", "drive", "rebuild", "held_out_errors", "shape_joint_offsets",
-           "DrivenBasis", "write_basis_files", "author_driven_basis", "read_driven_basis", "driver_of"]
+           "DrivenBasis", "write_basis_files", "author_driven_basis", "read_driven_basis", "driver_of",
+           "author_vertex_basis", "read_vertex_basis"]
 
 
 def pca_about_neutral(maps: np.ndarray, neutral: int, components: int
@@ -119,15 +120,16 @@ class DrivenBasis:
     :func:`author_driven_basis` store."""
 
     def __init__(self, shapes: list[str], maps: np.ndarray, y_offsets: np.ndarray, components: int,
-                 joint_names: list[str]) -> None:
+                 joint_names: list[str], stored: type = np.float16) -> None:
         self.shapes = list(shapes)
         self.maps = np.asarray(maps, np.float32)
         flat = self.maps.reshape(len(shapes), -1)
         self.mean, self.basis, self.weights, self.captured = pca_about_neutral(flat, 0, components)
         self.matrix, self.ridge = fit_driver(y_offsets, self.weights)
         self.joint_names = list(joint_names)
-        # the errors of what is stored: the mean and the components as the half-float EXRs hold them
-        rebuilt = self.mean.astype(np.float16) + self.weights @ self.basis.astype(np.float16).astype(np.float64)
+        # the errors of what is stored: the mean and the components as the files hold them (``stored``: half
+        # float in the EXRs, single in per-vertex arrays)
+        rebuilt = self.mean.astype(stored) + self.weights @ self.basis.astype(stored).astype(np.float64)
         self.shape_errors = np.sqrt(((rebuilt - flat) ** 2).mean(1))
         driven = self.mean + drive(self.matrix, y_offsets) @ self.basis
         self.driven_errors = np.sqrt(((driven - flat) ** 2).mean(1))
@@ -166,15 +168,46 @@ def author_driven_basis(out: Usd.Stage, path: str, channel: str, region: str, fo
                         basis: DrivenBasis) -> Usd.Prim:
     """``path`` as a FaceRigPCABasis of ``channel``, one region named ``region`` (the whole map), its textures
     at ``folder`` (relative to the layer) as :func:`write_basis_files` writes them."""
-    UsdGeom.Scope.Define(out, str(Sdf.Path(path).GetParentPath()))
-    prim = out.DefinePrim(path, "FaceRigPCABasis")
+    prim = _define_basis(out, path, channel, region, basis)
     count = len(basis.basis)
     height, width = basis.maps.shape[1:]
-    prim.GetAttribute("channel").Set(channel)
     prim.GetAttribute("meanTexture").Set(Sdf.AssetPath(f"{folder}/mean.exr"))
     prim.GetAttribute("basisTextures").Set(Sdf.AssetPathArray(
         [f"{folder}/pca_{i}.exr" for i in range((count + 3) // 4)]))
     prim.GetAttribute("componentsPerTexture").Set(4)
+    prim.GetAttribute("encoding").Set("rgba16f")
+    prim.GetAttribute("resolution").Set(Gf.Vec2i(width, height))
+    return prim
+
+
+def author_vertex_basis(out: Usd.Stage, path: str, channel: str, meshes: list[str], basis: DrivenBasis) -> Usd.Prim:
+    """``path`` as a FaceRigPCABasis of ``channel`` stored per vertex (storage "vertex") of ``meshes`` in order:
+    ``basis.maps`` are (S, 1, V), V their vertices together."""
+    prim = _define_basis(out, path, channel, "vertices", basis)
+    prim.GetAttribute("storage").Set("vertex")
+    prim.GetRelationship("vertexMeshes").SetTargets([Sdf.Path(m) for m in meshes])
+    prim.GetAttribute("vertexMean").Set(Vt.FloatArray.FromNumpy(basis.mean.astype(np.float32)))
+    prim.GetAttribute("vertexBasis").Set(Vt.FloatArray.FromNumpy(basis.basis.reshape(-1).astype(np.float32)))
+    prim.GetAttribute("encoding").Set("rgba32f")
+    return prim
+
+
+def read_vertex_basis(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray]:
+    """(V,) mean and (K, V) components of a basis that :func:`author_vertex_basis` wrote."""
+    count = int(prim.GetAttribute("componentCount").Get() or 0)
+    mean = np.asarray(prim.GetAttribute("vertexMean").Get() or [], np.float64)
+    components = np.asarray(prim.GetAttribute("vertexBasis").Get() or [], np.float64)
+    if len(components) != count * len(mean):
+        raise FaceRigError(f"{prim.GetPath()}: vertexBasis has {len(components)} values, not componentCount "
+                           f"{count} x {len(mean)} vertices (rerun the stage that wrote it)")
+    return mean, components.reshape(count, len(mean))
+
+
+def _define_basis(out: Usd.Stage, path: str, channel: str, region: str, basis: DrivenBasis) -> Usd.Prim:
+    UsdGeom.Scope.Define(out, str(Sdf.Path(path).GetParentPath()))
+    prim = out.DefinePrim(path, "FaceRigPCABasis")
+    count = len(basis.basis)
+    prim.GetAttribute("channel").Set(channel)
     prim.GetAttribute("componentCount").Set(count)
     prim.GetAttribute("sampleChannels").Set(1)
     prim.GetAttribute("regionCount").Set(1)
@@ -182,8 +215,6 @@ def author_driven_basis(out: Usd.Stage, path: str, channel: str, region: str, fo
     prim.GetAttribute("regionComponentCounts").Set(Vt.IntArray([count]))
     prim.GetAttribute("quantizeScale").Set(Vt.FloatArray([1.0] * count))
     prim.GetAttribute("quantizeBias").Set(Vt.FloatArray([0.0] * count))
-    prim.GetAttribute("encoding").Set("rgba16f")
-    prim.GetAttribute("resolution").Set(Gf.Vec2i(width, height))
     prim.GetAttribute("capturedEnergy").Set(float(basis.captured))
     prim.GetAttribute("shapeNames").Set(basis.shapes)
     prim.GetAttribute("shapeWeights").Set(Vt.FloatArray.FromNumpy(basis.weights.reshape(-1).astype(np.float32)))

@@ -27,7 +27,7 @@ def summarize(path: str | Path) -> dict:
         "upAxis": str(UsdGeom.GetStageUpAxis(stage)),
         "timeCodesPerSecond": stage.GetTimeCodesPerSecond(),
         "layers": [], "scans": [], "aligned": [], "mapSets": [], "blendShapes": {}, "regions": {}, "pcaBases": [],
-        "eyes": [], "takes": [],
+        "eyes": [], "teeth": [], "takes": [],
         "renders": [],
     }
     for sub in stage.GetRootLayer().subLayerPaths:
@@ -59,6 +59,9 @@ def summarize(path: str | Path) -> dict:
                                     "center": list(prim.GetAttribute("faceRig:eye:center").Get()),
                                     "radius": prim.GetAttribute("faceRig:eye:radius").Get(),
                                     "fitError": prim.GetAttribute("faceRig:eye:fitError").Get()})
+        if prim.HasAPI("FaceRigTeethAPI"):
+            summary["teeth"].append({"path": str(prim.GetPath()), "row": prim.GetAttribute("faceRig:teeth:row").Get(),
+                                     "vertices": len(UsdGeom.Mesh(prim).GetPointsAttr().Get() or [])})
         if prim.GetTypeName() == "FaceRigPCABasis":
             summary["pcaBases"].append({
                 "path": str(prim.GetPath()), "channel": prim.GetAttribute("channel").Get(),
@@ -70,6 +73,8 @@ def summarize(path: str | Path) -> dict:
                 "shapes": len(prim.GetAttribute("shapeNames").Get() or []),
                 "worstShapeError": max(prim.GetAttribute("shapeErrors").Get() or [0.0]),
                 "driverJoints": list(prim.GetAttribute("driverJoints").Get() or []),
+                "storage": prim.GetAttribute("storage").Get(),
+                "vertices": len(prim.GetAttribute("vertexMean").Get() or []),
             })
         if prim.IsA(UsdSkel.Animation):
             entry = {"path": str(prim.GetPath()), "kind": "blendShapeWeights",
@@ -148,10 +153,15 @@ def _text(s: dict) -> str:
         lines.append(f"  eyes: {len(s['eyes'])} (" + ", ".join(
             f"{Path(e['path']).name} radius {e['radius']:.2f}, sphere fit {e['fitError']:.3f} RMS" for e in s["eyes"])
             + ")")
+    if s["teeth"]:
+        lines.append("  teeth: " + ", ".join(f"{t['row']} row {t['vertices']} vertices ({t['path']})"
+                                             for t in s["teeth"]))
     for b in s["pcaBases"]:
         driven = f", driven by {len(b['driverJoints'])} joints' Y" if b["driverJoints"] else ""
-        lines.append(f"  PCA basis {b['channel']}: {b['components']} components x {b['regions']} regions at "
-                     f"{b['resolution'][0]}x{b['resolution'][1]}, {b['encoding']}, "
+        where = (f"per vertex of {b['vertices']}" if b["storage"] == "vertex"
+                 else f"at {b['resolution'][0]}x{b['resolution'][1]}, {b['encoding']}")
+        lines.append(f"  PCA basis {b['channel']}: {b['components']} components x {b['regions']} regions "
+                     f"{where}, "
                      f"{(b['capturedEnergy'] or 0):.1%} of the energy from {b['shapes']} shapes, worst shape RMS "
                      f"error {b['worstShapeError']:.4f}{driven} ({b['path']})")
     memory = s.get("memory")

@@ -50,8 +50,8 @@ T = TypeVar("T")
 
 ROOT_LAYER = "actor.usda"
 ACTOR_PRIM = "/Actor"
-STAGE_ORDER = ("ingest", "rig", "regions", "align", "shapes", "maps", "compress", "eyes", "regional", "solve",
-               "render")
+STAGE_ORDER = ("ingest", "rig", "regions", "align", "shapes", "maps", "compress", "eyes", "teeth", "regional",
+               "solve", "render")
 """Pipeline order; a later stage's layer is stronger, so it may refine what an earlier one wrote."""
 LOCK_FILE = ".facerig.lock"
 TEMP_MARK = ".facerig-tmp"

@@ -9,8 +9,8 @@ import pytest
 
 from conftest import REPO
 
-SHARED = {"errors", "files", "geometry", "stage", "actor", "schema", "schemas", "progress"}
-STAGES = ["capture", "regions", "align", "maps", "compress", "eyes", "render"]   # data-flow order; later stages come after
+SHARED = {"errors", "files", "geometry", "stage", "actor", "schema", "schemas", "progress", "driven"}
+STAGES = ["capture", "regions", "align", "maps", "compress", "eyes", "teeth", "render"]   # data-flow order: later after
 TOOLS = {"cli", "info", "validators", "exporters", "samples"}
 
 

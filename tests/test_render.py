@@ -14,7 +14,7 @@ from facerig_usd.errors import FaceRigError
 from facerig_usd.render.realtime import APPROXIMATIONS, approximation, render_realtime
 from facerig_usd.render.reference import render_reference, slab_reflectance
 from facerig_usd.render.scene import Camera, PointLight, render_mesh
-from tests.conftest import flat_grid
+from tests.conftest import ICT_DIR, flat_grid
 
 
 def test_the_reference_reproduces_the_slab_s_independent_monte_carlo():
@@ -190,6 +190,110 @@ def test_adaptive_tessellation_gets_the_silhouette_of_full_tessellation_at_a_fra
     assert cover["adaptive"][inside].all()
     with pytest.raises(FaceRigError, match="tessellation must be one of off, adaptive, everywhere"):
         render_realtime(mesh, albedo, camera, lights, approximation("lambert"), tessellation="some")
+
+
+def test_the_realtime_specular_is_the_reference_s_rough_boundary_reflection(gl):
+    """Like with like: the shader's GGX term and Mitsuba's rough dielectric (alpha 0.3, IOR 1.4) over a black
+    medium give the same highlight on a sphere, the light ahead, to the side, and behind the camera."""
+    import trimesh
+
+    from facerig_usd.render.reference import render_specular
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=50.0)
+    points, triangles = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    mesh = render_mesh(points, triangles, np.zeros((len(triangles), 3, 2)))
+    camera = Camera((0.0, 0.0, 400.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 20.0, 64, 64)
+    for position in ((150.0, 120.0, 300.0), (-300.0, 0.0, 100.0), (0.0, 0.0, 400.0)):
+        light = [PointLight(position, (1e5, 1e5, 1e5), False)]
+        reference = render_specular(mesh, camera, light, spp=32)
+        realtime = render_realtime(mesh, np.ones((4, 4, 3), np.float32), camera, light, approximation("lambert"),
+                                   specular="only", use_shao=False)
+        covered = (reference.alpha > 0.999) & (realtime.alpha > 0.999)
+        ours, theirs = realtime.image[covered].mean(1), reference.full[covered].mean(1)
+        strong = theirs > 0.1 * theirs.max()
+        assert ours.sum() / theirs.sum() == pytest.approx(1.0, abs=0.01)
+        assert np.median(ours[strong] / theirs[strong]) == pytest.approx(1.0, abs=0.01)
+    diffuse = render_realtime(mesh, np.ones((4, 4, 3), np.float32), camera, light, approximation("lambert"))
+    added = render_realtime(mesh, np.ones((4, 4, 3), np.float32), camera, light, approximation("lambert"),
+                            specular="add")
+    np.testing.assert_allclose(added.image, diffuse.image + realtime.image, atol=1e-5)
+
+
+def test_sh_ao_dims_an_unshadowed_light_s_highlight_in_a_crevice_as_the_shadowed_reference_does(gl):
+    """The talk's "powdered doughnut" ("unshadowed lights causing highlights ... made worse by proper physically
+    based shading") in a trench 12 mm wide and 8 mm deep, lit by an unshadowed light 60 degrees to one side and
+    seen from 30 degrees to the other: the wall hides the light from the floor, so the all-shadowed reference has
+    no highlight there; without SH-AO the realtime floor shines as if open, with it most of that is gone, and the
+    open surface keeps its highlight."""
+    from facerig_usd.geometry.mesh import vertex_normals
+    from facerig_usd.maps.occlusion import Occluder, sh_occlusion
+    from facerig_usd.render.reference import render_specular
+
+    width, depth = 12.0, 8.0
+    points, triangles, uv = flat_grid(61, 60.0)
+    points = points - [30.0, 30.0, 0.0]
+    floor = np.abs(points[:, 0]) < width / 2
+    points[floor, 2] = -depth
+    shao = sh_occlusion(Occluder(points, triangles), points, vertex_normals(points, triangles), rays=256,
+                        max_distance=100.0)
+    mesh = render_mesh(points, triangles, uv[triangles], shao=shao)
+
+    def side(degrees: float, sign: float) -> np.ndarray:
+        return np.array([sign * np.sin(np.radians(degrees)), 0.0, np.cos(np.radians(degrees))])
+
+    light = [PointLight(tuple(side(60.0, -1.0) * 2000.0), (4e6, 4e6, 4e6), False)]
+    camera = Camera(tuple(side(30.0, 1.0) * 300.0), (0.0, 0.0, -depth / 2), (0.0, 1.0, 0.0), 12.0, 96, 96)
+    reference = render_specular(mesh, camera, light, spp=64).full.mean(-1)
+    white = np.ones((4, 4, 3), np.float32)
+    images = {use: render_realtime(mesh, white, camera, light, approximation("lambert"), specular="only",
+                                   use_shao=use).image.mean(-1) for use in (True, False)}
+    # where the floor is: an albedo that is white on the floor's UVs only (u = x / 60 + 1/2), lit from above
+    marked = np.zeros((60, 60, 3), np.float32)
+    marked[:, int(np.ceil((0.5 - 5.0 / 60.0) * 60)):int((0.5 + 5.0 / 60.0) * 60)] = 1.0
+    above = [PointLight((0.0, 0.0, 2000.0), (4e6, 4e6, 4e6), False)]
+    on_floor = render_realtime(mesh, marked, camera, above, approximation("lambert"), use_shao=False).image.mean(-1)
+    on_top = render_realtime(mesh, 1.0 - marked, camera, above, approximation("lambert"), use_shao=False)
+    floor_pixels = on_floor > 0.5 * on_floor.max()
+    top_pixels = (on_top.image.mean(-1) > 0.5 * on_top.image.mean(-1).max()) & ~floor_pixels
+    assert floor_pixels.sum() > 100 and top_pixels.sum() > 1000
+    highlight = images[False][top_pixels].mean()
+    assert reference[floor_pixels].mean() < 0.02 * highlight            # the wall's shadow: no highlight
+    assert images[False][floor_pixels].mean() > 0.5 * highlight         # unshadowed: it shines as if open
+    assert abs(images[True][floor_pixels].mean() - reference[floor_pixels].mean()) < \
+        0.3 * abs(images[False][floor_pixels].mean() - reference[floor_pixels].mean())
+    assert images[True][top_pixels].mean() == pytest.approx(highlight, rel=0.02)
+    assert reference[top_pixels].mean() == pytest.approx(highlight, rel=0.03)
+
+
+@pytest.mark.skipif(not (ICT_DIR / "generic_neutral_mesh.obj.gz").exists(), reason="ICT-FaceKit data absent")
+def test_sh_ao_takes_the_unshadowed_lamps_highlights_out_of_the_head_s_nostrils_and_ears(gl):
+    """The same on the ICT-FaceKit head under the demo's four lamps: where SH-AO changes the specular by more
+    than 30% (the nostrils, the ears, the eye corners), the highlights of the unshadowed lamps, against the
+    all-shadowed reference's, are at least 70% less with it than without (measured: 88%)."""
+    from facerig_usd.geometry.mesh import vertex_normals
+    from facerig_usd.maps.occlusion import Occluder, sh_occlusion
+    from facerig_usd.render.compare import skin_mask
+    from facerig_usd.render.reference import render_specular
+    from facerig_usd.render.scene import four_lights, frame_camera
+    from facerig_usd.samples.heads import ict_head
+
+    head = ict_head(ICT_DIR)
+    points, triangles = head.vertices, head.triangles
+    shao = sh_occlusion(Occluder(points, triangles), points, vertex_normals(points, triangles), rays=64,
+                        max_distance=100.0)
+    mesh = render_mesh(points, triangles, head.tri_uv, shao=shao)
+    face = points[head.marker_vertices]
+    camera, lights = frame_camera(face, size=(128, 128), margin=1.05), four_lights(face)
+    reference = render_specular(mesh, camera, lights, spp=32)
+    white = np.ones((4, 4, 3), np.float32)
+    images = {use: render_realtime(mesh, white, camera, lights, approximation("lambert"), specular="only",
+                                   use_shao=use) for use in (True, False)}
+    change = np.abs(images[True].image - images[False].image).sum(-1) / np.maximum(images[False].image.sum(-1), 1e-9)
+    crevices = skin_mask(reference.alpha, images[True].alpha) & (change > 0.3)
+    assert crevices.sum() > 50
+    excess = {use: images[use].image[crevices].mean() - reference.full[crevices].mean() for use in (True, False)}
+    assert excess[False] > 1.0 * reference.full[crevices].mean()          # without: more than twice the reference
+    assert abs(excess[True]) < 0.3 * excess[False]
 
 
 def test_no_opengl_context_names_the_system_packages(monkeypatch):

@@ -211,16 +211,38 @@ def _region_names_on_stage(stage: Usd.Stage) -> set[str]:
     return names
 
 
+def _check_vertex_storage(prim: Usd.Prim, components: int) -> list:
+    stage = prim.GetStage()
+    targets = prim.GetRelationship("vertexMeshes").GetTargets()
+    meshes = [UsdGeom.Mesh(stage.GetPrimAtPath(t)) for t in targets]
+    absent = [str(t) for t, m in zip(targets, meshes) if not m]
+    if not targets or absent:
+        return [_finding("VertexMeshesMissing", prim, f"vertexMeshes {absent or 'unset'} are not meshes on the stage")]
+    vertices = sum(len(m.GetPointsAttr().Get() or []) for m in meshes)
+    findings = []
+    for attr_name, wanted in (("vertexMean", vertices), ("vertexBasis", components * vertices)):
+        count = len(prim.GetAttribute(attr_name).Get() or [])
+        if count != wanted:
+            findings.append(_finding("VertexStorageMismatch", prim,
+                                     f"{count} {attr_name} values for {vertices} vertices of {len(meshes)} "
+                                     f"vertexMeshes" + (f" x {components} components" if attr_name == "vertexBasis"
+                                                        else "")))
+    return findings
+
+
 def check_pca_basis(prim: Usd.Prim, time_range=None) -> list:
     """A PCA basis has a basis texture per componentsPerTexture components, regionCount regions that exist
     (the rig's, unless joints drive it), per-component arrays, and sample channels x regions x components weights
-    per shape; a joint-driven one a components x joints driverMatrix."""
+    per shape; a joint-driven one a components x joints driverMatrix; one stored per vertex (storage "vertex") a
+    value per vertex of its vertexMeshes in vertexMean and components times as many in vertexBasis."""
     components = prim.GetAttribute("componentCount").Get()
     regions = prim.GetAttribute("regionCount").Get()
     textures = prim.GetAttribute("basisTextures").Get() or []
     per_texture = max(1, prim.GetAttribute("componentsPerTexture").Get() or 1)
     findings = []
-    if len(textures) != -(-components // per_texture):
+    if prim.GetAttribute("storage").Get() == "vertex":
+        findings += _check_vertex_storage(prim, components)
+    elif len(textures) != -(-components // per_texture):
         findings.append(_finding("BasisCountMismatch", prim,
                                  f"{len(textures)} basisTextures for componentCount {components} at "
                                  f"{per_texture} per texture"))

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
 
-from facerig_usd.actor import CAPTURE, MOCAP, RIG, RIG_EYES, RIG_JOINT_SITES, RIG_MARKERS, RIG_MESH, set_mesh
+from facerig_usd.actor import (CAPTURE, MOCAP, RIG, RIG_EYES, RIG_JOINT_SITES, RIG_MARKERS, RIG_MESH, RIG_TEETH,
+                               set_mesh)
 from facerig_usd.capture.manifest import IDENTIFIER, UNITS_TO_MM, ScanEntry, Session, TakeEntry, read_manifest
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import image_spec, read_image, read_json, regular_file
@@ -41,6 +42,7 @@ class _Rig:
     joints: dict[str, int]
     regions: dict[str, np.ndarray] | None
     eyes: list[_Eye] = field(default_factory=list)
+    teeth: list[tuple[str, MeshData]] = field(default_factory=list)   # ("upper", mesh), ("lower", mesh)
 
 
 @dataclass
@@ -162,7 +164,13 @@ def _read_rig(session: Session, scale: float) -> _Rig:
         raise FaceRigError(f"{session.rig_joints}: joint sites {', '.join(shared)} have the names of marker sites")
     regions = _read_regions(session.rig_regions, len(mesh.points)) if session.rig_regions else None
     eyes = _read_eyes(session.rig_eyes, scale) if session.rig_eyes else []
-    return _Rig(mesh, markers, joints, regions, eyes)
+    teeth = []
+    for row, path in zip(("upper", "lower"), session.rig_teeth or ()):
+        teeth_mesh = read_mesh(path)
+        if len(teeth_mesh.triangles) == 0:
+            raise FaceRigError(f"{path}: the {row} teeth mesh (rig.teeth.{row}) has no faces")
+        teeth.append((row, teeth_mesh._replace(points=teeth_mesh.points * scale)))
+    return _Rig(mesh, markers, joints, regions, eyes, teeth)
 
 
 EYE_FIT_TOLERANCE = 0.15
@@ -395,6 +403,8 @@ def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float)
     parameters = {"mesh": str(session.rig_mesh)}
     if session.rig_eyes:
         parameters["eyes"] = str(session.rig_eyes)
+    if session.rig_teeth:
+        parameters["teeth"] = [str(p) for p in session.rig_teeth]
     with write_layer(actor_dir, "rig", parameters=parameters) as stage:
         UsdSkel.Root.Define(stage, RIG)
         mesh = UsdGeom.Mesh.Define(stage, RIG_MESH)
@@ -423,6 +433,13 @@ def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float)
             eye_prim.GetAttribute("faceRig:eye:center").Set(Gf.Vec3f(*map(float, eye.centre)))
             eye_prim.GetAttribute("faceRig:eye:radius").Set(float(eye.radius))
             eye_prim.GetAttribute("faceRig:eye:fitError").Set(float(eye.fit_error))
+        if rig.teeth:
+            UsdGeom.Scope.Define(stage, RIG_TEETH)
+        for row, teeth_mesh in rig.teeth:
+            prim = UsdGeom.Mesh.Define(stage, f"{RIG_TEETH}/{row.capitalize()}")
+            set_mesh(prim, teeth_mesh.points, teeth_mesh.triangles)
+            prim.GetPrim().ApplyAPI("FaceRigTeethAPI")
+            prim.GetPrim().GetAttribute("faceRig:teeth:row").Set(row)
         if rig.joints:
             extra = stage.DefinePrim(RIG_JOINT_SITES, "FaceRigLocatorSet")
             ids = np.asarray(list(rig.joints.values()), dtype=np.int64)
@@ -450,6 +467,10 @@ def _write_ingest_layer(actor_dir: Path, session: Session, ingested: list[tuple[
                     Sdf.AssetPath(_relative(layers_dir, scan.texture)))
             for key, value in stats.items():
                 prim.GetAttribute(f"faceRig:scan:{key}").Set(value)
+            if scan.lower_teeth is not None:
+                jaw = scan.lower_teeth.copy()
+                jaw[:3, 3] *= UNITS_TO_MM[session.units]   # stage units are mm
+                prim.GetAttribute("faceRig:scan:lowerTeethTransform").Set(Gf.Matrix4d(jaw.T.tolist()))
         if takes:
             UsdGeom.Scope.Define(stage, MOCAP)
         for take in takes:

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_json, regular_file
 
@@ -45,6 +47,8 @@ SESSION_SCHEMA: dict = {
             "type": "object", "additionalProperties": False, "required": ["mesh", "markers"],
             "properties": {
                 "mesh": _path, "markers": _path, "regions": _path, "joints": _path, "eyes": _path,
+                "teeth": {"type": "object", "additionalProperties": False, "required": ["upper", "lower"],
+                          "properties": {"upper": _path, "lower": _path}},
                 "rigid_markers": {"type": "array", "items": _name, "uniqueItems": True},
                 "dot_radius": {"type": "number", "exclusiveMinimum": 0},
             },
@@ -58,6 +62,7 @@ SESSION_SCHEMA: dict = {
                     "expression": {"type": "string"},
                     "facs": {"type": "array", "items": {"type": "string", "minLength": 1}},
                     "neutral": {"type": "boolean"},
+                    "lower_teeth": {"type": "array", "items": {"type": "number"}, "minItems": 16, "maxItems": 16},
                 },
             },
         },
@@ -82,6 +87,7 @@ class ScanEntry:
     facs: list[str] = field(default_factory=list)
     neutral: bool = False
     markers: Path | None = None
+    lower_teeth: np.ndarray | None = None   # (4, 4) the jaw's rigid motion in the rig's frame, manifest units
 
 
 @dataclass
@@ -108,6 +114,7 @@ class Session:
     scans: list[ScanEntry]
     takes: list[TakeEntry]
     rig_eyes: Path | None = None   # the eyeballs, a mesh in the rig's frame
+    rig_teeth: tuple[Path, Path] | None = None   # the upper and the lower teeth, meshes in the rig's frame
 
 
 def _where(error) -> str:
@@ -192,7 +199,8 @@ def read_manifest(path: Path | str, *, allow_outside: bool = False) -> Session:
         scans.append(ScanEntry(entry["name"], files(f"{where}.mesh", entry["mesh"]),
                                files(f"{where}.texture", entry.get("texture")),
                                entry.get("expression", entry["name"]), list(entry.get("facs", [])),
-                               entry.get("neutral", False), files(f"{where}.markers", entry.get("markers"))))
+                               entry.get("neutral", False), files(f"{where}.markers", entry.get("markers")),
+                               _rigid_matrix(path, f"{where}.lower_teeth", entry.get("lower_teeth"))))
     neutrals = [s.name for s in scans if s.neutral]
     if len(neutrals) != 1:
         raise FaceRigError(f"{path}: exactly one scan must be marked neutral, found {len(neutrals)}"
@@ -214,4 +222,30 @@ def read_manifest(path: Path | str, *, allow_outside: bool = False) -> Session:
                    tuple(capture.get("resolution", (0, 0))), files("rig.mesh", rig["mesh"]),
                    files("rig.markers", rig["markers"]), files("rig.regions", rig.get("regions")),
                    files("rig.joints", rig.get("joints")), list(rig.get("rigid_markers", [])), dot_radius,
-                   scans, takes, files("rig.eyes", rig.get("eyes")))
+                   scans, takes, files("rig.eyes", rig.get("eyes")),
+                   (files("rig.teeth.upper", rig["teeth"]["upper"]), files("rig.teeth.lower", rig["teeth"]["lower"]))
+                   if "teeth" in rig else None)
+
+
+RIGID_TOLERANCE = 1e-3
+"""How far a rigid motion's rotation may be from orthonormal (largest entry of R^T R - I)."""
+
+
+def _rigid_matrix(path: Path, where: str, values: list[float] | None) -> np.ndarray | None:
+    """A manifest's 16 numbers as a rigid motion: row-major, acting on column vectors (p' = M p), last row
+    (0, 0, 0, 1), a rotation (orthonormal, determinant +1) in its upper left."""
+    if values is None:
+        return None
+    matrix = np.asarray(values, np.float64).reshape(4, 4)
+    if not np.isfinite(matrix).all():
+        raise FaceRigError(f"{path}: {where}: must hold finite numbers")
+    rotation = matrix[:3, :3]
+    if np.abs(matrix[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOLERANCE:
+        raise FaceRigError(f"{path}: {where}: the last row must be 0 0 0 1 (a row-major matrix acting on column "
+                           f"vectors), not {' '.join(f'{v:g}' for v in matrix[3])}")
+    off = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    if off > RIGID_TOLERANCE or np.linalg.det(rotation) < 0:
+        raise FaceRigError(f"{path}: {where}: is not a rigid motion (its upper-left 3 x 3 is "
+                           + ("a reflection" if np.linalg.det(rotation) < 0 else f"{off:.3g} from orthonormal")
+                           + "); the lower teeth move with the jaw, without scale or shear")
+    return matrix

@@ -20,10 +20,10 @@ from importlib import resources
 import numpy as np
 
 from facerig_usd.errors import FaceRigError
-from facerig_usd.render.scene import (SKIN1_REFLECTANCE, SKIN_IOR, Camera, PointLight, RenderEye, RenderMesh,
-                                      eye_albedo)
+from facerig_usd.render.scene import (SKIN1_REFLECTANCE, SKIN_IOR, TEETH_ALBEDO, Camera, PointLight, RenderEye,
+                                      RenderMesh, RenderTeeth, eye_albedo)
 
-__all__ = ["TESSELLATION", "PCAMap", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
+__all__ = ["TESSELLATION", "SPECULAR", "PCAMap", "COLOR_RATIO", "PROFILE_VARIANCES_MM2", "PROFILE_WEIGHTS", "APPROXIMATIONS", "RealtimeImage",
            "Approximation", "approximation", "blur_sigma_mm", "uv_mm_per_unit", "shader_source", "gl_context",
            "render_realtime"]
 
@@ -38,6 +38,8 @@ PROFILE_WEIGHTS = np.array([[0.233, 0.455, 0.649], [0.100, 0.336, 0.344], [0.118
 
 MODES = {"lambert": 0, "one_pass": 1, "texture_blur": 2}
 TESSELLATION = ("off", "adaptive", "everywhere")
+SPECULAR = ("off", "add", "only")
+"""What the skin shader draws of the boundary's specular reflection: none, added to the diffuse, or it alone."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,7 @@ class RealtimeImage:
     milliseconds: float
     triangles: int
     eyes: np.ndarray | None = None          # (H, W) coverage of the eyes where they were drawn (alpha: the skin's)
+    teeth: np.ndarray | None = None         # (H, W) coverage of the teeth where they were drawn
 
 
 def blur_sigma_mm() -> np.ndarray:
@@ -205,8 +208,9 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
                     reflectance: np.ndarray | None = None, tessellation: str = "off", max_level: float = 8.0,
                     silhouette_band: float = 0.3, pca: PCAMap | None = None,
                     pca_normal: PCAMap | None = None, eyes: list[RenderEye] | None = None,
-                    use_eye_ao: bool = True, ambient: tuple[float, float, float] = (0.0, 0.0, 0.0)
-                    ) -> RealtimeImage:
+                    use_eye_ao: bool = True, ambient: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                    teeth: RenderTeeth | None = None, use_teeth_ao: bool = True, specular: str = "off",
+                    roughness: float = 0.3) -> RealtimeImage:
     """Draw the skin with one approximation; ``albedo`` and ``normal_map`` (tangent space, 0.5 n + 0.5) have row
     0 at v = 1. ``reflectance`` multiplies the albedo (default: skin1's diffuse reflectance times the boundary's
     normal transmission, what the reference's boundary over its medium gives the albedo map).
@@ -217,11 +221,18 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
     albedo rebuilt per texel from the compressed rig's components and the frame's weights (``albedo`` is then
     the basis's mean). ``eyes``: eyeballs drawn after the skin with ``eye.frag`` (their lat-long albedo, and
     their AO on the unshadowed lights unless ``use_eye_ao`` is off); the image's ``eyes`` is where they show.
+    ``teeth``: drawn the same way with ``teeth.frag`` (:data:`TEETH_ALBEDO`, their per-vertex AO from a light in
+    front unless ``use_teeth_ao`` is off); the image's ``teeth`` is where they show.
+    ``specular``: ``"off"`` (the diffuse alone, as the image diffs compare it), ``"add"`` or ``"only"``: the
+    boundary's reflection of the lamps, GGX of alpha ``roughness`` and the skin's IOR as the reference's rough
+    dielectric, under the same visibility as the diffuse (the environment's is left out).
     ``ambient``: the radiance of a uniform environment (a sky), on the skin through the SH visibility (with
     ``use_shao``) and on the eyes through their AO."""
     import moderngl
 
     lightmap_size = lightmap_size or method.lightmap_size
+    if specular not in SPECULAR:
+        raise FaceRigError(f"specular must be one of {', '.join(SPECULAR)}, not '{specular}'")
     if tessellation not in TESSELLATION:
         raise FaceRigError(f"tessellation must be one of {', '.join(TESSELLATION)}, not '{tessellation}'")
     if len(lights) > 4:
@@ -347,6 +358,10 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         else:
             skin["uv_space"].value = 0
         skin["mode"].value = MODES[method.mode]
+        skin["specular_mode"].value = SPECULAR.index(specular)
+        skin["camera_position"].value = tuple(float(c) for c in camera.position)
+        skin["roughness"].value = float(roughness)
+        skin["ior"].value = float(SKIN_IOR)
         skin["color_ratio"].value = tuple(float(c) for c in method.color_ratio)
         skin["reflectance"].value = tuple(float(c) for c in reflectance)
         albedo_texture.use(location=0)
@@ -372,17 +387,25 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
             if eyes:
                 _draw_eyes(ctx, eyes, program("eye.vert", "eye.frag"), view_projection, set_lighting, use_eye_ao,
                            released)
+            if teeth is not None:
+                _draw_teeth(ctx, teeth, program("teeth.vert", "teeth.frag"), view_projection, set_lighting,
+                            use_teeth_ao, released)
         ctx.finish()
         milliseconds = (time.perf_counter() - start) * 1000.0
         pixels = np.frombuffer(target.read(components=4, dtype="f4"), np.float32)
         pixels = np.flipud(pixels.reshape(camera.height, camera.width, 4))
-        where_eyes = None
-        if eyes:
+        where_eyes = where_teeth = None
+        alpha = pixels[..., 3]
+        if eyes or teeth is not None:
             ids = np.frombuffer(target.read(components=4, attachment=1), np.uint8)
-            where_eyes = np.flipud(ids.reshape(camera.height, camera.width, 4)[..., 0]).astype(np.float32) / 255.0
-        alpha = pixels[..., 3] if where_eyes is None else pixels[..., 3] * (1.0 - where_eyes)
+            ids = np.flipud(ids.reshape(camera.height, camera.width, 4)).astype(np.float32) / 255.0
+            if eyes:
+                where_eyes = np.ascontiguousarray(ids[..., 0])
+            if teeth is not None:
+                where_teeth = np.ascontiguousarray(ids[..., 1])
+            alpha = alpha * (1.0 - ids[..., 0]) * (1.0 - ids[..., 1])
         return RealtimeImage(np.ascontiguousarray(pixels[..., :3]), np.ascontiguousarray(alpha),
-                             milliseconds, int(query.primitives), where_eyes)
+                             milliseconds, int(query.primitives), where_eyes, where_teeth)
     finally:
         for thing in reversed(released):
             thing.release()
@@ -415,6 +438,24 @@ def _draw_eyes(ctx, eyes: list[RenderEye], prog, view_projection: np.ndarray, se
         array = ctx.vertex_array(prog, [(buffer, "3f 3f", "in_position", "in_normal")])
         released += [buffer, array]
         array.render(moderngl.TRIANGLES)
+
+
+def _draw_teeth(ctx, teeth: RenderTeeth, prog, view_projection: np.ndarray, set_lighting, use_teeth_ao: bool,
+                released: list) -> None:
+    """Draw the teeth into the bound framebuffer with the skin's lights and shadow map."""
+    import moderngl
+
+    set_lighting(prog, eyes_only=True)
+    prog["view_projection"].write(view_projection.T.astype("f4").tobytes())
+    prog["teeth_albedo"].value = tuple(float(c) for c in TEETH_ALBEDO)
+    prog["use_teeth_ao"].value = int(bool(use_teeth_ao) and teeth.ao is not None)
+    ao = teeth.ao if teeth.ao is not None else np.ones(teeth.positions.shape[:2], np.float32)
+    data = np.ascontiguousarray(np.column_stack([teeth.positions.reshape(-1, 3), teeth.normals.reshape(-1, 3),
+                                                 ao.reshape(-1, 1)]).astype(np.float32))
+    buffer = ctx.buffer(data.tobytes())
+    array = ctx.vertex_array(prog, [(buffer, "3f 3f 1f", "in_position", "in_normal", "in_ao")])
+    released += [buffer, array]
+    array.render(moderngl.TRIANGLES)
 
 
 def _lightmap(ctx, mesh: RenderMesh, programs: dict, vao, set_lighting, size: int, released: list):

@@ -21,10 +21,11 @@ from typing import Callable
 import numpy as np
 
 from facerig_usd.render.mitsuba_setup import choose_variant
-from facerig_usd.render.scene import (SKIN1_SIGMA_A, SKIN1_SIGMA_S_PRIME, SKIN_IOR, Camera, PointLight,
-                                      RenderEye, RenderMesh, eye_albedo)
+from facerig_usd.render.scene import (SKIN1_SIGMA_A, SKIN1_SIGMA_S_PRIME, SKIN_IOR, TEETH_ALBEDO, Camera,
+                                      PointLight, RenderEye, RenderMesh, RenderTeeth, eye_albedo)
 
-__all__ = ["ReferenceImage", "BOUNDARIES", "skin_medium", "render_reference", "slab_reflectance", "ROUGHNESS"]
+__all__ = ["ReferenceImage", "BOUNDARIES", "skin_medium", "render_reference", "render_specular", "slab_reflectance",
+           "ROUGHNESS"]
 
 ROUGHNESS = 0.3
 """GGX alpha of the skin's boundary (Weyrich et al. 2006 measure 0.3-0.45 across the face)."""
@@ -53,7 +54,7 @@ def skin_medium(mm_per_unit: float, *, sigma_s_prime: np.ndarray = SKIN1_SIGMA_S
             "albedo": {"type": "rgb", "value": albedo.tolist()}, "sample_emitters": False}
 
 
-def _mesh(mi, mesh: RenderMesh | RenderEye, bsdf, medium, name: str = "head"):
+def _mesh(mi, mesh: RenderMesh | RenderEye | RenderTeeth, bsdf, medium, name: str = "head"):
     """A Mitsuba mesh of the corners (one vertex per corner: the UVs may be face-varying)."""
     count = len(mesh.positions)
     props = mi.Properties()
@@ -109,8 +110,14 @@ def _lights(scene: dict, lights: list[PointLight], ambient=(0.0, 0.0, 0.0)) -> N
         scene["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": list(map(float, ambient))}}
 
 
-def _eyes(mi, scene: dict, eyes: list[RenderEye], reflectance) -> None:
-    """The eyeballs as diffuse surfaces: ``reflectance`` "albedo" (the eye's lat-long albedo), or a constant."""
+def _props(mi, scene: dict, eyes: list[RenderEye], reflectance, teeth: RenderTeeth | None = None) -> None:
+    """The eyeballs and the teeth as diffuse surfaces: ``reflectance`` "albedo" (the eye's lat-long albedo, the
+    teeth's :data:`TEETH_ALBEDO`), or a constant."""
+    if teeth is not None:
+        value = list(map(float, TEETH_ALBEDO)) if reflectance == "albedo" else [float(reflectance)] * 3
+        scene["teeth"] = _mesh(mi, teeth, mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb",
+                                                                                            "value": value}}),
+                               None, name="teeth")
     if reflectance == "albedo":
         texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(eye_albedo())), "raw": True,
                    "wrap_mode": "repeat"}
@@ -123,7 +130,7 @@ def _eyes(mi, scene: dict, eyes: list[RenderEye], reflectance) -> None:
 
 def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights: list[PointLight], *,
                      spp: int = 64, seed: int = 0, boundary: str = "index_matched", roughness: float = ROUGHNESS,
-                     prefer_llvm: bool = True, eyes: list[RenderEye] | None = None,
+                     prefer_llvm: bool = True, eyes: list[RenderEye] | None = None, teeth: RenderTeeth | None = None,
                      ambient: tuple[float, float, float] = (0.0, 0.0, 0.0),
                      progress: Callable[[str, float], None] | None = None) -> ReferenceImage:
     """Render the skin by brute-force subsurface scattering; ``albedo`` (H, W, 3) linear, row 0 at v = 1.
@@ -138,7 +145,7 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
     through the boundary from inside. All lights cast shadows here (the realtime side shadows only those marked
     ``shadowed``). ``eyes`` are diffuse surfaces with the eye's lat-long albedo; the skin's albedo is not put on
     them, and where the boundary's reflection is taken out they are black in that pass, so they keep their own
-    light. ``ambient``: a uniform environment of that radiance around the scene (a sky), as the realtime side's.
+    light; ``teeth`` likewise, of :data:`TEETH_ALBEDO`. ``ambient``: a uniform environment of that radiance around the scene (a sky), as the realtime side's.
     With a sky the reference's alpha is 1 everywhere; the realtime coverage gives the masks."""
     import time
 
@@ -161,7 +168,7 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
         scene = {"type": "scene", "integrator": {"type": "path", "max_depth": -1}, "sensor": sensor,
                  "head": _mesh(mi, mesh, mi.load_dict({"type": "diffuse", "reflectance": texture}), None)}
         _lights(scene, lights, ambient)
-        _eyes(mi, scene, eyes or [], "albedo")
+        _props(mi, scene, eyes or [], "albedo", teeth)
         light = _render(mi, scene, per_pass, seed, passes, report("lambert"))
         return ReferenceImage(light[..., :3], light[..., :3], np.zeros_like(light[..., :3]), light[..., 3], variant,
                               time.perf_counter() - start)
@@ -171,34 +178,63 @@ def render_reference(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, light
         scene = {"type": "scene", "integrator": {"type": "volpathmis", "max_depth": -1}, "sensor": sensor,
                  "head": _mesh(mi, mesh, mi.load_dict({"type": "null"}), mi.load_dict(medium))}
         _lights(scene, lights, ambient)
-        _eyes(mi, scene, eyes or [], "albedo")
+        _props(mi, scene, eyes or [], "albedo", teeth)
         light = _render(mi, scene, per_pass, seed, passes, report("subsurface"))
         texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(albedo)), "raw": True}
         surface = mi.load_dict({"type": "diffuse", "reflectance": texture})
         aov = {"type": "scene", "integrator": {"type": "aov", "aovs": "albedo:albedo"},
                "sensor": _sensor(mi, camera, 16), "head": _mesh(mi, mesh, surface, None)}
-        _eyes(mi, aov, eyes or [], 1.0)        # the eyes' light already holds their albedo
+        _props(mi, aov, eyes or [], 1.0, teeth)        # the eyes' light already holds their albedo
         pixel_albedo = np.array(mi.render(mi.load_dict(aov), seed=seed), np.float32)
         colour = pixel_albedo[..., -3:] / np.maximum(light[..., 3:4], 1e-6)     # filtered albedo over coverage
         diffuse = light[..., :3] * colour
         return ReferenceImage(diffuse, diffuse, np.zeros_like(diffuse), light[..., 3], variant,
                               time.perf_counter() - start)
 
-    transmittance = np.sqrt(albedo)
-    texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(transmittance)), "raw": True}
     images = {}
     for key, black in (("full", False), ("specular", True)):
-        bsdf = mi.load_dict({"type": "roughdielectric", "distribution": "ggx", "alpha": float(roughness),
-                             "int_ior": SKIN_IOR, "ext_ior": 1.0, "specular_transmittance": texture})
-        medium = mi.load_dict(skin_medium(mesh.mm_per_unit, black=black))
-        scene = {"type": "scene", "integrator": {"type": "volpathmis", "max_depth": -1 if not black else 8},
-                 "sensor": sensor, "head": _mesh(mi, mesh, bsdf, medium)}
-        _lights(scene, lights, ambient)
-        _eyes(mi, scene, eyes or [], 0.0 if black else "albedo")
+        scene = _rough_scene(mi, mesh, albedo, sensor, lights, ambient, roughness, black)
+        _props(mi, scene, eyes or [], 0.0 if black else "albedo", teeth)
         images[key] = _render(mi, scene, per_pass, seed, passes, report(key))
     full, specular = images["full"], images["specular"]
     return ReferenceImage(np.maximum(full[..., :3] - specular[..., :3], 0.0), full[..., :3], specular[..., :3],
                           full[..., 3], variant, time.perf_counter() - start)
+
+
+def _rough_scene(mi, mesh: RenderMesh, albedo: np.ndarray, sensor: dict, lights: list[PointLight], ambient,
+                 roughness: float, black: bool) -> dict:
+    """The skin behind the rough dielectric (GGX, IOR 1.4, the albedo's square root on its transmission) over
+    skin1, or (``black``) over a medium that absorbs all it lets in: the boundary's reflection alone."""
+    texture = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(np.sqrt(albedo))), "raw": True}
+    bsdf = mi.load_dict({"type": "roughdielectric", "distribution": "ggx", "alpha": float(roughness),
+                         "int_ior": SKIN_IOR, "ext_ior": 1.0, "specular_transmittance": texture})
+    medium = mi.load_dict(skin_medium(mesh.mm_per_unit, black=black))
+    scene = {"type": "scene", "integrator": {"type": "volpathmis", "max_depth": -1 if not black else 8},
+             "sensor": sensor, "head": _mesh(mi, mesh, bsdf, medium)}
+    _lights(scene, lights, ambient)
+    return scene
+
+
+def render_specular(mesh: RenderMesh, camera: Camera, lights: list[PointLight], *, spp: int = 64, seed: int = 0,
+                    roughness: float = ROUGHNESS, prefer_llvm: bool = True,
+                    eyes: list[RenderEye] | None = None, teeth: RenderTeeth | None = None) -> ReferenceImage:
+    """The skin's specular reflection alone, every light shadowed: the rough boundary (GGX of alpha
+    ``roughness``, IOR 1.4) over a medium that absorbs all it lets in (the reflection pass of
+    ``render_reference(boundary="rough")``), eyes and teeth black. Its image is in ``full`` and ``specular``."""
+    import time
+
+    start = time.perf_counter()
+    variant = choose_variant(prefer_llvm)
+    import mitsuba as mi
+
+    passes = max(1, min(8, spp // 16))
+    per_pass = max(1, spp // passes)
+    scene = _rough_scene(mi, mesh, np.ones((2, 2, 3), np.float32), _sensor(mi, camera, per_pass), lights,
+                         (0.0, 0.0, 0.0), roughness, black=True)
+    _props(mi, scene, eyes or [], 0.0, teeth)
+    image = _render(mi, scene, per_pass, seed, passes, None)
+    return ReferenceImage(np.zeros_like(image[..., :3]), image[..., :3], image[..., :3], image[..., 3], variant,
+                          time.perf_counter() - start)
 
 
 _SLAB_CACHE: dict = {}

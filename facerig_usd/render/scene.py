@@ -14,7 +14,7 @@ from facerig_usd.geometry.tangents import tangent_frames
 
 __all__ = ["SKIN1_SIGMA_S_PRIME", "SKIN1_SIGMA_A", "SKIN1_REFLECTANCE", "SKIN_IOR", "Camera", "PointLight",
            "RenderMesh", "render_mesh", "frame_camera", "four_lights", "digest", "RenderEye", "render_eye",
-           "eye_albedo", "IRIS_DEGREES", "PUPIL_DEGREES"]
+           "eye_albedo", "IRIS_DEGREES", "PUPIL_DEGREES", "TEETH_ALBEDO", "RenderTeeth", "render_teeth"]
 
 SKIN1_SIGMA_S_PRIME = np.array([0.74, 0.88, 1.01])
 """Reduced scattering of skin1 per mm (Jensen, Marschner, Levoy and Hanrahan, "A Practical Model for Subsurface
@@ -196,3 +196,26 @@ def render_eye(points: np.ndarray, triangles: np.ndarray, centre: np.ndarray, ra
     directions /= np.maximum(np.linalg.norm(directions, axis=-1, keepdims=True), 1e-12)
     return RenderEye(corners, directions, latlong_uv(directions), np.asarray(centre, np.float64), float(radius),
                      None if ao is None else np.asarray(ao, np.float32))
+
+
+TEETH_ALBEDO = (0.60, 0.55, 0.45)
+"""The teeth's linear albedo in both renderers: enamel's off-white (about sRGB 0.80 / 0.77 / 0.70)."""
+
+
+@dataclass
+class RenderTeeth:
+    """The teeth by corners (T, 3, 3): positions, smooth vertex normals, and the frame's AO per corner (T, 3) or
+    None. ``uv`` is zero: both renderers give them the constant :data:`TEETH_ALBEDO`."""
+
+    positions: np.ndarray
+    normals: np.ndarray
+    uv: np.ndarray
+    ao: np.ndarray | None = None
+
+
+def render_teeth(points: np.ndarray, triangles: np.ndarray, ao: np.ndarray | None = None) -> RenderTeeth:
+    """A :class:`RenderTeeth` of an indexed mesh (all rows together) and its per-vertex AO."""
+    points = np.asarray(points, np.float64)
+    triangles = np.asarray(triangles, np.int64)
+    return RenderTeeth(points[triangles], vertex_normals(points, triangles)[triangles],
+                       np.zeros(triangles.shape + (2,)), None if ao is None else np.asarray(ao, np.float32)[triangles])

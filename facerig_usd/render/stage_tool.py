@@ -23,19 +23,21 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 
-from facerig_usd.actor import (RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_aligned,
-                               read_rig, scan_prims)
+from facerig_usd.actor import (REGIONAL_SEPARATOR, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name,
+                               read_aligned, read_rig, region_vertex_weights, scan_prims)
 from facerig_usd.errors import FaceRigError
-from facerig_usd.driven import drive, driver_of, read_driven_basis, rebuild
+from facerig_usd.driven import drive, driver_of, read_driven_basis, read_vertex_basis, rebuild
 from facerig_usd.eyes.occlusion import split_eyes
 from facerig_usd.eyes.stage_tool import EYE_AO, read_eyes
+from facerig_usd.teeth.occlusion import jaw_points
+from facerig_usd.teeth.stage_tool import TEETH_AO, jaw_transforms, read_teeth
 from facerig_usd.files import read_image, write_image
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approximation, PCAMap, approximation,
                                         render_realtime)
 from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
-from facerig_usd.render.scene import (Camera, PointLight, RenderEye, RenderMesh, digest, four_lights, frame_camera,
-                                      render_eye, render_mesh)
+from facerig_usd.render.scene import (Camera, PointLight, RenderEye, RenderMesh, RenderTeeth, digest, four_lights,
+                                      frame_camera, render_eye, render_mesh, render_teeth)
 from facerig_usd.stage import open_actor, write_layer
 
 __all__ = ["RENDER", "SKIN_MATERIAL", "MATERIAL", "RenderSettings", "render_actor", "compare_renders", "frame_name",
@@ -107,6 +109,8 @@ class _Scene:
     eyes: list[RenderEye] = field(default_factory=list)
     sky: tuple[float, float, float] = (0.0, 0.0, 0.0)   # the uniform environment's radiance (0: none)
     eye_ao_source: str = ""                 # where the eyes' AO came from ("" without eyes)
+    teeth: RenderTeeth | None = None
+    teeth_ao_source: str = ""               # where the teeth's AO came from ("" without teeth)
 
 
 def _neutral(stage: Usd.Stage) -> str:
@@ -153,8 +157,9 @@ def _packed_maps(stage: Usd.Stage, actor_dir: Path, neutral: str, corner_uv: np.
     return images["diffuse"], images["normal"], uv
 
 
-def _frame_points(stage: Usd.Stage, rest: np.ndarray, frame: float) -> tuple[np.ndarray, str]:
-    """The rig mesh at ``frame``: the skeleton's bound animation's blendshape weights through BlendShapeQuery."""
+def _frame_points(stage: Usd.Stage, rest: np.ndarray, frame: float) -> tuple[np.ndarray, str, dict[str, float]]:
+    """The rig mesh at ``frame`` (the skeleton's bound animation's blendshape weights through BlendShapeQuery),
+    the animation's path and the weight of each of the mesh's blendshapes by name."""
     skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
     source = UsdSkel.BindingAPI(skeleton.GetPrim()).GetAnimationSourceRel().GetTargets() if skeleton else []
     if not source:
@@ -178,7 +183,8 @@ def _frame_points(stage: Usd.Stage, rest: np.ndarray, frame: float) -> tuple[np.
     sub_weights, shape_index, sub_index = blend.ComputeSubShapeWeights(weights)
     blend.ComputeDeformedPoints(sub_weights, shape_index, sub_index, blend.ComputeBlendShapePointIndices(),
                                 blend.ComputeSubShapePointOffsets(), points)
-    return np.asarray(points, np.float64), str(source[0])
+    names = [str(n) for n in UsdSkel.BindingAPI(mesh).GetBlendShapesAttr().Get() or []]
+    return np.asarray(points, np.float64), str(source[0]), dict(zip(names, map(float, weights)))
 
 
 def _read_camera(stage: Usd.Stage) -> Camera | None:
@@ -278,7 +284,7 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
         else None
     if shao is not None and len(shao) != len(rest):
         shao = None
-    points, source = (rest, f"/Actor/Aligned/{neutral}") if settings.frame is None else \
+    points, source, shape_weights = (rest, f"/Actor/Aligned/{neutral}", {}) if settings.frame is None else \
         _frame_points(stage, rest, settings.frame)
     mesh = render_mesh(points, rig.triangles, uv, shao=shao, mm_per_unit=mm_per_unit(stage))
     face = rest[rig.sites] if len(rig.sites) else rest
@@ -297,7 +303,77 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
     if settings.frame is not None:
         _frame_maps(stage, scene, neutral, source, settings.frame)
     _frame_eyes(stage, scene, settings.frame)
+    _frame_teeth(stage, scene, settings.frame, shape_weights, rest)
     return scene
+
+
+def _frame_teeth(stage: Usd.Stage, scene: _Scene, frame: float | None, shape_weights: dict[str, float],
+                 rest: np.ndarray) -> None:
+    """The rig's teeth at the frame: the lower row moved by the shapes' jaws blended by the frame's weights
+    (:func:`jaw_weights`), with the teeth basis's AO (its mean for the neutral, else driven by the frame's
+    joints)."""
+    rows = read_teeth(stage)
+    if not rows:
+        return
+    lower = [r for r in rows if r.row == "lower"]
+    placed = {r.path: r.points for r in rows}
+    if frame is not None and lower:
+        shapes = sorted(read_aligned(stage))
+        jaws, _ = jaw_transforms(stage, shapes)
+        weights = jaw_weights(stage, shapes, shape_weights, np.concatenate([r.points for r in lower]), rest)
+        for r in lower:
+            placed[r.path] = jaw_points(r.points, jaws, weights)
+    basis_prim = stage.GetPrimAtPath(TEETH_AO)
+    ao = None
+    if not basis_prim:
+        scene.teeth_ao_source = "none (run facerig teeth)"
+    else:
+        targets = [str(t) for t in basis_prim.GetRelationship("vertexMeshes").GetTargets()]
+        if targets != [r.path for r in rows]:
+            raise FaceRigError(f"{TEETH_AO}: its vertexMeshes {targets} are not the rig's teeth "
+                               f"{[r.path for r in rows]} (rerun facerig teeth)")
+        mean, components = read_vertex_basis(basis_prim)
+        weights = np.zeros(len(components))
+        scene.teeth_ao_source = f"{TEETH_AO} mean (the neutral)"
+        if frame is not None:
+            drivers, matrix = driver_of(basis_prim, len(components))
+            weights = drive(matrix, _joint_heights(stage, scene.source, drivers, frame, "teeth's"))
+            scene.teeth_ao_source = f"{TEETH_AO} driven by {len(drivers)} joints at frame {frame:g}"
+        ao = rebuild(mean, components, weights)
+        if len(ao) != sum(len(r.points) for r in rows):
+            raise FaceRigError(f"{TEETH_AO}: {len(ao)} values for the teeth's {sum(len(r.points) for r in rows)} "
+                               "vertices (rerun facerig teeth)")
+    points, triangles, start = [], [], 0
+    for r in rows:
+        points.append(placed[r.path])
+        triangles.append(r.triangles + start)
+        start += len(r.points)
+    scene.teeth = render_teeth(np.concatenate(points), np.concatenate(triangles), ao)
+
+
+JAW_NEIGHBOURS = 64
+"""How many rig vertices nearest the lower teeth decide whose regional weights the jaw follows."""
+
+
+def jaw_weights(stage: Usd.Stage, shapes: list[str], shape_weights: dict[str, float], lower_teeth: np.ndarray,
+                rest: np.ndarray) -> np.ndarray:
+    """(S,) how far the frame moves each shape's jaw: the shape's own weight, plus its regional weights
+    (``<shape>__<region>``, the solve's) averaged by the region weights of the rig vertices nearest the lower
+    teeth (the chin's regions decide the jaw)."""
+    from scipy.spatial import cKDTree
+
+    out = np.array([shape_weights.get(name, 0.0) for name in shapes])
+    regional = any(REGIONAL_SEPARATOR in name for name in shape_weights)
+    if regional:
+        regions, vertex_weights = region_vertex_weights(stage, len(rest))
+        distance, _ = cKDTree(lower_teeth).query(rest)
+        near = np.argsort(distance, kind="stable")[:JAW_NEIGHBOURS]
+        share = vertex_weights[near].mean(0)
+        share = share / max(share.sum(), 1e-12)
+        for s, name in enumerate(shapes):
+            out[s] += sum(share[r] * shape_weights.get(f"{name}{REGIONAL_SEPARATOR}{region}", 0.0)
+                          for r, region in enumerate(regions))
+    return out
 
 
 def _frame_eyes(stage: Usd.Stage, scene: _Scene, frame: float | None) -> None:
@@ -395,12 +471,14 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
     folder.mkdir(parents=True, exist_ok=True)
     result: dict = {"frame": settings.frame, "name": name, "source": scene.source, "albedo": scene.albedo_source,
                     "eyes": len(scene.eyes), "eye_ao": scene.eye_ao_source, "sky": list(scene.sky),
+                    "teeth": scene.teeth is not None, "teeth_ao": scene.teeth_ao_source,
                     "settings": asdict(settings),
                     "triangles": scene.mesh.triangle_count, "files": {}, "realtime_ms": {}}
     if settings.reference:
         key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
                      settings.spp, settings.seed, settings.boundary, mitsuba.__version__, repr(scene.sky),
-                     *[eye.positions for eye in scene.eyes])
+                     *[eye.positions for eye in scene.eyes],
+                     *([] if scene.teeth is None else [scene.teeth.positions]))
         cached = actor_dir / "renders" / "cache" / f"{key[:32]}.exr"
         if cached.exists():
             rgba = _read_rgba(cached)
@@ -411,7 +489,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
                                                f"{scene.camera.height}")
             image = render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp,
                                      seed=settings.seed, boundary=settings.boundary, eyes=scene.eyes,
-                                     ambient=scene.sky,
+                                     teeth=scene.teeth, ambient=scene.sky,
                                      progress=lambda what, done: progress.step("reference", f"{what} {done:.0%}"))
             progress.finish("reference", f"{image.variant}, {image.seconds:.1f} s")
             if image.variant == "scalar_rgb":
@@ -436,7 +514,7 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
             draw = dict(normal_map=scene.normal_map if scene.pca_normal is None else scene.pca_normal_mean,
                         use_shao=settings.use_shao, reflectance=reflectance, tessellation=settings.tessellation,
                         max_level=settings.tessellation_level, pca=scene.pca, pca_normal=scene.pca_normal,
-                        eyes=scene.eyes, ambient=scene.sky)
+                        eyes=scene.eyes, teeth=scene.teeth, ambient=scene.sky)
             albedo = scene.albedo if scene.pca is None else scene.pca_mean
             render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)  # warm-up
             image = render_realtime(scene.mesh, albedo, scene.camera, scene.lights, method, **draw)
@@ -445,11 +523,15 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
             result["realtime_ms"][method_name] = image.milliseconds
             result["realtime_triangles"] = image.triangles
             progress.step("realtime", f"{method_name} {image.milliseconds:.0f} ms")
-            if method_name == settings.approximations[0] and any(eye.ao is not None for eye in scene.eyes):
-                # the talk's "Eyes: Big thing: AO": the same image with the eyes' AO off, to compare the eyes of
-                without = f"{method_name}{NO_EYE_AO}"
+            baked = any(eye.ao is not None for eye in scene.eyes) or (scene.teeth is not None
+                                                                      and scene.teeth.ao is not None)
+            if method_name == settings.approximations[0] and baked:
+                # the talk's "Eyes: Big thing: AO" and "Teeth: Big thing: AO": the same image with the eyes' and
+                # the teeth's AO off, to compare them with and without it
+                without = f"{method_name}{NO_AO}"
                 _write_realtime(folder, without, render_realtime(scene.mesh, albedo, scene.camera, scene.lights,
-                                                                 method, use_eye_ao=False, **draw))
+                                                                 method, use_eye_ao=False, use_teeth_ao=False,
+                                                                 **draw))
                 result["files"][without] = f"renders/{name}/realtime_{without}.exr"
         progress.finish("realtime", ", ".join(settings.approximations))
     _keep_earlier_images(stage, actor_dir, name, result)
@@ -518,6 +600,9 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
         prim.CreateAttribute("faceRig:render:tessellation", Sdf.ValueTypeNames.Token).Set(settings.tessellation)
         if scene.eyes:
             prim.CreateAttribute("faceRig:render:eyeOcclusion", Sdf.ValueTypeNames.String).Set(scene.eye_ao_source)
+        if scene.teeth is not None:
+            prim.CreateAttribute("faceRig:render:teethOcclusion", Sdf.ValueTypeNames.String).Set(
+                scene.teeth_ao_source)
         for key, relative in result["files"].items():
             attribute = "reference" if key == "reference" else f"realtime:{key}"
             prim.CreateAttribute(f"faceRig:render:{attribute}", Sdf.ValueTypeNames.Asset).Set(
@@ -527,25 +612,30 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
                 float(result["reference_seconds"]))
 
 
-NO_EYE_AO = "_no_eye_ao"
-"""The suffix of the realtime image drawn with the eyes' AO off."""
+NO_AO = "_no_ao"
+"""The suffix of the realtime image drawn with the eyes' and the teeth's AO off."""
 
 
 def _write_realtime(folder: Path, method: str, image) -> None:
-    """RGBA (alpha: the skin's coverage) and, where eyes were drawn, their coverage in a fifth channel."""
-    channels = [image.image, image.alpha] + ([image.eyes] if image.eyes is not None else [])
-    write_image(folder / f"realtime_{method}.exr", np.dstack(channels),
-                channel_names=["R", "G", "B", "A"] + (["eyes"] if image.eyes is not None else []))
+    """RGBA (alpha: the skin's coverage) and, where eyes or teeth were drawn, their coverage in channels
+    ``eyes`` and ``teeth``."""
+    extra = [(name, values) for name, values in (("eyes", image.eyes), ("teeth", image.teeth)) if values is not None]
+    write_image(folder / f"realtime_{method}.exr", np.dstack([image.image, image.alpha] + [v for _, v in extra]),
+                channel_names=["R", "G", "B", "A"] + [name for name, _ in extra])
 
 
 def _read_rgba(path: Path) -> np.ndarray:
+    return _read_channels(path)[0]
+
+
+def _read_channels(path: Path) -> tuple[np.ndarray, list[str]]:
     import OpenImageIO as oiio
 
     buffer = oiio.ImageBuf(str(path))
     pixels = buffer.get_pixels(oiio.FLOAT)
     if pixels is None or pixels.ndim != 3 or pixels.shape[2] < 4:
         raise FaceRigError(f"{path}: not an RGBA image")
-    return np.asarray(pixels, np.float32)
+    return np.asarray(pixels, np.float32), list(buffer.spec().channelnames)
 
 
 def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_sheets: bool = True) -> dict:
@@ -575,21 +665,25 @@ def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_
             if not key.startswith("faceRig:render:realtime:"):
                 continue
             method = key.rsplit(":", 1)[1]
-            realtime = _read_rgba(Path(attribute.Get().resolvedPath))
+            realtime, channel_names = _read_channels(Path(attribute.Get().resolvedPath))
             if realtime.shape[:2] != reference.shape[:2]:
                 raise FaceRigError(f"{prim.GetPath()}: the {method} image is {realtime.shape[1]}x"
                                    f"{realtime.shape[0]}, the reference {reference.shape[1]}x{reference.shape[0]}"
                                    " (render both again at one size)")
             compared = {}
-            if not method.endswith(NO_EYE_AO):
+            without = method.endswith(NO_AO)
+            if not without:
                 compared[method] = compare_images(reference[..., :3], realtime[..., :3],
                                                   skin_mask(reference[..., 3], realtime[..., 3]))
-            if realtime.shape[2] > 4 and (realtime[..., 4] > 0.999).any():
-                # the eyes by themselves, with no gain: both renderers light them as the same diffuse surface
-                eyes = binary_erosion(realtime[..., 4] > 0.999, iterations=1)
-                if eyes.any():
-                    compared[f"{method.removesuffix(NO_EYE_AO)}_eyes{'_no_ao' if method.endswith(NO_EYE_AO) else ''}"] \
-                        = compare_images(reference[..., :3], realtime[..., :3], eyes, match_gain=False)
+            for part in ("eyes", "teeth"):
+                if part not in channel_names:
+                    continue
+                # the eyes or the teeth by themselves, with no gain: both renderers light them as the same
+                # diffuse surface
+                inside = binary_erosion(realtime[..., channel_names.index(part)] > 0.999, iterations=1)
+                if inside.any():
+                    compared[f"{method.removesuffix(NO_AO)}_{part}{'_no_ao' if without else ''}"] = \
+                        compare_images(reference[..., :3], realtime[..., :3], inside, match_gain=False)
             for key, diff in compared.items():
                 entry[key] = diff.as_dict()
                 if write_sheets:

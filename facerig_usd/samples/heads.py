@@ -31,6 +31,31 @@ def ict_dir_from(ict_dir: Path | str | None) -> Path:
 
 
 @dataclass
+class Teeth:
+    """The upper and lower teeth (points in mm, triangles) and, per source shape, the lower teeth's offsets (the
+    jaw's motion): the upper teeth stay with the skull."""
+
+    upper: tuple[np.ndarray, np.ndarray]
+    lower: tuple[np.ndarray, np.ndarray]
+    lower_shapes: dict[str, np.ndarray]
+
+    def lower_transform(self, weights: dict[str, float]) -> tuple[np.ndarray, float]:
+        """The rigid motion (4 x 4, acting on column vectors) that best fits the lower teeth under the shape
+        ``weights`` (Kabsch), and its RMS residual in mm (the sum of rigid offsets is nearly rigid)."""
+        rest = self.lower[0]
+        moved = rest + sum((w * self.lower_shapes[n] for n, w in weights.items() if n in self.lower_shapes),
+                           np.zeros_like(rest))
+        centre, target = rest.mean(0), moved.mean(0)
+        u, _, vt = np.linalg.svd((rest - centre).T @ (moved - target))
+        flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+        rotation = vt.T @ flip @ u.T
+        matrix = np.eye(4)
+        matrix[:3, :3], matrix[:3, 3] = rotation, target - rotation @ centre
+        residual = float(np.sqrt(((rest @ rotation.T + matrix[:3, 3] - moved) ** 2).sum(1).mean()))
+        return matrix, residual
+
+
+@dataclass
 class SourceHead:
     """A base rig and its expressions. ``tri_uv`` holds each triangle's corner UVs (UVs may be face-varying)."""
 
@@ -48,6 +73,7 @@ class SourceHead:
     rigid: np.ndarray | None = None    # (M,) marker sites on rigid anatomy (default: those no shape moves)
     joint_sites: dict[str, int] = field(default_factory=dict)  # extra joint sites without a dot (inner lips)
     eyes: tuple[np.ndarray, np.ndarray] | None = None   # the eyeballs: points (mm) and triangles, rigid
+    teeth: "Teeth | None" = None
 
     def __post_init__(self) -> None:
         if self.rigid is None:
@@ -182,6 +208,7 @@ def _read_positions_gz(path: Path) -> np.ndarray:
 
 ICT_FACE_HEAD_VERTICES = 11248  # face 0-9408, head and neck 9409-11247 (the model's documentation)
 ICT_EYEBALL_VERTICES = (21451, 24591)   # sclera and iris, left then right (its material groups)
+ICT_TEETH_VERTICES = (17039, 21451)     # upper and lower teeth (the model's documentation)
 ICT_COMBINATIONS = {
     "smile": {"mouthSmile_L": 1.0, "mouthSmile_R": 1.0, "cheekSquint_L": 1.0, "cheekSquint_R": 1.0},
     "jawOpen": {"jawOpen": 1.0},
@@ -237,12 +264,15 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
                            if eye_lo <= min(c[0] for c in face) and max(c[0] for c in face) < eye_hi
                            for k in range(1, len(face) - 1)]) - eye_lo
     eyes = (vertices[eye_lo:eye_hi] * 10.0, eye_tris)
-    shapes = {}
+    shapes, teeth_offsets = {}, {}
     for name in sorted({s for combo in ICT_COMBINATIONS.values() for s in combo}):
         shape_path = ict_dir / f"{name}.obj.gz"
         if not shape_path.exists():
             raise FaceRigError(f"{shape_path}: ICT-FaceKit shape missing")
-        shapes[name] = _read_positions_gz(shape_path)[:keep] * 10.0 - pts
+        positions = _read_positions_gz(shape_path) * 10.0
+        shapes[name] = positions[:keep] - pts
+        teeth_offsets[name] = positions[slice(*ICT_TEETH_VERTICES)] - vertices[slice(*ICT_TEETH_VERTICES)] * 10.0
+    teeth = _ict_teeth(vertices, faces, teeth_offsets)
     landmarks = np.asarray(indices["idx_to_landmark_verts"], dtype=np.int64)
     chosen = list(dict.fromkeys(int(v) for v in landmarks))
     # sites on the skull, which no expression moves, for the rigid pre-alignment (the model's rigid vertices)
@@ -305,4 +335,19 @@ def ict_head(ict_dir: Path | None = None, marker_count: int = 150) -> SourceHead
     names = [n for n, p in zip(names, painted) if p]
     markers, rigid = markers[painted], rigid[painted]
     return SourceHead("ict", pts, tris, tri_uv, names, markers, regions, shapes, dict(ICT_COMBINATIONS),
-                      dict(ICT_FACS), holes, rigid, joint_sites, eyes)
+                      dict(ICT_FACS), holes, rigid, joint_sites, eyes, teeth)
+
+
+def _ict_teeth(vertices: np.ndarray, faces: list, offsets: dict[str, np.ndarray]) -> Teeth:
+    """ICT-FaceKit's teeth, split into the rows that the jaw moves (the lower: what jawOpen moves) and not."""
+    lo, hi = ICT_TEETH_VERTICES
+    triangles = np.asarray([[face[0][0], face[k][0], face[k + 1][0]] for face in faces
+                            if lo <= min(c[0] for c in face) and max(c[0] for c in face) < hi
+                            for k in range(1, len(face) - 1)]) - lo
+    moves = np.linalg.norm(offsets["jawOpen"], axis=1) > 1.0
+    rows = []
+    for keep in (~moves, moves):
+        inside = keep[triangles].all(1)
+        remap = np.cumsum(keep) - 1
+        rows.append((vertices[lo:hi][keep] * 10.0, remap[triangles[inside]]))
+    return Teeth(rows[0], rows[1], {name: offset[moves] for name, offset in offsets.items()})

@@ -102,6 +102,9 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
     np.savez_compressed(out / "rig" / "regions.npz", names=np.asarray(REGION_NAMES), weights=head.region_weights)
     if head.eyes is not None:
         _write_obj(out / "rig" / "eyes.obj", head.eyes[0], head.eyes[1], None)
+    if head.teeth is not None:
+        _write_obj(out / "rig" / "teeth_upper.obj", *head.teeth.upper, None)
+        _write_obj(out / "rig" / "teeth_lower.obj", *head.teeth.lower, None)
 
     realism = realism or (HONEST if source == "ict" else IDEAL)
     realism_rng = np.random.default_rng([seed, 2000])
@@ -137,6 +140,7 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
         write_image(out / "truth" / "scans" / f"{name}_normal_rig_uv.exr",
                     true_normal_map(head, offsets, height, skin.ids, skin.bary), half=True)
         rig_points = head.vertices + offsets
+        jaw, jaw_residual = head.teeth.lower_transform(weights) if head.teeth is not None else (np.eye(4), 0.0)
         markers_rig = scan_dots.on(rig_points, head.triangles)   # the dots' centres: off their vertices
         markers_scan = markers_rig @ scan.rig_to_scan[:3, :3].T + scan.rig_to_scan[:3, 3]
         np.savez_compressed(out / "truth" / "scans" / f"{name}.npz", rig_points=rig_points,
@@ -147,9 +151,15 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
                             scan_vertex_rig_uv=scan.vertex_rig_uv,
                             injected_degenerate_faces=scan.degenerate_faces,
                             shape_names=np.asarray(sorted(weights), dtype=str),
-                            shape_weights=np.asarray([weights[k] for k in sorted(weights)]))
-        scan_entries.append({"name": name, "mesh": f"scans/{name}.obj", "texture": f"scans/{name}.png",
-                             "expression": name, "facs": head.facs.get(name, []), "neutral": name == "neutral"})
+                            shape_weights=np.asarray([weights[k] for k in sorted(weights)]),
+                            lower_teeth_transform=jaw, lower_teeth_residual_mm=jaw_residual)
+        entry = {"name": name, "mesh": f"scans/{name}.obj", "texture": f"scans/{name}.png",
+                 "expression": name, "facs": head.facs.get(name, []), "neutral": name == "neutral"}
+        if head.teeth is not None:
+            # the jaw as a capture team records it for each scan (from the teeth the scan shows, or a jaw
+            # tracker): the lower teeth's rigid motion in the rig's frame, here the true one
+            entry["lower_teeth"] = [round(float(v), 6) for v in jaw.reshape(-1)]
+        scan_entries.append(entry)
         del scan, albedo
 
     # takes are played on the scanned expressions, the shapes the actor's rig will have, so that the solve's
@@ -179,7 +189,9 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
         "rig": {"mesh": "rig/base.obj", "markers": "rig/markers.json", "joints": "rig/joints.json",
                 "regions": "rig/regions.npz",
                 "rigid_markers": [n for n, r in zip(head.marker_names, head.rigid) if r],
-                "dot_radius": 1.5, **({"eyes": "rig/eyes.obj"} if head.eyes is not None else {})},
+                "dot_radius": 1.5, **({"eyes": "rig/eyes.obj"} if head.eyes is not None else {}),
+                **({"teeth": {"upper": "rig/teeth_upper.obj", "lower": "rig/teeth_lower.obj"}}
+                   if head.teeth is not None else {})},
         "scans": scan_entries, "takes": take_entries,
         "generator": {"source": source, "seed": seed, "scan_faces": scan_faces, "texture_size": texture_size,
                       "noise_mm": noise_mm, "realism": realism.as_dict()},

@@ -28,8 +28,8 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 from scipy.spatial.transform import Rotation, Slerp
 
-from facerig_usd.actor import (MOCAP, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name, read_rig,
-                               region_vertex_weights, scan_prims)
+from facerig_usd.actor import (MOCAP, REGIONAL_SEPARATOR, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name,
+                               read_rig, region_vertex_weights, scan_prims)
 from facerig_usd.align.shapes import SHAPE_OFFSET_EPSILON
 from facerig_usd.errors import FaceRigError
 from facerig_usd.progress import Progress, quiet
@@ -38,11 +38,10 @@ from facerig_usd.solve.take import CHANNEL_MODES, METHODS, SolveRig, TakeSolutio
     solve_take
 from facerig_usd.stage import actor_lock, allowed_roots, check_inside, file_sha256, is_current, open_actor, write_layer
 
-__all__ = ["SolveSettings", "solve_actor", "read_takes", "SOLVE", "REGIONAL_SEPARATOR"]
+__all__ = ["SolveSettings", "solve_actor", "read_takes", "SOLVE"]
 
 SOLVE = "/Actor/Solve"
 COMPRESSION = "/Actor/Compression"
-REGIONAL_SEPARATOR = "__"
 """A regional blendshape is named ``<shape>__<region>``."""
 
 
