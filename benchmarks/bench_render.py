@@ -113,6 +113,24 @@ def tessellation(mesh, albedo, normal_map, camera, lights) -> dict:
     return out
 
 
+def _ao_map(mesh, size: int) -> np.ndarray:
+    """(size, size) the mesh's AO map in its UV layout, as ``facerig maps`` casts it (64 rays, out to 50 mm),
+    1 where no triangle is."""
+    from facerig_usd.geometry.raster import interpolate, rasterize
+    from facerig_usd.maps.occlusion import Occluder, ambient_occlusion
+
+    ids, bary = rasterize(mesh.uv, size)
+    covered = ids >= 0
+    points = interpolate(ids, bary, mesh.positions)[covered]
+    normals = interpolate(ids, bary, mesh.normals)[covered]
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    corners = mesh.positions.reshape(-1, 3)
+    occluder = Occluder(corners, np.arange(len(corners)).reshape(-1, 3))
+    out = np.ones((size, size), np.float32)
+    out[covered] = ambient_occlusion(occluder, points, normals, rays=64, max_distance=50.0)
+    return out
+
+
 def ict_scene(ict_dir: Path, size: int):
     """The ICT-FaceKit head with its SH visibility (128 rays, out to 100 mm), framed by ``facerig render``'s camera
     and lit by its four lamps."""
@@ -178,8 +196,9 @@ def specular_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     """The talk's "powdered doughnut" ("unshadowed lights causing highlights", "made worse by proper physically
     based shading") on the ICT-FaceKit head: the skin's specular reflection alone (the realtime GGX term, the
     reference's rough boundary over a black medium: the same BRDF, so no gain), the unshadowed lights with and
-    without SH-AO against the all-shadowed reference, where SH-AO changes the specular by more than 5% and 30%;
-    seeds 0 and 1 of the reference for its noise."""
+    without SH-AO, and each also masked by the AO map ("AO: use as specular mask"), against the all-shadowed
+    reference, where SH-AO changes the specular by more than 5% and 30%; seeds 0 and 1 of the reference for
+    its noise."""
     if not (ict_dir / "generic_neutral_mesh.obj.gz").exists():
         return None
     from facerig_usd.render.compare import compare_images, skin_mask
@@ -188,9 +207,11 @@ def specular_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
 
     mesh, camera, lights = ict_scene(ict_dir, size)
     white = np.ones((4, 4, 3), np.float32)
+    ao_map = _ao_map(mesh, 512)
     images = {name: render_realtime(mesh, white, camera, lights, approximation("lambert"), use_shao=use,
-                                    specular="only")
-              for name, use in (("shao", True), ("no_shao", False))}
+                                    specular="only", specular_mask=ao_map if masked else None)
+              for name, use, masked in (("shao", True, False), ("no_shao", False, False),
+                                        ("shao_ao_mask", True, True), ("ao_mask", False, True))}
     start = time.perf_counter()
     references = [render_specular(mesh, camera, lights, spp=spp, seed=seed) for seed in (0, 1)]
     reference = references[0].full
@@ -198,8 +219,7 @@ def specular_on_ict(ict_dir: Path, size: int, spp: int) -> dict | None:
     change = np.abs(images["shao"].image - images["no_shao"].image).sum(-1) / np.maximum(
         images["no_shao"].image.sum(-1), 1e-9)
     out = {"pixels": int(mask.sum()), "reference_seconds": (time.perf_counter() - start) / 2}
-    for name, image in (("shao", images["shao"].image), ("no_shao", images["no_shao"].image),
-                        ("noise", references[1].full)):
+    for name, image in [(key, value.image) for key, value in images.items()] + [("noise", references[1].full)]:
         diff = compare_images(reference, image, mask, match_gain=False)
         out[name] = {"flip": diff.flip, "mean_abs_rel": float(np.abs(image[mask] - reference[mask]).mean()
                                                               / reference[mask].mean())}
@@ -316,9 +336,9 @@ def print_ict(result: dict, ict_dir: Path) -> None:
     if specular is not None:
         print(f"the specular alone on the ICT head (GGX, no gain) against the all-shadowed reference "
               f"({specular['pixels']} px, reference {specular['reference_seconds']:.1f} s):")
-        for name in ("shao", "no_shao", "noise"):
+        for name in ("shao", "no_shao", "shao_ao_mask", "ao_mask", "noise"):
             row = specular[name]
-            print(f"  {name:<8} FLIP {row['flip']:.4f}, error {row['mean_abs_rel']:.3f}; where SH-AO changes it by "
+            print(f"  {name:<12} FLIP {row['flip']:.4f}, error {row['mean_abs_rel']:.3f}; where SH-AO changes it by "
                   f">5% ({row['changed_5']['pixels']} px): error {row['changed_5']['mean_abs_rel']:.3f}, bias "
                   f"{row['changed_5']['bias_rel']:+.3f}; >30% ({row['changed_30']['pixels']} px): error "
                   f"{row['changed_30']['mean_abs_rel']:.3f}, bias {row['changed_30']['bias_rel']:+.3f}")

@@ -219,6 +219,24 @@ def test_the_realtime_specular_is_the_reference_s_rough_boundary_reflection(gl):
     np.testing.assert_allclose(added.image, diffuse.image + realtime.image, atol=1e-5)
 
 
+def test_the_ao_map_masks_the_specular_alone(gl):
+    """"AO: use as specular mask": the highlight is scaled by the AO map where it is given, the diffuse is not."""
+    mesh = _plane()
+    camera = _top_camera(64)
+    light = [PointLight((30.0, 20.0, 300.0), (1e5, 1e5, 1e5), False)]
+    white = np.ones((8, 8, 3), np.float32)
+    mask = np.ones((8, 8), np.float32)
+    mask[:, :4] = 0.25                                     # the plane's left half (u < 0.5)
+    plain, masked = (render_realtime(mesh, white, camera, light, approximation("lambert"), specular="only",
+                                     use_shao=False, specular_mask=m) for m in (None, mask))
+    left, right = slice(8, 28), slice(36, 56)             # pixel columns well inside each half
+    np.testing.assert_allclose(masked.image[8:56, left], 0.25 * plain.image[8:56, left], rtol=1e-3, atol=1e-7)
+    np.testing.assert_allclose(masked.image[8:56, right], plain.image[8:56, right], rtol=1e-5, atol=1e-7)
+    diffuse = [render_realtime(mesh, white, camera, light, approximation("lambert"), use_shao=False,
+                               specular_mask=m).image for m in (None, mask)]
+    np.testing.assert_allclose(diffuse[1], diffuse[0], rtol=1e-6)
+
+
 def test_sh_ao_dims_an_unshadowed_light_s_highlight_in_a_crevice_as_the_shadowed_reference_does(gl):
     """The talk's "powdered doughnut" ("unshadowed lights causing highlights ... made worse by proper physically
     based shading") in a trench 12 mm wide and 8 mm deep, lit by an unshadowed light 60 degrees to one side and

@@ -210,7 +210,7 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
                     pca_normal: PCAMap | None = None, eyes: list[RenderEye] | None = None,
                     use_eye_ao: bool = True, ambient: tuple[float, float, float] = (0.0, 0.0, 0.0),
                     teeth: RenderTeeth | None = None, use_teeth_ao: bool = True, specular: str = "off",
-                    roughness: float = 0.3) -> RealtimeImage:
+                    roughness: float = 0.3, specular_mask: np.ndarray | None = None) -> RealtimeImage:
     """Draw the skin with one approximation; ``albedo`` and ``normal_map`` (tangent space, 0.5 n + 0.5) have row
     0 at v = 1. ``reflectance`` multiplies the albedo (default: skin1's diffuse reflectance times the boundary's
     normal transmission, what the reference's boundary over its medium gives the albedo map).
@@ -225,7 +225,8 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
     front unless ``use_teeth_ao`` is off); the image's ``teeth`` is where they show.
     ``specular``: ``"off"`` (the diffuse alone, as the image diffs compare it), ``"add"`` or ``"only"``: the
     boundary's reflection of the lamps, GGX of alpha ``roughness`` and the skin's IOR as the reference's rough
-    dielectric, under the same visibility as the diffuse (the environment's is left out).
+    dielectric, under the same visibility as the diffuse (the environment's is left out), times
+    ``specular_mask`` (H, W), the AO map (the talk's "AO: use as specular mask"), where given.
     ``ambient``: the radiance of a uniform environment (a sky), on the skin through the SH visibility (with
     ``use_shao``) and on the eyes through their AO."""
     import moderngl
@@ -269,6 +270,9 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
     try:
         albedo_texture = _texture(ctx, albedo)
         normal_texture = _texture(ctx, normal_map if normal_map is not None else np.full((4, 4, 3), 0.5, np.float32))
+        mask = np.ones((4, 4), np.float32) if specular_mask is None else np.asarray(specular_mask, np.float32)
+        mask_texture = _texture(ctx, np.repeat(mask[..., None], 3, axis=-1))
+        released.append(mask_texture)
         if normal_map is None:
             normal_texture.write(np.tile(np.array([0.5, 0.5, 1.0], np.float32), (16, 1)).tobytes())
         released += [albedo_texture, normal_texture]
@@ -362,6 +366,9 @@ def render_realtime(mesh: RenderMesh, albedo: np.ndarray, camera: Camera, lights
         skin["camera_position"].value = tuple(float(c) for c in camera.position)
         skin["roughness"].value = float(roughness)
         skin["ior"].value = float(SKIN_IOR)
+        skin["use_specular_mask"].value = int(specular_mask is not None)
+        mask_texture.use(location=9)
+        skin["specular_mask"].value = 9
         skin["color_ratio"].value = tuple(float(c) for c in method.color_ratio)
         skin["reflectance"].value = tuple(float(c) for c in reflectance)
         albedo_texture.use(location=0)

@@ -9,7 +9,8 @@
 // reference, a GGX microfacet BRDF (Walter, Marschner, Li and Torrance, "Microfacet Models for Refraction through
 // Rough Surfaces", EGSR 2007: D, the separable Smith G1 G1, the unpolarised Fresnel of the dielectric at the
 // half vector), under the same lights and visibility as the diffuse, so an unshadowed light's highlight in a
-// crevice (the talk's "powdered doughnut") is dimmed by the SH visibility as its diffuse is.
+// crevice (the talk's "powdered doughnut") is dimmed by the SH visibility as its diffuse is; and masked by the
+// ambient occlusion map where one is given (the talk's "AO: use as specular mask").
 #include "skin_lighting.glsl"
 uniform int mode;
 uniform vec3 color_ratio;
@@ -20,6 +21,8 @@ uniform int specular_mode;                // 0: the diffuse alone, 1: diffuse an
 uniform vec3 camera_position;
 uniform float roughness;                  // GGX alpha
 uniform float ior;                        // the skin's index of refraction (outside: 1)
+uniform sampler2D specular_mask;          // r: the AO map
+uniform int use_specular_mask;
 layout(location = 0) out vec4 colour;
 layout(location = 1) out vec4 material;   // r: 1 on the eyes, 0 on the skin
 const float PI = 3.14159265358979;
@@ -85,6 +88,7 @@ void main() {
         vec3 spread = blurred.a > 1e-4 ? blurred.rgb : diffuse_detail;
         light = color_ratio * diffuse_detail + (1.0 - color_ratio) * spread;
     }
+    if (use_specular_mask != 0) specular *= texture(specular_mask, uv).r;
     vec3 diffuse = specular_mode == 2 ? vec3(0.0) : albedo_at(uv) * reflectance * light / PI;
     colour = vec4(diffuse + specular, 1.0);
     material = vec4(0.0);
