@@ -158,14 +158,87 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
             "dropped_fraction": dropped / count, "rows": rows}
 
 
+def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int) -> dict:
+    """The issue's protocol: an ICT session as ``facerig samples make --source ict`` makes it (honest realism;
+    its take played on the scanned expressions, 0.2 mm of noise per axis), ``ingest``, ``align`` and ``solve``
+    (each channel mode and method), the solved take's weights against ``truth/takes/take01.npz``. The solve's
+    regional weights (``<shape>__<region>``) are averaged per shape by the energy of its offsets in each region
+    (over the rig's vertices); the marker residual is the solve's own (``residual_mean_mm``)."""
+    import subprocess
+    import tempfile
+
+    from pxr import UsdSkel
+
+    from facerig_usd.actor import REGIONAL_SEPARATOR, RIG_MESH, read_rig, region_vertex_weights
+    from facerig_usd.stage import open_actor
+
+    facerig = [sys.executable, "-m", "facerig_usd.cli"]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench_solve.") as folder:
+        session, actor = Path(folder) / "session", Path(folder) / "actor"
+        for command in (["samples", "make", "--source", "ict", "--ict-dir", str(ict_dir), "--scans", str(scans),
+                         "--scan-faces", str(faces), "--frames", str(frames), "--out", str(session), "-q"],
+                        ["ingest", str(session), "-o", str(actor), "-q"], ["align", str(actor), "-q"]):
+            subprocess.run(facerig + command, check=True, stdout=sys.stderr)
+        truth = np.load(session / "truth" / "takes" / "take01.npz")
+        true_names = [str(n) for n in truth["shape_names"]]
+        for channels in ("sixChannel", "threeChannel"):
+            for method in ("nnls", "boundedLeastSquares"):
+                done = subprocess.run(facerig + ["solve", str(actor), "--channels", channels, "--method", method,
+                                                 "--force", "--json", "-q"], check=True, capture_output=True,
+                                      text=True)
+                take = json.loads(done.stdout)["takes"]["take01"]
+                stage = open_actor(actor, load_payloads=False)
+                stage.Reload()          # the solve layer just rewritten, not the one this process read before
+                rig = read_rig(stage)
+                regions, vertex_weights = region_vertex_weights(stage, len(rig.points))
+                animation = UsdSkel.Animation(stage.GetPrimAtPath(take["animation"]))
+                names = [str(n) for n in animation.GetBlendShapesAttr().Get()]
+                attr = animation.GetBlendShapeWeightsAttr()
+                solved = np.array([np.asarray(attr.Get(t)) for t in attr.GetTimeSamples()])
+                effective = np.zeros((len(solved), len(true_names)))
+                for s, shape in enumerate(true_names):
+                    blend = UsdSkel.BlendShape(stage.GetPrimAtPath(f"{RIG_MESH}/{shape}"))
+                    offsets = np.asarray(blend.GetOffsetsAttr().Get(), np.float64)
+                    indices = np.asarray(blend.GetPointIndicesAttr().Get(), np.int64)
+                    energy = (vertex_weights[indices] * (offsets ** 2).sum(1)[:, None]).sum(0)      # (R,)
+                    columns = [names.index(f"{shape}{REGIONAL_SEPARATOR}{r}") for r in regions]
+                    effective[:, s] = solved[:, columns] @ energy / max(energy.sum(), 1e-300)
+                error = effective - truth["weights"][:len(effective)]
+                rows.append({"channels": channels, "method": method,
+                             "weight_rmse": float(np.sqrt(np.mean(error ** 2))),
+                             "weight_rmse_per_shape": dict(zip(true_names, map(float, np.sqrt((error ** 2).mean(0))))),
+                             "marker_residual_mm": take["residual_mean_mm"],
+                             "marker_residual_over_noise": take["residual_mean_mm"] / (0.2 * np.sqrt(8 / np.pi))})
+    return {"scans": scans, "scan_faces": faces, "frames": frames, "shapes": true_names, "rows": rows}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=4000)
     parser.add_argument("--quick", action="store_true", help="1000 frames")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--end-to-end", action="store_true",
+                        help="only the solve of an aligned ICT actor against its take's truth (the issue's protocol)")
+    parser.add_argument("--scans", type=int, default=12, help="with --end-to-end: scans in the session")
     parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
                         "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
     args = parser.parse_args()
+    if args.end_to_end:
+        if not (args.ict_dir / "generic_neutral_mesh.obj.gz").exists():
+            print(json.dumps({"skipped": f"{args.ict_dir} absent"}))
+            return
+        result = end_to_end(args.ict_dir, args.scans, 30_000 if args.quick else 60_000, 300 if args.quick else 600)
+        if args.json:
+            print(json.dumps(result, indent=2))
+            return
+        print(f"end to end: an aligned ICT actor of {result['scans']} scans at {result['scan_faces']:,} triangles, "
+              f"its {result['frames']}-frame take on {len(result['shapes'])} expressions")
+        for row in result["rows"]:
+            print(f"  {row['channels']:<13} {row['method']:<20} weight RMSE {row['weight_rmse']:.4f}, marker residual "
+                  f"{row['marker_residual_mm']:.3f} mm ({row['marker_residual_over_noise']:.2f}x the noise)")
+            print("    " + ", ".join(f"{k} {v:.3f}" for k, v in row["weight_rmse_per_shape"].items()))
+        return
     result = run(1000 if args.quick else args.frames)
     result["accuracy"] = accuracy(600 if args.quick else 1800, args.ict_dir)
     default = next((r for r in result["accuracy"].get("rows", []) if r["channels"] == "sixChannel"

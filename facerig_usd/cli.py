@@ -77,8 +77,8 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         warnings = len(findings) - errors
         print(f"{args.stage}: {errors} error(s), {warnings} warning(s)" if findings else f"{args.stage}: valid")
         for frame, methods in (renders or {}).items():
-            print(f"{frame}: image diffs against the reference, inside the skin mask (rows with _eyes: inside the "
-                  "eyes, no gain)")
+            print(f"{frame}: image diffs against the reference, inside the skin mask (rows with _eyes or _teeth: "
+                  "inside them, no gain)")
             width = max([18] + [len(method) for method in methods])
             print(f"  {'approximation':<{width}} {'FLIP':>7} {'PSNR dB':>8} {'dE00 mean':>10} {'dE00 p95':>9}  sheet")
             for method, diff in methods.items():
