@@ -122,6 +122,12 @@ def test_ingest_refuses_a_jaw_that_is_not_rigid(session_copy, tmp_path, capsys):
     assert ("scans[1].lower_teeth: the last row must be 0 0 0 1 (a row-major matrix acting on column vectors), "
             "not 0 0 5 1") in capsys.readouterr().err
     assert not (tmp_path / "actor" / "actor.usda").exists()
+    data["scans"][1].pop("lower_teeth")
+    manifest.write_text(json.dumps(data))
+    (session_copy / "rig" / "teeth_lower.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    assert main(["ingest", str(session_copy), "-o", str(tmp_path / "actor"), "-q"]) == 2
+    assert "teeth_lower.obj: the lower teeth mesh (rig.teeth.lower) has no faces" in capsys.readouterr().err
+    assert not (tmp_path / "actor" / "actor.usda").exists()
 
 
 def test_teeth_needs_teeth_in_the_rig(session_copy, tmp_path, capsys):
@@ -129,6 +135,8 @@ def test_teeth_needs_teeth_in_the_rig(session_copy, tmp_path, capsys):
     assert main(["teeth", str(tmp_path / "actor"), "-q"]) == 2
     assert "/Actor/Rig/Teeth: the rig has no teeth (give the session's rig.teeth, then `facerig ingest`)" in \
         capsys.readouterr().err
+    assert main(["teeth", str(tmp_path / "actor"), "-q", "--front", "0", "0", "0"]) == 2
+    assert "--front must be a nonzero direction" in capsys.readouterr().err
     assert not (tmp_path / "actor" / "layers" / "teeth.usda").exists()
 
 
