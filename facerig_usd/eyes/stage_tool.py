@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from facerig_usd.actor import RIG_EYES, SKELETON, neutral_scan_name, read_aligned, read_rig, scan_prims
+from facerig_usd.actor import RIG_EYES, SKELETON, read_rig
 from facerig_usd.errors import FaceRigError
-from facerig_usd.driven import DrivenBasis, author_driven_basis, shape_joint_offsets, write_basis_files
+from facerig_usd.driven import DrivenBasis, aligned_shapes, author_driven_basis, shape_joint_offsets, write_basis_files
 from facerig_usd.eyes.occlusion import driver_joints, eye_occlusion
 from facerig_usd.maps.occlusion import Occluder
 from facerig_usd.progress import Progress, quiet
@@ -96,11 +96,8 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
     eyes = read_eyes(stage)
     if not eyes:
         raise FaceRigError(f"{RIG_EYES}: the rig has no eyes (give the session's rig.eyes, then `facerig ingest`)")
-    aligned = read_aligned(stage)
-    neutral = neutral_scan_name(scan_prims(stage))
-    if not aligned or neutral not in aligned:
-        raise FaceRigError(f"{actor_dir}: no aligned neutral (run `facerig align` first)")
-    shapes = [neutral] + sorted(n for n in aligned if n != neutral)
+    aligned, shapes = aligned_shapes(stage, actor_dir)
+    neutral = shapes[0]
     rig = read_rig(stage)
     joints, rest, offsets = shape_joint_offsets(stage, shapes, neutral)
     chosen = [driver_joints(rest, eye.centre, eye.radius, settings.joints_per_eye) for eye in eyes]

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from facerig_usd.actor import CAPTURE, RIG_TEETH, SKELETON, neutral_scan_name, read_aligned, read_rig, scan_prims
-from facerig_usd.driven import DrivenBasis, author_vertex_basis, shape_joint_offsets
+from facerig_usd.actor import CAPTURE, RIG_TEETH, SKELETON, read_rig
+from facerig_usd.driven import DrivenBasis, aligned_shapes, author_vertex_basis, shape_joint_offsets
 from facerig_usd.errors import FaceRigError
 from facerig_usd.geometry.mesh import vertex_normals
 from facerig_usd.maps.occlusion import Occluder
@@ -105,11 +105,8 @@ def make_teeth(actor_dir: Path | str, settings: TeethSettings | None = None, *, 
     if not rows:
         raise FaceRigError(f"{RIG_TEETH}: the rig has no teeth (give the session's rig.teeth, then "
                            "`facerig ingest`)")
-    aligned = read_aligned(stage)
-    neutral = neutral_scan_name(scan_prims(stage))
-    if not aligned or neutral not in aligned:
-        raise FaceRigError(f"{actor_dir}: no aligned neutral (run `facerig align` first)")
-    shapes = [neutral] + sorted(n for n in aligned if n != neutral)
+    aligned, shapes = aligned_shapes(stage, actor_dir)
+    neutral = shapes[0]
     rig = read_rig(stage)
     joints, rest, offsets = shape_joint_offsets(stage, shapes, neutral)
     all_teeth = np.concatenate([r.points for r in rows])
