@@ -164,7 +164,7 @@ def test_teeth_bakes_the_frontal_ao_that_the_jaw_uncovers_and_the_render_draws(g
     assert main(["teeth", str(actor), "-q", "--rays", "64", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["rows"] == ["upper", "lower"] and result["shapes"] == ["neutral", "smile"]
-    assert result["jaw_at_rest"] == ["neutral"] and result["driver_joints"]
+    assert result["jaw_at_rest"] == [] and result["driver_joints"]     # the neutral needs no jaw
     stage = open_actor(actor)
     basis = stage.GetPrimAtPath(TEETH_AO)
     assert basis.GetAttribute("channel").Get() == "teeth" and basis.GetAttribute("storage").Get() == "vertex"

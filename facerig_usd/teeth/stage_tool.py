@@ -115,6 +115,7 @@ def make_teeth(actor_dir: Path | str, settings: TeethSettings | None = None, *, 
         raise FaceRigError(f"{RIG_TEETH}: no joint of {SKELETON} lies within {settings.reach:g} of the incisors; "
                            "the teeth's AO has nothing to be driven by (give the rig joint sites on the lips)")
     jaws, at_rest = jaw_transforms(stage, shapes)
+    at_rest = [name for name in at_rest if name != neutral]    # the neutral's jaw is the rest pose
 
     maps = np.zeros((len(shapes), 1, len(all_teeth)), np.float32)
     progress.item("teeth AO", len(shapes), f"{len(all_teeth)} vertices, {settings.rays} rays each")
