@@ -10,16 +10,16 @@ Skipped without ``../shared/data/ict-facekit`` (the procedural head has no teeth
 row moved by each scan's ``lower_teeth``, the jaw's true motion), then ``facerig ingest``, ``align`` and
 ``teeth`` with their defaults.
 
-Part 1, the driver: each expression left out in turn, the PCA and the joints-to-weights map fitted to the others
-and its AO predicted from its own joints' Y offsets alone; its RMS error against its baked AO, beside the error of
-predicting no change (the neutral's AO). Then a frame between the scans: the shape that opens the mouth most at
-half weight (its mesh and its jaw halfway), its AO baked there, against the AO driven by its joints (the map fitted
-to all shapes), the neutral's and that shape's AO blended half and half (what driving by shape weights gives) and
-no change. Part 2, the image: the shapes that open the mouth most seen close up, four lights as ``facerig render``
-places them; the reference (seeds 0 and 1: the second is the noise floor) against the realtime teeth with their
-AO (the shape's own, as its PCA weights rebuild it), without, and with the AO its joints drive, FLIP and CIEDE2000 inside the teeth, no gain (both renderers light
-the teeth as the same diffuse surface); skin1 and an opaque Lambertian skin (``boundary="lambert"``); then a
-uniform sky alone (radiance 1, no lamps).
+Part 1, the driver: each expression left out in turn, the PCA and the joints-to-weights map fitted to the others and
+its AO predicted from its own joints' Y offsets alone; its RMS error against its baked AO, beside the error of
+predicting no change (the neutral's AO). Then a frame between the scans: the shape that opens the mouth most at half
+weight (its mesh and its jaw halfway), its AO baked there, against the AO driven by its joints (the map fitted to
+all shapes), the neutral's and that shape's AO blended half and half (what driving by shape weights gives) and no
+change. Part 2, the image: the shapes that open the mouth most seen close up, four lights as ``facerig render``
+places them; the reference (seeds 0 and 1: the second is the noise floor) against the realtime teeth with their AO
+(the shape's own, as its PCA weights rebuild it), without, and with the AO its joints drive, FLIP and CIEDE2000
+inside the teeth, no gain (both renderers light the teeth as the same diffuse surface); skin1 and an opaque
+Lambertian skin (``boundary="lambert"``); then a uniform sky alone (radiance 1, no lamps).
 """
 from __future__ import annotations
 
@@ -63,7 +63,7 @@ def main() -> None:
         return
     from facerig_usd.actor import read_aligned, read_rig
     from facerig_usd.driven import drive, driver_of, read_vertex_basis, rebuild, shape_joint_offsets
-    from facerig_usd.geometry.mesh import vertex_normals
+    from facerig_usd.geometry.mesh import concatenate_meshes, vertex_normals
     from facerig_usd.maps.occlusion import Occluder
     from facerig_usd.render.compare import compare_images
     from facerig_usd.render.realtime import approximation, render_realtime
@@ -92,15 +92,14 @@ def main() -> None:
         driver_ids = [joints.index(j) for j in drivers]
         heights = offsets[:, driver_ids, 1]
         jaws, _ = jaw_transforms(stage, shapes)
-        triangles = np.concatenate([rows[0].triangles, rows[1].triangles + len(rows[0].points)])
+        triangles = concatenate_meshes([(r.points, r.triangles) for r in rows])[1]
 
         def teeth_points(weights: np.ndarray) -> np.ndarray:
             return np.concatenate([jaw_points(r.points, jaws, weights) if r.row == "lower" else r.points
                                    for r in rows])
 
         def bake(mesh_points: np.ndarray, points: np.ndarray) -> np.ndarray:
-            occluder = Occluder(np.concatenate([mesh_points, points]),
-                                np.concatenate([rig.triangles, triangles + len(mesh_points)]))
+            occluder = Occluder(*concatenate_meshes([(mesh_points, rig.triangles), (points, triangles)]))
             return frontal_occlusion(occluder, points, vertex_normals(points, triangles),
                                      np.asarray(settings.front), cone_degrees=settings.cone_degrees,
                                      rays=settings.rays)

@@ -10,7 +10,7 @@ from facerig_usd.errors import FaceRigError
 from facerig_usd.files import regular_file
 
 __all__ = ["MeshData", "read_mesh", "read_obj", "read_ply", "fan_corners", "triangle_edges", "clean_faces",
-           "merge_seams", "weld_and_clean", "vertex_normals", "edge_graph", "geodesic_distances"]
+           "concatenate_meshes", "merge_seams", "weld_and_clean", "vertex_normals", "edge_graph", "geodesic_distances"]
 
 
 class MeshData(NamedTuple):
@@ -184,6 +184,17 @@ def clean_faces(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     unique = np.zeros(len(faces), bool)
     unique[first] = True
     return np.flatnonzero(keep & unique)
+
+
+def concatenate_meshes(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Several (points, triangles) as one mesh: the points in order, each mesh's indices shifted past those
+    before it."""
+    points, triangles, start = [], [], 0
+    for p, t in meshes:
+        points.append(np.asarray(p))
+        triangles.append(np.asarray(t) + start)
+        start += len(p)
+    return np.concatenate(points), np.concatenate(triangles)
 
 
 def merge_seams(points: np.ndarray, faces: np.ndarray, tolerance: float = 0.1) -> tuple[np.ndarray, np.ndarray]:

@@ -32,6 +32,7 @@ from facerig_usd.eyes.stage_tool import EYE_AO, read_eyes
 from facerig_usd.teeth.occlusion import jaw_points
 from facerig_usd.teeth.stage_tool import TEETH_AO, jaw_transforms, read_teeth
 from facerig_usd.files import read_image, write_image
+from facerig_usd.geometry.mesh import concatenate_meshes
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approximation, PCAMap, approximation,
                                         render_realtime)
@@ -303,12 +304,12 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
     if settings.frame is not None:
         _frame_maps(stage, scene, neutral, source, settings.frame)
     _frame_eyes(stage, scene, settings.frame)
-    _frame_teeth(stage, scene, settings.frame, shape_weights, rest)
+    _frame_teeth(stage, scene, settings.frame, shape_weights, rest, sorted(aligned))
     return scene
 
 
 def _frame_teeth(stage: Usd.Stage, scene: _Scene, frame: float | None, shape_weights: dict[str, float],
-                 rest: np.ndarray) -> None:
+                 rest: np.ndarray, shapes: list[str]) -> None:
     """The rig's teeth at the frame: the lower row moved by the shapes' jaws blended by the frame's weights
     (:func:`jaw_weights`), with the teeth basis's AO (its mean for the neutral, else driven by the frame's
     joints)."""
@@ -318,7 +319,6 @@ def _frame_teeth(stage: Usd.Stage, scene: _Scene, frame: float | None, shape_wei
     lower = [r for r in rows if r.row == "lower"]
     placed = {r.path: r.points for r in rows}
     if frame is not None and lower:
-        shapes = sorted(read_aligned(stage))
         jaws, _ = jaw_transforms(stage, shapes)
         weights = jaw_weights(stage, shapes, shape_weights, np.concatenate([r.points for r in lower]), rest)
         for r in lower:
@@ -343,12 +343,7 @@ def _frame_teeth(stage: Usd.Stage, scene: _Scene, frame: float | None, shape_wei
         if len(ao) != sum(len(r.points) for r in rows):
             raise FaceRigError(f"{TEETH_AO}: {len(ao)} values for the teeth's {sum(len(r.points) for r in rows)} "
                                "vertices (rerun facerig teeth)")
-    points, triangles, start = [], [], 0
-    for r in rows:
-        points.append(placed[r.path])
-        triangles.append(r.triangles + start)
-        start += len(r.points)
-    scene.teeth = render_teeth(np.concatenate(points), np.concatenate(triangles), ao)
+    scene.teeth = render_teeth(*concatenate_meshes([(placed[r.path], r.triangles) for r in rows]), ao)
 
 
 JAW_NEIGHBOURS = 64

@@ -18,7 +18,7 @@ from pxr import Usd, UsdGeom
 from facerig_usd.actor import CAPTURE, RIG_TEETH, SKELETON, read_rig
 from facerig_usd.driven import DrivenBasis, aligned_shapes, author_vertex_basis, shape_joint_offsets
 from facerig_usd.errors import FaceRigError
-from facerig_usd.geometry.mesh import vertex_normals
+from facerig_usd.geometry.mesh import concatenate_meshes, vertex_normals
 from facerig_usd.maps.occlusion import Occluder
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import actor_lock, is_current, open_actor, write_layer
@@ -122,7 +122,7 @@ def make_teeth(actor_dir: Path | str, settings: TeethSettings | None = None, *, 
     for s, name in enumerate(shapes):
         placed = [apply_rigid(jaws[s], r.points) if r.row == "lower" else r.points for r in rows]
         meshes = [(aligned[name], rig.triangles)] + [(p, r.triangles) for p, r in zip(placed, rows)]
-        occluder = Occluder(*_concatenate(meshes))
+        occluder = Occluder(*concatenate_meshes(meshes))
         points = np.concatenate(placed)
         normals = np.concatenate([vertex_normals(p, r.triangles) for p, r in zip(placed, rows)])
         maps[s, 0] = frontal_occlusion(occluder, points, normals, np.asarray(settings.front),
@@ -138,11 +138,3 @@ def make_teeth(actor_dir: Path | str, settings: TeethSettings | None = None, *, 
             "rows": [r.row for r in rows], "vertices": int(len(all_teeth)), "jaw_at_rest": at_rest,
             **basis.summary()}
 
-
-def _concatenate(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    points, triangles, start = [], [], 0
-    for p, t in meshes:
-        points.append(p)
-        triangles.append(np.asarray(t) + start)
-        start += len(p)
-    return np.concatenate(points), np.concatenate(triangles)
