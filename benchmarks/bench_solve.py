@@ -11,15 +11,18 @@ the joints of one region, or of two neighbouring ones, by smooth random offsets;
 curves in [0, 1], sparse (each shape active about a third of the time), and the joints' offsets carry 0.1 mm
 of noise. Each region's problem: its joints' 6-channel offsets (rows) against the shapes that move them.
 
-Part 2, accuracy (skipped without ``../shared/data/ict-facekit``): the ICT-FaceKit head as the rig, its 53 real
-shapes as the blendshapes (what an actor with a scan per shape and a perfect alignment has: the solver alone,
-not the alignment), its 150 marker sites and 8 painted regions; a take made as ``facerig samples make`` makes
-them (smooth co-activated weight curves, antagonists included; rigid head motion; 0.2 mm noise per axis;
-short gaps) solved by :func:`facerig_usd.solve.take.solve_take` as ``facerig solve`` does (head motion, gap
-filling, per region). The weight error is each shape's regional weights averaged by the energy of its offsets
-in each region, against the truth; the marker residual is the solved rig's markers against the take, as a
-ratio to the noise's mean length (0.2 mm x sqrt(8/pi) = 0.319 mm). Then the same take with 10% of its samples
-dropped in gaps of 3-10 frames and 1% of them thrown 5 mm off.
+Part 2, accuracy (skipped without ``../shared/data/ict-facekit``): the ICT-FaceKit head as the rig, its 43 real
+shapes as the blendshapes (what an actor with a scan per shape and a perfect alignment has: the solver alone, not
+the alignment), its 130 painted marker sites (20 more without a dot) and 8 regions; a take made as ``facerig
+samples make`` makes them (smooth co-activated weight curves, antagonists included; rigid head motion; 0.2 mm noise
+per axis; short gaps) solved by :func:`facerig_usd.solve.take.solve_take` as ``facerig solve`` does (head motion,
+gap filling, the whole face and then each region drawn towards it; the shapes the dots barely see, the blinks and
+eye-wides, left to the joints and out of the weight RMSE, which is also given with them; and all shapes again with
+the eyelid margins and inner lips tracked as contour points, 0.3 mm noise, the blinks fitted to them). The weight
+error is each shape's regional weights averaged by the energy of its offsets in each region, against the truth; the
+marker residual is the solved rig's markers against the take, as a ratio to the noise's mean length (0.2 mm x
+sqrt(8/pi) = 0.319 mm). Then the same take with 10% of its samples dropped in gaps of 3-10 frames and 1% of them
+thrown 5 mm off.
 """
 from __future__ import annotations
 
@@ -108,8 +111,9 @@ def _effective_weights(rig, weights: np.ndarray) -> np.ndarray:
 def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
     from facerig_usd.errors import FaceRigError
     from facerig_usd.samples.heads import ict_head
+    from facerig_usd.samples.make import CONTOUR_NOISE_MM
     from facerig_usd.samples.mocap import marker_trajectories, weight_curves
-    from facerig_usd.solve.take import SolveRig, solve_take
+    from facerig_usd.solve.take import SolveRig, solve_take, unseen_shapes
 
     try:
         head = ict_head(ict_dir)
@@ -117,12 +121,21 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
         return {"skipped": str(exc)}
     names = sorted(head.shapes)
     mv = head.marker_vertices
+    regions = [f"region{r}" for r in range(head.region_weights.shape[1])]
+    joint_sites = np.array(list(head.joint_sites.values()), np.int64)
+    tracked_rig = SolveRig(list(head.joint_sites), head.vertices[joint_sites], np.zeros(len(joint_sites), bool),
+                           names, np.stack([head.shapes[n][joint_sites] for n in names]), regions,
+                           head.region_weights[joint_sites])
     rig = SolveRig(head.marker_names, head.vertices[mv], head.rigid, names,
-                   np.stack([head.shapes[n][mv] for n in names]), [f"region{r}" for r in range(head.region_weights.shape[1])],
-                   head.region_weights[mv])
+                   np.stack([head.shapes[n][mv] for n in names]), regions, head.region_weights[mv],
+                   tracked=tracked_rig)
     rng = np.random.default_rng([7, 1000])
     truth = weight_curves(names, frames, rng)
-    clean, _ = marker_trajectories(head, [head.shapes[n] for n in names], truth, rng, noise_mm=0.2, gap_count=4)
+    clean, motion = marker_trajectories(head, [head.shapes[n] for n in names], truth, rng, noise_mm=0.2,
+                                        gap_count=4)
+    # the eyelid margins and inner lips as a contour tracker gives them (`facerig samples make` does the same)
+    tracks, _ = marker_trajectories(head, [head.shapes[n] for n in names], truth, np.random.default_rng([7, 2000]),
+                                    noise_mm=CONTOUR_NOISE_MM, gap_count=2, vertices=joint_sites, motion=motion)
     noise = 0.2 * np.sqrt(8 / np.pi)
     harsh = clean.copy()
     bad = np.random.default_rng(8)
@@ -135,25 +148,39 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
     direction = bad.normal(size=clean.shape)
     direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
     harsh[thrown] += 5.0 * direction[thrown]
+    # as `facerig solve` does by default: the shapes the dots barely see (the blinks) are left to the joints
+    excluded = unseen_shapes(rig.offsets, np.concatenate([rig.offsets, tracked_rig.offsets], axis=1), 0.25)
+    solved = ~excluded
     rows = []
-    for channels in ("sixChannel", "threeChannel"):
-        for method in ("nnls", "boundedLeastSquares"):
-            row = {"channels": channels, "method": method}
-            for label, take in (("clean", clean), ("gaps_outliers", harsh)):
-                t = time.perf_counter()
-                solution = solve_take(rig, take, channels=channels, method=method)
-                seconds = time.perf_counter() - t
-                error = _effective_weights(rig, solution.weights) - truth
-                residual = solution.residual[np.isfinite(solution.residual)]
-                row[label] = {"weight_rmse": float(np.sqrt(np.mean(error ** 2))),
-                              "marker_residual_mm": float(residual.mean()),
-                              "marker_residual_over_noise": float(residual.mean() / noise),
-                              "outliers_found": int(solution.outliers.sum()),
-                              "outliers_thrown_found": int((solution.outliers & thrown).sum()),
-                              "frames_per_second": frames / seconds}
-            row["gaps_outliers_over_clean"] = row["gaps_outliers"]["weight_rmse"] / row["clean"]["weight_rmse"]
-            rows.append(row)
+    variants = [(c, m, 0.1) for c in ("threeChannel", "sixChannel") for m in ("nnls", "boundedLeastSquares")]
+    variants += [("threeChannel", "nnls", 0.0), ("sixChannel", "nnls", 0.0)]     # the talk's independent regions
+    for channels, method, prior in variants:
+        row = {"channels": channels, "method": method, "region_prior": prior}
+        for label, take in (("clean", clean), ("gaps_outliers", harsh)):
+            t = time.perf_counter()
+            solution = solve_take(rig, take, channels=channels, method=method, joint_driven=excluded,
+                                  region_prior=prior)
+            seconds = time.perf_counter() - t
+            error = _effective_weights(rig, solution.weights) - truth
+            residual = solution.residual[np.isfinite(solution.residual)]
+            tracked = solve_take(rig, take, channels=channels, method=method, joint_driven=excluded,
+                                 region_prior=prior, tracked=tracks)
+            tracked_error = _effective_weights(rig, tracked.weights) - truth
+            row[label] = {"weight_rmse": float(np.sqrt(np.mean(error[:, solved] ** 2))),
+                          "weight_rmse_with_excluded": float(np.sqrt(np.mean(error ** 2))),
+                          "weight_rmse_tracked": float(np.sqrt(np.mean(tracked_error ** 2))),
+                          "weight_rmse_tracked_per_excluded": {
+                              n: float(np.sqrt(np.mean(tracked_error[:, i] ** 2)))
+                              for i, n in enumerate(names) if excluded[i]},
+                          "marker_residual_mm": float(residual.mean()),
+                          "marker_residual_over_noise": float(residual.mean() / noise),
+                          "outliers_found": int(solution.outliers.sum()),
+                          "outliers_thrown_found": int((solution.outliers & thrown).sum()),
+                          "frames_per_second": frames / seconds}
+        row["gaps_outliers_over_clean"] = row["gaps_outliers"]["weight_rmse"] / row["clean"]["weight_rmse"]
+        rows.append(row)
     return {"frames": frames, "shapes": len(names), "markers": len(mv), "rigid_markers": int(head.rigid.sum()),
+            "excluded_shapes": [n for n, e in zip(names, excluded) if e],
             "noise_mm_per_axis": 0.2, "noise_mean_mm": noise, "outliers_thrown": int(thrown.sum()),
             "dropped_fraction": dropped / count, "rows": rows}
 
@@ -182,34 +209,38 @@ def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int) -> dict:
             subprocess.run(facerig + command, check=True, stdout=sys.stderr)
         truth = np.load(session / "truth" / "takes" / "take01.npz")
         true_names = [str(n) for n in truth["shape_names"]]
-        for channels in ("sixChannel", "threeChannel"):
-            for method in ("nnls", "boundedLeastSquares"):
-                done = subprocess.run(facerig + ["solve", str(actor), "--channels", channels, "--method", method,
-                                                 "--force", "--json", "-q"], check=True, capture_output=True,
-                                      text=True)
-                take = json.loads(done.stdout)["takes"]["take01"]
-                stage = open_actor(actor, load_payloads=False)
-                stage.Reload()          # the solve layer just rewritten, not the one this process read before
-                rig = read_rig(stage)
-                regions, vertex_weights = region_vertex_weights(stage, len(rig.points))
-                animation = UsdSkel.Animation(stage.GetPrimAtPath(take["animation"]))
-                names = [str(n) for n in animation.GetBlendShapesAttr().Get()]
-                attr = animation.GetBlendShapeWeightsAttr()
-                solved = np.array([np.asarray(attr.Get(t)) for t in attr.GetTimeSamples()])
-                effective = np.zeros((len(solved), len(true_names)))
-                for s, shape in enumerate(true_names):
-                    blend = UsdSkel.BlendShape(stage.GetPrimAtPath(f"{RIG_MESH}/{shape}"))
-                    offsets = np.asarray(blend.GetOffsetsAttr().Get(), np.float64)
-                    indices = np.asarray(blend.GetPointIndicesAttr().Get(), np.int64)
-                    energy = (vertex_weights[indices] * (offsets ** 2).sum(1)[:, None]).sum(0)      # (R,)
-                    columns = [names.index(f"{shape}{REGIONAL_SEPARATOR}{r}") for r in regions]
-                    effective[:, s] = solved[:, columns] @ energy / max(energy.sum(), 1e-300)
-                error = effective - truth["weights"][:len(effective)]
-                rows.append({"channels": channels, "method": method,
-                             "weight_rmse": float(np.sqrt(np.mean(error ** 2))),
-                             "weight_rmse_per_shape": dict(zip(true_names, map(float, np.sqrt((error ** 2).mean(0))))),
-                             "marker_residual_mm": take["residual_mean_mm"],
-                             "marker_residual_over_noise": take["residual_mean_mm"] / (0.2 * np.sqrt(8 / np.pi))})
+        variants = [(c, m, 0.1) for c in ("threeChannel", "sixChannel") for m in ("nnls", "boundedLeastSquares")]
+        variants += [("threeChannel", "nnls", 0.0), ("sixChannel", "nnls", 0.0)]
+        for channels, method, prior in variants:
+            done = subprocess.run(facerig + ["solve", str(actor), "--channels", channels, "--method", method,
+                                             "--region-prior", str(prior), "--force", "--json", "-q"],
+                                  check=True, capture_output=True, text=True)
+            take = json.loads(done.stdout)["takes"]["take01"]
+            stage = open_actor(actor, load_payloads=False)
+            stage.Reload()          # the solve layer just rewritten, not the one this process read before
+            rig = read_rig(stage)
+            regions, vertex_weights = region_vertex_weights(stage, len(rig.points))
+            animation = UsdSkel.Animation(stage.GetPrimAtPath(take["animation"]))
+            names = [str(n) for n in animation.GetBlendShapesAttr().Get()]
+            attr = animation.GetBlendShapeWeightsAttr()
+            solved = np.array([np.asarray(attr.Get(t)) for t in attr.GetTimeSamples()])
+            effective = np.zeros((len(solved), len(true_names)))
+            for s, shape in enumerate(true_names):
+                blend = UsdSkel.BlendShape(stage.GetPrimAtPath(f"{RIG_MESH}/{shape}"))
+                offsets = np.asarray(blend.GetOffsetsAttr().Get(), np.float64)
+                indices = np.asarray(blend.GetPointIndicesAttr().Get(), np.int64)
+                energy = (vertex_weights[indices] * (offsets ** 2).sum(1)[:, None]).sum(0)      # (R,)
+                columns = [names.index(f"{shape}{REGIONAL_SEPARATOR}{r}") for r in regions]
+                effective[:, s] = solved[:, columns] @ energy / max(energy.sum(), 1e-300)
+            error = effective - truth["weights"][:len(effective)]
+            solved_shapes = np.array([n not in take["excluded_shapes"] for n in true_names])
+            rows.append({"channels": channels, "method": method, "region_prior": prior,
+                         "excluded_shapes": take["excluded_shapes"],
+                         "weight_rmse": float(np.sqrt(np.mean(error[:, solved_shapes] ** 2))),
+                         "weight_rmse_with_excluded": float(np.sqrt(np.mean(error ** 2))),
+                         "weight_rmse_per_shape": dict(zip(true_names, map(float, np.sqrt((error ** 2).mean(0))))),
+                         "marker_residual_mm": take["residual_mean_mm"],
+                         "marker_residual_over_noise": take["residual_mean_mm"] / (0.2 * np.sqrt(8 / np.pi))})
     return {"scans": scans, "scan_faces": faces, "frames": frames, "shapes": true_names, "rows": rows}
 
 
@@ -218,6 +249,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=4000)
     parser.add_argument("--quick", action="store_true", help="1000 frames")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--no-accuracy", action="store_true", help="only the speed part")
     parser.add_argument("--end-to-end", action="store_true",
                         help="only the solve of an aligned ICT actor against its take's truth (the issue's protocol)")
     parser.add_argument("--scans", type=int, default=12, help="with --end-to-end: scans in the session")
@@ -235,15 +267,18 @@ def main() -> None:
         print(f"end to end: an aligned ICT actor of {result['scans']} scans at {result['scan_faces']:,} triangles, "
               f"its {result['frames']}-frame take on {len(result['shapes'])} expressions")
         for row in result["rows"]:
-            print(f"  {row['channels']:<13} {row['method']:<20} weight RMSE {row['weight_rmse']:.4f}, marker residual "
+            print(f"  {row['channels']:<13} {row['method']:<20} prior {row['region_prior']:<4g} weight RMSE "
+                  f"{row['weight_rmse']:.4f} ({row['weight_rmse_with_excluded']:.4f} with the excluded "
+                  f"{', '.join(row['excluded_shapes']) or 'none'}), marker residual "
                   f"{row['marker_residual_mm']:.3f} mm ({row['marker_residual_over_noise']:.2f}x the noise)")
             print("    " + ", ".join(f"{k} {v:.3f}" for k, v in row["weight_rmse_per_shape"].items()))
         return
     result = run(1000 if args.quick else args.frames)
-    result["accuracy"] = accuracy(600 if args.quick else 1800, args.ict_dir)
-    default = next((r for r in result["accuracy"].get("rows", []) if r["channels"] == "sixChannel"
-                    and r["method"] == "nnls"), None)
-    if default:      # the issue's keys, for the default solve (the talk's: six channels, NNLS clamped)
+    result["accuracy"] = {"skipped": "--no-accuracy"} if args.no_accuracy else \
+        accuracy(600 if args.quick else 1800, args.ict_dir)
+    default = next((r for r in result["accuracy"].get("rows", []) if r["channels"] == "threeChannel"
+                    and r["method"] == "nnls" and r["region_prior"] == 0.1), None)
+    if default:      # the issue's keys, for the default solve (`facerig solve`'s defaults)
         result.update(weight_rmse=default["clean"]["weight_rmse"],
                       marker_residual_mm=default["clean"]["marker_residual_mm"],
                       weight_rmse_gaps_outliers=default["gaps_outliers"]["weight_rmse"])
@@ -262,12 +297,14 @@ def main() -> None:
     print(f"accuracy: ICT-FaceKit rig, {acc['shapes']} shapes, {acc['markers']} markers ({acc['rigid_markers']} "
           f"rigid), {acc['frames']} frames, noise {acc['noise_mm_per_axis']} mm per axis (mean "
           f"{acc['noise_mean_mm']:.3f} mm); gaps {acc['dropped_fraction']:.1%} of the samples, "
-          f"{acc['outliers_thrown']} outliers of 5 mm")
-    print(f"  {'channels':<13} {'method':<20} {'weight RMSE':>11} {'residual mm':>11} {'/noise':>6} "
+          f"{acc['outliers_thrown']} outliers of 5 mm; left to the joints: {', '.join(acc['excluded_shapes'])}")
+    print(f"  {'channels':<13} {'method':<20} {'prior':>5} {'weight RMSE':>11} {'all, tracked':>12} "
+          f"{'residual mm':>11} {'/noise':>6} "
           f"{'RMSE gaps+outl.':>15} {'ratio':>5} {'outliers found':>14} {'frames/s':>8}")
     for row in acc["rows"]:
         c, h = row["clean"], row["gaps_outliers"]
-        print(f"  {row['channels']:<13} {row['method']:<20} {c['weight_rmse']:>11.4f} "
+        print(f"  {row['channels']:<13} {row['method']:<20} {row['region_prior']:>5g} {c['weight_rmse']:>11.4f} "
+              f"{c['weight_rmse_tracked']:>12.4f} "
               f"{c['marker_residual_mm']:>11.3f} {c['marker_residual_over_noise']:>6.2f} {h['weight_rmse']:>15.4f} "
               f"{row['gaps_outliers_over_clean']:>5.2f} {h['outliers_thrown_found']:>6}/{acc['outliers_thrown']:<7} "
               f"{c['frames_per_second']:>8,.0f}")

@@ -286,7 +286,8 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     from facerig_usd.solve.stage_tool import SolveSettings, solve_actor
 
     settings = SolveSettings(channels=args.channels, method=args.method, weight_max=args.weight_max,
-                             excluded=tuple(args.exclude or ()), max_gap=args.max_gap)
+                             excluded=tuple(args.exclude or ()), max_gap=args.max_gap,
+                             region_prior=args.region_prior, min_marker_share=args.min_marker_share)
     with _outside(args), _progress(args) as progress:
         result = solve_actor(args.actor, settings, takes=args.takes, force=args.force, progress=progress,
                              joint_animations=tuple(args.joint_animation or ()))
@@ -303,7 +304,9 @@ def _cmd_solve(args: argparse.Namespace) -> int:
                   f"marker residual mean {take['residual_mean_mm']:.3f} mm, p95 {take['residual_p95_mm']:.3f} mm, "
                   f"max {take['residual_max_mm']:.3f} mm; {take['filled_samples']} samples filled, "
                   f"{take['outlier_samples']} outliers and {take['unsolved_samples']} unsolved left out"
-                  + (f"; no trajectory for {', '.join(take['missing_markers'])}" if take["missing_markers"] else ""))
+                  + (f"; no trajectory for {', '.join(take['missing_markers'])}" if take["missing_markers"] else "")
+                  + (f"; {len(take['tracked_joints'])} joint sites tracked, residual mean "
+                     f"{take['tracked_residual_mean_mm']:.3f} mm" if take["tracked_joints"] else ""))
     for problem in result["problems"]:
         print(f"facerig: error: {problem}", file=sys.stderr)
     return 1 if result["problems"] else 0
@@ -593,8 +596,10 @@ def build_parser() -> argparse.ArgumentParser:
     from facerig_usd.solve.take import CHANNEL_MODES, METHODS
 
     solve.add_argument("--channels", choices=CHANNEL_MODES, default=CHANNEL_MODES[0],
-                       help="joint offsets as 6 one-sided channels per joint, so opposing shapes cannot cancel "
-                            "(sixChannel, the talk's), or plain xyz (threeChannel); benchmarks/RESULTS.md compares them")
+                       help="joint offsets as plain xyz (threeChannel, the default), or as 6 one-sided channels "
+                            "per joint so that opposing shapes cannot cancel (sixChannel, the talk's Case 4; it "
+                            "misfits a face whose active shapes push a joint opposite ways: benchmarks/RESULTS.md "
+                            "compares them)")
     solve.add_argument("--method", choices=METHODS, default=METHODS[0],
                        help="nnls: non-negative least squares clamped at --weight-max (the talk's); "
                             "boundedLeastSquares: the bound inside the solve; leastSquares: unconstrained, then "
@@ -603,6 +608,15 @@ def build_parser() -> argparse.ArgumentParser:
                        help="largest blendshape weight (default 1)")
     solve.add_argument("--exclude", nargs="+", metavar="SHAPE",
                        help="blendshapes left out of the solve (their weights stay 0)")
+    solve.add_argument("--min-marker-share", type=_finite(float, 0.0), default=0.25, metavar="SHARE",
+                       help="also leave out a shape whose markers move less than SHARE of its largest joint motion "
+                            "(eyelid shapes, whose motion is on the eyelid margins' joint sites: the talk's "
+                            "\"ignore blendshapes for eyelids, just use joint animation\"; default 0.25; 0: none)")
+    solve.add_argument("--region-prior", type=_finite(float, 0.0), default=0.1, metavar="STRENGTH",
+                       help="solve the whole face first and draw each region's weights towards it, a shape's "
+                            "whole-face weight counting STRENGTH times its own motion on the region's markers "
+                            "(default 0.1); 0: the talk's independent regions, which fit a region's few markers' "
+                            "noise (benchmarks/RESULTS.md)")
     solve.add_argument("--max-gap", type=_finite(int, 0), default=10,
                        help="fill gaps in a marker's trajectory up to this many take frames (default 10); longer "
                             "ones leave the marker out of those frames")

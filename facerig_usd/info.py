@@ -90,7 +90,8 @@ def summarize(path: str | Path) -> dict:
                     **{f"residual{key}Mm": (settings.GetAttribute(f"residual{key}").Get() or 0.0) * mm
                        for key in ("Mean", "P95", "Max")},
                     "outlierSamples": settings.GetAttribute("outlierSamples").Get(),
-                    "filledSamples": settings.GetAttribute("filledSamples").Get()}
+                    "filledSamples": settings.GetAttribute("filledSamples").Get(),
+                    "excludedShapes": list(settings.GetAttribute("excludedShapes").Get() or [])}
             summary["takes"].append(entry)
         if prim.GetTypeName() == "FaceRigLocatorSet" and prim.HasAttribute("faceRig:take:framesPerSecond"):
             positions = prim.GetAttribute("positions")
@@ -182,7 +183,9 @@ def _text(s: dict) -> str:
                        f"{solve['residualMaxMm']:.3f} mm, {solve['filledSamples']} samples filled, "
                        f"{solve['outlierSamples']} outliers left out"
                        + (f", {solve['takeFramesPerSecond']:g} frames/s {solve['resampling']}"
-                          if solve["resampling"] != "none" else ""))
+                          if solve["resampling"] != "none" else "")
+                       + (f", left out of the markers' solve: {', '.join(solve['excludedShapes'])}"
+                          if solve["excludedShapes"] else ""))
         lines.append(f"  take {t['path']}: {t['kind']}, {frames}")
     for r in s["renders"]:
         reference = (f"reference ({r['samplesPerPixel']} spp, {r['boundary']} boundary)" if r["reference"]

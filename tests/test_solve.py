@@ -172,3 +172,74 @@ def test_residual_spikes_are_found_and_lasting_errors_are_not():
     assert not found[60:100, 2][5:-5].any()       # inside the lasting error: its neighbours are as large
     assert not found[10, 4]
     assert found.sum() <= 6                         # the two spikes and at most the lasting error's edges
+
+
+def _line_rig(sites_per_region: list[int], shapes: int, rng, *, hard: bool = False):
+    """A SolveRig of sites along a line in regions of the given sizes (soft Gaussian region weights, or hard),
+    four rigid sites that no shape moves, and smooth random shapes over the whole line."""
+    from facerig_usd.solve.take import SolveRig
+
+    count = sum(sites_per_region)
+    x = np.concatenate([np.linspace(r, r + 1, n, endpoint=False) for r, n in enumerate(sites_per_region)])
+    centres = np.arange(len(sites_per_region)) + 0.5
+    regions = np.exp(-0.5 * ((x[:, None] - centres[None]) / 0.45) ** 2)
+    if hard:
+        regions = (regions == regions.max(1, keepdims=True)).astype(float)
+    regions /= regions.sum(1, keepdims=True)
+    rest = np.column_stack([x * 40.0, np.zeros(count), np.zeros(count)])
+    frequency = rng.uniform(0.3, 1.5, (shapes, 1, 3))
+    phase = rng.uniform(0, 6.3, (shapes, 1, 3))
+    offsets = 3.0 * np.sin(frequency * x[None, :, None] + phase)                    # (S, count, 3) mm
+    rigid = np.array([[-80, 60, 0], [-80, -60, 0], [-80, 0, 60], [-80, 0, -60]], float)
+    return SolveRig([f"m{i}" for i in range(count + 4)], np.vstack([rest, rigid]),
+                    np.r_[np.zeros(count, bool), np.ones(4, bool)], [f"s{i}" for i in range(shapes)],
+                    np.concatenate([offsets, np.zeros((shapes, 4, 3))], axis=1),
+                    [f"r{i}" for i in range(len(sites_per_region))],
+                    np.vstack([regions, np.full((4, len(sites_per_region)), 1.0 / len(sites_per_region))]))
+
+
+def test_regions_drawn_to_the_whole_face_do_not_fit_their_few_markers_noise():
+    """Regions of 3 to 5 markers and 14 shapes (as ICT's eye region of one dot): solved alone each region fits
+    its markers' noise and the rig blends the regions' disagreeing weights into markers that none fitted."""
+    from facerig_usd.solve.take import solve_take
+
+    rng = np.random.default_rng(3)
+    rig = _line_rig([5, 3, 4, 5], 14, rng)
+    frames = 120
+    truth = np.clip(rng.uniform(-0.5, 1.0, (frames, 14)), 0, 1)
+    local = rig.rest[None] + np.einsum("fs,smk->fmk", truth, rig.offsets)
+    positions = local + rng.normal(0, 0.1, local.shape)
+    errors = {}
+    for prior in (0.0, 0.1):
+        solution = solve_take(rig, positions, region_prior=prior)
+        residual = solution.residual[:, ~rig.rigid]
+        errors[prior] = (np.sqrt(((solution.weights - truth[:, None]) ** 2).mean()), np.nanmean(residual))
+    assert errors[0.1][0] < 0.5 * errors[0.0][0]
+    assert errors[0.1][1] < errors[0.0][1]
+
+
+def test_a_region_that_its_markers_determine_keeps_its_own_weight():
+    """A one-sided expression of a shape that moves both regions: the prior draws each region towards the whole
+    face's compromise by only a tenth."""
+    from facerig_usd.solve.take import solve_take
+
+    rig = _line_rig([15, 15], 2, np.random.default_rng(4), hard=True)
+    truth = np.zeros((10, 2, 2))
+    truth[:, 0, 0] = 0.8                        # shape 0 in region 0 only
+    positions = rig.rest[None] + np.einsum("mr,frs,smk->fmk", rig.region_weights, truth, rig.offsets)
+    weights = solve_take(rig, positions).weights
+    whole = solve_take(rig, positions, region_prior=1e6).weights
+    assert 0.3 < whole[0, 0, 0] < 0.6                                  # the whole face's compromise
+    assert (weights[:, 0, 0] > 0.7).all() and (weights[:, 1, 0] < 0.1).all()
+
+
+def test_shapes_the_markers_do_not_see_are_left_to_the_joints():
+    from facerig_usd.solve.take import unseen_shapes
+
+    markers = np.zeros((3, 4, 3))
+    joints = np.zeros((3, 6, 3))                # the four marker sites and two eyelid-margin joint sites
+    markers[0, 1] = joints[0, 1] = [2.0, 0, 0]  # a cheek shape
+    joints[1, 4] = [0, -8.0, 0]                 # a blink: the eyelid moves 8 mm, its nearest dot 0.1 mm
+    markers[1, 0] = joints[1, 0] = [0, -0.1, 0]
+    np.testing.assert_array_equal(unseen_shapes(markers, joints, 0.25), [False, True, False])   # shape 2: still
+    np.testing.assert_array_equal(unseen_shapes(markers, joints, 0.0), [False, False, False])

@@ -22,6 +22,15 @@ def aligned(tmp_path_factory) -> tuple[Path, Path]:
 
     root = tmp_path_factory.mktemp("solve")
     make_session(root / "session", scans=4, scan_faces=6000, texture_size=256, frames=60, seed=3)
+    # a joint site without a dot where the first expression moves the skin most (as ICT's inner lips)
+    session = root / "session"
+    manifest = json.loads((session / "session.json").read_text())
+    markers = set(json.loads((session / manifest["rig"]["markers"]).read_text()).values())
+    neutral = np.load(session / "truth" / "scans" / f"{manifest['scans'][0]['name']}.npz")["rig_points"]
+    moved = np.load(session / "truth" / "scans" / f"{manifest['scans'][1]['name']}.npz")["rig_points"]
+    motion = np.linalg.norm(moved - neutral, axis=1)
+    motion[list(markers)] = 0.0
+    (session / manifest["rig"]["joints"]).write_text(json.dumps({"innerLip": int(np.argmax(motion))}))
     assert main(["ingest", str(root / "session"), "-o", str(root / "actor"), "-q"]) == 0
     assert main(["align", str(root / "actor"), "-q"]) == 0
     return root / "session", root / "actor"
@@ -283,3 +292,69 @@ def test_a_joint_animation_made_elsewhere_is_solved_like_a_mocap_take(actor, cap
     outside = _joint_animation_file(actor.parent / "outside.usda", joints[:2], np.tile(np.eye(4), (3, 2, 1, 1)))
     assert main(["solve", str(actor), "--joint-animation", str(outside), "-q"]) == 2
     assert "joint animation " + str(outside) + " lies outside the actor folder" in capsys.readouterr().err
+
+
+def _dim_smile_at_the_dots(actor: Path, factor: float = 0.1) -> None:
+    """Make the aligned smile's dots see ``factor`` of its motion (as a blink's: its motion is on the eyelid
+    margins, which carry no dot), its joint site without a dot (the fixture's inner lip) unchanged."""
+    stage = _open(actor)
+    rig = _read_rig(stage)
+    attr = stage.GetPrimAtPath(rig.targets[rig.shapes.index("smile")]).GetAttribute("faceRig:shape:jointOffsets")
+    spec = attr.GetPropertyStack()[0]
+    offsets = np.asarray(spec.default, np.float64)
+    assert np.linalg.norm(offsets[-1]) > 3.0                       # the inner-lip joint site moves
+    offsets[1:1 + len(rig.sites.site_names)] *= factor
+    spec.default = Vt.Vec3fArray.FromNumpy(offsets.astype(np.float32))
+    spec.layer.Save()
+
+
+def test_a_tracked_joint_site_is_animated_directly_and_drives_the_shapes_the_dots_do_not_see(actor, capsys):
+    """A take that also carries the inner lip (as a contour tracker gives it, under the joint site's name): the
+    joint follows the track, and the smile, which the dots barely see, gets the weight that the track asks."""
+    from scipy.spatial.transform import Rotation
+
+    _dim_smile_at_the_dots(actor)
+    rig = _read_rig(_open(actor))
+    frames = 30
+    truth = np.zeros((frames, len(rig.shapes)))
+    truth[:, rig.shapes.index("smile")] = np.linspace(0.0, 0.9, frames)
+    truth[:, rig.shapes.index("browsUp")] = 0.5 * np.sin(np.linspace(0, 3, frames)) ** 2
+    sites = np.concatenate([rig.sites.rest, rig.sites.tracked.rest])
+    offsets = np.concatenate([rig.sites.offsets, rig.sites.tracked.offsets], axis=1)
+    local = sites[None] + np.einsum("fs,smk->fmk", truth, offsets)
+    rng = np.random.default_rng(5)
+    rotation = Rotation.from_euler("xyz", rng.uniform(-0.1, 0.1, (frames, 3))).as_matrix()
+    moved = np.einsum("fij,fmj->fmi", rotation, local) + rng.uniform(-20, 20, (frames, 3))[:, None]
+    names = rig.sites.site_names + rig.sites.tracked.site_names
+    _add_take(actor, "tracked", names, moved, 30.0)
+    assert main(["solve", str(actor), "--takes", "tracked", "--json", "-q"]) == 0
+    result = json.loads(capsys.readouterr().out)["takes"]["tracked"]
+    assert result["tracked_joints"] == ["innerLip"] and result["excluded_shapes"] == ["smile"]
+    assert result["tracked_residual_mean_mm"] < 0.05
+    stage = _open(actor)
+    weights, shapes, _ = _solved_weights(stage, "tracked")
+    np.testing.assert_allclose(weights[:, :, shapes.index("smile")],
+                               truth[:, None, rig.shapes.index("smile")].repeat(weights.shape[1], 1), atol=0.02)
+    animation = UsdSkel.Animation(stage.GetPrimAtPath("/Actor/Solve/tracked/Animation"))
+    joints = list(animation.GetJointsAttr().Get())
+    translations = np.array([np.asarray(animation.GetTranslationsAttr().Get(t))
+                             for t in animation.GetTranslationsAttr().GetTimeSamples()])
+    np.testing.assert_allclose(translations[:, joints.index("head/innerLip")], local[:, -1], atol=0.05)
+
+
+def test_shapes_whose_motion_the_markers_do_not_see_are_left_to_the_joints(actor, capsys):
+    """A shape whose dots barely move (as a blink's: its motion is on the eyelid margins, which carry no dot) is
+    left out by default, named, recorded in the settings, and stays at zero; with --min-marker-share 0 it is
+    solved."""
+    _dim_smile_at_the_dots(actor)
+    assert main(["solve", str(actor)]) == 0
+    assert "left to the joints (the markers see less than 0.25 of their motion): smile" in capsys.readouterr().err
+    stage = _open(actor)
+    settings = stage.GetPrimAtPath("/Actor/Solve/take01/Settings")
+    assert list(settings.GetAttribute("excludedShapes").Get()) == ["smile"]
+    assert settings.GetAttribute("minMarkerShare").Get() == 0.25
+    weights, shapes, _ = _solved_weights(stage, "take01")
+    assert not weights[:, :, shapes.index("smile")].any()
+    assert main(["solve", str(actor), "--min-marker-share", "0", "-q"]) == 0
+    weights, shapes, _ = _solved_weights(_open(actor), "take01")
+    assert weights[:, :, shapes.index("smile")].any()

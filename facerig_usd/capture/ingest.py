@@ -247,7 +247,8 @@ def _rig_label(label: str, rig_markers: dict[str, int]) -> str:
     return label
 
 
-def _read_take(take: TakeEntry, rig_markers: dict[str, int], session_units: str) -> _Take:
+def _read_take(take: TakeEntry, rig_markers: dict[str, int], session_units: str,
+               rig_joints: dict[str, int] | None = None) -> _Take:
     import ezc3d
 
     path = regular_file(take.c3d, f"take '{take.name}'")
@@ -262,7 +263,7 @@ def _read_take(take: TakeEntry, rig_markers: dict[str, int], session_units: str)
         key = "LABELS" if block == 1 else f"LABELS{block}"
         if key not in point:
             break
-        names += [_rig_label(str(n).strip(), rig_markers) for n in point[key]["value"]]
+        names += [_rig_label(str(n).strip(), {**rig_markers, **(rig_joints or {})}) for n in point[key]["value"]]
         block += 1
     data = np.asarray(c3d["data"]["points"], dtype=np.float64)
     count = data.shape[1]
@@ -364,7 +365,7 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
     check_output_folder(actor_dir, overwrite)
     scale = UNITS_TO_MM[session.units]
     rig = _read_rig(session, scale)
-    takes = [_read_take(take, rig.markers, session.units) for take in session.takes]
+    takes = [_read_take(take, rig.markers, session.units, rig.joints) for take in session.takes]
     problems: list[str] = []
     ingested: list[tuple[ScanEntry, dict]] = []
     scans = sorted(session.scans, key=lambda s: not s.neutral)   # the neutral first: without it, nothing

@@ -23,6 +23,8 @@ __all__ = ["make_session", "MANIFEST_NAME", "MANIFEST_VERSION"]
 
 MANIFEST_NAME = "session.json"
 MANIFEST_VERSION = 1
+CONTOUR_NOISE_MM = 0.3
+"""Noise per axis of the eyelid and inner-lip points a contour tracker gives a take (a dot's: 0.2 mm)."""
 
 
 def _write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None,
@@ -174,12 +176,23 @@ def _write_session(out: Path, head, *, source: str, scans: int, scan_faces: int,
         take_rng = np.random.default_rng([seed, 1000 + take])
         weights = weight_curves(take_shapes, frames, take_rng)
         positions, head_motion = marker_trajectories(head, take_offsets, weights, take_rng)
-        write_c3d(out / "mocap" / f"take{take + 1:02d}.c3d", head.marker_names, positions, fps)
+        names = list(head.marker_names)
+        if head.joint_sites:
+            # the eyelid margins and inner lips carry no dot: a contour tracker on the capture's video gives
+            # them (noisier than a dot, CONTOUR_NOISE_MM), with the same head motion; own generator, so that
+            # the dots' samples are those of a session without them
+            tracked, _ = marker_trajectories(head, take_offsets, weights, np.random.default_rng([seed, 2000 + take]),
+                                             noise_mm=CONTOUR_NOISE_MM, gap_count=2, motion=head_motion,
+                                             vertices=np.array(list(head.joint_sites.values())))
+            positions = np.concatenate([positions, tracked], axis=1)
+            names += list(head.joint_sites)
+        write_c3d(out / "mocap" / f"take{take + 1:02d}.c3d", names, positions, fps)
         np.savez_compressed(out / "truth" / "takes" / f"take{take + 1:02d}.npz",
                             shape_names=np.asarray(take_shapes, dtype=str), weights=weights,
                             source_shape_names=np.asarray(source_names, dtype=str),
                             source_weights=weights @ source_of.reshape(len(take_shapes), len(source_names)),
-                            head_to_capture=head_motion, marker_names=np.asarray(head.marker_names))
+                            head_to_capture=head_motion, marker_names=np.asarray(head.marker_names),
+                            tracked_names=np.asarray(list(head.joint_sites), dtype=str))
         take_entries.append({"name": f"take{take + 1:02d}", "c3d": f"mocap/take{take + 1:02d}.c3d", "fps": fps})
 
     manifest = {

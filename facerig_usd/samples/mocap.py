@@ -33,15 +33,21 @@ def weight_curves(shapes: list[str], frames: int, rng: np.random.Generator) -> n
 
 
 def marker_trajectories(head: SourceHead, offsets: list[np.ndarray], weights: np.ndarray, rng: np.random.Generator,
-                        noise_mm: float = 0.2, gap_count: int = 4) -> tuple[np.ndarray, np.ndarray]:
+                        noise_mm: float = 0.2, gap_count: int = 4, vertices: np.ndarray | None = None,
+                        motion: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(frames, markers, 3) positions in mm (the weighted sum of ``offsets``, one (V, 3) array per column of
     ``weights``, rigid head motion, noise, NaN gaps) and the (frames, 4, 4) head motion, rig space to capture
-    space, column-vector convention."""
+    space, column-vector convention. ``vertices``: the sites (default the head's marker vertices); ``motion``:
+    the head motion to use (default a new one)."""
     frames = len(weights)
-    sites = head.vertices[head.marker_vertices]
-    deltas = np.stack([shape[head.marker_vertices] for shape in offsets]) if len(offsets) else \
+    vertices = head.marker_vertices if vertices is None else np.asarray(vertices, np.int64)
+    sites = head.vertices[vertices]
+    deltas = np.stack([shape[vertices] for shape in offsets]) if len(offsets) else \
         np.zeros((0, len(sites), 3))   # (S, M, 3)
     local = sites[None] + np.einsum("fs,smk->fmk", weights, deltas)
+    if motion is not None:
+        out = np.einsum("fij,fmj->fmi", motion[:, :3, :3], local) + motion[:, None, :3, 3]
+        return _noise_and_gaps(out, rng, noise_mm, gap_count), motion
     t = np.arange(frames) / 30.0
     yaw = np.radians(6.0) * np.sin(2 * np.pi * 0.15 * t + rng.uniform(0, 6))
     pitch = np.radians(4.0) * np.sin(2 * np.pi * 0.23 * t + rng.uniform(0, 6))
@@ -53,11 +59,16 @@ def marker_trajectories(head: SourceHead, offsets: list[np.ndarray], weights: np
         shift = [3.0 * np.sin(t[f]), 2.0 * np.sin(0.7 * t[f]), 0.0]
         out[f] = local[f] @ rot.T + shift
         motion[f, :3, :3], motion[f, :3, 3] = rot, shift
+    return _noise_and_gaps(out, rng, noise_mm, gap_count), motion
+
+
+def _noise_and_gaps(out: np.ndarray, rng: np.random.Generator, noise_mm: float, gap_count: int) -> np.ndarray:
     out += rng.normal(0, noise_mm, out.shape)
+    frames = len(out)
     for _ in range(gap_count):
         marker, start = rng.integers(0, out.shape[1]), rng.integers(0, max(frames - 15, 1))
         out[start:start + rng.integers(3, 15), marker] = np.nan
-    return out, motion
+    return out
 
 
 def write_c3d(path: Path, names: list[str], positions: np.ndarray, fps: float) -> None:

@@ -10,10 +10,14 @@ FaceRigLocatorSet, confidence 0 in gaps), and writes:
   regions sum to one, so equal weights in every region give the whole shape back;
 - ``layers/solve/<take>.usda`` per take (composed by ``layers/solve.usda``): ``/Actor/Solve/<take>/Animation``
   (a SkelAnimation of the rig's skeleton: the head joint carries the head's rigid motion, every marker joint
-  its trajectory in the head's frame, every joint site where the solved shapes put it; the regional
+  its trajectory in the head's frame, every joint site without a dot where a contour tracker saw it
+  (the take carries it under the joint site's name) or else where the solved shapes put it; the regional
   ``blendShapeWeights``), ``Settings`` (FaceRigSolverSettings: what was used and the residuals) and, when the
   actor is compressed, ``Diffuse``/``Normal``/``AO`` (FaceRigTextureWeights: every frame's per-region PCA
   weights). The skeleton's variant set ``take`` picks the take it plays.
+
+The shapes the dots barely see (:func:`.take.unseen_shapes`: the eyelids') are left out of the markers'
+solve; where the take tracks the joint sites they move, they are fitted to those joints, else they stay 0.
 
 A take that cannot be solved is named with its frame or marker and the others still solved (exit 1); nothing
 of it is written.
@@ -35,7 +39,7 @@ from facerig_usd.errors import FaceRigError
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.solve.frames import texture_weights
 from facerig_usd.solve.take import CHANNEL_MODES, METHODS, SolveRig, TakeSolution, UnsolvableTake, evaluate_sites, \
-    solve_take
+    solve_take, unseen_shapes
 from facerig_usd.stage import actor_lock, allowed_roots, check_inside, file_sha256, is_current, open_actor, write_layer
 
 __all__ = ["SolveSettings", "solve_actor", "read_takes", "SOLVE"]
@@ -49,17 +53,23 @@ COMPRESSION = "/Actor/Compression"
 class SolveSettings:
     """The solve's parameters (recorded in each take's layer, so that an unchanged take is skipped)."""
 
-    channels: str = "sixChannel"
+    channels: str = "threeChannel"
     method: str = "nnls"
     weight_max: float = 1.0
     excluded: tuple[str, ...] = ()
     max_gap: int = 10
+    region_prior: float = 0.1
+    min_marker_share: float = 0.25
 
     def __post_init__(self) -> None:
         if self.channels not in CHANNEL_MODES:
             raise FaceRigError(f"channel mode must be one of {', '.join(CHANNEL_MODES)}, not '{self.channels}'")
         if self.method not in METHODS:
             raise FaceRigError(f"method must be one of {', '.join(METHODS)}, not '{self.method}'")
+        if not (np.isfinite(self.region_prior) and self.region_prior >= 0):
+            raise FaceRigError(f"the region prior must be a number >= 0, not {self.region_prior}")
+        if not (np.isfinite(self.min_marker_share) and 0 <= self.min_marker_share <= 1):
+            raise FaceRigError(f"the least marker share must be between 0 and 1, not {self.min_marker_share}")
 
 
 @dataclass
@@ -73,6 +83,7 @@ class _Take:
     unknown: list[str] = field(default_factory=list)
     where: str = ""                   # how messages name it: its prim path, or file and prim path
     source_file: Path | None = None   # a joint animation read from a file (its hash keys the rerun)
+    tracked: np.ndarray | None = None  # (F, T, 3) per joint site without a dot (a contour tracker's), NaN: none
 
 
 @dataclass
@@ -128,32 +139,47 @@ def _read_rig(stage: Usd.Stage) -> _Rig:
     joint_region[0] = 0.0                  # the head joint is the root: no shape moves it
     offsets = np.stack(offsets)
     site_joints = np.arange(1, 1 + len(rig.sites))
+    free_joints = np.arange(1 + len(rig.sites), len(joints))      # joint sites without a dot
+    tracked = SolveRig(list(rig.joint_names), rest[free_joints], np.zeros(len(free_joints), bool), shapes,
+                       offsets[:, free_joints], regions, joint_region[free_joints]) if len(free_joints) else None
     sites = SolveRig(rig.site_names, rest[site_joints], rig.rigid, shapes, offsets[:, site_joints], regions,
-                     joint_region[site_joints])
+                     joint_region[site_joints], tracked=tracked)
     return _Rig(joints, rest, offsets, joint_region, sites, shapes, paths, regions, vertex_weights,
                 neutral_scan_name(scan_prims(stage)))
 
 
-def read_takes(stage: Usd.Stage, site_names: list[str]) -> tuple[list[_Take], dict[str, str]]:
-    """Every mocap take as positions per rig site: the FaceRigLocatorSets ingest wrote and any SkelAnimation of
-    the rig's joints composed under /Actor/Mocap; and by take name the problem of each take that cannot be read
-    (named with its marker or joint and frame)."""
+def _split_tracked(take: _Take, markers: int) -> _Take:
+    """A take read against the marker sites and then the joint sites: the joint sites' columns as ``tracked``
+    (None where the take has none of them)."""
+    tracked = take.positions[:, markers:]
+    take.tracked = tracked if np.isfinite(tracked).any() else None
+    take.positions = take.positions[:, :markers]
+    return take
+
+
+def read_takes(stage: Usd.Stage, site_names: list[str], tracked_names: list[str] = ()
+               ) -> tuple[list[_Take], dict[str, str]]:
+    """Every mocap take as positions per rig site (and per joint site without a dot, ``tracked_names``, where
+    it tracks them): the FaceRigLocatorSets ingest wrote and any SkelAnimation of the rig's joints composed
+    under /Actor/Mocap; and by take name the problem of each take that cannot be read (named with its marker
+    or joint and frame)."""
     mocap = stage.GetPrimAtPath(MOCAP)
     takes, problems = [], {}
-    index = {name: i for i, name in enumerate(site_names)}
+    index = {name: i for i, name in enumerate(list(site_names) + list(tracked_names))}
     skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
     for prim in mocap.GetChildren() if mocap else []:
         try:
             if prim.GetTypeName() == "FaceRigLocatorSet":
-                takes.append(_read_take(prim, index))
+                takes.append(_split_tracked(_read_take(prim, index, len(site_names)), len(site_names)))
             elif prim.IsA(UsdSkel.Animation):
-                takes.append(joint_animation_take(prim, index, skeleton, prim.GetName(), prim.GetPath()))
+                takes.append(_split_tracked(joint_animation_take(prim, index, skeleton, prim.GetName(),
+                                                                 prim.GetPath(), len(site_names)), len(site_names)))
         except UnsolvableTake as exc:
             problems[prim.GetName()] = f"take '{prim.GetName()}' ({prim.GetPath()}): {exc}"
     return takes, problems
 
 
-def joint_animation_takes(path: Path, stage: Usd.Stage, site_names: list[str]
+def joint_animation_takes(path: Path, stage: Usd.Stage, site_names: list[str], tracked_names: list[str] = ()
                           ) -> tuple[list[_Take], dict[str, str]]:
     """The SkelAnimations of a USD file (the rig's joints animated elsewhere) as takes: named after the file,
     or ``<file>_<prim>`` where it holds several."""
@@ -164,13 +190,14 @@ def joint_animation_takes(path: Path, stage: Usd.Stage, site_names: list[str]
     animations = [p for p in layer_stage.Traverse() if p.IsA(UsdSkel.Animation)]
     if not animations:
         raise FaceRigError(f"{where}: holds no SkelAnimation (--joint-animation)")
-    index = {name: i for i, name in enumerate(site_names)}
+    index = {name: i for i, name in enumerate(list(site_names) + list(tracked_names))}
     skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath(SKELETON))
     takes, problems = [], {}
     for prim in animations:
         name = path.stem if len(animations) == 1 else f"{path.stem}_{prim.GetName()}"
         try:
-            take = joint_animation_take(prim, index, skeleton, name, None)
+            take = _split_tracked(joint_animation_take(prim, index, skeleton, name, None, len(site_names)),
+                                  len(site_names))
             take.where, take.source_file = f"{where}:{prim.GetPath()}", path
             takes.append(take)
         except UnsolvableTake as exc:
@@ -179,7 +206,7 @@ def joint_animation_takes(path: Path, stage: Usd.Stage, site_names: list[str]
 
 
 def joint_animation_take(prim: Usd.Prim, index: dict[str, int], skeleton: UsdSkel.Skeleton, name: str,
-                         path: Sdf.Path | None) -> _Take:
+                         path: Sdf.Path | None, markers: int | None = None) -> _Take:
     """A SkelAnimation of the rig's joints (``head``, ``head/<site>``) as a take: every marker joint's position
     in the skeleton's space at each of its time samples, as UsdSkel composes the joints (the animation's local
     transforms over the skeleton's rest transforms for the joints it leaves out). Joints are exact: every
@@ -194,7 +221,8 @@ def joint_animation_take(prim: Usd.Prim, index: dict[str, int], skeleton: UsdSke
     joints = list(skeleton.GetJointsAttr().Get() or [])
     site_of = {f"head/{site}": i for site, i in index.items()}
     shared = [j for j in animated if j in site_of and j in joints]
-    if not shared:
+    marker_joints = {f"head/{site}" for site in list(index)[:markers]}
+    if not any(j in marker_joints for j in shared):
         raise UnsolvableTake(f"none of its {len(animated)} joints ({', '.join(animated[:5])}"
                              f"{', ...' if len(animated) > 5 else ''}) is one of the rig's marker joints "
                              "(head/<marker site>)")
@@ -219,18 +247,21 @@ def joint_animation_take(prim: Usd.Prim, index: dict[str, int], skeleton: UsdSke
             out[f, site_of[joint]] = position
     fps = prim.GetStage().GetTimeCodesPerSecond()
     animated_sites = {j.split("/", 1)[1] for j in shared}
-    missing = [n for n in index if n not in animated_sites]
+    missing = [n for n in list(index)[:markers] if n not in animated_sites]
     unknown = [j for j in animated if j != "head" and j not in site_of]
     return _Take(name, path, fps, times, out, missing, unknown, str(path) if path else "")
 
 
-def _read_take(prim: Usd.Prim, index: dict[str, int]) -> _Take:
+def _read_take(prim: Usd.Prim, index: dict[str, int], markers: int | None = None) -> _Take:
+    """A FaceRigLocatorSet take per site of ``index``, whose first ``markers`` (default all) are the marker
+    sites: it must share one of those, and only those count as missing."""
+    marker_names = list(index)[:markers]
     names = list(prim.GetAttribute("names").Get() or [])
     positions_attr, confidence_attr = prim.GetAttribute("positions"), prim.GetAttribute("confidence")
     times = np.asarray(positions_attr.GetTimeSamples(), np.float64)
     if not len(times):
         raise UnsolvableTake("no time-sampled positions: it is not a take")
-    shared = [n for n in names if n in index]
+    shared = [n for n in names if n in set(marker_names)]
     if not shared:
         raise UnsolvableTake(f"none of its {len(names)} markers ({', '.join(names[:5])}"
                              f"{', ...' if len(names) > 5 else ''}) is one of the rig's marker sites")
@@ -253,7 +284,7 @@ def _read_take(prim: Usd.Prim, index: dict[str, int]) -> _Take:
                                  f"({points[bad[0]].tolist()}) but has confidence {confidence[bad[0]]:g}")
         keep = seen & (columns >= 0)
         out[f, columns[keep]] = points[keep]
-    missing = [n for n in index if n not in set(names)]
+    missing = [n for n in marker_names if n not in set(names)]
     unknown = [n for n in names if n not in index]
     return _Take(prim.GetName(), prim.GetPath(), fps, times, out, missing, unknown, str(prim.GetPath()))
 
@@ -377,10 +408,11 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
         if unknown:
             raise FaceRigError(f"{RIG_MESH}: --exclude names '{unknown[0]}', which is none of the rig's "
                                f"blendshapes ({', '.join(rig.shapes)})")
-        all_takes, problems = read_takes(stage, rig.sites.site_names)
+        tracked_names = rig.sites.tracked.site_names if rig.sites.tracked is not None else []
+        all_takes, problems = read_takes(stage, rig.sites.site_names, tracked_names)
         for file in joint_animations:
             path = check_inside(file, allowed_roots(stage.GetRootLayer()), "joint animation")
-            extra, extra_problems = joint_animation_takes(path, stage, rig.sites.site_names)
+            extra, extra_problems = joint_animation_takes(path, stage, rig.sites.site_names, tracked_names)
             clash = sorted(({t.name for t in extra} | set(extra_problems)) & ({t.name for t in all_takes} |
                                                                                set(problems)))
             if clash:
@@ -398,6 +430,16 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             problems = {name: text for name, text in problems.items() if name in takes}
         if not all_takes and not problems:
             raise FaceRigError(f"{MOCAP}: the actor has no mocap takes to solve (the session's takes[])")
+        unseen = unseen_shapes(rig.sites.offsets, rig.joint_offsets[:, 1:], settings.min_marker_share)
+        user_excluded = np.array([s in settings.excluded for s in rig.shapes])
+        unseen &= ~user_excluded
+        excluded = user_excluded | unseen
+        if excluded.all():
+            raise FaceRigError(f"{RIG_MESH}: every blendshape is excluded from the solve (--exclude, and the shapes "
+                               f"the markers barely see: {', '.join(np.asarray(rig.shapes)[unseen]) or 'none'})")
+        if unseen.any():
+            progress.note(f"left to the joints (the markers see less than {settings.min_marker_share:g} of their "
+                          f"motion): {', '.join(np.asarray(rig.shapes)[unseen])}")
         regional = _write_regional(actor_dir, stage, rig)
         bases = _texture_bases(stage, rig)
         results = {}
@@ -414,17 +456,17 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             started = time.perf_counter()
             try:
                 mode, factor = _resampling(take, stage.GetTimeCodesPerSecond())
-                excluded = np.array([s in settings.excluded for s in rig.shapes])
                 solution = solve_take(rig.sites, take.positions, channels=settings.channels,
-                                      method=settings.method, weight_max=settings.weight_max, excluded=excluded,
-                                      max_gap=settings.max_gap)
+                                      method=settings.method, weight_max=settings.weight_max,
+                                      excluded=user_excluded, joint_driven=unseen, tracked=take.tracked,
+                                      max_gap=settings.max_gap, region_prior=settings.region_prior)
             except UnsolvableTake as exc:
                 problems[take.name] = f"take '{take.name}' ({take.where}): {exc}"
                 progress.finish(take.name, "not solved")
                 continue
             progress.step(take.name, "write the animation")
             summary = _write_take(actor_dir, stage, rig, take, solution, settings, parameters, regional, bases,
-                                  mode, factor)
+                                  mode, factor, [s for s, e in zip(rig.shapes, excluded) if e])
             summary["seconds"] = time.perf_counter() - started
             results[take.name] = summary
             progress.finish(take.name, f"{summary['frames']} frames, residual mean {summary['residual_mean_mm']:.3f}"
@@ -434,7 +476,7 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
 
 def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solution: TakeSolution,
                 settings: SolveSettings, parameters: dict, regional: list[str], bases: dict, mode: str,
-                factor: int) -> dict:
+                factor: int, excluded: list[str]) -> dict:
     mm = mm_per_unit(stage)
     residual = solution.residual
     seen_residual = residual[np.isfinite(residual)]
@@ -444,6 +486,15 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
     sites = slice(1, 1 + len(rig.sites.site_names))
     measured = np.isfinite(solution.local).all(-1)
     joints[:, sites] = np.where(measured[..., None], solution.local, joints[:, sites])
+    tracked_joints: list[str] = []
+    if solution.tracked is not None:
+        # the joint sites a tracker gave: animated directly ("just use joint animation"), where it saw them
+        free = slice(1 + len(rig.sites.site_names), len(rig.joints))
+        tracked_seen = np.isfinite(solution.tracked).all(-1)
+        joints[:, free] = np.where(tracked_seen[..., None], solution.tracked, joints[:, free])
+        tracked_joints = [n for n, seen in zip(rig.sites.tracked.site_names, tracked_seen.any(0)) if seen]
+        fitted = evaluate_sites(rig.sites.tracked, solution.weights)
+        tracked_residual = np.linalg.norm(fitted - solution.tracked, axis=-1)[tracked_seen]
     joints[:, 0] = 0.0
     head, weights, times = solution.head, solution.weights, take.times
     if mode == "decimated":
@@ -465,7 +516,9 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         "residual_max_mm": float(seen_residual.max() * mm) if len(seen_residual) else float("nan"),
         "filled_samples": int(solution.filled.sum()), "unsolved_samples": int((~measured & ~solution.outliers).sum()),
         "outlier_samples": int(solution.outliers.sum()),
-        "missing_markers": take.missing, "unknown_markers": take.unknown,
+        "missing_markers": take.missing, "unknown_markers": take.unknown, "excluded_shapes": excluded,
+        "tracked_joints": tracked_joints,
+        "tracked_residual_mean_mm": float(tracked_residual.mean() * mm) if tracked_joints else None,
         "nonzero_weights": float((weights > 0).mean()), "animation": f"{path}/Animation",
         "texture_weights": sorted(bases),
     }
@@ -490,7 +543,9 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         solver = out.DefinePrim(f"{path}/Settings", "FaceRigSolverSettings")
         solver.GetAttribute("channelMode").Set(settings.channels)
         solver.GetAttribute("method").Set(settings.method)
-        solver.GetAttribute("excludedShapes").Set(list(settings.excluded))
+        solver.GetAttribute("excludedShapes").Set(excluded)
+        solver.GetAttribute("regionPrior").Set(float(settings.region_prior))
+        solver.GetAttribute("minMarkerShare").Set(float(settings.min_marker_share))
         solver.GetAttribute("weightMin").Set(0.0)
         solver.GetAttribute("weightMax").Set(float(settings.weight_max))
         solver.GetRelationship("skeleton").SetTargets([Sdf.Path(SKELETON)])

@@ -6,6 +6,17 @@ offset from neutral"), and per region ("do this for each region separately (8 ti
 weights of the shapes whose joint offsets best make the region's marker offsets (:mod:`.nnls`), in 6 channels
 per joint (Case 4) and at most ``weight_max`` (clamped, as the talk, or bounded). A marker in a long gap leaves
 its rows out of its frames' systems: frames that miss the same markers share one matrix.
+
+A region's markers alone are few for the shapes that move them (ICT's 130 dots in 8 regions: 1 to 41 a
+region, for 39 shapes), so its weights fit its markers' noise, and where two regions' weights then differ the rig
+blends them (the regional shapes overlap) into markers that neither fitted. So by default the whole face is
+solved first, with every marker, and each region's solve is drawn towards that answer: Tikhonov
+regularisation with a non-zero prior (Tikhonov and Arsenin 1977; the "ridge towards a prior" of Bayesian
+least squares), rows ``sqrt(strength * |A_s|^2) (w_s - w_whole,s)`` per shape ``s``: at the default 0.1 a
+shape's whole-face weight counts a tenth of its own motion on the region's markers. Where the region's
+markers determine a weight, it keeps 1 / 1.1 of its own answer (a left-only smile on a symmetric smile shape
+stays one-sided); where they do not (shapes that move the region's few markers alike), the whole face
+decides. ``region_prior=0`` is the talk's independent regions.
 """
 from __future__ import annotations
 
@@ -17,10 +28,10 @@ from facerig_usd.solve.frames import fill_gaps, spikes
 from facerig_usd.solve.head import MIN_RIGID_MARKERS, head_motion, remove_head_motion
 from facerig_usd.solve.nnls import bounded_frames, nnls_frames, six_channel
 
-__all__ = ["SolveRig", "TakeSolution", "solve_take", "evaluate_sites", "CHANNEL_MODES", "METHODS",
+__all__ = ["SolveRig", "TakeSolution", "solve_take", "evaluate_sites", "unseen_shapes", "CHANNEL_MODES", "METHODS",
            "UnsolvableTake"]
 
-CHANNEL_MODES = ("sixChannel", "threeChannel")
+CHANNEL_MODES = ("threeChannel", "sixChannel")
 METHODS = ("nnls", "boundedLeastSquares", "leastSquares")
 
 
@@ -42,6 +53,8 @@ class SolveRig:
     region_names: list[str]
     region_weights: np.ndarray
     site_region: np.ndarray | None = None
+    tracked: "SolveRig | None" = None
+    """The joint sites without a dot (eyelid margins, inner lips) that a take may give tracked points for."""
 
     def __post_init__(self) -> None:
         if self.site_region is None:
@@ -62,6 +75,8 @@ class TakeSolution:
     filled: np.ndarray
     evaluated: np.ndarray
     outliers: np.ndarray
+    tracked: np.ndarray | None = None
+    """(F, T, 3) the tracked joint sites in the rig's rest frame (filled in short gaps, NaN where unknown)."""
 
     @property
     def residual(self) -> np.ndarray:
@@ -75,6 +90,18 @@ def evaluate_sites(rig: SolveRig, weights: np.ndarray) -> np.ndarray:
     weighted per region by the region's vertex weight at the site (how the regional blendshapes add up)."""
     per_site = np.einsum("mr,frs->fms", rig.region_weights, weights)
     return rig.rest[None] + np.einsum("fms,smk->fmk", per_site, rig.offsets)
+
+
+def unseen_shapes(marker_offsets: np.ndarray, joint_offsets: np.ndarray, min_share: float) -> np.ndarray:
+    """(S,) the shapes the markers barely see: whose largest offset at a marker site (``marker_offsets``, (S, M,
+    3)) is below ``min_share`` of their largest at any joint (``joint_offsets``, (S, J, 3): the marker sites
+    and the joint sites without a dot, the eyelid margins and inner lips). The talk leaves those to the joints
+    ("Ignore blendshapes for eyelids and lips / Just use joint animation"): a weight the markers do not see is
+    one the solve would guess. On the ICT-FaceKit rig the blinks and eye-wides move their dots by 0.7-2% of
+    their eyelids' motion, every other shape by 77% or more."""
+    seen = np.linalg.norm(marker_offsets, axis=-1).max(axis=-1, initial=0.0)
+    largest = np.maximum(np.linalg.norm(joint_offsets, axis=-1).max(axis=-1, initial=0.0), seen)
+    return (largest > 0) & (seen < min_share * largest)
 
 
 def _encode(offsets: np.ndarray, channels: str) -> np.ndarray:
@@ -94,9 +121,10 @@ def _solve_system(matrix: np.ndarray, targets: np.ndarray, method: str, weight_m
     return np.clip(solved, 0.0, weight_max)
 
 
-def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "sixChannel", method: str = "nnls",
+def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeChannel", method: str = "nnls",
                weight_max: float = 1.0, excluded: np.ndarray | None = None, max_gap: int = 10,
-               outlier_scale: float = 6.0, outlier_rounds: int = 2,
+               region_prior: float = 0.1, joint_driven: np.ndarray | None = None,
+               tracked: np.ndarray | None = None, outlier_scale: float = 6.0, outlier_rounds: int = 2,
                head_rounds: int = 6) -> TakeSolution:
     """Solve (F, M, 3) take positions of the rig's sites (NaN where the take has no sample: a gap, or a marker
     the take lacks). ``excluded`` (S,) marks shapes left out (their weights stay 0). A sample whose residual jumps
@@ -104,13 +132,19 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "sixChan
     swapped label): it is left out and its frame solved again (``outlier_rounds`` times). Where the shapes
     move the rigid sites, the head is placed again on where the solved weights put them and the frames solved
     again, until the head moves less than a hundred-thousandth of the face's size (at most ``head_rounds``
-    times). Raises
+    times). ``joint_driven`` (S,) marks shapes left out of the markers' solve and left to the joints (the
+    eyelids': :func:`unseen_shapes`); with ``tracked`` (F, T, 3), take positions of ``rig.tracked``'s joint
+    sites (NaN where the tracker lost them), those shapes' weights are fitted to what the tracked joints do
+    beyond the solved shapes ("find weights for shapes that match joint animation"), the same in every
+    region; without, they stay 0. Raises
     :class:`UnsolvableTake` when a frame has fewer than :data:`MIN_RIGID_MARKERS` rigid markers, naming the
     first such frames."""
     if channels not in CHANNEL_MODES:
         raise ValueError(f"channels must be one of {CHANNEL_MODES}, not {channels!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    if not (np.isfinite(region_prior) and region_prior >= 0):
+        raise ValueError(f"region_prior must be a finite number >= 0, not {region_prior!r}")
     positions = np.asarray(positions, np.float64)
     frames, sites = positions.shape[:2]
     seen = np.isfinite(positions).all(-1)
@@ -123,6 +157,9 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "sixChan
                              f"rigid markers ({', '.join(rig.site_names[i] for i in rigid)}) seen, so the head "
                              "cannot be placed")
     active = np.ones(len(rig.shape_names), bool) if excluded is None else ~np.asarray(excluded, bool)
+    driven = np.zeros(len(rig.shape_names), bool) if joint_driven is None else np.asarray(joint_driven, bool)
+    driven &= active
+    active &= ~driven
     # never finer than a thousandth of the face's size: a noise-free take is no reason to distrust its markers
     floor = 1e-3 * float(np.linalg.norm(np.ptp(rig.rest, axis=0)))
     moves_rigid = np.abs(rig.offsets[:, rigid]).max(initial=0.0) > 0
@@ -142,7 +179,8 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "sixChan
         known = np.isfinite(local).all(-1)
         outliers = np.zeros_like(known)
         for attempt in range(1 + outlier_rounds):
-            weights = _solve_regions(rig, local, known & ~outliers, active, channels, method, weight_max)
+            weights = _solve_regions(rig, local, known & ~outliers, active, channels, method, weight_max,
+                                     region_prior)
             if attempt == outlier_rounds:
                 break
             residual = np.where(known, np.linalg.norm(evaluate_sites(rig, weights) - local, axis=-1), np.nan)
@@ -153,29 +191,80 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "sixChan
         if not moves_rigid:
             break
     known &= ~outliers
+    tracked_local = None
+    if tracked is not None and rig.tracked is not None:
+        tracked_local, _ = fill_gaps(remove_head_motion(np.asarray(tracked, np.float64), head), max_gap=max_gap)
+        if driven.any():
+            weights = _solve_tracked(rig.tracked, tracked_local, weights, driven, channels, method, weight_max)
     return TakeSolution(head, weights, np.where(known[..., None], local, np.nan), seen & ~outliers, filled,
-                        evaluate_sites(rig, weights), outliers)
+                        evaluate_sites(rig, weights), outliers, tracked_local)
+
+
+def _solve_tracked(joints: SolveRig, local: np.ndarray, weights: np.ndarray, driven: np.ndarray, channels: str,
+                   method: str, weight_max: float) -> np.ndarray:
+    """``weights`` (F, R, S) with the ``driven`` shapes' fitted, one weight a frame in every region, to the
+    tracked joints' motion (``local``, (F, T, 3), NaN where unknown) beyond what the solved shapes put there."""
+    seen = np.isfinite(local).all(-1)
+    beyond = np.where(seen[..., None], local - evaluate_sites(joints, weights), 0.0)
+    moves = np.linalg.norm(joints.offsets[driven], axis=-1).max(axis=-1, initial=0.0) > 0
+    columns = np.flatnonzero(driven)[moves]
+    if not len(columns):
+        return weights
+    use = np.zeros(len(joints.shape_names), bool)
+    use[columns] = True
+    fitted = _solve_sites(joints, beyond, seen, np.arange(len(joints.site_names)), use, channels, method, weight_max)
+    out = weights.copy()
+    out[:, :, columns] = fitted[:, None, :]
+    return out
+
+
+def _solve_sites(rig: SolveRig, offsets: np.ndarray, use_samples: np.ndarray, members: np.ndarray,
+                 active: np.ndarray, channels: str, method: str, weight_max: float,
+                 prior: np.ndarray | None = None, strength: float = 0.0) -> np.ndarray:
+    """(F, S') the weights of the active shapes that make the offsets (F, M, 3) of the sites ``members``, from
+    the samples in ``use_samples`` (F, M); with ``prior`` (F, S'), drawn towards it by ``strength``."""
+    frames, columns = len(offsets), np.flatnonzero(active)
+    out = np.zeros((frames, len(columns)))
+    patterns, group = np.unique(use_samples[:, members], axis=0, return_inverse=True)
+    group = np.asarray(group).reshape(-1)
+    for p, pattern in enumerate(patterns):
+        use = members[pattern]
+        chosen = np.flatnonzero(group == p)
+        if not len(use):
+            if prior is not None:
+                out[chosen] = prior[chosen]
+            continue
+        matrix = _encode(rig.offsets[columns][:, use], channels).T                # (rows, S')
+        targets = _encode(offsets[chosen][:, use], channels).T                     # (rows, f)
+        if prior is not None and strength > 0:
+            energy = (matrix ** 2).sum(0)
+            # a shape that does not move these markers keeps the whole face's weight
+            scale = np.sqrt(strength * np.maximum(energy, 1e-3 * energy.mean() + 1e-300))
+            matrix = np.vstack([matrix, np.diag(scale)])
+            targets = np.vstack([targets, scale[:, None] * prior[chosen].T])
+        out[chosen] = _solve_system(matrix, targets, method, weight_max).T
+    return out
 
 
 def _solve_regions(rig: SolveRig, local: np.ndarray, use_samples: np.ndarray, active: np.ndarray, channels: str,
-                   method: str, weight_max: float) -> np.ndarray:
-    """(F, R, S) every region's weights from the samples in ``use_samples`` (F, M)."""
+                   method: str, weight_max: float, region_prior: float = 0.0) -> np.ndarray:
+    """(F, R, S) every region's weights from the samples in ``use_samples`` (F, M), each drawn towards the whole
+    face's by ``region_prior`` (the module doc)."""
     frames = len(local)
     offsets = np.where(use_samples[..., None], local - rig.rest[None], 0.0)
     weights = np.zeros((frames, len(rig.region_names), len(rig.shape_names)))
+    if not active.any():
+        return weights
+    whole = None
+    if region_prior > 0 and len(rig.region_names) > 1:
+        whole = _solve_sites(rig, offsets, use_samples, np.arange(len(rig.site_names)), active, channels, method,
+                             weight_max)
     for r in range(len(rig.region_names)):
         members = np.flatnonzero(rig.site_region == r)
-        if not len(members) or not active.any():
+        if not len(members):
+            if whole is not None:
+                weights[:, r][:, active] = whole
             continue
-        patterns, group = np.unique(use_samples[:, members], axis=0, return_inverse=True)
-        group = np.asarray(group).reshape(-1)
-        for p, pattern in enumerate(patterns):
-            use = members[pattern]
-            chosen = np.flatnonzero(group == p)
-            if not len(use):
-                continue
-            matrix = _encode(rig.offsets[active][:, use], channels).T             # (rows, S')
-            targets = _encode(offsets[chosen][:, use], channels).T                 # (rows, f)
-            weights[chosen[:, None], r, np.flatnonzero(active)[None]] = _solve_system(
-                matrix, targets, method, weight_max).T
+        weights[:, r][:, active] = _solve_sites(rig, offsets, use_samples, members, active, channels, method,
+                                                weight_max, whole, region_prior)
     return weights
