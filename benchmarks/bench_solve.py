@@ -241,7 +241,46 @@ def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int) -> dict:
                          "weight_rmse_per_shape": dict(zip(true_names, map(float, np.sqrt((error ** 2).mean(0))))),
                          "marker_residual_mm": take["residual_mean_mm"],
                          "marker_residual_over_noise": take["residual_mean_mm"] / (0.2 * np.sqrt(8 / np.pi))})
+        rows.append(_true_shapes_row(session, actor, truth, true_names))
     return {"scans": scans, "scan_faces": faces, "frames": frames, "shapes": true_names, "rows": rows}
+
+
+def _true_shapes_row(session: Path, actor: Path, truth, true_names: list[str]) -> dict:
+    """The same take solved with the defaults on the true shapes at the rig's sites (each scan's
+    ``truth/scans/<scan>.npz`` ``rig_points`` less the neutral's) instead of the aligned ones: what is left is
+    the solver's, the rest of the aligned rows' error is the alignment's. Regional weights averaged by the
+    energy of the true offsets at the marker sites of each region."""
+    from facerig_usd.actor import read_rig
+    from facerig_usd.solve.stage_tool import _read_rig, read_takes
+    from facerig_usd.solve.take import SolveRig, solve_take, unseen_shapes
+    from facerig_usd.stage import open_actor
+
+    stage = open_actor(actor, load_payloads=False)
+    stage.Reload()
+    aligned, sites = _read_rig(stage), read_rig(stage)
+    manifest = json.loads((session / "session.json").read_text())
+    neutral = next(s["name"] for s in manifest["scans"] if s.get("neutral"))
+    points = {n: np.load(session / "truth" / "scans" / f"{n}.npz")["rig_points"] for n in [neutral] + true_names}
+    offsets = np.stack([points[n] - points[neutral] for n in true_names])                        # (S, V, 3)
+    joint_vertices = np.asarray(sites.joint_vertices, np.int64)
+    tracked = SolveRig(list(sites.joint_names), points[neutral][joint_vertices], np.zeros(len(joint_vertices), bool),
+                       true_names, offsets[:, joint_vertices], aligned.regions,
+                       aligned.vertex_weights[joint_vertices]) if len(joint_vertices) else None
+    rig = SolveRig(sites.site_names, points[neutral][sites.sites], sites.rigid, true_names, offsets[:, sites.sites],
+                   aligned.regions, aligned.vertex_weights[sites.sites], tracked=tracked)
+    take = next(t for t in read_takes(stage, sites.site_names, list(sites.joint_names))[0] if t.name == "take01")
+    all_joints = offsets[:, np.concatenate([sites.sites, joint_vertices])]
+    unseen = unseen_shapes(rig.offsets, all_joints, 0.25)
+    solution = solve_take(rig, take.positions, joint_driven=unseen, tracked=take.tracked)
+    error = _effective_weights(rig, solution.weights) - truth["weights"][:len(solution.weights)]
+    residual = solution.residual[np.isfinite(solution.residual)]
+    return {"channels": "threeChannel", "method": "nnls", "region_prior": 0.1, "shapes": "true",
+            "excluded_shapes": [n for n, u in zip(true_names, unseen) if u],
+            "weight_rmse": float(np.sqrt(np.mean(error[:, ~unseen] ** 2))),
+            "weight_rmse_with_excluded": float(np.sqrt(np.mean(error ** 2))),
+            "weight_rmse_per_shape": dict(zip(true_names, map(float, np.sqrt((error ** 2).mean(0))))),
+            "marker_residual_mm": float(residual.mean()),
+            "marker_residual_over_noise": float(residual.mean() / (0.2 * np.sqrt(8 / np.pi)))}
 
 
 def main() -> None:
@@ -267,7 +306,8 @@ def main() -> None:
         print(f"end to end: an aligned ICT actor of {result['scans']} scans at {result['scan_faces']:,} triangles, "
               f"its {result['frames']}-frame take on {len(result['shapes'])} expressions")
         for row in result["rows"]:
-            print(f"  {row['channels']:<13} {row['method']:<20} prior {row['region_prior']:<4g} weight RMSE "
+            print(f"  {row.get('shapes', 'aligned'):<8} {row['channels']:<13} {row['method']:<20} prior "
+                  f"{row['region_prior']:<4g} weight RMSE "
                   f"{row['weight_rmse']:.4f} ({row['weight_rmse_with_excluded']:.4f} with the excluded "
                   f"{', '.join(row['excluded_shapes']) or 'none'}), marker residual "
                   f"{row['marker_residual_mm']:.3f} mm ({row['marker_residual_over_noise']:.2f}x the noise)")
