@@ -149,7 +149,7 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
     direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
     harsh[thrown] += 5.0 * direction[thrown]
     # as `facerig solve` does by default: the shapes the dots barely see (the blinks) are left to the joints
-    excluded = unseen_shapes(rig.offsets, np.concatenate([rig.offsets, tracked_rig.offsets], axis=1), 0.25)
+    excluded = unseen_shapes(rig.offsets, tracked_rig.offsets, 0.25)
     solved = ~excluded
     rows = []
     variants = [(c, m, 0.1) for c in ("threeChannel", "sixChannel") for m in ("nnls", "boundedLeastSquares")]
@@ -269,8 +269,7 @@ def _true_shapes_row(session: Path, actor: Path, truth, true_names: list[str]) -
     rig = SolveRig(sites.site_names, points[neutral][sites.sites], sites.rigid, true_names, offsets[:, sites.sites],
                    aligned.regions, aligned.vertex_weights[sites.sites], tracked=tracked)
     take = next(t for t in read_takes(stage, sites.site_names, list(sites.joint_names))[0] if t.name == "take01")
-    all_joints = offsets[:, np.concatenate([sites.sites, joint_vertices])]
-    unseen = unseen_shapes(rig.offsets, all_joints, 0.25)
+    unseen = unseen_shapes(rig.offsets, offsets[:, joint_vertices], 0.25)
     solution = solve_take(rig, take.positions, joint_driven=unseen, tracked=take.tracked)
     error = _effective_weights(rig, solution.weights) - truth["weights"][:len(solution.weights)]
     residual = solution.residual[np.isfinite(solution.residual)]
@@ -292,6 +291,8 @@ def main() -> None:
     parser.add_argument("--end-to-end", action="store_true",
                         help="only the solve of an aligned ICT actor against its take's truth (the issue's protocol)")
     parser.add_argument("--scans", type=int, default=12, help="with --end-to-end: scans in the session")
+    parser.add_argument("--scan-faces", type=int, default=None,
+                        help="with --end-to-end: triangles a scan (default 60,000; 30,000 with --quick)")
     parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
                         "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
     args = parser.parse_args()
@@ -299,7 +300,8 @@ def main() -> None:
         if not (args.ict_dir / "generic_neutral_mesh.obj.gz").exists():
             print(json.dumps({"skipped": f"{args.ict_dir} absent"}))
             return
-        result = end_to_end(args.ict_dir, args.scans, 30_000 if args.quick else 60_000, 300 if args.quick else 600)
+        faces = args.scan_faces or (30_000 if args.quick else 60_000)
+        result = end_to_end(args.ict_dir, args.scans, faces, 300 if args.quick else 600)
         if args.json:
             print(json.dumps(result, indent=2))
             return

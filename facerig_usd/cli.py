@@ -609,8 +609,9 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("--exclude", nargs="+", metavar="SHAPE",
                        help="blendshapes left out of the solve (their weights stay 0)")
     solve.add_argument("--min-marker-share", type=_finite(float, 0.0), default=0.25, metavar="SHARE",
-                       help="also leave out a shape whose markers move less than SHARE of its largest joint motion "
-                            "(eyelid shapes, whose motion is on the eyelid margins' joint sites: the talk's "
+                       help="also leave out a shape whose marker sites hold less than SHARE of its motion's "
+                            "energy there and at the joint sites without a dot (eyelid shapes, whose motion is on "
+                            "the eyelid margins: the talk's "
                             "\"ignore blendshapes for eyelids, just use joint animation\"; default 0.25; 0: none)")
     solve.add_argument("--region-prior", type=_finite(float, 0.0), default=0.1, metavar="STRENGTH",
                        help="solve the whole face first and draw each region's weights towards it, a shape's "

@@ -236,10 +236,14 @@ def test_a_region_that_its_markers_determine_keeps_its_own_weight():
 def test_shapes_the_markers_do_not_see_are_left_to_the_joints():
     from facerig_usd.solve.take import unseen_shapes
 
-    markers = np.zeros((3, 4, 3))
-    joints = np.zeros((3, 6, 3))                # the four marker sites and two eyelid-margin joint sites
-    markers[0, 1] = joints[0, 1] = [2.0, 0, 0]  # a cheek shape
-    joints[1, 4] = [0, -8.0, 0]                 # a blink: the eyelid moves 8 mm, its nearest dot 0.1 mm
-    markers[1, 0] = joints[1, 0] = [0, -0.1, 0]
+    markers = np.zeros((3, 4, 3))               # four marker sites
+    joints = np.zeros((3, 2, 3))                # two eyelid-margin joint sites without a dot
+    markers[0, 1] = [2.0, 0, 0]                 # a cheek shape
+    joints[0, 0] = [0, 0.5, 0]
+    # an aligned blink (as from ICT's 200k scans): the lid closes 4.4 mm, every dot is 0.3-1.3 mm off; its largest
+    # dot offset is 30% of the lid's, its energy on the dots 10%
+    joints[1, 0] = [0, -4.4, 0]
+    markers[1] = [[0, -1.3, 0], [0.3, 0, 0], [0, 0, -0.4], [0.3, 0.3, 0]]
     np.testing.assert_array_equal(unseen_shapes(markers, joints, 0.25), [False, True, False])   # shape 2: still
     np.testing.assert_array_equal(unseen_shapes(markers, joints, 0.0), [False, False, False])
+    assert not unseen_shapes(markers, np.zeros((3, 0, 3)), 0.25).any()     # no joint sites: nothing left out

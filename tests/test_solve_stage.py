@@ -348,7 +348,7 @@ def test_shapes_whose_motion_the_markers_do_not_see_are_left_to_the_joints(actor
     solved."""
     _dim_smile_at_the_dots(actor)
     assert main(["solve", str(actor)]) == 0
-    assert "left to the joints (the markers see less than 0.25 of their motion): smile" in capsys.readouterr().err
+    assert "left to the joints (the markers see less than 0.25 of their motion's energy): smile" in capsys.readouterr().err
     stage = _open(actor)
     settings = stage.GetPrimAtPath("/Actor/Solve/take01/Settings")
     assert list(settings.GetAttribute("excludedShapes").Get()) == ["smile"]

@@ -430,7 +430,8 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             problems = {name: text for name, text in problems.items() if name in takes}
         if not all_takes and not problems:
             raise FaceRigError(f"{MOCAP}: the actor has no mocap takes to solve (the session's takes[])")
-        unseen = unseen_shapes(rig.sites.offsets, rig.joint_offsets[:, 1:], settings.min_marker_share)
+        unseen = unseen_shapes(rig.sites.offsets, rig.joint_offsets[:, 1 + len(rig.sites.site_names):],
+                               settings.min_marker_share)
         user_excluded = np.array([s in settings.excluded for s in rig.shapes])
         unseen &= ~user_excluded
         excluded = user_excluded | unseen
@@ -439,7 +440,7 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
                                f"the markers barely see: {', '.join(np.asarray(rig.shapes)[unseen]) or 'none'})")
         if unseen.any():
             progress.note(f"left to the joints (the markers see less than {settings.min_marker_share:g} of their "
-                          f"motion): {', '.join(np.asarray(rig.shapes)[unseen])}")
+                          f"motion's energy): {', '.join(np.asarray(rig.shapes)[unseen])}")
         regional = _write_regional(actor_dir, stage, rig)
         bases = _texture_bases(stage, rig)
         results = {}

@@ -93,15 +93,17 @@ def evaluate_sites(rig: SolveRig, weights: np.ndarray) -> np.ndarray:
 
 
 def unseen_shapes(marker_offsets: np.ndarray, joint_offsets: np.ndarray, min_share: float) -> np.ndarray:
-    """(S,) the shapes the markers barely see: whose largest offset at a marker site (``marker_offsets``, (S, M,
-    3)) is below ``min_share`` of their largest at any joint (``joint_offsets``, (S, J, 3): the marker sites
-    and the joint sites without a dot, the eyelid margins and inner lips). The talk leaves those to the joints
-    ("Ignore blendshapes for eyelids and lips / Just use joint animation"): a weight the markers do not see is
-    one the solve would guess. On the ICT-FaceKit rig the blinks and eye-wides move their dots by 0.7-2% of
-    their eyelids' motion, every other shape by 77% or more."""
-    seen = np.linalg.norm(marker_offsets, axis=-1).max(axis=-1, initial=0.0)
-    largest = np.maximum(np.linalg.norm(joint_offsets, axis=-1).max(axis=-1, initial=0.0), seen)
-    return (largest > 0) & (seen < min_share * largest)
+    """(S,) the shapes the markers barely see: whose motion at the marker sites (``marker_offsets``, (S, M, 3))
+    holds less than ``min_share`` of their motion's energy (sum of squared offsets) at those sites and the
+    joint sites without a dot (``joint_offsets``, (S, J, 3): the eyelid margins, the inner lips). The talk
+    leaves those to the joints ("Ignore blendshapes for eyelids and lips / Just use joint animation"): a
+    weight the markers do not see is one the solve would guess. Energy, not the largest offset: an aligned
+    shape carries a few tenths of a millimetre of error at every dot, up to 1.3 mm at some, which a largest
+    offset takes for motion. On the ICT-FaceKit rig the blinks and eye-wides put at most 0.11% of their
+    energy on the dots, every other shape over 44%; aligned from 60k and 200k scans, the blink 8% and 13%."""
+    seen = (np.asarray(marker_offsets, np.float64) ** 2).sum(axis=(-1, -2))
+    total = seen + (np.asarray(joint_offsets, np.float64) ** 2).sum(axis=(-1, -2))
+    return (total > 0) & (seen < min_share * total)
 
 
 def _encode(offsets: np.ndarray, channels: str) -> np.ndarray:
