@@ -97,6 +97,24 @@ def test_vicon_subject_prefixes_are_stripped(session, tmp_path):
     assert list(stage.GetPrimAtPath("/Actor/Mocap/take01").GetAttribute("names").Get()) == names
 
 
+def test_a_tracked_joint_site_s_label_is_read_with_its_prefix_stripped(session, tmp_path):
+    """A contour tracker's point for a joint site without a dot, labelled with the joint site's name."""
+    copy, _, names = _take(session, tmp_path, labels=lambda n: f"Actor01:{n}")
+    manifest = json.loads((copy / "session.json").read_text())
+    markers = json.loads((copy / manifest["rig"]["markers"]).read_text())
+    (copy / manifest["rig"]["joints"]).write_text(json.dumps({"innerLip": int(max(markers.values())) + 1}))
+    import ezc3d
+
+    path = copy / "mocap" / "take01.c3d"
+    c3d = ezc3d.c3d(str(path))
+    labels = [str(n) for n in c3d["parameters"]["POINT"]["LABELS"]["value"]]
+    points = np.asarray(c3d["data"]["points"])[:3].transpose(2, 1, 0).copy()
+    write_c3d(path, labels[:-1] + ["Actor01:innerLip"], points, 30.0)
+    ingest(copy, tmp_path / "actor")
+    stage = Usd.Stage.Open(str(tmp_path / "actor" / "actor.usda"))
+    assert list(stage.GetPrimAtPath("/Actor/Mocap/take01").GetAttribute("names").Get()) == names[:-1] + ["innerLip"]
+
+
 def test_occlusion_is_written_as_residual_minus_one_and_read_as_a_gap(session, tmp_path):
     import ezc3d
 
