@@ -185,9 +185,11 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
             "dropped_fraction": dropped / count, "rows": rows}
 
 
-def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int) -> dict:
+def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int, texture_size: int = 2048) -> dict:
     """The issue's protocol: an ICT session as ``facerig samples make --source ict`` makes it (honest realism;
-    its take played on the scanned expressions, 0.2 mm of noise per axis), ``ingest``, ``align`` and ``solve``
+    its take played on the scanned expressions, 0.2 mm of noise per axis; scan textures of ``texture_size``, in
+    which the aligner finds the dots: at the generator's default 512 a dot spans a few texels and its centre
+    is found 0.26 mm off), ``ingest``, ``align`` and ``solve``
     (each channel mode and method), the solved take's weights against ``truth/takes/take01.npz``. The solve's
     regional weights (``<shape>__<region>``) are averaged per shape by the energy of its offsets in each region
     (over the rig's vertices); the marker residual is the solve's own (``residual_mean_mm``)."""
@@ -204,7 +206,8 @@ def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_solve.") as folder:
         session, actor = Path(folder) / "session", Path(folder) / "actor"
         for command in (["samples", "make", "--source", "ict", "--ict-dir", str(ict_dir), "--scans", str(scans),
-                         "--scan-faces", str(faces), "--frames", str(frames), "--out", str(session), "-q"],
+                         "--scan-faces", str(faces), "--texture-size", str(texture_size), "--frames", str(frames),
+                         "--out", str(session), "-q"],
                         ["ingest", str(session), "-o", str(actor), "-q"], ["align", str(actor), "-q"]):
             subprocess.run(facerig + command, check=True, stdout=sys.stderr)
         truth = np.load(session / "truth" / "takes" / "take01.npz")
@@ -242,7 +245,8 @@ def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int) -> dict:
                          "marker_residual_mm": take["residual_mean_mm"],
                          "marker_residual_over_noise": take["residual_mean_mm"] / (0.2 * np.sqrt(8 / np.pi))})
         rows.append(_true_shapes_row(session, actor, truth, true_names))
-    return {"scans": scans, "scan_faces": faces, "frames": frames, "shapes": true_names, "rows": rows}
+    return {"scans": scans, "scan_faces": faces, "texture_size": texture_size, "frames": frames, "shapes": true_names,
+            "rows": rows}
 
 
 def _true_shapes_row(session: Path, actor: Path, truth, true_names: list[str]) -> dict:
@@ -293,6 +297,9 @@ def main() -> None:
     parser.add_argument("--scans", type=int, default=12, help="with --end-to-end: scans in the session")
     parser.add_argument("--scan-faces", type=int, default=None,
                         help="with --end-to-end: triangles a scan (default 60,000; 30,000 with --quick)")
+    parser.add_argument("--texture-size", type=int, default=2048,
+                        help="with --end-to-end: the scans' texture size (default 2048, as bench_align's sessions: "
+                             "the dots are found in it)")
     parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
                         "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
     args = parser.parse_args()
@@ -301,7 +308,7 @@ def main() -> None:
             print(json.dumps({"skipped": f"{args.ict_dir} absent"}))
             return
         faces = args.scan_faces or (30_000 if args.quick else 60_000)
-        result = end_to_end(args.ict_dir, args.scans, faces, 300 if args.quick else 600)
+        result = end_to_end(args.ict_dir, args.scans, faces, 300 if args.quick else 600, args.texture_size)
         if args.json:
             print(json.dumps(result, indent=2))
             return
