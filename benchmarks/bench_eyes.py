@@ -69,8 +69,10 @@ def eye_camera(eyes, size: tuple[int, int]):
     return Camera(tuple(target + [0.0, 0.0, distance]), tuple(target), (0.0, 1.0, 0.0), fov_y, *size)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def ict_render_args(description: str, what: str) -> argparse.Namespace | None:
+    """The arguments of an ICT close-up benchmark (this one, bench_teeth's); None, said in the output, where the
+    ICT-FaceKit folder is absent (the procedural head has no ``what``)."""
+    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="8 scans at 30k triangles, 64 spp")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--spp", type=int, default=None)
@@ -81,7 +83,14 @@ def main() -> None:
     args = parser.parse_args()
     if not (args.ict_dir / "generic_neutral_mesh.obj.gz").exists():
         print(json.dumps({"skipped": f"{args.ict_dir} absent"}) if args.json else
-              f"skipped: {args.ict_dir} absent (the procedural head has no eyes)")
+              f"skipped: {args.ict_dir} absent (the procedural head has no {what})")
+        return None
+    return args
+
+
+def main() -> None:
+    args = ict_render_args(__doc__, "eyes")
+    if args is None:
         return
     from facerig_usd.actor import read_aligned, read_rig
     from facerig_usd.driven import drive, read_driven_basis, rebuild, shape_joint_offsets

@@ -23,7 +23,6 @@ Lambertian skin (``boundary="lambert"``); then a uniform sky alone (radiance 1, 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -34,7 +33,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.bench_eyes import make_actor, save_picture  # noqa: E402  (the same session, the same picture)
+# the same session, arguments and picture as the eyes' benchmark
+from benchmarks.bench_eyes import ict_render_args, make_actor, save_picture  # noqa: E402
 
 
 def mouth_camera(mouth: np.ndarray, size: tuple[int, int]):
@@ -48,18 +48,8 @@ def mouth_camera(mouth: np.ndarray, size: tuple[int, int]):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="8 scans at 30k triangles, 64 spp")
-    parser.add_argument("--json", action="store_true")
-    parser.add_argument("--spp", type=int, default=None)
-    parser.add_argument("--sheet", type=Path, default=None,
-                        help="write the close-ups as one picture: per shape, reference | with AO | without")
-    parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
-                        "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
-    args = parser.parse_args()
-    if not (args.ict_dir / "generic_neutral_mesh.obj.gz").exists():
-        print(json.dumps({"skipped": f"{args.ict_dir} absent"}) if args.json else
-              f"skipped: {args.ict_dir} absent (the procedural head has no teeth)")
+    args = ict_render_args(__doc__, "teeth")
+    if args is None:
         return
     from facerig_usd.actor import read_aligned, read_rig
     from facerig_usd.driven import drive, driver_of, read_vertex_basis, rebuild, shape_joint_offsets
