@@ -113,7 +113,8 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
     from facerig_usd.samples.heads import ict_head
     from facerig_usd.samples.make import CONTOUR_NOISE_MM
     from facerig_usd.samples.mocap import marker_trajectories, weight_curves
-    from facerig_usd.solve.take import SolveRig, solve_take, unseen_shapes
+    from facerig_usd.solve.stage_tool import SolveSettings
+    from facerig_usd.solve.take import SolveRig, marker_energy_share, solve_take, unseen_shapes
 
     try:
         head = ict_head(ict_dir)
@@ -149,7 +150,8 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
     direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
     harsh[thrown] += 5.0 * direction[thrown]
     # as `facerig solve` does by default: the shapes the dots barely see (the blinks) are left to the joints
-    excluded = unseen_shapes(rig.offsets, tracked_rig.offsets, 0.25)
+    share = marker_energy_share(rig.offsets, tracked_rig.offsets)
+    excluded = unseen_shapes(rig.offsets, tracked_rig.offsets, SolveSettings().min_marker_share)
     solved = ~excluded
     rows = []
     variants = [(c, m, 0.1) for c in ("threeChannel", "sixChannel") for m in ("nnls", "boundedLeastSquares")]
@@ -181,6 +183,8 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
         rows.append(row)
     return {"frames": frames, "shapes": len(names), "markers": len(mv), "rigid_markers": int(head.rigid.sum()),
             "excluded_shapes": [n for n, e in zip(names, excluded) if e],
+            "marker_energy_share_excluded_max": float(share[excluded].max(initial=0.0)),
+            "marker_energy_share_others_min": float(share[~excluded].min(initial=1.0)),
             "noise_mm_per_axis": 0.2, "noise_mean_mm": noise, "outliers_thrown": int(thrown.sum()),
             "dropped_fraction": dropped / count, "rows": rows}
 
@@ -189,7 +193,7 @@ def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int, texture_size:
     """The issue's protocol: an ICT session as ``facerig samples make --source ict`` makes it (honest realism;
     its take played on the scanned expressions, 0.2 mm of noise per axis; scan textures of ``texture_size``, in
     which the aligner finds the dots: at the generator's default 512 a dot spans a few texels and its centre
-    is found 0.26 mm off), ``ingest``, ``align`` and ``solve``
+    is found 0.26 mm off, a one-off diagnostic in benchmarks/HISTORY.md), ``ingest``, ``align`` and ``solve``
     (each channel mode and method), the solved take's weights against ``truth/takes/take01.npz``. The solve's
     regional weights (``<shape>__<region>``) are averaged per shape by the energy of its offsets in each region
     (over the rig's vertices); the marker residual is the solve's own (``residual_mean_mm``)."""
@@ -255,7 +259,7 @@ def _true_shapes_row(session: Path, actor: Path, truth, true_names: list[str]) -
     the solver's, the rest of the aligned rows' error is the alignment's. Regional weights averaged by the
     energy of the true offsets at the marker sites of each region."""
     from facerig_usd.actor import read_rig
-    from facerig_usd.solve.stage_tool import _read_rig, read_takes
+    from facerig_usd.solve.stage_tool import SolveSettings, _read_rig, read_takes
     from facerig_usd.solve.take import SolveRig, solve_take, unseen_shapes
     from facerig_usd.stage import open_actor
 
@@ -273,7 +277,7 @@ def _true_shapes_row(session: Path, actor: Path, truth, true_names: list[str]) -
     rig = SolveRig(sites.site_names, points[neutral][sites.sites], sites.rigid, true_names, offsets[:, sites.sites],
                    aligned.regions, aligned.vertex_weights[sites.sites], tracked=tracked)
     take = next(t for t in read_takes(stage, sites.site_names, list(sites.joint_names))[0] if t.name == "take01")
-    unseen = unseen_shapes(rig.offsets, offsets[:, joint_vertices], 0.25)
+    unseen = unseen_shapes(rig.offsets, offsets[:, joint_vertices], SolveSettings().min_marker_share)
     solution = solve_take(rig, take.positions, joint_driven=unseen, tracked=take.tracked)
     error = _effective_weights(rig, solution.weights) - truth["weights"][:len(solution.weights)]
     residual = solution.residual[np.isfinite(solution.residual)]
@@ -346,7 +350,9 @@ def main() -> None:
     print(f"accuracy: ICT-FaceKit rig, {acc['shapes']} shapes, {acc['markers']} markers ({acc['rigid_markers']} "
           f"rigid), {acc['frames']} frames, noise {acc['noise_mm_per_axis']} mm per axis (mean "
           f"{acc['noise_mean_mm']:.3f} mm); gaps {acc['dropped_fraction']:.1%} of the samples, "
-          f"{acc['outliers_thrown']} outliers of 5 mm; left to the joints: {', '.join(acc['excluded_shapes'])}")
+          f"{acc['outliers_thrown']} outliers of 5 mm; left to the joints: {', '.join(acc['excluded_shapes'])} (their "
+          f"energy on the dots at most {acc['marker_energy_share_excluded_max']:.2%}, the others' at least "
+          f"{acc['marker_energy_share_others_min']:.1%})")
     print(f"  {'channels':<13} {'method':<20} {'prior':>5} {'weight RMSE':>11} {'all, tracked':>12} "
           f"{'residual mm':>11} {'/noise':>6} "
           f"{'RMSE gaps+outl.':>15} {'ratio':>5} {'outliers found':>14} {'frames/s':>8}")

@@ -28,7 +28,7 @@ from facerig_usd.solve.frames import fill_gaps, spikes
 from facerig_usd.solve.head import MIN_RIGID_MARKERS, head_motion, remove_head_motion
 from facerig_usd.solve.nnls import bounded_frames, nnls_frames, six_channel
 
-__all__ = ["SolveRig", "TakeSolution", "solve_take", "evaluate_sites", "unseen_shapes", "CHANNEL_MODES", "METHODS",
+__all__ = ["SolveRig", "TakeSolution", "solve_take", "evaluate_sites", "unseen_shapes", "marker_energy_share", "CHANNEL_MODES", "METHODS",
            "UnsolvableTake"]
 
 CHANNEL_MODES = ("threeChannel", "sixChannel")
@@ -92,6 +92,15 @@ def evaluate_sites(rig: SolveRig, weights: np.ndarray) -> np.ndarray:
     return rig.rest[None] + np.einsum("fms,smk->fmk", per_site, rig.offsets)
 
 
+def marker_energy_share(marker_offsets: np.ndarray, joint_offsets: np.ndarray) -> np.ndarray:
+    """(S,) each shape's share of its motion's energy (sum of squared offsets) at the marker sites
+    (``marker_offsets``, (S, M, 3)) against those and the joint sites without a dot (``joint_offsets``, (S, J,
+    3)); 1 for a shape that moves neither."""
+    seen = (np.asarray(marker_offsets, np.float64) ** 2).sum(axis=(-1, -2))
+    total = seen + (np.asarray(joint_offsets, np.float64) ** 2).sum(axis=(-1, -2))
+    return np.where(total > 0, seen / np.maximum(total, 1e-300), 1.0)
+
+
 def unseen_shapes(marker_offsets: np.ndarray, joint_offsets: np.ndarray, min_share: float) -> np.ndarray:
     """(S,) the shapes the markers barely see: whose motion at the marker sites (``marker_offsets``, (S, M, 3))
     holds less than ``min_share`` of their motion's energy (sum of squared offsets) at those sites and the
@@ -100,10 +109,9 @@ def unseen_shapes(marker_offsets: np.ndarray, joint_offsets: np.ndarray, min_sha
     weight the markers do not see is one the solve would guess. Energy, not the largest offset: an aligned
     shape carries a few tenths of a millimetre of error at every dot, up to 1.3 mm at some, which a largest
     offset takes for motion. On the ICT-FaceKit rig the blinks and eye-wides put at most 0.11% of their
-    energy on the dots, every other shape over 44%; aligned from 60k and 200k scans, the blink 8% and 13%."""
-    seen = (np.asarray(marker_offsets, np.float64) ** 2).sum(axis=(-1, -2))
-    total = seen + (np.asarray(joint_offsets, np.float64) ** 2).sum(axis=(-1, -2))
-    return (total > 0) & (seen < min_share * total)
+    energy on the dots, every other shape over 44% (`bench_solve.py --quick`); aligned from 60k and 200k scans
+    with 512-texel textures, the blink 8% and 13% (a one-off diagnostic, benchmarks/HISTORY.md)."""
+    return marker_energy_share(marker_offsets, joint_offsets) < min_share
 
 
 def _encode(offsets: np.ndarray, channels: str) -> np.ndarray:
