@@ -11,7 +11,8 @@ nonnegative matrix factorization: an active-set-like method and comparisons", SI
 2011, Algorithm 2): the normal equations ``G = A^T A`` are shared by all frames, every passive set's system is
 solved from a table of the inverses of ``G`` on all its subsets (:class:`_PassiveSolver`, where the region has
 few enough shapes), only the frames not yet optimal are looked at again, and a frame's passive set starts from
-a solved frame near it (keyframes first), so most frames need one or two exchanges.
+the nearest frame solved before it (every 64th frame first, from nothing; then every 8th; then the rest), so
+most frames need one solve or two.
 :func:`bounded_frames` adds the upper bound (``0 <= w <= 1``) by fixing the weights that pass it at the bound
 and solving the rest again, until the bound's multipliers agree (a box active set around the same solver).
 """
@@ -20,6 +21,9 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["six_channel", "nnls_frames", "bounded_frames", "objective"]
+
+
+KEYFRAME_STRIDES = (64, 8)
 
 
 def six_channel(offsets: np.ndarray) -> np.ndarray:
@@ -61,17 +65,22 @@ class _PassiveSolver:
             self.powers = 1 << np.arange(count, dtype=np.int64)
 
     def _subset_inverses(self) -> np.ndarray:
-        """(2^S, S, S): entry ``k`` the inverse of ``G`` on the subset whose bits are ``k``, zero outside it."""
+        """(2^S, S, S): entry ``k`` the inverse of ``G`` on the subset whose bits are ``k``, zero outside it.
+        Each level works on whole S x S entries, so its products are contiguous BLAS calls; the entries are
+        zero outside their subsets, so the extra work multiplies zeros."""
         gram, count = self.gram, self.gram.shape[0]
-        out = np.zeros((1 << count, count, count))
+        out = np.empty((1 << count, count, count))
+        out[0] = 0.0
         for k in range(count):
             # the subsets without index k are done, and nothing past index k is in them
-            parents = out[: 1 << k, :k + 1, :k + 1]
-            column = gram[:k + 1, k]
-            u = parents @ column
-            schur = gram[k, k] + self.ridge - u @ column
-            u[:, k] -= 1.0
-            out[1 << k: 2 << k, :k + 1, :k + 1] = parents + u[:, :, None] * (u / schur[:, None])[:, None, :]
+            size = 1 << k
+            parents = out[:size]
+            u = (parents.reshape(size * count, count) @ gram[:, k]).reshape(size, count)
+            schur = gram[k, k] + self.ridge - u @ gram[:, k]
+            u[:, k] = -1.0
+            children = out[size:2 * size]
+            np.multiply(u[:, :, None], (u / schur[:, None])[:, None, :], out=children)
+            children += parents
         return out
 
     def __call__(self, rhs: np.ndarray, passive: np.ndarray) -> np.ndarray:
@@ -113,58 +122,63 @@ class _PassiveSolver:
         return out
 
 
-def _bpp(solve: _PassiveSolver, rhs: np.ndarray, passive: np.ndarray, allowed: np.ndarray, tolerance: float,
-         max_iterations: int) -> np.ndarray:
+def _bpp(solve: _PassiveSolver, rhs: np.ndarray, passive: np.ndarray, allowed: np.ndarray | None,
+         tolerance: float, max_iterations: int) -> np.ndarray:
     """Block principal pivoting for ``min 1/2 w^T G w - c^T w, w >= 0`` of every column of ``rhs``, the
-    variables outside ``allowed`` held at zero. Only the columns not yet feasible are looked at again."""
+    variables outside ``allowed`` (None: all allowed) held at zero. A column is optimal when its weights on
+    the passive set and its gradient off it are all non-negative; the work arrays hold only the columns not
+    yet optimal, and each optimal column is written out once."""
     gram = solve.gram
     count, frames = rhs.shape
-    passive = passive & allowed
-    x = solve(rhs, passive)
-    y = gram @ x - rhs
+    out = np.zeros_like(rhs)
+    if allowed is not None:
+        passive = passive & allowed
+    x = solve(rhs, passive) if passive.any() else np.zeros_like(rhs)
+    columns = np.arange(frames)
     alpha = np.full(frames, 3)
     best = np.full(frames, count + 1)
-    columns = np.arange(frames)
     for _ in range(max_iterations):
-        p = passive[:, columns]
-        infeasible = ((p & (x[:, columns] < -tolerance)) | (~p & (y[:, columns] < -tolerance))) & \
-            allowed[:, columns]
+        gradient = gram @ x - rhs
+        infeasible = np.where(passive, x, gradient) < -tolerance
+        if allowed is not None:
+            infeasible &= allowed
         counts = infeasible.sum(0)
         todo = counts > 0
+        done = ~todo
+        out[:, columns[done]] = x[:, done]
         if not todo.any():
             break
-        columns, infeasible, counts, p = columns[todo], infeasible[:, todo], counts[todo], p[:, todo]
-        better = counts < best[columns]
-        best[columns[better]] = counts[better]
-        chances = alpha[columns]
-        chances[better] = 3
-        patience = ~better & (chances >= 1)
-        chances[patience] -= 1
-        alpha[columns] = chances
+        columns, passive, rhs, infeasible = columns[todo], passive[:, todo], rhs[:, todo], infeasible[:, todo]
+        counts, alpha, best = counts[todo], alpha[todo], best[todo]
+        if allowed is not None:
+            allowed = allowed[:, todo]
+        better = counts < best
+        best = np.where(better, counts, best)
+        alpha = np.where(better, 3, alpha)
+        patience = ~better & (alpha >= 1)
+        alpha = alpha - patience
         whole = better | patience
-        p[:, whole] ^= infeasible[:, whole]
+        passive ^= infeasible & whole
         backup = np.flatnonzero(~whole)                   # the single largest infeasible index: it terminates
         if len(backup):
             last = count - 1 - np.argmax(infeasible[::-1, backup], axis=0)
-            p[last, backup] ^= True
-        passive[:, columns] = p
-        right = rhs[:, columns]
-        x[:, columns] = solved = solve(right, p)
-        y[:, columns] = gram @ solved - right
-    return np.where(passive, np.maximum(x, 0.0), 0.0)
+            passive[last, backup] ^= True
+        x = solve(rhs, passive)
+    return np.maximum(out, 0.0)
 
 
-def nnls_frames(matrix: np.ndarray, targets: np.ndarray, *, stride: int = 8, tolerance: float = 1e-10,
-                max_iterations: int = 500) -> np.ndarray:
+def nnls_frames(matrix: np.ndarray, targets: np.ndarray, *, strides: tuple[int, ...] = KEYFRAME_STRIDES,
+                tolerance: float = 1e-10, max_iterations: int = 500) -> np.ndarray:
     """(S, F) non-negative least-squares weights of every frame: ``matrix`` (M, S), ``targets`` (M, F). Every
-    ``stride``-th frame is solved first from an empty passive set; every frame then starts from its keyframe's
-    passive set (a frame's shapes are mostly its neighbour's)."""
+    ``strides[0]``-th frame is solved first from an empty passive set; the frames of each finer stride, and
+    then all the others, start from the passive set of the nearest frame solved before them (a frame's shapes
+    are mostly its neighbour's)."""
     matrix = np.asarray(matrix, np.float64)
     targets = np.asarray(targets, np.float64)
     gram = matrix.T @ matrix
     rhs = matrix.T @ targets
-    return _nnls_normal(_PassiveSolver(gram, rhs.shape[1]), rhs, np.ones(rhs.shape, bool), stride=stride,
-                        tolerance=tolerance, max_iterations=max_iterations)
+    return _nnls_normal(_PassiveSolver(gram, rhs.shape[1]), rhs, None, strides=strides, tolerance=tolerance,
+                        max_iterations=max_iterations)
 
 
 def _threshold(gram: np.ndarray, rhs: np.ndarray, tolerance: float) -> float:
@@ -173,20 +187,37 @@ def _threshold(gram: np.ndarray, rhs: np.ndarray, tolerance: float) -> float:
     return tolerance * max(float(np.abs(rhs).max(initial=0.0)), float(np.abs(gram).max(initial=0.0)), 1e-300)
 
 
-def _nnls_normal(solve: _PassiveSolver, rhs: np.ndarray, allowed: np.ndarray, *, stride: int, tolerance: float,
-                 max_iterations: int) -> np.ndarray:
+def _nnls_normal(solve: _PassiveSolver, rhs: np.ndarray, allowed: np.ndarray | None, *, strides: tuple[int, ...],
+                 tolerance: float, max_iterations: int) -> np.ndarray:
+    """Every ``strides[0]``-th frame solved from an empty passive set, then every ``strides[1]``-th of the
+    rest from the passive set of the nearest frame solved, and so on down to every frame."""
     frames = rhs.shape[1]
     scale = _threshold(solve.gram, rhs, tolerance)
-    keys = np.arange(0, frames, max(1, stride))
-    start = np.zeros((rhs.shape[0], len(keys)), bool)
-    key_weights = _bpp(solve, rhs[:, keys], start, allowed[:, keys], scale, max_iterations)
-    nearest = np.minimum(np.arange(frames) // max(1, stride), len(keys) - 1)
-    passive = (key_weights > 0)[:, nearest]
-    return _bpp(solve, rhs, passive, allowed, scale, max_iterations)
+    out = np.zeros_like(rhs)
+    solved = np.zeros(frames, bool)
+    index = np.arange(frames)
+    for stride in (*strides, 1):
+        columns = np.flatnonzero((index % stride == 0) & ~solved)
+        if not len(columns):
+            continue
+        known = np.flatnonzero(solved)
+        if len(known):
+            after = np.minimum(np.searchsorted(known, columns), len(known) - 1)
+            before = np.maximum(after - 1, 0)
+            nearest = np.where(np.abs(known[before] - columns) <= np.abs(known[after] - columns),
+                               known[before], known[after])
+            start = out[:, nearest] > 0
+        else:
+            start = np.zeros((rhs.shape[0], len(columns)), bool)
+        out[:, columns] = _bpp(solve, rhs[:, columns], start, None if allowed is None else allowed[:, columns],
+                               scale, max_iterations)
+        solved[columns] = True
+    return out
 
 
-def bounded_frames(matrix: np.ndarray, targets: np.ndarray, upper: float = 1.0, *, stride: int = 8,
-                   tolerance: float = 1e-10, max_iterations: int = 500) -> np.ndarray:
+def bounded_frames(matrix: np.ndarray, targets: np.ndarray, upper: float = 1.0, *,
+                   strides: tuple[int, ...] = KEYFRAME_STRIDES, tolerance: float = 1e-10,
+                   max_iterations: int = 500) -> np.ndarray:
     """(S, F) least-squares weights in ``[0, upper]`` of every frame (the talk's "proper range solver"): the
     NNLS of :func:`nnls_frames`; the weights above ``upper`` fixed there and the others solved again with
     their pull taken out; a fixed weight whose multiplier says it wants to come down released; until neither
@@ -201,7 +232,7 @@ def bounded_frames(matrix: np.ndarray, targets: np.ndarray, upper: float = 1.0, 
     solve = _PassiveSolver(gram, rhs.shape[1])
     for _ in range(rhs.shape[0] + 1):
         fixed = at_upper * upper
-        free = _nnls_normal(solve, rhs - gram @ fixed, ~at_upper, stride=stride, tolerance=tolerance,
+        free = _nnls_normal(solve, rhs - gram @ fixed, ~at_upper, strides=strides, tolerance=tolerance,
                             max_iterations=max_iterations)
         weights = np.where(at_upper, upper, free)
         gradient = gram @ weights - rhs                       # > 0 at the bound: lowering it would help
