@@ -192,7 +192,8 @@ def _cmd_maps(args: argparse.Namespace) -> int:
     from facerig_usd.maps.stage_tool import make_maps
 
     settings = dataclasses.replace(MapSettings(), size=args.size, crop_size=args.crop_size or args.size // 2,
-                                   delight=not args.no_delight, ao_rays=args.ao_rays, ao_size=args.ao_size)
+                                   delight=not args.no_delight, ao_rays=args.ao_rays, ao_size=args.ao_size,
+                                   diffuse_detail=not args.no_diffuse_detail)
     with _outside(args), _progress(args) as progress:
         results, problems = make_maps(args.actor, scans=args.scans, settings=settings, progress=progress)
     if args.json:
@@ -203,10 +204,19 @@ def _cmd_maps(args: argparse.Namespace) -> int:
         gains = ", ".join(f"{g:.3f}" for g in stats["exposure_gains"])
         print(f"{stats['scan']}: {len(stats['files'])} maps at {stats['size']} texels in "
               f"textures/maps/{stats['scan']}/, {stats['coverage']:.0%} of the layout seen (the rest from the "
-              f"neutral), exposure gains {gains}")
+              f"neutral), exposure gains {gains}{_detail_note(stats.get('detail', {}))}")
     for problem in problems:
         print(f"facerig: error: {problem}", file=sys.stderr)
     return 1 if problems else 0
+
+
+def _detail_note(detail: dict) -> str:
+    if "detailGain" not in detail:
+        return ""
+    if detail["detailUsed"]:
+        return (f", pore detail from the diffuse at {detail['detailGain']:.3g} per unit of log luminance "
+                f"(r {detail['detailCorrelation']:.2f})")
+    return f", no detail from the diffuse (it does not follow the relief: r {detail['detailCorrelation']:.2f})"
 
 
 def _cmd_compress(args: argparse.Namespace) -> int:
@@ -494,6 +504,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="texels a side AO is ray traced at before it is upsampled (default 512)")
     maps.add_argument("--ao-rays", type=_finite(int, 1), default=64, help="rays per AO texel (default 64)")
     maps.add_argument("--no-delight", action="store_true", help="keep the capture's lighting in the diffuse")
+    maps.add_argument("--no-diffuse-detail", action="store_true",
+                      help="normals from the scan's geometry only; by default the detail finer than the scan's "
+                           "edges (pores) is added from the diffuse, by a gain fitted on the scan's own vertices, "
+                           "where the diffuse follows the relief (the fitted gain is in the layer)")
     maps.add_argument("--json", action="store_true", help="print each scan's maps and statistics as JSON")
     maps.set_defaults(run=_cmd_maps)
 

@@ -7,10 +7,11 @@ import pytest
 import trimesh
 
 from conftest import flat_grid
-from facerig_usd.geometry.tangents import bake_tangent_normals, surface_gradient, tangent_frames
+from facerig_usd.geometry.tangents import bake_tangent_normals, surface_gradient, tangent_frames, tangent_slopes
 from facerig_usd.maps.bake import MapSettings, ScanSurfaceMaps, bake_tile, crop_window, decode_texture
 from facerig_usd.geometry.curvature import mean_curvature
 from facerig_usd.maps.delight import delight, fit_irradiance, match_exposure
+from facerig_usd.maps.detail import blend_slopes, fit_detail_gain, ring_difference
 from facerig_usd.maps.occlusion import Occluder, ambient_occlusion, sh_occlusion
 from facerig_usd.maps.sh import irradiance, sh_basis, sphere_directions
 
@@ -189,6 +190,104 @@ def test_a_detail_free_scan_bakes_a_flat_normal_map_and_its_texture_back():
     assert np.abs(maps.diffuse[..., 0] - expected)[inner & ~edges].mean() < 0.01
     assert (maps.ao[inner] > 0.9).all()
     assert np.abs(maps.curvature[inner]).max() < 0.2
+
+
+def test_tangent_slopes_tilt_a_normal_as_the_exact_bake_does():
+    """A height's UV gradient through the per-triangle slope map gives the tangent-space normal that the
+    surface gradient baked through the interpolated MikkTSpace frame gives, up to the frame's turn across
+    a triangle (a coarse UV sphere: about 4 degrees a triangle), a few percent of the tilt."""
+    points, triangles, uv = _sphere_uv()
+    corner_uv = uv[triangles]
+    frames = tangent_frames(points, triangles, corner_uv)
+    rng = np.random.default_rng(3)
+    tri = rng.integers(0, len(triangles), 400)
+    bary = rng.dirichlet([4, 4, 4], len(tri))
+    gradient_uv = rng.normal(0, 4.0, (len(tri), 2))               # height per UV unit: tilts of a few degrees
+    n, _, _ = frames.at(tri, bary)
+    unit = n / np.linalg.norm(n, axis=1, keepdims=True)
+    exact = bake_tangent_normals(frames, tri, bary, unit - surface_gradient(points, triangles, corner_uv, tri,
+                                                                            gradient_uv))
+    flat = bake_tangent_normals(frames, tri, bary, unit)
+    slopes = np.einsum("nij,nj->ni", tangent_slopes(points, triangles, corner_uv)[tri], gradient_uv)
+    ours = blend_slopes(flat, slopes)
+    tilt = np.degrees(np.arccos(np.clip((exact * flat).sum(1), -1, 1)))
+    error = np.degrees(np.arccos(np.clip((exact * ours).sum(1), -1, 1)))
+    assert tilt.mean() > 2.0
+    assert error.mean() < 0.08 * tilt.mean() and error.max() < 0.5 * tilt.max()
+
+
+def _pores(points: np.ndarray, rng: np.random.Generator, area: float, per_mm2: float = 0.5,
+           sigma: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """Pore centres on a square of side ``area`` mm, and the pore field (sum of Gaussians) at ``points``."""
+    from scipy.spatial import cKDTree
+
+    centres = rng.random((int(per_mm2 * area * area), 2)) * area
+    return centres, _pore_field(centres, points, sigma)
+
+
+def _pore_field(centres: np.ndarray, points: np.ndarray, sigma: float = 0.3) -> np.ndarray:
+    """Pore darkness at ``points``: the sum of the pores' Gaussians, at most 1 (as the samples' pores)."""
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(centres).query(points[:, :2], k=8, distance_upper_bound=4 * sigma)
+    return np.minimum(np.where(np.isfinite(distance), np.exp(-distance ** 2 / (2 * sigma ** 2)), 0).sum(1), 1.0)
+
+
+def test_the_detail_gain_is_the_heights_against_the_diffuse_and_nothing_for_an_unrelated_texture():
+    points, triangles, _ = flat_grid(81, 40.0)                      # 0.5 mm edges
+    rng = np.random.default_rng(4)
+    _, field = _pores(points, rng, 40.0)
+    height = -0.1 * field + rng.normal(0, 0.01, len(points))       # 0.1 mm deep pores, 0.01 mm of scan noise
+    log_lum = np.log(0.5) - 0.4 * field + rng.normal(0, 0.01, len(points))   # 0.4 darker a pore
+    valid = np.ones(len(points), bool)
+    dh = ring_difference(triangles, len(points), height)
+    fit = fit_detail_gain(dh, ring_difference(triangles, len(points), log_lum), valid)
+    assert fit.used and fit.correlation > 0.5
+    assert fit.gain == pytest.approx(0.1 / 0.4, rel=0.1)          # mm of depth over the pores' darkening
+    unrelated = fit_detail_gain(dh, ring_difference(triangles, len(points), rng.permutation(log_lum)), valid)
+    assert not unrelated.used and unrelated.gain == 0.0
+    brighter_is_deeper = fit_detail_gain(dh, ring_difference(triangles, len(points), -log_lum), valid)
+    assert not brighter_is_deeper.used
+
+
+def test_pores_finer_than_the_scan_come_from_the_diffuse():
+    """A flat patch whose pores (0.3 mm) the scan's 1 mm vertices sample but cannot draw, and whose diffuse
+    darkens in them: the normal map with the detail from the diffuse is far closer to the true one, and the
+    gain found is the pores' depth over their darkening."""
+    side = 60.0
+    rig, rig_triangles, rig_uv = flat_grid(31, side)
+    scan_points, scan_triangles, scan_uv = flat_grid(61, side)
+    rng = np.random.default_rng(5)
+    centres, field = _pores(scan_points, rng, side)
+    scan_points[:, 2] = -0.1 * field
+    texture_size, size = 512, 256
+    rows, cols = np.mgrid[0:texture_size, 0:texture_size]
+    texel_points = np.column_stack([(cols.ravel() + 0.5) / texture_size * side,
+                                    (1 - (rows.ravel() + 0.5) / texture_size) * side])
+    texel_field = _pore_field(centres, texel_points)
+    albedo = (0.5 * (1 - 0.4 * texel_field)).reshape(texture_size, texture_size).astype(np.float32)
+    surface = ScanSurfaceMaps(scan_points, scan_triangles, scan_uv[scan_triangles], np.repeat(albedo[..., None], 3, 2))
+    # the true normal map: the pores' height gradient at the rig texels (UV = xy / side: T = x, B = y)
+    r, c = np.mgrid[0:size, 0:size]
+    at = np.column_stack([(c.ravel() + 0.5) / size * side, (1 - (r.ravel() + 0.5) / size) * side])
+    step = 0.01
+    grad = np.stack([-0.1 * (_pore_field(centres, at + d) - _pore_field(centres, at - d)) / (2 * step)
+                     for d in (np.array([step, 0.0]), np.array([0.0, step]))], axis=1)
+    truth = np.column_stack([-grad, np.ones(len(at))])
+    truth = (truth / np.linalg.norm(truth, axis=1, keepdims=True)).reshape(size, size, 3)
+    inner = np.zeros((size, size), bool)
+    inner[16:-16, 16:-16] = True
+    errors = {}
+    for detail in (False, True):
+        settings = MapSettings(size=size, crop_size=64, ao_size=32, ao_rays=8, delight=False, diffuse_detail=detail)
+        maps = bake_tile(1001, rig_uv[rig_triangles], np.arange(len(rig_triangles)), rig, rig_triangles, surface,
+                         settings)
+        errors[detail] = np.degrees(np.arccos(np.clip((maps.normal[inner] * truth[inner]).sum(1), -1, 1))).mean()
+        if detail:
+            assert maps.stats["detailUsed"] and 0.17 < maps.stats["detailGain"] < 0.3
+    flat = np.degrees(np.arccos(np.clip(truth[inner][:, 2], -1, 1))).mean()
+    assert errors[False] > 0.8 * flat                     # the geometry alone misses nearly all of it
+    assert errors[True] < 0.5 * flat
 
 
 def test_crop_window_centres_on_the_sites_and_stays_inside():

@@ -16,7 +16,7 @@ import numpy as np
 
 from facerig_usd.geometry.mesh import vertex_normals
 
-__all__ = ["TangentFrames", "tangent_frames", "bake_tangent_normals", "surface_gradient"]
+__all__ = ["TangentFrames", "tangent_frames", "bake_tangent_normals", "surface_gradient", "tangent_slopes"]
 
 
 class TangentFrames:
@@ -107,4 +107,31 @@ def surface_gradient(points: np.ndarray, triangles: np.ndarray, corner_uv: np.nd
     gram[~ok] = np.eye(2)
     out = np.einsum("nki,ni->nk", derivatives, np.linalg.solve(gram, gradient_uv[..., None])[..., 0])
     out[~ok] = 0.0
+    return out
+
+
+def tangent_slopes(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray) -> np.ndarray:
+    """(T, 2, 2) per triangle, the map from a function's UV derivatives ``(d/du, d/dv)`` to its slopes along
+    the triangle's unit tangent (``P_u``'s direction) and bitangent (the normal crossed with it, turned to
+    ``P_v``'s side, as MikkTSpace's sign makes it): the rows ``t^T M`` and ``b^T M`` of the surface gradient's
+    ``M = [P_u P_v] G^-1`` (:func:`surface_gradient`). A height ``h`` then tilts the tangent-space normal to
+    ``normalize(-slope_t, -slope_b, 1)``, up to how far the shader's interpolated frame is from the
+    triangle's."""
+    corners = np.asarray(points, np.float64)[triangles]
+    e = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=2)        # (T, 3, 2)
+    d = np.stack([corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0]], axis=2)  # (T, 2, 2)
+    ok = np.abs(np.linalg.det(d)) > 1e-20
+    d[~ok] = np.eye(2)
+    derivatives = e @ np.linalg.inv(d)                                                           # [P_u P_v]
+    gram = np.einsum("nki,nkj->nij", derivatives, derivatives)
+    singular = ~ok | (np.abs(np.linalg.det(gram)) < 1e-30)
+    gram[singular] = np.eye(2)
+    m = derivatives @ np.linalg.inv(gram)                                                        # (T, 3, 2)
+    normal = np.cross(e[:, :, 0], e[:, :, 1])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
+    t = derivatives[:, :, 0] / np.maximum(np.linalg.norm(derivatives[:, :, 0], axis=1, keepdims=True), 1e-30)
+    b = np.cross(normal, t)
+    b *= np.where(np.einsum("nk,nk->n", b, derivatives[:, :, 1]) < 0, -1.0, 1.0)[:, None]
+    out = np.stack([np.einsum("nk,nkj->nj", t, m), np.einsum("nk,nkj->nj", b, m)], axis=1)
+    out[singular] = 0.0
     return out

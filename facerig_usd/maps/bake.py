@@ -24,7 +24,9 @@ from facerig_usd.geometry.projection import RigTexels, sample_image
 from facerig_usd.geometry.raster import texel_footprint
 from facerig_usd.geometry.curvature import mean_curvature
 from facerig_usd.maps.delight import delight, fit_irradiance, match_exposure
-from facerig_usd.geometry.tangents import bake_tangent_normals, tangent_frames
+from facerig_usd.geometry.tangents import bake_tangent_normals, tangent_frames, tangent_slopes
+from facerig_usd.maps.detail import (blend_slopes, diffuse_detail_height, fit_detail_gain, height_slopes,
+                                     log_luminance, ring_difference)
 from facerig_usd.maps.normals import smooth_normal_map
 from facerig_usd.maps.occlusion import Occluder, ambient_occlusion, sh_occlusion
 
@@ -45,8 +47,16 @@ class MapSettings:
     delight: bool = True
     """Divide out the capture's lighting, fitted as order-2 SH of the scan's normals."""
     normal_smoothing: float | None = None
-    """Sigma in texels (at ``size``) of the normal map's noise reduction (0: none). None: half the scan's median
-    edge length, in the layout's median texel footprint: detail finer than the scan samples is its noise."""
+    """Sigma in texels (at ``size``) of the normal map's noise reduction (0: none). None: the scan's median edge
+    length, in the layout's median texel footprint. The scan samples its surface once an edge, so a normal
+    that turns faster is its noise and aliased detail; a Gaussian of one sample spacing keeps 0.7% of the
+    sampling's Nyquist frequency (half a spacing keeps 29%)."""
+    diffuse_detail: bool = True
+    """Add the detail finer than the scan's edges from the diffuse, by a gain fitted on the scan itself
+    (:mod:`facerig_usd.maps.detail`; the talk's "extract your normals from the diffuse")."""
+    detail_clip: float = 4.0
+    """Texels whose diffuse departs from the skin's by more than this many MADs (dots, moles, hair) give no
+    detail and no fit."""
     ao_size: int = 512
     """Texels a side AO is cast at, then upsampled to ``size`` (AO is smooth; rays are the cost)."""
     ao_rays: int = 64
@@ -194,13 +204,16 @@ def bake_tile(tile: int, corner_uv: np.ndarray, tile_triangles: np.ndarray, alig
     normal = np.zeros((size, size, 3), np.float32)
     normal[..., 2] = 1.0
     normal[texels.rows, texels.cols] = tangent.astype(np.float32)
-    sigma = settings.normal_smoothing
-    if sigma is None:
-        footprint = float(np.median(texel_footprint(aligned[rig_triangles[tile_triangles]],
-                                                    corner_uv[tile_triangles], size)))
-        sigma = 0.5 * scan.edge_length / max(footprint, 1e-9)
+    footprint = float(np.median(texel_footprint(aligned[rig_triangles[tile_triangles]],
+                                                corner_uv[tile_triangles], size)))
+    scan_scale = scan.edge_length / max(footprint, 1e-9)     # one scan edge, in texels
+    sigma = scan_scale if settings.normal_smoothing is None else settings.normal_smoothing
     stats["normalSmoothingTexels"] = round(float(sigma), 3)
     normal = smooth_normal_map(normal, coverage, sigma)
+    if settings.diffuse_detail and "colour" in hit_data:
+        say("detail from the diffuse")
+        _add_diffuse_detail(normal, diffuse, coverage & layout, texels, corner_uv, tile_triangles, aligned,
+                            rig_triangles, scan, settings, scan_scale, stats)
 
     curvature = texels.image(hit_data["curvature"].astype(np.float32) * hit)
 
@@ -215,6 +228,41 @@ def bake_tile(tile: int, corner_uv: np.ndarray, tile_triangles: np.ndarray, alig
         ao[missing] = reference.ao[missing]
     ao[~layout] = 1.0
     return TileMaps(tile, diffuse, normal, ao, curvature, coverage, layout, stats)
+
+
+def _add_diffuse_detail(normal: np.ndarray, diffuse: np.ndarray, mask: np.ndarray, texels: RigTexels,
+                        corner_uv: np.ndarray, tile_triangles: np.ndarray, aligned: np.ndarray,
+                        rig_triangles: np.ndarray, scan: ScanSurfaceMaps, settings: MapSettings, sigma: float,
+                        stats: dict) -> None:
+    """The detail above ``sigma`` texels (one scan edge) from the diffuse, added into ``normal`` in place:
+    the gain fitted at the scan's vertices that land in this tile (their height over the aligned mesh against
+    the diffuse's log luminance there), then partial-derivative blending (:mod:`facerig_usd.maps.detail`)."""
+    log_lum, defined = log_luminance(diffuse, mask)
+    tile_mesh = rig_triangles[tile_triangles]
+    tri, bary, distance = ScanPoints(aligned, tile_mesh).closest(scan.points)
+    base_normals = vertex_normals(aligned, rig_triangles)
+    foot = np.einsum("nk,nkc->nc", bary, aligned[tile_mesh[tri]])
+    towards = np.einsum("nk,nkc->nc", bary, base_normals[tile_mesh[tri]])
+    towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-12)
+    height = np.einsum("nc,nc->n", scan.points - foot, towards)
+    uv = np.einsum("nk,nkc->nc", bary, corner_uv[tile_triangles][tri])
+    inside = (uv >= 0).all(1) & (uv <= 1).all(1) & (distance < settings.max_distance)
+    lum_at = sample_image(log_lum[..., None], uv)[:, 0]
+    inside &= sample_image(defined[..., None].astype(np.float32), uv)[:, 0] > 0.999
+    count = len(scan.points)
+    ring_ok = ring_difference(scan.triangles, count, (~inside).astype(np.float64)) == 0
+    gain = fit_detail_gain(ring_difference(scan.triangles, count, height),
+                           ring_difference(scan.triangles, count, lum_at), inside & ring_ok,
+                           clip=settings.detail_clip)
+    stats.update(gain.as_stats())
+    if not gain.used:
+        return
+    detail = diffuse_detail_height(log_lum, defined, sigma, gain.gain, settings.detail_clip)
+    at = defined[texels.rows, texels.cols]
+    rows, cols, triangle = texels.rows[at], texels.cols[at], texels.triangle[at]
+    jacobian = tangent_slopes(aligned, rig_triangles, corner_uv)[triangle]
+    slopes = height_slopes(detail, defined, jacobian, rows, cols)
+    normal[rows, cols] = blend_slopes(normal[rows, cols].astype(np.float64), slopes).astype(np.float32)
 
 
 def _ambient_occlusion(small: RigTexels, aligned: np.ndarray, rig_triangles: np.ndarray, scan: ScanSurfaceMaps,

@@ -213,6 +213,9 @@ def _write_layer(actor_dir: Path, name: str, tile_maps: list[TileMaps], crops: d
     stats = {"scan": name, "coverage": coverage, "exposure_gains": gains, "tiles": tiles, "size": settings.size,
              "crop": [column, row, settings.crop_size, settings.crop_size],
              "files": sorted(str(p.relative_to(actor_dir)) for p in maps_folder(actor_dir, name).iterdir())}
+    detail = max((m.stats for m in tile_maps), key=lambda s: s.get("detailSamples", -1))
+    stats["detail"] = {key: detail[key] for key in ("detailGain", "detailCorrelation", "detailSamples",
+                                                    "detailUsed") if key in detail}
     with write_layer(actor_dir, "maps", part=name, parameters=parameters) as out:
         UsdGeom.Scope.Define(out, MAPS)
         scope = UsdGeom.Scope.Define(out, f"{MAPS}/{name}")
@@ -228,6 +231,8 @@ def _write_layer(actor_dir: Path, name: str, tile_maps: list[TileMaps], crops: d
         prim.GetAttribute("faceRig:maps:coverageFraction").Set(coverage)
         prim.GetAttribute("faceRig:maps:exposureGains").Set(Gf.Vec3f(*map(float, gains)))
         prim.GetAttribute("faceRig:maps:flow").Set("alignment")
+        prim.GetAttribute("faceRig:maps:detailGain").Set(float(detail.get("detailGain", 0.0)))
+        prim.GetAttribute("faceRig:maps:detailCorrelation").Set(float(detail.get("detailCorrelation", 0.0)))
         _material(out, name, tiles)
         mesh = out.OverridePrim(f"{ALIGNED}/{name}")
         primvar = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("faceRig:shao", Sdf.ValueTypeNames.FloatArray,
