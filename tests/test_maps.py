@@ -218,9 +218,7 @@ def test_tangent_slopes_tilt_a_normal_as_the_exact_bake_does():
 
 def _pores(points: np.ndarray, rng: np.random.Generator, area: float, per_mm2: float = 0.5,
            sigma: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
-    """Pore centres on a square of side ``area`` mm, and the pore field (sum of Gaussians) at ``points``."""
-    from scipy.spatial import cKDTree
-
+    """Pore centres on a square of side ``area`` mm, and the pore field at ``points``."""
     centres = rng.random((int(per_mm2 * area * area), 2)) * area
     return centres, _pore_field(centres, points, sigma)
 
