@@ -1,6 +1,7 @@
 """One scan's map set in the rig's UV layout, on numpy arrays: the talk's "project the textures as a starting
 point" through the final aligned mesh, de-lit, its holes filled from the neutral; tangent-space normals of the
-scan's detail against the aligned base mesh; ambient occlusion and mean curvature on the scan surface; and the
+scan's detail against the aligned base mesh, with the detail finer than the scan's edges from the diffuse
+(:mod:`facerig_usd.maps.detail`); ambient occlusion and mean curvature on the scan surface; and the
 aligned shape's per-vertex SH ambient occlusion.
 
 Every texel of the layout is a point of the aligned base mesh; its closest point on the scan (within
