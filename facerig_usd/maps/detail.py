@@ -14,7 +14,8 @@ dots, moles or hair, are left out).
 
 The slope is the best linear prediction of the height from the diffuse, so a texture that does not follow
 the relief gives a gain near 0 and adds nothing. The fit is kept only where it is significant (a
-correlation of at least ``min_correlation``) and the gain has the expected sign (darker is deeper).
+correlation of at least ``min_correlation`` and of three standard errors of an unrelated pair's) and the
+gain has the expected sign (darker is deeper).
 
 The detail height is the gain times the log luminance above the normal map's noise-reduction scale, the
 band the geometric normals leave out, clipped to the same ``clip`` MADs. It is added to the geometric normal
@@ -77,7 +78,8 @@ def fit_detail_gain(height_difference: np.ndarray, luminance_difference: np.ndar
         return DetailGain(0.0, 0.0, int(len(x)), False)
     gain = float((x * y).sum() / (x * x).sum())
     correlation = float(np.corrcoef(x, y)[0, 1]) if y.std() > 0 else 0.0
-    used = gain > 0 and correlation >= min_correlation
+    # significant: 3 standard errors of an unrelated pair's correlation (1 / sqrt(n)), and not negligible
+    used = gain > 0 and correlation >= max(min_correlation, 3.0 / np.sqrt(len(x)))
     return DetailGain(gain if used else 0.0, correlation, int(len(x)), used)
 
 
