@@ -76,11 +76,15 @@ def tangent_frames(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndar
     return TangentFrames(normals.reshape(-1, 3, 3), t.reshape(-1, 3, 3), signs)
 
 
-def bake_tangent_normals(frames: TangentFrames, triangle: np.ndarray, bary: np.ndarray, detail: np.ndarray
-                         ) -> np.ndarray:
+def bake_tangent_normals(frames: TangentFrames, triangle: np.ndarray, bary: np.ndarray, detail: np.ndarray,
+                         chunk: int = 131072) -> np.ndarray:
     """(N, 3) tangent-space normals (unit, z towards the surface's outside) at the texels (``triangle``,
     ``bary``) whose world-space detail normal is ``detail``: ``normalize(M^-1 detail)`` with ``M = [T B N]``
-    as the shader interpolates them, so that the shader's ``normalize(M x)`` gives ``detail`` back."""
+    as the shader interpolates them, so that the shader's ``normalize(M x)`` gives ``detail`` back. A chunk
+    of texels at a time, so that the temporaries of a 2k map stay small."""
+    if len(triangle) > chunk:
+        return np.concatenate([bake_tangent_normals(frames, triangle[s:s + chunk], bary[s:s + chunk],
+                                                    detail[s:s + chunk], chunk) for s in range(0, len(triangle), chunk)])
     n, t, b = frames.at(triangle, bary)
     d = np.asarray(detail, np.float64)
     # M^-1 d by the adjugate: the rows of M^-1 are (b x n, n x t, t x b) / det M

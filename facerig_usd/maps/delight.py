@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from facerig_usd.maps.sh import SH_COUNT, sh_basis
+from facerig_usd.maps.sh import SH_COUNT, sh_basis, sh_expand
 
 __all__ = ["fit_irradiance", "delight", "match_exposure"]
 
@@ -53,7 +53,7 @@ def delight(colours: np.ndarray, normals: np.ndarray, coefficients: np.ndarray, 
             ) -> np.ndarray:
     """``colours`` divided by the fitted irradiance at ``normals``, normalised to its mean over them (a
     fitted value under ``floor`` of that mean is taken as the floor: grazing normals the fit knows little of)."""
-    fitted = sh_basis(normals) @ coefficients
+    fitted = sh_expand(normals, coefficients)
     mean = np.maximum(fitted.mean(0, keepdims=True), 1e-6)
     return colours * mean / np.maximum(fitted, floor * mean)
 

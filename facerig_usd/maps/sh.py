@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["sh_basis", "SH_COUNT", "COSINE_LOBE", "irradiance", "sphere_directions", "hemisphere_directions"]
+__all__ = ["sh_basis", "sh_expand", "SH_COUNT", "COSINE_LOBE", "irradiance", "sphere_directions", "hemisphere_directions"]
 
 SH_COUNT = 9
 
@@ -28,11 +28,22 @@ def sh_basis(directions: np.ndarray) -> np.ndarray:
     ], axis=1)
 
 
+def sh_expand(directions: np.ndarray, coefficients: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    """``sh_basis(directions) @ coefficients`` (coefficients (9,) or (9, C)), a chunk of directions at a time:
+    the (N, 9) basis of a 2k map's texels would be 200 MB of temporaries."""
+    directions = np.asarray(directions, dtype=np.float64)
+    coefficients = np.asarray(coefficients, dtype=np.float64)
+    out = np.empty((len(directions),) + coefficients.shape[1:])
+    for start in range(0, len(directions), chunk):
+        out[start:start + chunk] = sh_basis(directions[start:start + chunk]) @ coefficients
+    return out
+
+
 def irradiance(radiance_coefficients: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """Irradiance at ``normals`` (N, 3) of a light given by its radiance SH coefficients (9,) or (9, C)."""
     coefficients = np.asarray(radiance_coefficients, dtype=np.float64)
     lobe = COSINE_LOBE if coefficients.ndim == 1 else COSINE_LOBE[:, None]
-    return sh_basis(normals) @ (lobe * coefficients)
+    return sh_expand(normals, lobe * coefficients)
 
 
 def sphere_directions(count: int, seed: int = 0) -> np.ndarray:
