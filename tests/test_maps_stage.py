@@ -73,6 +73,10 @@ def test_maps_writes_every_map_a_layer_and_a_material(actor_copy, small_session,
         crop = prim.GetAttribute("faceRig:maps:crop").Get()
         assert tuple(crop)[2:] == (64, 64)
         assert read_image(prim.GetAttribute("faceRig:maps:diffuseCrop").Get().resolvedPath, "crop").shape == (64, 64, 3)
+        detail = next(s["detail"] for s in report["scans"] if s["scan"] == name)
+        # the layer records the gain the normals' detail was taken from the diffuse with (0 where none was)
+        assert prim.GetAttribute("faceRig:maps:detailGain").Get() == pytest.approx(detail["detailGain"], abs=1e-6)
+        assert (detail["detailGain"] > 0) == detail["detailUsed"]
         material = UsdShade.Material(stage.GetPrimAtPath(f"/Actor/Maps/{name}/Material"))
         shader = material.ComputeSurfaceSource()[0]
         source = shader.GetInput("diffuseColor").GetConnectedSources()[0][0].source

@@ -48,8 +48,8 @@ class DetailGain:
     used: bool
 
     def as_stats(self) -> dict:
-        return {"detailGain": round(self.gain, 6), "detailCorrelation": round(self.correlation, 4),
-                "detailSamples": self.samples, "detailUsed": self.used}
+        return {"detailGain": round(float(self.gain), 6), "detailCorrelation": round(float(self.correlation), 4),
+                "detailSamples": int(self.samples), "detailUsed": bool(self.used)}
 
 
 def ring_difference(triangles: np.ndarray, count: int, values: np.ndarray) -> np.ndarray:
@@ -79,7 +79,7 @@ def fit_detail_gain(height_difference: np.ndarray, luminance_difference: np.ndar
     gain = float((x * y).sum() / (x * x).sum())
     correlation = float(np.corrcoef(x, y)[0, 1]) if y.std() > 0 else 0.0
     # significant: 3 standard errors of an unrelated pair's correlation (1 / sqrt(n)), and not negligible
-    used = gain > 0 and correlation >= max(min_correlation, 3.0 / np.sqrt(len(x)))
+    used = bool(gain > 0 and correlation >= max(min_correlation, 3.0 / np.sqrt(len(x))))
     return DetailGain(gain if used else 0.0, correlation, int(len(x)), used)
 
 
