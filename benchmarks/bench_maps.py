@@ -20,7 +20,8 @@ Per scan, against the session's ``truth/``:
   for the whole session (fitted on the neutral: what a colour chart in the capture does; no geometry tells the
   absolute exposure), and of the projection before de-lighting with the same calibration.
 - **normals**: the angle between the stage's tangent-space normals and ``truth/scans/<scan>_normal_rig_uv.exr``;
-  with the truth's own angle to the flat normal, the detail there was to find.
+  with the truth's own angle to the flat normal, the detail there was to find, and the gain (and its fit's
+  correlation) by which the stage took the pores from the diffuse (``faceRig:maps:detailGain``).
 - **PCA**: the relative residual of the expressions' diffuse maps (minus the neutral's; the face at 256 texels)
   after the best rank-k approximation (truncated SVD), k = min(12, expressions - 1), with and without flow.
 - **time**: each scan's ``facerig maps`` run (a process of its own, start-up included), and its peak RSS.
@@ -195,7 +196,8 @@ def run(session: Path, work: Path, size: int, sparse: int, neighbours: bool = Tr
         _cli("maps", str(actors["noflow"]), "--scans", name, "--size", str(PCA_TEXELS * 2), "--ao-size", "32",
              "--ao-rays", "4", "-q")
 
-    rig = read_rig(open_actor(actors["flow"], load_payloads=False))
+    flow_stage = open_actor(actors["flow"], load_payloads=False)
+    rig = read_rig(flow_stage)
     narrow, _ = _face_masks(session, rig.points, "ict" if ICT.exists() and (session / "rig" / "joints.json").exists() else "procedural")
     meshes = {key: _aligned(actor) for key, actor in actors.items()}
     rows, calibration = [], None
@@ -243,6 +245,9 @@ def run(session: Path, work: Path, size: int, sparse: int, neighbours: bool = Tr
         detail = np.degrees(np.arccos(np.clip(true_normal[mask][:, 2], -1, 1)))
         row["normal_deg"] = [float(angle.mean()), float(np.percentile(angle, 95))]
         row["true_detail_deg_mean"] = float(detail.mean())
+        map_set = flow_stage.GetPrimAtPath(f"/Actor/Maps/{name}")
+        row["diffuse_detail_gain"] = float(map_set.GetAttribute("faceRig:maps:detailGain").Get())
+        row["diffuse_detail_correlation"] = float(map_set.GetAttribute("faceRig:maps:detailCorrelation").Get())
         row["coverage"] = float(seen[big.mask].mean())
         row["seconds"], row["peak_gb"] = timings[name]
         rows.append(row)
@@ -321,13 +326,14 @@ def main() -> None:
     print(f"{source} session {result['session']}: maps at {args.size}, swim at {SWIM_TEXELS} texels, "
           f"sparse rig of {args.sparse} markers")
     print(f"  {'scan':10} {'swim flow':>12} {'no flow':>12} {'neighbours':>12} {'sparse flow':>12} {'sparse none':>12} "
-          f"{'dE00 de-lit':>12} {'dE00 lit':>12} {'normal deg':>12} {'detail':>6} {'seen':>5} {'s':>6} {'GB':>5}")
+          f"{'dE00 de-lit':>12} {'dE00 lit':>12} {'normal deg':>12} {'detail':>6} {'gain':>6} {'r':>5} {'seen':>5} "
+          f"{'s':>6} {'GB':>5}")
     fmt = lambda v: "-" if v is None else f"{v[0]:.2f}/{v[1]:.2f}"  # noqa: E731
     for r in result["rows"]:
         print(f"  {r['scan']:10} {fmt(r['swim_flow']):>12} {fmt(r['swim_noflow']):>12} {fmt(r['swim_neighbours']):>12} "
               f"{fmt(r['swim_sparse_flow']):>12} {fmt(r['swim_sparse_noflow']):>12} {fmt(r['de2000']):>12} "
               f"{fmt(r['de2000_lit']):>12} {fmt(r['normal_deg']):>12} {r['true_detail_deg_mean']:6.2f} "
-              f"{r['coverage']:5.0%} {r['seconds']:6.1f} {r['peak_gb']:5.2f}")
+              f"{r['diffuse_detail_gain']:6.3f} {r['diffuse_detail_correlation']:5.2f} {r['coverage']:5.0%} {r['seconds']:6.1f} {r['peak_gb']:5.2f}")
     p = result["pca_error"]
     print(f"  PCA residual of the expressions' diffuse at {p['components']} components: flow {p['flow']:.4f}, "
           f"no flow {p['noflow']:.4f}")

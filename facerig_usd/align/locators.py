@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facerig_usd.geometry.barycentric import uv_barycentrics
+from facerig_usd.geometry.images import luminance as rgb_luminance
 from facerig_usd.geometry.raster import UVLocator, surface_areas, uv_areas
 
 __all__ = ["DarkTexels", "dark_texels", "detect_dots", "expected_dot_texels", "dot_texel_map", "lift_to_surface",
@@ -107,8 +108,7 @@ def dark_texels(texture: np.ndarray, *, dot_texels: float, darkness: float = 0.5
     texel; each weighted by how much darker than that skin it is. ``dot_texels``: as for :func:`detect_dots`."""
     import cv2
 
-    rgb = np.asarray(texture, dtype=np.float32)
-    luminance = rgb[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    luminance = rgb_luminance(texture)
     covered = luminance > 0.02
     fill = np.where(covered, luminance, np.median(luminance[covered]) if covered.any() else 0.5)
     window = int(max(15, 4 * np.sqrt(dot_texels))) | 1

@@ -23,6 +23,7 @@ from facerig_usd.align.locators import marker_spacing
 from facerig_usd.align.texture import TextureLayout, project_features
 from facerig_usd.geometry.curvature import mean_curvature
 from facerig_usd.geometry.flow import dense_flow, flow_targets
+from facerig_usd.geometry.images import masked_blur
 from facerig_usd.geometry.mesh import triangle_edges, vertex_normals
 
 __all__ = ["NeighbourScan", "curvature_features", "nearest_by_curvature", "near_openings", "neighbour_flow"]
@@ -55,7 +56,7 @@ def curvature_features(layout: TextureLayout, scan: NeighbourScan, max_distance:
     valid = texels.image(distance < max_distance, False)
     image = texels.image(values.astype(np.float32))
     m = valid.astype(np.float32)
-    blurred = cv2.GaussianBlur(image * m, (0, 0), sigma) / np.maximum(cv2.GaussianBlur(m, (0, 0), sigma), 1e-4)
+    blurred = masked_blur(image, m, sigma)
     spread = 1.4826 * np.median(np.abs(blurred[valid] - np.median(blurred[valid]))) + 1e-9 if valid.any() else 1.0
     return np.clip(128.0 + 30.0 * blurred / spread * m, 0, 255).astype(np.uint8), valid
 

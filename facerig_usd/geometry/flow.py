@@ -10,23 +10,19 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from facerig_usd.geometry.images import luminance as rgb_luminance, masked_blur
 from facerig_usd.geometry.raster import UVLocator
 
 __all__ = ["high_pass", "dense_flow", "flow_targets"]
 
 
-def _masked_blur(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
-    weight = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), sigma)
-    return cv2.GaussianBlur(image * mask, (0, 0), sigma) / np.maximum(weight, 1e-4)
-
-
 def high_pass(rgb: np.ndarray, mask: np.ndarray, sigma: float = 4.0) -> np.ndarray:
     """Luminance minus its blur (``sigma`` texels), divided by its local contrast, as 8 bits around 128: what
     is left is the skin's own detail (pores, freckles, the dots), not its lighting or its blood flow."""
-    luminance = (np.asarray(rgb, np.float32)[..., :3] @ np.array([0.2126, 0.7152, 0.0722], np.float32))
+    luminance = rgb_luminance(rgb)
     m = mask.astype(np.float32)
-    detail = (luminance - _masked_blur(luminance, m, sigma)) * m
-    contrast = np.sqrt(_masked_blur(detail ** 2, m, 2.5 * sigma)) + 1e-3
+    detail = (luminance - masked_blur(luminance, m, sigma)) * m
+    contrast = np.sqrt(masked_blur(detail ** 2, m, 2.5 * sigma)) + 1e-3
     return np.clip(128.0 + 40.0 * detail / contrast * m, 0, 255).astype(np.uint8)
 
 

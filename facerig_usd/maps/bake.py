@@ -250,11 +250,10 @@ def _add_diffuse_detail(normal: np.ndarray, diffuse: np.ndarray, mask: np.ndarra
     inside = (uv >= 0).all(1) & (uv <= 1).all(1) & (distance < settings.max_distance)
     lum_at = sample_image(log_lum[..., None], uv)[:, 0]
     inside &= sample_image(defined[..., None].astype(np.float32), uv)[:, 0] > 0.999
-    count = len(scan.points)
-    ring_ok = ring_difference(scan.triangles, count, (~inside).astype(np.float64)) == 0
-    gain = fit_detail_gain(ring_difference(scan.triangles, count, height),
-                           ring_difference(scan.triangles, count, lum_at), inside & ring_ok,
-                           clip=settings.detail_clip)
+    rings = ring_difference(scan.triangles, len(scan.points),
+                            np.column_stack([height, lum_at, (~inside).astype(np.float64)]))
+    ring_inside = inside & (rings[:, 2] == 0)          # the vertex and its whole one-ring inside
+    gain = fit_detail_gain(rings[:, 0], rings[:, 1], ring_inside, clip=settings.detail_clip)
     stats.update(gain.as_stats())
     if not gain.used:
         return

@@ -26,15 +26,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 from scipy import sparse
 
-__all__ = ["DetailGain", "ring_difference", "fit_detail_gain", "log_luminance", "diffuse_detail_height",
-           "height_slopes", "blend_slopes", "LUMINANCE"]
+from facerig_usd.geometry.images import luminance, masked_blur
 
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
-"""Rec. 709 luminance weights of linear RGB."""
+__all__ = ["DetailGain", "ring_difference", "fit_detail_gain", "log_luminance", "diffuse_detail_height",
+           "height_slopes", "blend_slopes"]
 
 
 @dataclass(frozen=True)
@@ -53,14 +51,15 @@ class DetailGain:
 
 
 def ring_difference(triangles: np.ndarray, count: int, values: np.ndarray) -> np.ndarray:
-    """(V,) each vertex's value minus the mean over the vertices it shares an edge with (its one-ring)."""
+    """(V,) or (V, K): each vertex's value (of each column) minus its mean over the vertices it shares an edge
+    with (its one-ring)."""
     tris = np.asarray(triangles, np.int64)
     rows = np.concatenate([tris[:, 0], tris[:, 1], tris[:, 2], tris[:, 1], tris[:, 2], tris[:, 0]])
     cols = np.concatenate([tris[:, 1], tris[:, 2], tris[:, 0], tris[:, 0], tris[:, 1], tris[:, 2]])
     adjacency = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(count, count)).tocsr()
     adjacency.data[:] = 1.0                      # an edge shared by two triangles counts once
     degree = np.maximum(np.asarray(adjacency.sum(1)).ravel(), 1.0)
-    return values - (adjacency @ values) / degree
+    return values - (adjacency @ values) / degree.reshape((-1,) + (1,) * (np.ndim(values) - 1))
 
 
 def fit_detail_gain(height_difference: np.ndarray, luminance_difference: np.ndarray, valid: np.ndarray, *,
@@ -83,23 +82,18 @@ def fit_detail_gain(height_difference: np.ndarray, luminance_difference: np.ndar
     return DetailGain(gain if used else 0.0, correlation, int(len(x)), used)
 
 
-def _masked_blur(image: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
-    weight = np.maximum(cv2.GaussianBlur(mask.astype(np.float32), (0, 0), sigma), 1e-4)
-    return cv2.GaussianBlur(np.where(mask, image, 0).astype(np.float32), (0, 0), sigma) / weight
-
-
 def log_luminance(diffuse: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) log of the linear diffuse's luminance, and the mask of texels where it is defined."""
-    luminance = diffuse.astype(np.float32) @ LUMINANCE
-    defined = mask & (luminance > 1e-4)
-    return np.where(defined, np.log(np.maximum(luminance, 1e-4)), 0.0).astype(np.float32), defined
+    lum = luminance(diffuse)
+    defined = mask & (lum > 1e-4)
+    return np.where(defined, np.log(np.maximum(lum, 1e-4)), 0.0).astype(np.float32), defined
 
 
 def diffuse_detail_height(log_lum: np.ndarray, mask: np.ndarray, sigma: float, gain: float, clip: float = 4.0
                           ) -> np.ndarray:
     """(H, W) the detail height (mm, negative into the skin) the diffuse gives above the scale ``sigma``
     (texels): ``gain`` times the log luminance minus its masked Gaussian blur, clipped to ``clip`` MADs."""
-    band = np.where(mask, log_lum - _masked_blur(log_lum, mask, sigma), 0.0)
+    band = np.where(mask, log_lum - masked_blur(log_lum, mask, sigma), 0.0)
     if not mask.any() or gain == 0:
         return np.zeros(log_lum.shape, np.float32)
     spread = 1.4826 * float(np.median(np.abs(band[mask])))

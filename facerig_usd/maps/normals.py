@@ -2,8 +2,9 @@
 are :mod:`facerig_usd.geometry.tangents` (MikkTSpace convention)."""
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from facerig_usd.geometry.images import masked_blur
 
 __all__ = ["smooth_normal_map", "encode_normals"]
 
@@ -13,11 +14,9 @@ def smooth_normal_map(normal_map: np.ndarray, mask: np.ndarray, sigma: float) ->
     ``mask`` (normalised by the mask's own blur, so chart borders do not darken), z rebuilt to unit length."""
     if sigma <= 0:
         return normal_map
-    m = mask.astype(np.float32)
-    weight = np.maximum(cv2.GaussianBlur(m, (0, 0), sigma), 1e-4)
     out = normal_map.astype(np.float32).copy()
     for c in range(2):
-        out[..., c] = cv2.GaussianBlur(normal_map[..., c].astype(np.float32) * m, (0, 0), sigma) / weight
+        out[..., c] = masked_blur(normal_map[..., c], mask, sigma)
     xy = np.clip((out[..., 0] ** 2 + out[..., 1] ** 2), 0, 1)
     out[..., 2] = np.sqrt(1.0 - xy)
     out[~mask] = (0.0, 0.0, 1.0)
