@@ -95,18 +95,23 @@ def bake_tangent_normals(frames: TangentFrames, triangle: np.ndarray, bary: np.n
     return local / np.linalg.norm(local, axis=1, keepdims=True)
 
 
+def _position_derivatives(corners: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per triangle (corners (N, 3, 3), its UVs (N, 3, 2)): its edge vectors (N, 3, 2), the position
+    derivatives ``[P_u P_v]`` (N, 3, 2), and whether its UVs span an area (else ``P_u``, ``P_v`` are its
+    edges)."""
+    e = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=2)        # (N, 3, 2)
+    d = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], axis=2)                              # (N, 2, 2)
+    ok = np.abs(np.linalg.det(d)) > 1e-20
+    d[~ok] = np.eye(2)
+    return e, e @ np.linalg.inv(d), ok
+
+
 def surface_gradient(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray, triangle: np.ndarray,
                      gradient_uv: np.ndarray) -> np.ndarray:
     """(N, 3) the surface gradient of a function given by its UV gradient ``gradient_uv`` (N, 2: d/du, d/dv)
     at points of the rig triangles ``triangle``: ``[P_u P_v] G^-1 grad_uv`` with ``P_u``, ``P_v`` the
     triangle's position derivatives and ``G`` their Gram matrix (the metric)."""
-    corners = points[triangles[triangle]]
-    e = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=2)        # (N, 3, 2)
-    uv = corner_uv[triangle]
-    d = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], axis=2)                              # (N, 2, 2)
-    ok = np.abs(np.linalg.det(d)) > 1e-20
-    d[~ok] = np.eye(2)
-    derivatives = e @ np.linalg.inv(d)                                                            # [P_u P_v]
+    _, derivatives, ok = _position_derivatives(points[triangles[triangle]], corner_uv[triangle])
     gram = np.einsum("nki,nkj->nij", derivatives, derivatives)
     gram[~ok] = np.eye(2)
     out = np.einsum("nki,ni->nk", derivatives, np.linalg.solve(gram, gradient_uv[..., None])[..., 0])
@@ -121,12 +126,7 @@ def tangent_slopes(points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndar
     ``M = [P_u P_v] G^-1`` (:func:`surface_gradient`). A height ``h`` then tilts the tangent-space normal to
     ``normalize(-slope_t, -slope_b, 1)``, up to how far the shader's interpolated frame is from the
     triangle's."""
-    corners = np.asarray(points, np.float64)[triangles]
-    e = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]], axis=2)        # (T, 3, 2)
-    d = np.stack([corner_uv[:, 1] - corner_uv[:, 0], corner_uv[:, 2] - corner_uv[:, 0]], axis=2)  # (T, 2, 2)
-    ok = np.abs(np.linalg.det(d)) > 1e-20
-    d[~ok] = np.eye(2)
-    derivatives = e @ np.linalg.inv(d)                                                           # [P_u P_v]
+    e, derivatives, ok = _position_derivatives(np.asarray(points, np.float64)[triangles], corner_uv)
     gram = np.einsum("nki,nkj->nij", derivatives, derivatives)
     singular = ~ok | (np.abs(np.linalg.det(gram)) < 1e-30)
     gram[singular] = np.eye(2)

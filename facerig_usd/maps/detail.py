@@ -17,8 +17,9 @@ the relief gives a gain near 0 and adds nothing. The fit is kept only where it i
 correlation of at least ``min_correlation`` and of three standard errors of an unrelated pair's) and the
 gain has the expected sign (darker is deeper).
 
-The detail height is the gain times the log luminance above the normal map's noise-reduction scale, the
-band the geometric normals leave out, clipped to the same ``clip`` MADs. It is added to the geometric normal
+The detail height is the gain times the log luminance above one scan edge (the finest scale the scan's
+geometry resolves, and the default of the geometric normals' noise reduction), clipped to the same ``clip``
+MADs. It is added to the geometric normal
 map by partial-derivative blending: the tangent-space slopes add, which is exact for adding heights (C.
 Barré-Brisebois and S. Hill, "Blending in Detail", 2012).
 """
