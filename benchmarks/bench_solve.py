@@ -66,39 +66,97 @@ def problem(frames: int, seed: int = 0):
     return blocks, weights
 
 
+def _with_backend(backend: str, threads: int | None, solve):
+    """``solve()`` with ``FACERIG_SOLVE_BACKEND=backend`` and, for the compiled one, Dr.Jit's thread pool at
+    ``threads`` (None: its default, one a core)."""
+    import os
+
+    before = os.environ.get("FACERIG_SOLVE_BACKEND")
+    os.environ["FACERIG_SOLVE_BACKEND"] = backend
+    pool = None
+    if backend == "llvm" and threads is not None:
+        import drjit as dr
+
+        pool = dr.thread_count()
+        dr.set_thread_count(threads)
+    try:
+        return solve()
+    finally:
+        if pool is not None:
+            import drjit as dr
+
+            dr.set_thread_count(pool)
+        if before is None:
+            os.environ.pop("FACERIG_SOLVE_BACKEND", None)
+        else:
+            os.environ["FACERIG_SOLVE_BACKEND"] = before
+
+
 def run(frames: int) -> dict:
+    """The solvers on the same region problems, each the best of three runs, interleaved (a busy moment hits all
+    alike): ``nnls_systems`` (all 8 regions in one call) on the compiled backend with Dr.Jit's thread pool and
+    with one thread, on the numpy backend, and scipy's loop on the first 500 frames."""
     from scipy.optimize import nnls
 
-    from facerig_usd.solve.nnls import nnls_frames, objective
+    from facerig_usd.jit import llvm_available
+    from facerig_usd.solve.nnls import nnls_systems, objective
 
     blocks, truth = problem(frames)
-    ours_seconds = scipy_seconds = np.inf
+    systems = [(matrix, targets) for matrix, targets, _ in blocks]
+    variants = [("numpy", None)]
+    if llvm_available():
+        variants = [("llvm", None), ("llvm", 1)] + variants
+    started = time.perf_counter()
+    _with_backend(*variants[0], lambda: nnls_systems(systems))    # Dr.Jit traces (and compiles, once a machine)
+    first_call = time.perf_counter() - started
+    seconds = {variant: np.inf for variant in variants}
+    solved = {}
+    scipy_seconds = np.inf
     sample = min(frames, 500)
-    for _ in range(3):           # the best of three of each, interleaved, so a busy moment hits both alike
-        t = time.perf_counter()
-        ours = [nnls_frames(matrix, targets) for matrix, targets, _ in blocks]
-        ours_seconds = min(ours_seconds, time.perf_counter() - t)
+    for _ in range(3):
+        for variant in variants:
+            t = time.perf_counter()
+            solved[variant] = _with_backend(*variant, lambda: nnls_systems(systems))
+            seconds[variant] = min(seconds[variant], time.perf_counter() - t)
         t = time.perf_counter()
         reference = [np.stack([nnls(matrix, targets[:, f])[0] for f in range(sample)], axis=1)
-                     for matrix, targets, _ in blocks]
+                     for matrix, targets in systems]
         scipy_seconds = min(scipy_seconds, (time.perf_counter() - t) * frames / sample)
-    gap = 0.0
-    for (matrix, targets, _), w, ref in zip(blocks, ours, reference):
-        a, b = objective(matrix, w[:, :sample], targets[:, :sample]), objective(matrix, ref, targets[:, :sample])
-        gap = max(gap, float(np.max(np.abs(a - b) / np.maximum(b, 1e-300))))
-    solved = np.zeros_like(truth)
+
+    def gap(weights: list[np.ndarray]) -> float:
+        worst = 0.0
+        for (matrix, targets), w, ref in zip(systems, weights, reference):
+            a, b = objective(matrix, w[:, :sample], targets[:, :sample]), objective(matrix, ref, targets[:, :sample])
+            worst = max(worst, float(np.max(np.abs(a - b) / np.maximum(b, 1e-300))))
+        return worst
+
+    ours = solved[variants[0]]
+    weights = np.zeros_like(truth)
     counts = np.zeros(len(truth))
     for (_, _, columns), w in zip(blocks, ours):
-        solved[columns] += w
+        weights[columns] += w
         counts[columns] += 1
-    solved /= counts[:, None]
-    return {"frames": frames, "shapes": int(truth.shape[0]), "regions": len(blocks),
-            "rows_per_region": [int(m.shape[0]) for m, _, _ in blocks],
-            "shapes_per_region": [int(m.shape[1]) for m, _, _ in blocks],
-            "seconds": ours_seconds, "frames_per_second": frames / ours_seconds,
-            "scipy_frames_per_second": frames / scipy_seconds, "speedup_vs_scipy": scipy_seconds / ours_seconds,
-            "max_rel_objective_gap": gap,
-            "weight_rmse_synthetic": float(np.sqrt(((np.clip(solved, 0, 1) - truth) ** 2).mean()))}
+    weights /= counts[:, None]
+    result = {"frames": frames, "shapes": int(truth.shape[0]), "regions": len(blocks),
+              "rows_per_region": [int(m.shape[0]) for m, _, _ in blocks],
+              "shapes_per_region": [int(m.shape[1]) for m, _, _ in blocks],
+              "backend": variants[0][0], "first_call_seconds": first_call,
+              "seconds": seconds[variants[0]], "frames_per_second": frames / seconds[variants[0]],
+              "scipy_frames_per_second": frames / scipy_seconds,
+              "speedup_vs_scipy": scipy_seconds / seconds[variants[0]],
+              "max_rel_objective_gap": gap(ours),
+              "numpy_frames_per_second": frames / seconds[("numpy", None)],
+              "numpy_speedup_vs_scipy": scipy_seconds / seconds[("numpy", None)],
+              "numpy_max_rel_objective_gap": gap(solved[("numpy", None)]),
+              "max_abs_weight_difference_between_backends":
+                  max(float(np.abs(a - b).max()) for a, b in zip(ours, solved[("numpy", None)])),
+              "weight_rmse_synthetic": float(np.sqrt(((np.clip(weights, 0, 1) - truth) ** 2).mean()))}
+    if ("llvm", 1) in seconds:
+        import drjit as dr
+
+        result.update(threads=dr.thread_count(), one_thread_frames_per_second=frames / seconds[("llvm", 1)],
+                      one_thread_speedup_vs_scipy=scipy_seconds / seconds[("llvm", 1)])
+    return result
 
 
 def _effective_weights(rig, weights: np.ndarray) -> np.ndarray:
@@ -340,9 +398,18 @@ def main() -> None:
         return
     print(f"{result['frames']} frames, {result['shapes']} shapes in {result['regions']} regions "
           f"(rows {result['rows_per_region']}, shapes {result['shapes_per_region']})")
-    print(f"  nnls_frames {result['frames_per_second']:,.0f} frames/s; scipy's loop "
+    print(f"  nnls_systems ({result['backend']}"
+          + (f", {result['threads']} threads" if "threads" in result else "")
+          + f") {result['frames_per_second']:,.0f} frames/s; scipy's loop "
           f"{result['scipy_frames_per_second']:,.0f} frames/s; {result['speedup_vs_scipy']:.1f}x; objective gap "
-          f"{result['max_rel_objective_gap']:.1e}; weight RMSE {result['weight_rmse_synthetic']:.4f}")
+          f"{result['max_rel_objective_gap']:.1e}; weight RMSE {result['weight_rmse_synthetic']:.4f}; first call "
+          f"{result['first_call_seconds']:.2f} s")
+    if "one_thread_frames_per_second" in result:
+        print(f"  the same on one thread {result['one_thread_frames_per_second']:,.0f} frames/s "
+              f"({result['one_thread_speedup_vs_scipy']:.1f}x)")
+    print(f"  numpy backend {result['numpy_frames_per_second']:,.0f} frames/s ({result['numpy_speedup_vs_scipy']:.1f}x; "
+          f"objective gap {result['numpy_max_rel_objective_gap']:.1e}); largest weight difference between the "
+          f"backends {result['max_abs_weight_difference_between_backends']:.1e}")
     acc = result["accuracy"]
     if "skipped" in acc:
         print(f"accuracy: skipped ({acc['skipped']})")

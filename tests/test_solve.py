@@ -5,7 +5,20 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear, nnls
 
-from facerig_usd.solve.nnls import _PassiveSolver, bounded_frames, nnls_frames, objective, six_channel
+from facerig_usd.jit import llvm_available
+from facerig_usd.solve import nnls as nnls_module
+from facerig_usd.solve.bpp_llvm import MAX_SHAPES
+from facerig_usd.solve.nnls import (_PassiveSolver, bounded_frames, bounded_systems, nnls_frames, nnls_systems,
+                                    objective, six_channel, solve_backend)
+
+
+@pytest.fixture(params=["numpy", "llvm"])
+def backend(request, monkeypatch):
+    """Every solver test runs on numpy's block pivoting and on the compiled kernel (where libLLVM loads)."""
+    if request.param == "llvm" and not llvm_available():
+        pytest.skip("Dr.Jit's LLVM backend does not load here")
+    monkeypatch.setenv("FACERIG_SOLVE_BACKEND", request.param)
+    return request.param
 
 
 def _solve(shapes: list[list[float]], target: list[float], channels: int = 3, bounded: bool = False):
@@ -17,16 +30,19 @@ def _solve(shapes: list[list[float]], target: list[float], channels: int = 3, bo
     return (bounded_frames(matrix, b) if bounded else nnls_frames(matrix, b))[:, 0]
 
 
+@pytest.mark.usefixtures("backend")
 def test_case_1_two_shapes_make_the_offset():
     np.testing.assert_allclose(_solve([[0, 5, 0], [1, 0, 0]], [1, 5, 0]), [1, 1], atol=1e-9)
 
 
+@pytest.mark.usefixtures("backend")
 def test_case_2_no_negative_eyebrow():
     """A0 = [0,5,0], A1 = [1,5,0], B = [1,0,0]: least squares says x = -1, y = 1; NNLS keeps both near 0."""
     weights = _solve([[0, 5, 0], [1, 5, 0]], [1, 0, 0])
     np.testing.assert_allclose(weights, [0.0, 1 / 26], atol=1e-9)   # y's best alone: (1 - y)^2 + 25 y^2
 
 
+@pytest.mark.usefixtures("backend")
 def test_case_3_clamped_or_bounded_at_one():
     shapes, target = [[0, 5, 0], [1, 5, 0], [0.1, 0, 0]], [1, 0, 0]
     np.testing.assert_allclose(_solve(shapes, target), [0, 0, 10], atol=1e-9)          # NNLS alone: z = 10
@@ -35,6 +51,7 @@ def test_case_3_clamped_or_bounded_at_one():
     np.testing.assert_allclose(bounded, [0, 0.9 / 26, 1.0], atol=1e-9)   # z at the bound, y takes the rest
 
 
+@pytest.mark.usefixtures("backend")
 def test_case_4_opposing_shapes_cancel_only_in_three_channels():
     """A0 = [0,5,0] (brow up), A1 = [1,-5,0] (brow down): x = y = 1 makes [1,0,0] in xyz; in 6 channels the
     two can not cancel, and the brows stay (nearly) still."""
@@ -45,6 +62,7 @@ def test_case_4_opposing_shapes_cancel_only_in_three_channels():
     np.testing.assert_allclose(_solve(shapes, target, channels=6), [0, 1 / 26], atol=1e-9)
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("seed,frames,table", [(0, 300, False), (1, 300, False), (2, 300, False), (3, 600, True)])
 def test_many_frames_agree_with_scipy(seed, frames, table):
     """Both ways of solving the passive sets (the subset-inverse table when the take is long enough to pay for
@@ -66,12 +84,70 @@ def test_many_frames_agree_with_scipy(seed, frames, table):
     assert gap.max() < 1e-9 and bounded.min() >= 0 and bounded.max() <= 1
 
 
+@pytest.mark.usefixtures("backend")
 @pytest.mark.parametrize("frames", [1, 4])
 def test_dependent_shapes_still_solve(frames):
     matrix = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]])       # shapes 0 and 1 are the same
     assert (_PassiveSolver(matrix.T @ matrix, frames).table is not None) == (frames == 4)
     weights = nnls_frames(matrix, np.tile([[2.0], [1.0]], frames))
     np.testing.assert_allclose(matrix @ weights, np.tile([[2.0], [1.0]], frames), atol=1e-6)
+
+
+def _random_system(rng, shapes: int, frames: int, rows: int = 60):
+    matrix = rng.standard_normal((rows, shapes)) * rng.random(shapes)
+    truth = np.clip(rng.standard_normal((shapes, frames)).cumsum(1) * 0.2, 0, None)      # smooth, sparse
+    return matrix, matrix @ truth + 0.05 * rng.standard_normal((rows, frames))
+
+
+@pytest.mark.usefixtures("backend")
+def test_systems_solved_together_each_reach_scipy_s_optimum():
+    """Systems of every size up to the kernel's largest and past it (left to numpy), one with a single frame,
+    one with none, solved in one call: each at scipy's optimum, and the same as solving it alone."""
+    rng = np.random.default_rng(11)
+    systems = [_random_system(rng, s, f) for s, f in [(1, 40), (5, 1), (13, 300), (MAX_SHAPES, 200),
+                                                      (MAX_SHAPES + 3, 50), (7, 0)]]
+    together = nnls_systems(systems)
+    for (matrix, targets), ours in zip(systems, together):
+        assert ours.shape == (matrix.shape[1], targets.shape[1]) and (ours >= 0).all()
+        np.testing.assert_allclose(ours, nnls_frames(matrix, targets), atol=1e-12)
+        if targets.shape[1]:
+            reference = np.stack([nnls(matrix, targets[:, f])[0] for f in range(targets.shape[1])], axis=1)
+            gap = (objective(matrix, ours, targets) - objective(matrix, reference, targets)) / \
+                objective(matrix, reference, targets)
+            assert np.abs(gap).max() < 1e-9
+
+
+@pytest.mark.usefixtures("backend")
+@pytest.mark.parametrize("strides", [(), (4,), (64, 8)])
+def test_keyframe_strides_change_the_path_not_the_answer(strides):
+    rng = np.random.default_rng(12)
+    matrix, targets = _random_system(rng, 11, 257)
+    np.testing.assert_allclose(nnls_frames(matrix, targets, strides=strides), nnls_frames(matrix, targets),
+                               atol=1e-12)
+
+
+@pytest.mark.usefixtures("backend")
+def test_bounded_systems_solved_together_match_bvls():
+    rng = np.random.default_rng(13)
+    systems = [_random_system(rng, s, 30) for s in (3, 12, MAX_SHAPES + 2)]
+    for (matrix, targets), ours in zip(systems, bounded_systems(systems, 0.5)):
+        bvls = np.stack([lsq_linear(matrix, targets[:, f], bounds=(0, 0.5), method="bvls").x
+                         for f in range(30)], axis=1)
+        gap = (objective(matrix, ours, targets) - objective(matrix, bvls, targets)) / objective(matrix, bvls, targets)
+        assert gap.max() < 1e-9 and ours.min() >= 0 and ours.max() <= 0.5
+
+
+def test_backend_is_chosen_by_the_environment(backend, monkeypatch):
+    assert solve_backend() == backend
+    monkeypatch.setenv("FACERIG_SOLVE_BACKEND", "cuda")
+    with pytest.raises(ValueError, match=r"^FACERIG_SOLVE_BACKEND='cuda': expected auto, llvm or numpy$"):
+        solve_backend()
+    monkeypatch.setattr(nnls_module, "llvm_available", lambda: False)
+    monkeypatch.setenv("FACERIG_SOLVE_BACKEND", "auto")
+    assert solve_backend() == "numpy"
+    monkeypatch.setenv("FACERIG_SOLVE_BACKEND", "llvm")
+    with pytest.raises(RuntimeError, match="does not load here"):
+        solve_backend()
 
 
 def _rotation(rng) -> np.ndarray:

@@ -8,22 +8,37 @@ at the end"; "could use a proper range solver"), and splits every joint offset i
 
 :func:`nnls_frames` solves all frames at once by block principal pivoting (J. Kim and H. Park, "Fast
 nonnegative matrix factorization: an active-set-like method and comparisons", SIAM J. Sci. Comput. 33(6),
-2011, Algorithm 2): the normal equations ``G = A^T A`` are shared by all frames, every passive set's system is
-solved from a table of the inverses of ``G`` on all its subsets (:class:`_PassiveSolver`, where the region has
-few enough shapes), only the frames not yet optimal are looked at again, and a frame's passive set starts from
-the nearest frame solved before it (every 64th frame first, from nothing; then every 8th; then the rest), so
-most frames need one solve or two.
+2011, Algorithm 2), and :func:`nnls_systems` many systems (a take's regions) in one call. Two backends give the
+same answers (:func:`solve_backend`):
+
+- ``llvm`` (where Dr.Jit's LLVM backend loads, for systems of at most :data:`.bpp_llvm.MAX_SHAPES` shapes): one
+  compiled kernel for all systems and frames, each lane pivoting its own frames in turn, each frame starting from
+  the previous one's positive weights (:mod:`.bpp_llvm`);
+- ``numpy`` (the rest, and everything without libLLVM): the normal equations ``G = A^T A`` shared by all frames,
+  every passive set's system solved from a table of the inverses of ``G`` on all its subsets
+  (:class:`_PassiveSolver`, where the region has few enough shapes), only the frames not yet optimal looked at
+  again, and a frame's passive set started from the nearest frame solved before it (every 64th frame first, from
+  nothing; then every 8th; then the rest), so most frames need one solve or two.
+
 :func:`bounded_frames` adds the upper bound (``0 <= w <= 1``) by fixing the weights that pass it at the bound
 and solving the rest again, until the bound's multipliers agree (a box active set around the same solver).
 """
 from __future__ import annotations
 
+import os
+from typing import Sequence
+
 import numpy as np
 
-__all__ = ["six_channel", "nnls_frames", "bounded_frames", "objective"]
+from facerig_usd.jit import llvm_available
+from facerig_usd.solve.bpp_llvm import MAX_SHAPES, bpp_systems
+
+__all__ = ["six_channel", "nnls_frames", "nnls_systems", "bounded_frames", "bounded_systems", "objective",
+           "solve_backend"]
 
 
 KEYFRAME_STRIDES = (64, 8)
+COMPILED_STRIDES = ()
 
 
 def six_channel(offsets: np.ndarray) -> np.ndarray:
@@ -57,7 +72,7 @@ class _PassiveSolver:
     def __init__(self, gram: np.ndarray, frames: int) -> None:
         self.gram = gram
         count = gram.shape[0]
-        self.ridge = 1e-12 * float(np.trace(gram)) / max(count, 1) + 1e-300
+        self.ridge = _ridge(gram)
         size = (1 << count) * count * count * 8 if count < 40 else np.inf
         self.table = None
         if size <= self.table_bytes and (1 << count) <= frames * count:
@@ -167,24 +182,113 @@ def _bpp(solve: _PassiveSolver, rhs: np.ndarray, passive: np.ndarray, allowed: n
     return np.maximum(out, 0.0)
 
 
-def nnls_frames(matrix: np.ndarray, targets: np.ndarray, *, strides: tuple[int, ...] = KEYFRAME_STRIDES,
+def solve_backend() -> str:
+    """``llvm`` where Dr.Jit's LLVM backend loads (:mod:`.bpp_llvm`), else ``numpy``; ``FACERIG_SOLVE_BACKEND``
+    (``auto``, ``llvm`` or ``numpy``) chooses."""
+    chosen = os.environ.get("FACERIG_SOLVE_BACKEND", "auto").strip().lower() or "auto"
+    if chosen not in ("auto", "llvm", "numpy"):
+        raise ValueError(f"FACERIG_SOLVE_BACKEND={chosen!r}: expected auto, llvm or numpy")
+    if chosen == "numpy":
+        return "numpy"
+    if llvm_available():
+        return "llvm"
+    if chosen == "llvm":
+        raise RuntimeError("FACERIG_SOLVE_BACKEND=llvm, but Dr.Jit's LLVM backend does not load here "
+                           "(install libllvm19 or set DRJIT_LIBLLVM_PATH)")
+    return "numpy"
+
+
+def nnls_frames(matrix: np.ndarray, targets: np.ndarray, *, strides: tuple[int, ...] | None = None,
                 tolerance: float = 1e-10, max_iterations: int = 500) -> np.ndarray:
     """(S, F) non-negative least-squares weights of every frame: ``matrix`` (M, S), ``targets`` (M, F). Every
     ``strides[0]``-th frame is solved first from an empty passive set; the frames of each finer stride, and
     then all the others, start from the passive set of the nearest frame solved before them (a frame's shapes
-    are mostly its neighbour's)."""
+    are mostly its neighbour's). None: the backend's default strides."""
+    return nnls_systems([(matrix, targets)], strides=strides, tolerance=tolerance,
+                        max_iterations=max_iterations)[0]
+
+
+def nnls_systems(systems: Sequence[tuple[np.ndarray, np.ndarray]], *, strides: tuple[int, ...] | None = None,
+                 tolerance: float = 1e-10, max_iterations: int = 500) -> list[np.ndarray]:
+    """:func:`nnls_frames` of many systems ``(matrix, targets)`` at once (the compiled backend solves them in one
+    launch)."""
+    normal = [_normal(matrix, targets) for matrix, targets in systems]
+    return _solve_normal([g for g, _ in normal], [c for _, c in normal], [None] * len(normal), strides=strides,
+                         tolerance=tolerance, max_iterations=max_iterations)
+
+
+def _normal(matrix: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     matrix = np.asarray(matrix, np.float64)
     targets = np.asarray(targets, np.float64)
-    gram = matrix.T @ matrix
-    rhs = matrix.T @ targets
-    return _nnls_normal(_PassiveSolver(gram, rhs.shape[1]), rhs, None, strides=strides, tolerance=tolerance,
-                        max_iterations=max_iterations)
+    return matrix.T @ matrix, matrix.T @ targets
 
 
 def _threshold(gram: np.ndarray, rhs: np.ndarray, tolerance: float) -> float:
     """How far below zero a weight or multiplier may be and still count as feasible: ``tolerance`` of the
     problem's largest entry."""
     return tolerance * max(float(np.abs(rhs).max(initial=0.0)), float(np.abs(gram).max(initial=0.0)), 1e-300)
+
+
+def _ridge(gram: np.ndarray) -> float:
+    """1e-12 of G's mean diagonal: keeps a set of dependent shapes solvable."""
+    return 1e-12 * float(np.trace(gram)) / max(gram.shape[0], 1) + 1e-300
+
+
+def _nearest(solved: np.ndarray, columns: np.ndarray) -> np.ndarray | None:
+    """For each of ``columns``, the nearest frame already solved (None: none is)."""
+    known = np.flatnonzero(solved)
+    if not len(known):
+        return None
+    after = np.minimum(np.searchsorted(known, columns), len(known) - 1)
+    before = np.maximum(after - 1, 0)
+    return np.where(np.abs(known[before] - columns) <= np.abs(known[after] - columns), known[before], known[after])
+
+
+def _solve_normal(grams: list[np.ndarray], rhss: list[np.ndarray], alloweds: list[np.ndarray | None], *,
+                  strides: tuple[int, ...] | None, tolerance: float, max_iterations: int) -> list[np.ndarray]:
+    """Every system's weights from its normal equations: the small ones by the compiled kernel where it loads,
+    the others (and all of them without it) by numpy's :func:`_nnls_normal`."""
+    compiled = solve_backend() == "llvm"
+    out: list[np.ndarray | None] = [None] * len(grams)
+    batch = [k for k, g in enumerate(grams) if compiled and 0 < g.shape[0] <= MAX_SHAPES and rhss[k].shape[1]]
+    for k in sorted(set(range(len(grams))) - set(batch)):
+        out[k] = _nnls_normal(_PassiveSolver(grams[k], rhss[k].shape[1]), rhss[k], alloweds[k],
+                              strides=KEYFRAME_STRIDES if strides is None else strides, tolerance=tolerance,
+                              max_iterations=max_iterations)
+    if batch:
+        solved = _compiled_levels([grams[k] for k in batch], [rhss[k] for k in batch], [alloweds[k] for k in batch],
+                                  strides=COMPILED_STRIDES if strides is None else strides, tolerance=tolerance,
+                                  max_iterations=max_iterations)
+        for k, weights in zip(batch, solved):
+            out[k] = weights
+    return out
+
+
+def _compiled_levels(grams: list[np.ndarray], rhss: list[np.ndarray], alloweds: list[np.ndarray | None], *,
+                     strides: tuple[int, ...], tolerance: float, max_iterations: int) -> list[np.ndarray]:
+    """The keyframe levels of :func:`_nnls_normal` with every system's frames of a level in one kernel launch."""
+    thresholds = [_threshold(g, c, tolerance) for g, c in zip(grams, rhss)]
+    ridges = [_ridge(g) for g in grams]
+    out = [np.zeros_like(c) for c in rhss]
+    solved = [np.zeros(c.shape[1], bool) for c in rhss]
+    for stride in (*strides, 1):
+        columns, starts = [], []
+        for c, done, weights in zip(rhss, solved, out):
+            if not done.any() and stride == 1:
+                columns.append(slice(None))
+                starts.append(None)
+                continue
+            chosen = np.flatnonzero((np.arange(c.shape[1]) % stride == 0) & ~done)
+            nearest = _nearest(done, chosen)
+            columns.append(chosen)
+            starts.append(None if nearest is None else weights[:, nearest] > 0)
+        weights, _ = bpp_systems(grams, [c[:, chosen] for c, chosen in zip(rhss, columns)], starts,
+                                 [None if a is None else a[:, chosen] for a, chosen in zip(alloweds, columns)],
+                                 thresholds, ridges, max_iterations)
+        for k, chosen in enumerate(columns):
+            out[k][:, chosen] = weights[k]
+            solved[k][chosen] = True
+    return out
 
 
 def _nnls_normal(solve: _PassiveSolver, rhs: np.ndarray, allowed: np.ndarray | None, *, strides: tuple[int, ...],
@@ -200,15 +304,8 @@ def _nnls_normal(solve: _PassiveSolver, rhs: np.ndarray, allowed: np.ndarray | N
         columns = np.flatnonzero((index % stride == 0) & ~solved)
         if not len(columns):
             continue
-        known = np.flatnonzero(solved)
-        if len(known):
-            after = np.minimum(np.searchsorted(known, columns), len(known) - 1)
-            before = np.maximum(after - 1, 0)
-            nearest = np.where(np.abs(known[before] - columns) <= np.abs(known[after] - columns),
-                               known[before], known[after])
-            start = out[:, nearest] > 0
-        else:
-            start = np.zeros((rhs.shape[0], len(columns)), bool)
+        nearest = _nearest(solved, columns)
+        start = np.zeros((rhs.shape[0], len(columns)), bool) if nearest is None else out[:, nearest] > 0
         out[:, columns] = _bpp(solve, rhs[:, columns], start, None if allowed is None else allowed[:, columns],
                                scale, max_iterations)
         solved[columns] = True
@@ -216,29 +313,41 @@ def _nnls_normal(solve: _PassiveSolver, rhs: np.ndarray, allowed: np.ndarray | N
 
 
 def bounded_frames(matrix: np.ndarray, targets: np.ndarray, upper: float = 1.0, *,
-                   strides: tuple[int, ...] = KEYFRAME_STRIDES, tolerance: float = 1e-10,
+                   strides: tuple[int, ...] | None = None, tolerance: float = 1e-10,
                    max_iterations: int = 500) -> np.ndarray:
     """(S, F) least-squares weights in ``[0, upper]`` of every frame (the talk's "proper range solver"): the
     NNLS of :func:`nnls_frames`; the weights above ``upper`` fixed there and the others solved again with
     their pull taken out; a fixed weight whose multiplier says it wants to come down released; until neither
     changes."""
-    matrix = np.asarray(matrix, np.float64)
-    targets = np.asarray(targets, np.float64)
-    gram = matrix.T @ matrix
-    rhs = matrix.T @ targets
-    at_upper = np.zeros(rhs.shape, bool)
-    scale = _threshold(gram, rhs, tolerance)
-    weights = np.zeros_like(rhs)
-    solve = _PassiveSolver(gram, rhs.shape[1])
-    for _ in range(rhs.shape[0] + 1):
-        fixed = at_upper * upper
-        free = _nnls_normal(solve, rhs - gram @ fixed, ~at_upper, strides=strides, tolerance=tolerance,
-                            max_iterations=max_iterations)
-        weights = np.where(at_upper, upper, free)
-        gradient = gram @ weights - rhs                       # > 0 at the bound: lowering it would help
-        above = ~at_upper & (weights > upper + scale)
-        release = at_upper & (gradient > scale)
-        if not above.any() and not release.any():
+    return bounded_systems([(matrix, targets)], upper, strides=strides, tolerance=tolerance,
+                           max_iterations=max_iterations)[0]
+
+
+def bounded_systems(systems: Sequence[tuple[np.ndarray, np.ndarray]], upper: float = 1.0, *,
+                    strides: tuple[int, ...] | None = None, tolerance: float = 1e-10,
+                    max_iterations: int = 500) -> list[np.ndarray]:
+    """:func:`bounded_frames` of many systems at once."""
+    normal = [_normal(matrix, targets) for matrix, targets in systems]
+    grams, rhss = [g for g, _ in normal], [c for _, c in normal]
+    scales = [_threshold(g, c, tolerance) for g, c in normal]
+    at_upper = [np.zeros(c.shape, bool) for c in rhss]
+    weights = [np.zeros_like(c) for c in rhss]
+    pending = list(range(len(normal)))
+    for _ in range(max((c.shape[0] for c in rhss), default=0) + 1):
+        if not pending:
             break
-        at_upper = (at_upper | above) & ~release
-    return np.clip(weights, 0.0, upper)
+        free = _solve_normal([grams[k] for k in pending],
+                             [rhss[k] - grams[k] @ (at_upper[k] * upper) for k in pending],
+                             [~at_upper[k] for k in pending], strides=strides, tolerance=tolerance,
+                             max_iterations=max_iterations)
+        still = []
+        for k, solved in zip(pending, free):
+            weights[k] = np.where(at_upper[k], upper, solved)
+            gradient = grams[k] @ weights[k] - rhss[k]            # > 0 at the bound: lowering it would help
+            above = ~at_upper[k] & (weights[k] > upper + scales[k])
+            release = at_upper[k] & (gradient > scales[k])
+            if above.any() or release.any():
+                at_upper[k] = (at_upper[k] | above) & ~release
+                still.append(k)
+        pending = still
+    return [np.clip(w, 0.0, upper) for w in weights]

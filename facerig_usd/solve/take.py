@@ -26,7 +26,7 @@ import numpy as np
 
 from facerig_usd.solve.frames import fill_gaps, spikes
 from facerig_usd.solve.head import MIN_RIGID_MARKERS, head_motion, remove_head_motion
-from facerig_usd.solve.nnls import bounded_frames, nnls_frames, six_channel
+from facerig_usd.solve.nnls import bounded_systems, nnls_systems, six_channel
 
 __all__ = ["SolveRig", "TakeSolution", "solve_take", "evaluate_sites", "unseen_shapes", "marker_energy_share", "CHANNEL_MODES", "METHODS",
            "UnsolvableTake"]
@@ -121,14 +121,13 @@ def _encode(offsets: np.ndarray, channels: str) -> np.ndarray:
     return np.asarray(offsets, np.float64).reshape(*offsets.shape[:-2], -1)
 
 
-def _solve_system(matrix: np.ndarray, targets: np.ndarray, method: str, weight_max: float) -> np.ndarray:
-    """(S, F) weights of one shared system ``matrix`` (rows, S) for targets (rows, F)."""
-    if method == "nnls":
-        return np.minimum(nnls_frames(matrix, targets), weight_max)   # the talk: "I just clamped at the end"
+def _solve_systems(systems: list[tuple[np.ndarray, np.ndarray]], method: str, weight_max: float) -> list[np.ndarray]:
+    """Every shared system's (S, F) weights: ``matrix`` (rows, S) for targets (rows, F), solved together."""
+    if method == "nnls":     # the talk: "I just clamped at the end"
+        return [np.minimum(w, weight_max) for w in nnls_systems(systems)]
     if method == "boundedLeastSquares":
-        return bounded_frames(matrix, targets, upper=weight_max)
-    solved, *_ = np.linalg.lstsq(matrix, targets, rcond=None)
-    return np.clip(solved, 0.0, weight_max)
+        return bounded_systems(systems, upper=weight_max)
+    return [np.clip(np.linalg.lstsq(matrix, targets, rcond=None)[0], 0.0, weight_max) for matrix, targets in systems]
 
 
 def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeChannel", method: str = "nnls",
@@ -237,6 +236,7 @@ def _solve_sites(rig: SolveRig, offsets: np.ndarray, use_samples: np.ndarray, me
     out = np.zeros((frames, len(columns)))
     patterns, group = np.unique(use_samples[:, members], axis=0, return_inverse=True)
     group = np.asarray(group).reshape(-1)
+    systems, chosen_frames = [], []
     for p, pattern in enumerate(patterns):
         use = members[pattern]
         chosen = np.flatnonzero(group == p)
@@ -252,7 +252,10 @@ def _solve_sites(rig: SolveRig, offsets: np.ndarray, use_samples: np.ndarray, me
             scale = np.sqrt(strength * np.maximum(energy, 1e-3 * energy.mean() + 1e-300))
             matrix = np.vstack([matrix, np.diag(scale)])
             targets = np.vstack([targets, scale[:, None] * prior[chosen].T])
-        out[chosen] = _solve_system(matrix, targets, method, weight_max).T
+        systems.append((matrix, targets))
+        chosen_frames.append(chosen)
+    for chosen, solved in zip(chosen_frames, _solve_systems(systems, method, weight_max)):
+        out[chosen] = solved.T
     return out
 
 
