@@ -17,7 +17,7 @@ from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
 __all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "REGIONAL_SEPARATOR", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
-           "read_aligned", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
+           "read_aligned", "EyeSphere", "read_eyes", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
 RIG = "/Actor/Rig"
 RIG_MESH = "/Actor/Rig/Head"
@@ -172,6 +172,38 @@ def read_scan(prim: Usd.Prim) -> ScanData:
         given_names = list(locators.GetAttribute("names").Get())
         given_positions = np.asarray(locators.GetAttribute("positions").Get(), dtype=np.float64)
     return ScanData(name, points, triangles, uv, texture, given_names, given_positions, encoding)
+
+
+@dataclass
+class EyeSphere:
+    """One of the rig's eyeballs (``/Actor/Rig/Eyes/*``, FaceRigEyeAPI): its mesh and the sphere ingest fitted."""
+
+    name: str
+    points: np.ndarray
+    triangles: np.ndarray
+    centre: np.ndarray
+    radius: float
+
+
+def read_eyes(stage: Usd.Stage) -> list[EyeSphere]:
+    """The rig's eyeballs, in the order of ``/Actor/Rig/Eyes``' children; empty when the rig has none."""
+    group = stage.GetPrimAtPath(RIG_EYES)
+    out = []
+    for prim in (group.GetChildren() if group else []):
+        if not prim.HasAPI("FaceRigEyeAPI"):
+            continue
+        mesh = UsdGeom.Mesh(prim)
+        points = np.asarray(mesh.GetPointsAttr().Get(), np.float64)
+        counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), np.int64)
+        if len(counts) and (counts != 3).any():
+            raise FaceRigError(f"{prim.GetPath()}: an eye mesh must be triangles (as ingest writes it)")
+        triangles = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), np.int64).reshape(-1, 3)
+        radius = float(prim.GetAttribute("faceRig:eye:radius").Get() or 0.0)
+        if not radius > 0:
+            raise FaceRigError(f"{prim.GetPath()}: faceRig:eye:radius must be positive, not {radius}")
+        centre = np.asarray(prim.GetAttribute("faceRig:eye:center").Get(), np.float64)
+        out.append(EyeSphere(prim.GetName(), points, triangles, centre, radius))
+    return out
 
 
 def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:

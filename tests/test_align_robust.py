@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import ICT_DIR
 from facerig_usd import FaceRigError
 from facerig_usd.align.rigid import apply, coarse_pose, proper_axis_maps
 from facerig_usd.align.scan_align import unsupported_labels
@@ -173,3 +174,72 @@ def test_an_honest_session_aligns(tmp_path):
         true_offsets = truth["markers_rig"] - truth["rig_points"][truth["marker_vertices"]]
         if name == "neutral":   # measured on the neutral to within the dots' detection
             assert np.median(np.linalg.norm(offsets - true_offsets, axis=1)) < 0.15
+
+
+def test_eye_contact_keeps_the_lid_band_on_its_eyeball():
+    from facerig_usd.align.deform import EyeContact
+
+    rng = np.random.default_rng(3)
+    centres, radius = [np.array([30.0, 0.0, 0.0]), np.array([-30.0, 0.0, 0.0])], 12.0
+    directions = rng.standard_normal((40, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    # per eye: 10 vertices 0.4 mm off its globe (resting on it), 10 at 3 mm (the lid's outer skin)
+    neutral = np.array([c + d * (radius + off) for c, chunk in zip(centres, np.split(directions, 2))
+                              for d, off in zip(chunk, [0.4] * 10 + [3.0] * 10)])
+    contact = EyeContact.build(neutral, [(c, radius) for c in centres], within=1.0)
+    resting = np.r_[0:10, 20:30]
+    np.testing.assert_array_equal(np.sort(contact.vertices), resting)
+    assert EyeContact.build(neutral, [(c, radius) for c in centres], within=0.0) is None
+    assert EyeContact.build(neutral, [], within=1.0) is None
+    moved = neutral + rng.normal(0, 1.0, neutral.shape)          # an expression pushed everything about
+    kept = contact.apply(moved)
+    owner = np.where(np.arange(len(neutral)) < 20, 0, 1)
+    for i in resting:
+        radial = kept[i] - centres[owner[i]]
+        assert abs(np.linalg.norm(radial) - (radius + 0.4)) < 1e-9            # back on its distance...
+        before = moved[i] - centres[owner[i]]
+        np.testing.assert_allclose(radial / np.linalg.norm(radial), before / np.linalg.norm(before))  # ...sliding
+    others = np.setdiff1d(np.arange(len(neutral)), resting)
+    np.testing.assert_array_equal(kept[others], moved[others])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not ICT_DIR.exists(), reason="ICT-FaceKit not in ../shared")
+def test_eyelids_slide_on_the_eyes_of_an_ict_smile(tmp_path):
+    """On the ICT head the lids' inner band rests on the eyeballs; a smile's rising cheek must not lift it off
+    them: with the contact kept, the band stays on the globe as the truth does, and it lands nearer the truth."""
+    import dataclasses
+
+    from facerig_usd.actor import read_eyes, read_rig
+    from facerig_usd.align.deform import EyeContact
+    from facerig_usd.align.settings import AlignSettings
+    from facerig_usd.align.stage_tool import align_actor
+    from facerig_usd.capture.ingest import ingest
+    from facerig_usd.samples.make import make_session
+    from facerig_usd.stage import open_actor
+
+    session = tmp_path / "session"
+    make_session(session, source="ict", ict_dir=ICT_DIR, scans=2, scan_faces=60_000, texture_size=1024, frames=5,
+                 seed=3)
+    errors, drift = {}, {}
+    for within in (0.0, 1.0):
+        actor = tmp_path / f"actor_{within}"
+        ingest(session, actor)
+        settings = dataclasses.replace(AlignSettings(), eye_contact=within)
+        results, problems = align_actor(actor, settings=settings)
+        assert not problems
+        stage = open_actor(actor, load_payloads=False)
+        rig = read_rig(stage)
+        eyes = [(eye.centre, eye.radius) for eye in read_eyes(stage)]
+        band = EyeContact.build(rig.points, eyes, within=1.0)
+        truth = np.load(session / "truth" / "scans" / "smile.npz")["rig_points"]
+        aligned = results["smile"].points
+        errors[within] = np.linalg.norm(aligned - truth, axis=1)[band.vertices].mean()
+        drift[within] = np.median(np.abs(np.linalg.norm(aligned[band.vertices] - band.centres, axis=1)
+                                         - band.distances))
+        true_drift = np.median(np.abs(np.linalg.norm(truth[band.vertices] - band.centres, axis=1) - band.distances))
+    # one run: the truth's band 0.10 mm off its neutral distance (median), the aligned 0.65 without the contact
+    # and 0.05 with it; the band's error 1.13 -> 0.87 mm
+    assert true_drift < 0.2 < drift[0.0], (true_drift, drift)
+    assert drift[1.0] < 0.1, drift
+    assert errors[1.0] < 0.85 * errors[0.0], errors

@@ -26,7 +26,7 @@ from facerig_usd.geometry.closest import ScanPoints
 from facerig_usd.geometry.laplacian import cotangent_laplacian
 from facerig_usd.geometry.mesh import geodesic_distances, vertex_normals
 
-__all__ = ["RigSolver", "ScanSurface", "solve_for_locators", "lock_to_scan",
+__all__ = ["RigSolver", "ScanSurface", "EyeContact", "solve_for_locators", "lock_to_scan",
            "pull_to_unexplained", "relax_mesh", "Schedule", "AlignResult", "align_mesh"]
 
 
@@ -162,6 +162,49 @@ class ScanSurface:
         return self._exact
 
 
+@dataclass(frozen=True)
+class EyeContact:
+    """The skin that rests on an eyeball (the eyelids' inner band) and slides on it: each such vertex keeps its
+    neutral distance from its eyeball's centre. The eyeballs are rigid with the skull, so in rig space they are
+    where the rig has them in every scan, and a lid that opens, closes or is pushed up by the cheek moves over
+    the globe, not off it. Without this the smooth deformation carries a smile's rising cheek into the lower
+    lid's margin, and the lock, along the normal, leaves the margin bunched on the outer lid where the truth rolls
+    in against the eye (benchmarks/HISTORY.md: on a tuning seed the truth keeps that distance to 0.01 mm, median,
+    and the aligned margin had drifted 0.37 mm out)."""
+
+    vertices: np.ndarray     # (K,) rig vertices
+    centres: np.ndarray      # (K, 3) their eyeball's centre
+    distances: np.ndarray    # (K,) their distance from it on the neutral
+
+    @classmethod
+    def build(cls, neutral: np.ndarray, spheres: list[tuple[np.ndarray, float]], within: float
+              ) -> EyeContact | None:
+        """The neutral's vertices within ``within`` of an eyeball's sphere ((centre, radius) each), or None."""
+        if within <= 0:
+            return None
+        neutral = np.asarray(neutral, np.float64)
+        taken = np.zeros(len(neutral), bool)
+        vertices, centres, distances = [], [], []
+        for centre, radius in spheres:
+            distance = np.linalg.norm(neutral - np.asarray(centre, np.float64), axis=1)
+            near = np.flatnonzero((np.abs(distance - radius) < within) & ~taken)
+            taken[near] = True
+            vertices.append(near)
+            centres.append(np.broadcast_to(np.asarray(centre, np.float64), (len(near), 3)))
+            distances.append(distance[near])
+        if not sum(len(v) for v in vertices):
+            return None
+        return cls(np.concatenate(vertices), np.concatenate(centres), np.concatenate(distances))
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """``points`` with the resting vertices moved along their eyeball's radius back to their distance."""
+        out = points.copy()
+        radial = out[self.vertices] - self.centres
+        length = np.maximum(np.linalg.norm(radial, axis=1), 1e-12)
+        out[self.vertices] = self.centres + radial * (self.distances / length)[:, None]
+        return out
+
+
 def solve_for_locators(solver: RigSolver, current: np.ndarray, sites: np.ndarray, locators: np.ndarray,
                        weight: float = 10.0, normals: np.ndarray | None = None) -> np.ndarray:
     """SolveForLocators(): deform the mesh smoothly so that its marker-site vertices reach the locators.
@@ -275,12 +318,14 @@ class AlignResult:
 
 def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators: np.ndarray,
                schedule: Schedule = Schedule(), start: np.ndarray | None = None, rest: np.ndarray | None = None,
-               offsets: np.ndarray | None = None) -> AlignResult:
+               offsets: np.ndarray | None = None, eye_contact: EyeContact | None = None) -> AlignResult:
     """The talk's loop: SolveForLocators, LockToScan (with :func:`pull_to_unexplained`, unless the schedule
     turns it off), RelaxMesh (around ``rest``, default the neutral), iterated on ``schedule``; then a last
     lock so the result lies on the scan. ``offsets`` (M, 3): where each locator lies from its site vertex on
     the neutral (a dot painted beside its vertex), carried onto the mesh of each iteration
-    (:meth:`RigSolver.transport`), so the site vertex is asked to lie beside its locator, not on it."""
+    (:meth:`RigSolver.transport`), so the site vertex is asked to lie beside its locator, not on it.
+    ``eye_contact``: the skin that slides on the eyeballs, put back on them after every lock."""
+    rests_on_eyes = eye_contact.apply if eye_contact is not None else (lambda mesh: mesh)
     current = solver.neutral.copy() if start is None else start.copy()
     offsets = np.zeros((len(sites), 3)) if offsets is None else np.asarray(offsets, float)
 
@@ -300,6 +345,7 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
         tangential = directions if iteration >= schedule.tangential_after else None
         current = solve_for_locators(solver, current, sites, shifted(current), weight, tangential)
         current, locked = lock_to_scan(current, directions, scan, max_distance=distance)
+        current = rests_on_eyes(current)
         if schedule.unexplained_distance > 0:
             current = pull_to_unexplained(current, directions, scan, locked, solver.triangles,
                                           min_distance=schedule.unexplained_distance, max_distance=distance)
@@ -312,6 +358,7 @@ def align_mesh(solver: RigSolver, scan: ScanSurface, sites: np.ndarray, locators
     # the residual: how far the smooth solution is from the scan, before the last lock puts it there
     _, _, residual = scan.closest(current)
     current, locked = lock_to_scan(current, directions, scan, max_distance=distance)
+    current = rests_on_eyes(current)
     residual = np.where(locked, residual, np.inf)
     locator_residual = float(np.linalg.norm(current[sites] - shifted(current), axis=1).mean()) if len(sites) else 0.0
     return AlignResult(current, iteration + 1, converged, residual, locked, locator_residual)

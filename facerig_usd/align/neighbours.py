@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from facerig_usd.align.deform import RigSolver, ScanSurface, lock_to_scan
+from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface, lock_to_scan
 from facerig_usd.align.locators import marker_spacing
 from facerig_usd.align.texture import TextureLayout, project_features
 from facerig_usd.geometry.curvature import mean_curvature
@@ -132,7 +132,7 @@ def neighbour_flow(solver: RigSolver, layout: TextureLayout, scans: dict[str, Ne
                    refine: list[str], *, sites: dict[str, tuple[np.ndarray, np.ndarray]], rounds: int = 3,
                    neighbours: int = 5, weight: float = 3.0, max_distance: float = 1.0,
                    features_in_order: tuple[str, ...] = ("curvature", "diffuse"), min_consistent: float = 0.3,
-                   on_round: Callable[[int], None] | None = None
+                   on_round: Callable[[int], None] | None = None, eye_contact: EyeContact | None = None
                    ) -> tuple[dict[str, np.ndarray], dict[str, set[str]]]:
     """The refined meshes of the scans named in ``refine`` (the others, and the neutral, are references only).
     ``sites``: per scan, its labelled site vertices and where the locators put them (kept as constraints: a
@@ -141,7 +141,8 @@ def neighbour_flow(solver: RigSolver, layout: TextureLayout, scans: dict[str, Ne
     the diffuse, deformed smoothly (the bi-Laplacian of :class:`RigSolver`, weighted by
     :meth:`TextureLayout.flow_trust`) and locked back onto its scan. ``features_in_order``: the talk's
     curvature then high-pass diffuse, or either alone. Also returns, per refined scan, the scans whose flow to
-    it did not converge (consistent on under ``min_consistent`` of the texels) and the median left out."""
+    it did not converge (consistent on under ``min_consistent`` of the texels) and the median left out.
+    ``eye_contact``: the skin that slides on the eyeballs, put back on them after each lock."""
     spacing = marker_spacing(solver.neutral[next(iter(sites.values()))[0]]) if sites else 10.0
     masked = near_openings(solver.neutral, solver.triangles, 0.5 * spacing)
     trust = layout.flow_trust()
@@ -182,4 +183,6 @@ def neighbour_flow(solver: RigSolver, layout: TextureLayout, scans: dict[str, Ne
                 directions = vertex_normals(points[name], solver.triangles)
                 deformed = solver.deform(points[name], constrained, goals, weight * point_weight, keep=False)
                 points[name], _ = lock_to_scan(deformed, directions, scans[name].surface, max_distance=max_distance)
+                if eye_contact is not None:
+                    points[name] = eye_contact.apply(points[name])
     return {name: points[name] for name in refine if name != neutral}, left_out

@@ -15,7 +15,7 @@ from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_d
                                         lift_to_surface, marker_spacing, merge_close)
 from facerig_usd.align.rigid import apply, coarse_pose, icp_points, surface_pose, trimmed_procrustes
 from facerig_usd.actor import ScanData
-from facerig_usd.align.deform import AlignResult, RigSolver, ScanSurface, align_mesh
+from facerig_usd.align.deform import AlignResult, EyeContact, RigSolver, ScanSurface, align_mesh
 from facerig_usd.align.settings import AlignSettings
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
                                        refit_rigid)
@@ -409,7 +409,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                rigid_sites: np.ndarray | None = None, settings: AlignSettings = AlignSettings(),
                initial: np.ndarray | None = None, layout: TextureLayout | None = None,
                reference: TextureReference | None = None, site_offsets: np.ndarray | None = None,
-               measure_offsets: bool = False, on_step: Callable[[str], None] | None = None) -> ScanAlignment:
+               measure_offsets: bool = False, eye_contact: EyeContact | None = None,
+               on_step: Callable[[str], None] | None = None) -> ScanAlignment:
     """Locators, rigid pre-alignment, labels (the free dots then assigned to the free sites,
     :func:`assign_free_dots`), then the SolveForLocators / LockToScan / RelaxMesh loop, then
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
@@ -423,7 +424,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     ``site_offsets`` (M, 3): where each site's dot lies from its vertex on the neutral (the neutral's
     :attr:`ScanAlignment.site_offsets`); ``measure_offsets`` (the neutral): measure them on this scan
     (:func:`bind_offsets`) after posing it by its surface where that fits the rig (the rig is the actor's
-    neutral); else none. ``on_step`` is told the step that starts, for progress."""
+    neutral); else none. ``eye_contact``: the skin that slides on the eyeballs (:class:`EyeContact`), kept on
+    them by the loop and the refinement. ``on_step`` is told the step that starts, for progress."""
     step = on_step or (lambda what: None)
     rigid_sites = np.zeros(len(sites), bool) if rigid_sites is None else np.asarray(rigid_sites, bool)
     dot_radius, min_locators, schedule = settings.dot_radius, settings.min_locators, settings.schedule
@@ -483,7 +485,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     start = solver.deform(solver.neutral, sites[good], dots_rig[labels[good]] - offsets[good],
                           weight=settings.start_weight)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start,
-                        offsets=offsets[good])
+                        offsets=offsets[good], eye_contact=eye_contact)
     points, refinement = result.points, None
     if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
         limit = settings.relabel_limit * marker_spacing(rig_sites)
@@ -501,13 +503,13 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                 # around the refined mesh: its relax keeps the texture's corrections where neither the lock nor
                 # the flow reaches (relaxing towards the neutral undoes them)
                 result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=points,
-                                    rest=points, offsets=offsets[good])
+                                    rest=points, offsets=offsets[good], eye_contact=eye_contact)
             step(f"texture pass {texture_pass + 1}")
             targets = dots_rig[labels[good]] - solver.transport(result.points, sites[good], offsets[good])
             points, refinement = refine_with_texture(
                 solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
                 targets, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
-                rounds=settings.flow_rounds, tolerance=settings.flow_tolerance)
+                rounds=settings.flow_rounds, tolerance=settings.flow_tolerance, eye_contact=eye_contact)
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)

@@ -6,10 +6,12 @@ from dataclasses import dataclass, field
 
 from facerig_usd.align.deform import Schedule
 
-__all__ = ["AlignSettings", "DEFAULT_DOT_RADIUS_MM"]
+__all__ = ["AlignSettings", "DEFAULT_DOT_RADIUS_MM", "DEFAULT_EYE_CONTACT_MM"]
 
 DEFAULT_DOT_RADIUS_MM = 1.5
 """The painted dots' radius when the session manifest gives none."""
+DEFAULT_EYE_CONTACT_MM = 1.0
+"""How near an eyeball the neutral's skin must be to rest on it (:attr:`AlignSettings.eye_contact`)."""
 
 
 @dataclass(frozen=True)
@@ -44,6 +46,10 @@ class AlignSettings:
     mouth outwards as the refined mesh reaches it)."""
     texture_texels: int = 1024
     """Size of the rig-UV textures the flow runs on."""
+    eye_contact: float = DEFAULT_EYE_CONTACT_MM
+    """The skin within this distance of an eyeball on the neutral (the eyelids' inner band, resting on the globe)
+    keeps its distance from the eyeball's centre in every scan: the lids slide on the eyes (0: off; a rig without
+    eyes has none). :class:`facerig_usd.align.deform.EyeContact`."""
     rigid_radius: float = 0.75
     """Rigid re-fit: the skin within this many spacings of a rigid site."""
     flow_weight: float = 3.0

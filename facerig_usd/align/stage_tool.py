@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, neutral_scan_name, read_aligned, read_rig,
-                               read_scan, scan_prims, set_mesh)
-from facerig_usd.align.deform import RigSolver, ScanSurface
+from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, neutral_scan_name, read_aligned,
+                               read_eyes, read_rig, read_scan, scan_prims, set_mesh)
+from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface
 from facerig_usd.align.neighbours import NeighbourScan, neighbour_flow
 from facerig_usd.align.rigid import apply
 from facerig_usd.align.scan_align import ScanAlignment, align_scan
-from facerig_usd.align.settings import DEFAULT_DOT_RADIUS_MM, AlignSettings
+from facerig_usd.align.settings import DEFAULT_DOT_RADIUS_MM, DEFAULT_EYE_CONTACT_MM, AlignSettings
 from facerig_usd.align.shapes import write_shapes
 from facerig_usd.align.texture import TextureLayout, TextureReference, texture_reference
 from facerig_usd.errors import FaceRigError
@@ -145,7 +145,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     if unknown:
         raise FaceRigError(f"{actor_dir}: no scan named {', '.join(unknown)} (scans: {', '.join(sorted(known))})")
     mm = 0.001 / UsdGeom.GetStageMetersPerUnit(stage)  # stage units per millimetre
-    settings = settings or AlignSettings(dot_radius=DEFAULT_DOT_RADIUS_MM * mm)
+    settings = settings or AlignSettings(dot_radius=DEFAULT_DOT_RADIUS_MM * mm, eye_contact=DEFAULT_EYE_CONTACT_MM * mm)
     radius = dot_radius if dot_radius is not None else rig.dot_radius
     if radius is not None:
         settings = settings.with_dot_radius(radius)
@@ -155,6 +155,11 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
         settings = dataclasses.replace(settings, flow=flow)
     neutral = neutral_scan_name(prims)
     solver = RigSolver(rig.points, rig.triangles)
+    eye_contact = EyeContact.build(rig.points, [(eye.centre, eye.radius) for eye in read_eyes(stage)],
+                                   settings.eye_contact)
+    if eye_contact is not None:
+        progress.note(f"{len(eye_contact.vertices)} vertices of the rig rest on its eyeballs (within "
+                      f"{settings.eye_contact:g} stage units): they slide on them")
     layout = None
     if texture and rig.corner_uv is not None:
         corner_uv, tiles = pack_udim(rig.corner_uv, f"{RIG_MESH} primvars:st")
@@ -189,7 +194,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
             result = align_scan(solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid, settings=settings,
                                 layout=layout, reference=None if is_neutral else reference,
                                 site_offsets=None if is_neutral else neutral_offsets, measure_offsets=is_neutral,
-                                on_step=progress.callback(name))
+                                eye_contact=eye_contact, on_step=progress.callback(name))
             if is_neutral:
                 neutral_offsets = result.site_offsets
             if settings.flow == "neighbours" and layout is not None and data.texture is not None:
@@ -209,7 +214,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
             prim.Unload()
     if settings.flow == "neighbours" and layout is not None and kept:
         _neighbour_pass(actor_dir, stage, solver, layout, rig, kept, results, neutral, settings, parameters,
-                        progress)
+                        progress, eye_contact)
     aligned = read_aligned(open_actor(actor_dir, load_payloads=False))
     if neutral in aligned:
         write_shapes(actor_dir, rig, aligned, neutral, parameters)
@@ -220,7 +225,8 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
 
 def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout: TextureLayout, rig: RigData,
                     kept: dict[str, tuple[ScanData, ScanAlignment]], results: dict[str, ScanAlignment],
-                    neutral: str | None, settings: AlignSettings, parameters: dict, progress: Progress) -> None:
+                    neutral: str | None, settings: AlignSettings, parameters: dict, progress: Progress,
+                    eye_contact: EyeContact | None = None) -> None:
     """The talk's flow to each scan's nearest scans and the neutral (:func:`neighbour_flow`) over every aligned
     textured scan (those of this run, and from disk the others, as references), then the refined scans' layers
     rewritten."""
@@ -262,7 +268,8 @@ def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout
     progress.item("neighbour flow", settings.neighbour_rounds, f"{len(refine)} scans, {len(scans)} in all")
     refined, left_out = neighbour_flow(solver, layout, scans, neutral, refine, sites=sites, rounds=settings.neighbour_rounds,
                              weight=settings.flow_weight, max_distance=settings.schedule.lock_distance[-1],
-                             features_in_order=settings.neighbour_features, on_round=lambda r: progress.step("neighbour flow", f"round {r}"))
+                             features_in_order=settings.neighbour_features, eye_contact=eye_contact,
+                             on_round=lambda r: progress.step("neighbour flow", f"round {r}"))
     progress.finish("neighbour flow", "done")
     for name, points in refined.items():
         result = results[name]

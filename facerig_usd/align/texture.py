@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from facerig_usd.align.locators import marker_spacing
 from facerig_usd.align.rigid import apply, procrustes
-from facerig_usd.align.deform import RigSolver, ScanSurface, lock_to_scan
+from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface, lock_to_scan
 from facerig_usd.geometry.closest import ScanPoints
 from facerig_usd.geometry.flow import dense_flow, flow_targets, high_pass
 from facerig_usd.geometry.mesh import vertex_normals
@@ -112,12 +112,13 @@ def texture_reference(layout: TextureLayout, aligned: np.ndarray, surface: ScanS
 def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: TextureReference,
                         surface: ScanSurface, corner_uv: np.ndarray, texture: np.ndarray,
                         points: np.ndarray, sites: np.ndarray, locators: np.ndarray, *, max_distance: float,
-                        weight: float = 3.0, rounds: int = 2, tolerance: float = 0.15
-                        ) -> tuple[np.ndarray, TextureRefinement]:
+                        weight: float = 3.0, rounds: int = 2, tolerance: float = 0.15,
+                        eye_contact: EyeContact | None = None) -> tuple[np.ndarray, TextureRefinement]:
     """Flow from this scan's projection to the neutral's, each vertex moved to where the flow says its skin is
     (soft constraints weighted by :meth:`TextureLayout.flow_trust`, with the locators, in the bi-Laplacian
     deformation; vertices without a valid flow follow smoothly), then locked back onto the scan; ``rounds``
-    times or until the median flow is under ``tolerance`` texels. ``points`` and ``surface`` are in rig space."""
+    times or until the median flow is under ``tolerance`` texels. ``points`` and ``surface`` are in rig space;
+    ``eye_contact``: the skin that slides on the eyeballs, put back on them after each lock."""
     scan = surface.exact()
     erode = np.ones((5, 5), np.uint8)
     trust = layout.flow_trust()
@@ -142,6 +143,8 @@ def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: Tex
         # their neighbours' corrections smoothly rather than stay where the geometry put them
         points = solver.deform(points, constrained, goals, weight * trust[constrained], keep=False)
         points, _ = lock_to_scan(points, directions, surface, max_distance=max_distance)
+        if eye_contact is not None:
+            points = eye_contact.apply(points)
         if median_flow < tolerance:
             break
     return points, TextureRefinement(done, median_flow, float(valid_vertices[layout.face_vertices].mean()), 0.0,

@@ -17,9 +17,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Usd, UsdGeom
 
-from facerig_usd.actor import RIG_EYES, SKELETON, read_rig
+from facerig_usd.actor import RIG_EYES, SKELETON, EyeSphere, read_eyes, read_rig
 from facerig_usd.errors import FaceRigError
 from facerig_usd.driven import DrivenBasis, aligned_shapes, author_driven_basis, shape_joint_offsets, write_basis_files
 from facerig_usd.eyes.occlusion import driver_joints, eye_occlusion
@@ -47,38 +46,8 @@ class EyeSettings:
         return asdict(self)
 
 
-@dataclass
-class EyeSphere:
-    name: str
-    points: np.ndarray
-    triangles: np.ndarray
-    centre: np.ndarray
-    radius: float
-
-
 def eyes_folder(actor_dir: Path) -> Path:
     return Path(actor_dir) / "textures" / "eyes"
-
-
-def read_eyes(stage: Usd.Stage) -> list[EyeSphere]:
-    """The rig's eyeballs, in the order of ``/Actor/Rig/Eyes``' children; empty when the rig has none."""
-    group = stage.GetPrimAtPath(RIG_EYES)
-    out = []
-    for prim in (group.GetChildren() if group else []):
-        if not prim.HasAPI("FaceRigEyeAPI"):
-            continue
-        mesh = UsdGeom.Mesh(prim)
-        points = np.asarray(mesh.GetPointsAttr().Get(), np.float64)
-        counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), np.int64)
-        if len(counts) and (counts != 3).any():
-            raise FaceRigError(f"{prim.GetPath()}: an eye mesh must be triangles (as ingest writes it)")
-        triangles = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), np.int64).reshape(-1, 3)
-        radius = float(prim.GetAttribute("faceRig:eye:radius").Get() or 0.0)
-        if not radius > 0:
-            raise FaceRigError(f"{prim.GetPath()}: faceRig:eye:radius must be positive, not {radius}")
-        centre = np.asarray(prim.GetAttribute("faceRig:eye:center").Get(), np.float64)
-        out.append(EyeSphere(prim.GetName(), points, triangles, centre, radius))
-    return out
 
 
 def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, force: bool = False,
