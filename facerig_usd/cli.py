@@ -156,7 +156,8 @@ def _cmd_align(args: argparse.Namespace) -> int:
 
     with _outside(args), _progress(args) as progress:
         results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
-                                        texture=not args.no_texture, flow=args.flow, progress=progress)
+                                        texture=not args.no_texture, flow=args.flow, eye_contact=args.eye_contact,
+                                        progress=progress)
     summaries = [alignment_summary(result) for result in results.values()]
     if args.json:
         print(json.dumps({"actor": str(args.actor), "scans": summaries, "problems": problems}, indent=2))
@@ -472,6 +473,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="whom each expression's texture flows to: the neutral (the default), or then, once "
                             "every scan is aligned, the talk's three rounds of flow to its 5 nearest scans by "
                             "curvature and the neutral, each vertex moved by the median")
+    align.add_argument("--eye-contact", type=_finite(float, 0.0), default=None, metavar="DISTANCE",
+                       help="keep the rig's skin within DISTANCE (stage units) of its eyeballs sliding on them: the "
+                            "eyelids rest on the globe (default 0, off; 2 mm improves most expressions' eyelids "
+                            "but folds a browsUp's upper lid: benchmarks/RESULTS.md)")
     align.set_defaults(run=_cmd_align)
 
     regions = sub.add_parser(

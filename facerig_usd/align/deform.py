@@ -164,7 +164,7 @@ class ScanSurface:
 
 @dataclass(frozen=True)
 class EyeContact:
-    """The skin that rests on an eyeball (the eyelids' inner band) and slides on it: each such vertex keeps its
+    """The skin that rests on an eyeball (the eyelids) and slides on it: each such vertex keeps its
     neutral distance from its eyeball's centre. The eyeballs are rigid with the skull, so in rig space they are
     where the rig has them in every scan, and a lid that opens, closes or is pushed up by the cheek moves over
     the globe, not off it. Without this the smooth deformation carries a smile's rising cheek into the lower

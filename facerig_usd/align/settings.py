@@ -6,12 +6,10 @@ from dataclasses import dataclass, field
 
 from facerig_usd.align.deform import Schedule
 
-__all__ = ["AlignSettings", "DEFAULT_DOT_RADIUS_MM", "DEFAULT_EYE_CONTACT_MM"]
+__all__ = ["AlignSettings", "DEFAULT_DOT_RADIUS_MM"]
 
 DEFAULT_DOT_RADIUS_MM = 1.5
 """The painted dots' radius when the session manifest gives none."""
-DEFAULT_EYE_CONTACT_MM = 1.0
-"""How near an eyeball the neutral's skin must be to rest on it (:attr:`AlignSettings.eye_contact`)."""
 
 
 @dataclass(frozen=True)
@@ -46,10 +44,13 @@ class AlignSettings:
     mouth outwards as the refined mesh reaches it)."""
     texture_texels: int = 1024
     """Size of the rig-UV textures the flow runs on."""
-    eye_contact: float = DEFAULT_EYE_CONTACT_MM
-    """The skin within this distance of an eyeball on the neutral (the eyelids' inner band, resting on the globe)
-    keeps its distance from the eyeball's centre in every scan: the lids slide on the eyes (0: off; a rig without
-    eyes has none). :class:`facerig_usd.align.deform.EyeContact`."""
+    eye_contact: float = 0.0
+    """The skin within this distance of an eyeball on the neutral (the eyelids, which rest on the globe) keeps its
+    distance from the eyeball's centre in every scan: the lids slide on the eyes
+    (:class:`facerig_usd.align.deform.EyeContact`; a rig without eyes has none). Off by default: at 2 mm (chosen
+    on the tuning seeds 3 and 4) most expressions' eyelids come out nearer the truth, but a browsUp's upper lid,
+    which the brows' dots drag up along the globe, folds, and on two of the three held-out seeds that scan got
+    worse (benchmarks/RESULTS.md)."""
     rigid_radius: float = 0.75
     """Rigid re-fit: the skin within this many spacings of a rigid site."""
     flow_weight: float = 3.0

@@ -20,7 +20,7 @@ from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface
 from facerig_usd.align.neighbours import NeighbourScan, neighbour_flow
 from facerig_usd.align.rigid import apply
 from facerig_usd.align.scan_align import ScanAlignment, align_scan
-from facerig_usd.align.settings import DEFAULT_DOT_RADIUS_MM, DEFAULT_EYE_CONTACT_MM, AlignSettings
+from facerig_usd.align.settings import DEFAULT_DOT_RADIUS_MM, AlignSettings
 from facerig_usd.align.shapes import write_shapes
 from facerig_usd.align.texture import TextureLayout, TextureReference, texture_reference
 from facerig_usd.errors import FaceRigError
@@ -119,22 +119,24 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
 
 def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settings: AlignSettings | None = None,
                 dot_radius: float | None = None, texture: bool = True, flow: str | None = None,
-                progress: Progress | None = None) -> tuple[dict[str, ScanAlignment], list[str]]:
+                eye_contact: float | None = None, progress: Progress | None = None
+                ) -> tuple[dict[str, ScanAlignment], list[str]]:
     """Align the actor's scans (all, or ``scans``); returns the alignments and the problems of those that
     failed. The neutral is aligned first; with ``texture`` (and rig UVs) every other scan is then refined by
     the optical flow of its texture to the neutral's (the neutral's alignment on disk is used when it is not
     among ``scans``). The shapes layer is rewritten from every aligned scan on disk once the neutral is
     aligned. ``dot_radius`` (stage units) overrides the manifest's and the settings'; ``flow`` the settings'
-    choice of whom the texture flows to ("neutral" or "neighbours", :class:`AlignSettings`)."""
+    choice of whom the texture flows to ("neutral" or "neighbours", :class:`AlignSettings`); ``eye_contact``
+    (stage units) the settings' band of skin that slides on the eyeballs (0: off)."""
     actor_dir = Path(actor_dir).resolve()
     progress = progress or quiet()
     with actor_lock(actor_dir):
-        return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, progress)
+        return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, eye_contact, progress)
 
 
 def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSettings | None,
-                  dot_radius: float | None, texture: bool, flow: str | None, progress: Progress
-                  ) -> tuple[dict[str, ScanAlignment], list[str]]:
+                  dot_radius: float | None, texture: bool, flow: str | None, eye_contact: float | None,
+                  progress: Progress) -> tuple[dict[str, ScanAlignment], list[str]]:
     stage = open_actor(actor_dir, load_payloads=False)
     rig = read_rig(stage)
     prims = scan_prims(stage)
@@ -145,7 +147,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     if unknown:
         raise FaceRigError(f"{actor_dir}: no scan named {', '.join(unknown)} (scans: {', '.join(sorted(known))})")
     mm = 0.001 / UsdGeom.GetStageMetersPerUnit(stage)  # stage units per millimetre
-    settings = settings or AlignSettings(dot_radius=DEFAULT_DOT_RADIUS_MM * mm, eye_contact=DEFAULT_EYE_CONTACT_MM * mm)
+    settings = settings or AlignSettings(dot_radius=DEFAULT_DOT_RADIUS_MM * mm)
     radius = dot_radius if dot_radius is not None else rig.dot_radius
     if radius is not None:
         settings = settings.with_dot_radius(radius)
@@ -153,6 +155,8 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
         if flow not in ("neutral", "neighbours"):
             raise FaceRigError(f"unknown flow '{flow}' (neutral or neighbours)")
         settings = dataclasses.replace(settings, flow=flow)
+    if eye_contact is not None:
+        settings = dataclasses.replace(settings, eye_contact=float(eye_contact))
     neutral = neutral_scan_name(prims)
     solver = RigSolver(rig.points, rig.triangles)
     eye_contact = EyeContact.build(rig.points, [(eye.centre, eye.radius) for eye in read_eyes(stage)],
