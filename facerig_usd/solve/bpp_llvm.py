@@ -39,8 +39,8 @@ def _aligned(values: np.ndarray, dtype) -> np.ndarray:
 
 def _kernel(gram, ridge, threshold, system, first, length, rhs, start, allowed, max_iterations, size, frames):
     """Dr.Jit arrays in; each lane solves the ``length`` frames from ``first`` in turn, each frame's pivoting
-    starting from the previous frame's positive weights. Out: ``size`` Float64 arrays of every frame's
-    weights, and every frame's pivot rounds."""
+    starting from the previous frame's positive weights (the first from ``start``). Out: ``size`` Float64 arrays
+    of every frame's weights."""
     import drjit as dr
     from drjit.llvm import Float64, UInt32
 
@@ -50,8 +50,7 @@ def _kernel(gram, ridge, threshold, system, first, length, rhs, start, allowed, 
     lane_threshold = dr.gather(Float64, threshold, system)
     bits = [UInt32(1 << i) for i in range(size)]
     weights_out = [dr.zeros(Float64, frames) for _ in range(size)]
-    rounds_out = dr.zeros(UInt32, frames)
-    dr.make_opaque(*weights_out, rounds_out)
+    dr.make_opaque(*weights_out)
 
     def solve(passive, c):
         inside = [(passive & bits[i]) != 0 for i in range(size)]
@@ -118,7 +117,6 @@ def _kernel(gram, ridge, threshold, system, first, length, rhs, start, allowed, 
         for i in range(size):
             dr.scatter(weights_out[i], weights[i], frame)
             positive = positive | dr.select(weights[i] > 0, bits[i], UInt32(0))
-        dr.scatter(rounds_out, final[3], frame)
         return positive
 
     def more(step, passive):
@@ -128,16 +126,17 @@ def _kernel(gram, ridge, threshold, system, first, length, rhs, start, allowed, 
         return step + 1, frame_solve(first + step, passive)
 
     dr.while_loop((start & UInt32(0), start), more, next_frame)
-    dr.eval(*weights_out, rounds_out)
-    return weights_out, rounds_out
+    dr.eval(*weights_out)
+    return weights_out
 
 
 def bpp_systems(grams: list[np.ndarray], rhs: list[np.ndarray], starts: list[np.ndarray | None],
                 alloweds: list[np.ndarray | None], thresholds: list[float], ridges: list[float],
-                max_iterations: int, chunk: int = CHUNK) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Every system's (S, F) weights and (F,) pivot rounds: ``min 1/2 w^T G w - c^T w, w >= 0`` for each column
-    of ``rhs[k]`` (S_k, F_k) with ``G = grams[k]``, starting from the passive sets ``starts[k]`` (S_k, F_k; None: empty) and
-    holding the variables outside ``alloweds[k]`` (None: all allowed) at zero. Every S_k at most
+                max_iterations: int, chunk: int = CHUNK) -> list[np.ndarray]:
+    """Every system's (S, F) weights: ``min 1/2 w^T G w - c^T w, w >= 0`` for each column of ``rhs[k]``
+    (S_k, F_k) with ``G = grams[k]``, holding the variables outside ``alloweds[k]`` (None: all allowed) at zero.
+    The columns are solved ``chunk`` at a time in order, each from the one before's positive weights, the first
+    of a chunk from its passive set in ``starts[k]`` (S_k, F_k; None: empty). Every S_k at most
     :data:`MAX_SHAPES`; a column that is not optimal after ``max_iterations`` rounds keeps its last weights."""
     import drjit as dr
     from drjit.llvm import Float64, UInt32
@@ -148,7 +147,7 @@ def bpp_systems(grams: list[np.ndarray], rhs: list[np.ndarray], starts: list[np.
     frames = [r.shape[1] for r in rhs]
     lanes = int(sum(frames))
     if lanes == 0:
-        return [np.zeros_like(r) for r in rhs], [np.zeros(0, np.int64) for _ in rhs]
+        return [np.zeros_like(r) for r in rhs]
     stride = -(-lanes // 16) * 16                  # each row of the packed right-hand sides starts aligned
     padded = _aligned(np.broadcast_to(np.eye(size), (len(grams), size, size)), np.float64)
     column = _aligned(np.zeros((size, stride)), np.float64)
@@ -166,7 +165,7 @@ def bpp_systems(grams: list[np.ndarray], rhs: list[np.ndarray], starts: list[np.
         at += n
     # each system's frames in chunks of ``chunk``, one lane a chunk, solved in order
     lane_first, lane_length, lane_system, lane_start, at = [], [], [], [], 0
-    for k, (n, passive) in enumerate(zip(frames, starts)):
+    for k, n in enumerate(frames):
         heads = np.arange(0, n, chunk)
         lane_first.append(at + heads)
         lane_length.append(np.minimum(chunk, n - heads))
@@ -178,15 +177,13 @@ def bpp_systems(grams: list[np.ndarray], rhs: list[np.ndarray], starts: list[np.
     system = _aligned(np.concatenate(lane_system), np.uint32)
     lane_start = _aligned(np.concatenate(lane_start), np.uint32)
     ridge, threshold = _aligned(ridges, np.float64), _aligned(thresholds, np.float64)
-    weights, rounds = _kernel(Float64(padded.reshape(-1)), Float64(ridge), Float64(threshold), UInt32(system),
+    weights = _kernel(Float64(padded.reshape(-1)), Float64(ridge), Float64(threshold), UInt32(system),
                               UInt32(first), UInt32(length), tuple(Float64(row[:lanes]) for row in column),
                               UInt32(lane_start), UInt32(allowed), dr.opaque(UInt32, max_iterations), size, lanes)
     solved = [np.asarray(w) for w in weights]
-    rounds = np.asarray(rounds).astype(np.int64)
-    out_weights, out_rounds, at = [], [], 0
+    out, at = [], 0
     for right in rhs:
         count, n = right.shape
-        out_weights.append(np.stack([row[at:at + n] for row in solved[:count]]))
-        out_rounds.append(rounds[at:at + n])
+        out.append(np.stack([row[at:at + n] for row in solved[:count]]))
         at += n
-    return out_weights, out_rounds
+    return out

@@ -282,7 +282,7 @@ def _compiled_levels(grams: list[np.ndarray], rhss: list[np.ndarray], alloweds: 
             nearest = _nearest(done, chosen)
             columns.append(chosen)
             starts.append(None if nearest is None else weights[:, nearest] > 0)
-        weights, _ = bpp_systems(grams, [c[:, chosen] for c, chosen in zip(rhss, columns)], starts,
+        weights = bpp_systems(grams, [c[:, chosen] for c, chosen in zip(rhss, columns)], starts,
                                  [None if a is None else a[:, chosen] for a, chosen in zip(alloweds, columns)],
                                  thresholds, ridges, max_iterations)
         for k, chosen in enumerate(columns):
