@@ -9,7 +9,7 @@ import pytest
 
 from conftest import REPO
 
-SHARED = {"errors", "files", "geometry", "stage", "actor", "schema", "schemas", "progress", "driven"}
+SHARED = {"errors", "files", "geometry", "stage", "actor", "schema", "schemas", "progress", "driven", "jit"}
 STAGES = ["capture", "regions", "align", "maps", "compress", "eyes", "teeth", "render"]   # data-flow order: later after
 TOOLS = {"cli", "info", "validators", "exporters", "samples"}
 
