@@ -95,7 +95,8 @@ def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[
 
 
 def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path,
-        session: Path | None = None, use_texture: bool = True, seed: int = 0, realism: str | None = None) -> dict:
+        session: Path | None = None, use_texture: bool = True, seed: int = 0, realism: str | None = None,
+        eye_contact: float | None = None) -> dict:
     from scipy.spatial import cKDTree
 
     from facerig_usd.align.rigid import apply
@@ -118,7 +119,7 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
     progress = Progress(enabled=False)
-    results, problems = align_actor(actor, texture=use_texture, progress=progress)
+    results, problems = align_actor(actor, texture=use_texture, eye_contact=eye_contact, progress=progress)
     times = progress.durations
     total = time.perf_counter() - start
     peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
@@ -213,6 +214,8 @@ def main() -> None:
                              "used for tuning, the others are held out")
     parser.add_argument("--realism", choices=("honest", "ideal"), default=None,
                         help="the sessions' realism (default: the generator's, honest for ict)")
+    parser.add_argument("--eye-contact", type=float, default=None, metavar="MM",
+                        help="align with `facerig align --eye-contact MM` (default: off, as facerig align)")
     args = parser.parse_args()
     source = "ict" if ICT.exists() else "procedural"
     faces = args.faces or ([50_000] if args.quick else [200_000, 2_000_000])
@@ -225,7 +228,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for count, seed in ((c, s) for c in faces for s in seeds):
             result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp),
-                         args.session, not args.no_texture, seed or 0, args.realism)
+                         args.session, not args.no_texture, seed or 0, args.realism, args.eye_contact)
             result["summary"] = summarise(result)
             report["runs"].append(result)
             if not args.json:

@@ -12,7 +12,7 @@ unrolled for the system's size, so no set is ever gathered or tabled: what the n
 traffic (the gathered inverses, the compaction of the frames not yet optimal) the kernel does in registers.
 
 Many systems go into one launch, each padded to the largest size with identity rows that never enter a passive
-set, so the kernel is traced once a call (about 2 ms); Dr.Jit compiles one kernel per padded size (0.05-0.3 s)
+set, so the kernel is traced once a call (about 2 ms); Dr.Jit compiles one kernel per padded size (0.04-0.3 s)
 and keeps it, in memory and in its disk cache. Systems larger than :data:`MAX_SHAPES` are left to numpy: the
 unrolled kernel grows as ``S^3``.
 """

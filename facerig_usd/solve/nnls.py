@@ -245,14 +245,21 @@ def _nearest(solved: np.ndarray, columns: np.ndarray) -> np.ndarray | None:
 
 
 def _solve_normal(grams: list[np.ndarray], rhss: list[np.ndarray], alloweds: list[np.ndarray | None], *,
-                  strides: tuple[int, ...] | None, tolerance: float, max_iterations: int) -> list[np.ndarray]:
+                  strides: tuple[int, ...] | None, tolerance: float, max_iterations: int,
+                  solvers: list[_PassiveSolver | None] | None = None) -> list[np.ndarray]:
     """Every system's weights from its normal equations: the small ones by the compiled kernel where it loads,
-    the others (and all of them without it) by numpy's :func:`_nnls_normal`."""
+    the others (and all of them without it) by numpy's :func:`_nnls_normal`. ``solvers``: numpy's passive-set
+    solver of each system, reused where given and filled in where built (a caller that solves the same systems
+    again, as the bounded solve does, builds each subset table once)."""
     compiled = solve_backend() == "llvm"
     out: list[np.ndarray | None] = [None] * len(grams)
     batch = [k for k, g in enumerate(grams) if compiled and 0 < g.shape[0] <= MAX_SHAPES and rhss[k].shape[1]]
     for k in sorted(set(range(len(grams))) - set(batch)):
-        out[k] = _nnls_normal(_PassiveSolver(grams[k], rhss[k].shape[1]), rhss[k], alloweds[k],
+        solver = solvers[k] if solvers is not None and solvers[k] is not None else \
+            _PassiveSolver(grams[k], rhss[k].shape[1])
+        if solvers is not None:
+            solvers[k] = solver
+        out[k] = _nnls_normal(solver, rhss[k], alloweds[k],
                               strides=KEYFRAME_STRIDES if strides is None else strides, tolerance=tolerance,
                               max_iterations=max_iterations)
     if batch:
@@ -333,13 +340,17 @@ def bounded_systems(systems: Sequence[tuple[np.ndarray, np.ndarray]], upper: flo
     at_upper = [np.zeros(c.shape, bool) for c in rhss]
     weights = [np.zeros_like(c) for c in rhss]
     pending = list(range(len(normal)))
+    solvers: list[_PassiveSolver | None] = [None] * len(normal)
     for _ in range(max((c.shape[0] for c in rhss), default=0) + 1):
         if not pending:
             break
+        reused = [solvers[k] for k in pending]
         free = _solve_normal([grams[k] for k in pending],
                              [rhss[k] - grams[k] @ (at_upper[k] * upper) for k in pending],
                              [~at_upper[k] for k in pending], strides=strides, tolerance=tolerance,
-                             max_iterations=max_iterations)
+                             max_iterations=max_iterations, solvers=reused)
+        for k, solver in zip(pending, reused):
+            solvers[k] = solver
         still = []
         for k, solved in zip(pending, free):
             weights[k] = np.where(at_upper[k], upper, solved)
