@@ -10,12 +10,14 @@ Error: per scan, the distance in mm from each aligned base-mesh vertex to its tr
 joint sites and 6 mm around the inner-lip joint sites, landmarks 36-47 and 60-67; only vertices the scan
 covers). Also per scan: the labels a marker spacing off (a locator over 1 mm from its site's true marker),
 the pose error (median distance between the scan's points placed by our rigid transform and by the true one),
-the share of the face's vertices that the texture flow moved, and the error of those it did not move. The
+the share of the face's vertices that the texture flow moved, the error of those it did not move, and the
+vertices the camera's flow corrected ("cam", ``camera_corrected``). The
 baselines, trimesh.registration.nricp_sumner and nricp_amberg, get the same scan after the same rigid
 pre-alignment and our labelled locators as landmarks.
 
     python benchmarks/bench_align.py --session DIR    # an existing session (its truth/), not a new one
     python benchmarks/bench_align.py --no-texture     # geometry and dots only
+    python benchmarks/bench_align.py --no-camera-flow # the texture passes without the camera's flow
     python benchmarks/bench_align.py --faces 200000 --seeds 100 101 102   # held-out seeds (see TUNING_SEEDS)
 
 Besides the score over the face: the error over the whole face where the scan has surface (eyelids and lips
@@ -96,7 +98,7 @@ def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[
 
 def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path,
         session: Path | None = None, use_texture: bool = True, seed: int = 0, realism: str | None = None,
-        eye_contact: float | None = None) -> dict:
+        eye_contact: float | None = None, camera_flow: bool = True) -> dict:
     from scipy.spatial import cKDTree
 
     from facerig_usd.align.rigid import apply
@@ -119,7 +121,8 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
     progress = Progress(enabled=False)
-    results, problems = align_actor(actor, texture=use_texture, eye_contact=eye_contact, progress=progress)
+    results, problems = align_actor(actor, texture=use_texture, eye_contact=eye_contact, camera_flow=camera_flow,
+                                    progress=progress)
     times = progress.durations
     total = time.perf_counter() - start
     peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
@@ -153,7 +156,8 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
                "scored_vertices": int(mask.sum()), "face_mean_mm": face_mean, "face_p95_mm": face_p95,
                "face_vertices": int((whole_face & covered).sum()), "uncovered_mean_mm": uncovered_mean,
                "uncovered_vertices": int(uncovered.sum()), "pose_error_mm": float(np.median(pose)),
-               "flow_coverage": result.texture.valid_fraction if result.texture else None}
+               "flow_coverage": result.texture.valid_fraction if result.texture else None,
+               "camera_corrected": result.camera.corrected if result.camera else None}
         if result.texture is not None:
             no_flow = mask & ~result.texture.valid
             row["no_flow_vertices"] = int(no_flow.sum())
@@ -216,6 +220,8 @@ def main() -> None:
                         help="the sessions' realism (default: the generator's, honest for ict)")
     parser.add_argument("--eye-contact", type=float, default=None, metavar="MM",
                         help="align with `facerig align --eye-contact MM` (default: off, as facerig align)")
+    parser.add_argument("--no-camera-flow", action="store_true",
+                        help="align with `facerig align --no-camera-flow`: the texture passes only")
     args = parser.parse_args()
     source = "ict" if ICT.exists() else "procedural"
     faces = args.faces or ([50_000] if args.quick else [200_000, 2_000_000])
@@ -228,7 +234,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for count, seed in ((c, s) for c in faces for s in seeds):
             result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp),
-                         args.session, not args.no_texture, seed or 0, args.realism, args.eye_contact)
+                         args.session, not args.no_texture, seed or 0, args.realism, args.eye_contact,
+                         not args.no_camera_flow)
             result["summary"] = summarise(result)
             report["runs"].append(result)
             if not args.json:
@@ -237,7 +244,7 @@ def main() -> None:
                       f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s)")
                 print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'wrong':>5} {'dot mm':>6} {'mean mm':>8} {'p95 mm':>7} "
                       f"{'face mm':>11} {'uncov mm':>8} {'s':>6} "
-                      f"{'pose mm':>7} {'flow':>5} {'no-flow mm':>10}   {'sumner mean/p95/s':>20}   "
+                      f"{'pose mm':>7} {'flow':>5} {'no-flow mm':>10} {'cam':>5}   {'sumner mean/p95/s':>20}   "
                       f"{'amberg mean/p95/s':>20}")
                 for r in result["rows"]:
                     cells = []
@@ -254,7 +261,8 @@ def main() -> None:
                           f"{r['seconds']:6.1f} "
                           f"{r['pose_error_mm']:7.3f} "
                           f"{'-' if r['flow_coverage'] is None else format(r['flow_coverage'], '5.0%'):>5} "
-                          f"{format(r['no_flow_mean_mm'], '10.3f') if 'no_flow_mean_mm' in r else '-':>10}   "
+                          f"{format(r['no_flow_mean_mm'], '10.3f') if 'no_flow_mean_mm' in r else '-':>10} "
+                          f"{'-' if r['camera_corrected'] is None else r['camera_corrected']:>5}   "
                           f"{cells[0]:>20}   "
                           f"{cells[1]:>20}")
                 for problem in result["problems"]:

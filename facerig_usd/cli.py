@@ -157,19 +157,21 @@ def _cmd_align(args: argparse.Namespace) -> int:
     with _outside(args), _progress(args) as progress:
         results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
                                         texture=not args.no_texture, flow=args.flow, eye_contact=args.eye_contact,
-                                        progress=progress)
+                                        camera_flow=not args.no_camera_flow, progress=progress)
     summaries = [alignment_summary(result) for result in results.values()]
     if args.json:
         print(json.dumps({"actor": str(args.actor), "scans": summaries, "problems": problems}, indent=2))
         return 1 if problems else 0
     for s in summaries:
-        flow = s["texture_flow"]
+        flow, camera = s["texture_flow"], s["camera_flow"]
         print(f"{s['scan']}: {s['labelled_sites']}/{s['sites']} marker sites labelled from {s['locators']} "
               f"{s['locator_source']} locators, {s['iterations']} iterations, distance to the scan (mm) mean "
               f"{s['distance_to_scan_mean_mm']:.3f} p95 {s['distance_to_scan_p95_mm']:.3f}, "
               f"{s['locked_fraction']:.0%} of the vertices on the scan" + (
                   f", texture flow {flow['rounds']} rounds ({flow['median_flow_left_texels']:.2f} texels left, "
-                  f"{flow['face_coverage']:.0%} of the face)" if flow else ""))
+                  f"{flow['face_coverage']:.0%} of the face)" if flow else "") + (
+                  f", camera flow moved {camera['corrected_vertices']} vertices by "
+                  f"{camera['median_correction_mm']:.2f} mm (median)" if camera else ""))
         for warning in s["warnings"]:
             print(f"facerig: warning: {warning}", file=sys.stderr)
     for problem in problems:
@@ -457,7 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "other scan refined by the optical flow of its texture (projected into the rig's UVs) to the "
                     "neutral's, its unlabelled sites given the dots at their refined places, the loop and the "
                     "refinement run again from there (twice in all, up to four times while each pass labels more "
-                    "sites), and its rigid pose re-fitted on the skull. Writes layers/align/<scan>.usda "
+                    "sites), then the skin that texture flow left far off moved by the flow between the neutral "
+                    "and the scan as one camera in front of the face sees them, and its rigid pose re-fitted on "
+                    "the skull. Writes layers/align/<scan>.usda "
                     "per scan and layers/shapes.usda (joint rig, blendshapes). A scan that fails is reported and "
                     "the others still aligned; the exit status is then 1.")
     align.add_argument("actor", type=Path, help="actor folder")
@@ -477,6 +481,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="keep the rig's skin within DISTANCE (stage units) of its eyeballs sliding on them: the "
                             "eyelids rest on the globe (default 0, off; 2 mm improves most expressions' eyelids "
                             "but folds a browsUp's upper lid: benchmarks/RESULTS.md)")
+    align.add_argument("--no-camera-flow", action="store_true",
+                       help="skip the camera's flow: the neutral's and each expression's scan as one camera in front "
+                            "of the face sees them, which moves the skin the texture flow left over three pixels off "
+                            "(a browsUp's upper lid dragged up by the brows' dots)")
     align.set_defaults(run=_cmd_align)
 
     regions = sub.add_parser(

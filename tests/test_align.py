@@ -434,7 +434,11 @@ def test_texture_refinement_beats_geometry_alone(aligned_actor, tmp_path):
     assert smile.GetAttribute("faceRig:alignment:flowApplied").Get() is True
     assert 0.5 < smile.GetAttribute("faceRig:alignment:flowCoverage").Get() <= 1.0
     assert smile.GetAttribute("faceRig:alignment:flowResidual").Get() < 0.5
-    assert stage.GetPrimAtPath("/Actor/Aligned/neutral").GetAttribute("faceRig:alignment:flowApplied").Get() is False
+    # the camera sees the front of the face: a correspondence for a good part of it
+    assert 0.3 < smile.GetAttribute("faceRig:alignment:cameraCoverage").Get() <= 1.0
+    neutral = stage.GetPrimAtPath("/Actor/Aligned/neutral")
+    assert neutral.GetAttribute("faceRig:alignment:flowApplied").Get() is False
+    assert neutral.GetAttribute("faceRig:alignment:cameraCorrected").Get() == 0
 
 
 @pytest.mark.slow

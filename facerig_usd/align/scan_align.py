@@ -19,6 +19,7 @@ from facerig_usd.align.deform import AlignResult, EyeContact, RigSolver, ScanSur
 from facerig_usd.align.settings import AlignSettings
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
                                        refit_rigid)
+from facerig_usd.align.views import ViewRefinement, refine_with_views
 from facerig_usd.errors import FaceRigError
 
 __all__ = ["Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
@@ -352,6 +353,7 @@ class ScanAlignment:
     refused: np.ndarray | None = None       # (M,) sites whose label was refused (unsupported by their neighbours)
     site_residual: np.ndarray | None = None  # (M,) distance of each site to its dot after the solve (nan: none)
     site_offsets: np.ndarray | None = None   # (M, 3) where each site's dot lies from its vertex on the neutral
+    camera: ViewRefinement | None = None    # None: not refined by the camera's flow
 
 
 def _refuse(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels: np.ndarray, settings: AlignSettings,
@@ -416,7 +418,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
     refinement of :mod:`facerig_usd.align.texture`, the sites still unlabelled labelled from the refined
     mesh (:func:`label_near_aligned`), the loop and the refinement again from there
-    (``settings.texture_passes``, and more while each pass labels more sites), and the rigid re-fit.
+    (``settings.texture_passes``, and more while each pass labels more sites), the camera's flow where the skin
+    slid farther than the rig-UV flow follows (:mod:`facerig_usd.align.views`; with the neutral's picture in
+    ``reference.view``), and the rigid re-fit.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
     transform to start the rigid search from (default: :func:`~facerig_usd.align.rigid.coarse_pose`, for a
@@ -486,7 +490,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                           weight=settings.start_weight)
     result = align_mesh(solver, surface, sites[good], dots_rig[labels[good]], schedule, start=start,
                         offsets=offsets[good], eye_contact=eye_contact)
-    points, refinement = result.points, None
+    points, refinement, camera = result.points, None, None
     if layout is not None and reference is not None and scan.texture is not None and scan.corner_uv is not None:
         limit = settings.relabel_limit * marker_spacing(rig_sites)
         for texture_pass in range(settings.max_texture_passes):
@@ -510,6 +514,13 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                 solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
                 targets, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
                 rounds=settings.flow_rounds, tolerance=settings.flow_tolerance, eye_contact=eye_contact)
+        if reference.view is not None:
+            step("camera flow")
+            targets = dots_rig[labels[good]] - solver.transport(points, sites[good], offsets[good])
+            points, camera = refine_with_views(
+                solver, reference.view, surface, scan.corner_uv, scan.texture, points, sites[good], targets,
+                layout.face_vertices, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
+                min_correction=settings.camera_min_correction, eye_contact=eye_contact)
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)
@@ -520,7 +531,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         points[sites[good]] + solver.transport(points, sites[good], offsets[good]) - dots_rig[labels[good]], axis=1)
     warnings = _warnings(scan.name, site_names, good, refused, site_residual, refinement, dot_radius)
     return ScanAlignment(scan.name, points, transform, result, dots_rig, labels, fitted,
-                         locators.source, warnings, refinement, refused, site_residual, offsets)
+                         locators.source, warnings, refinement, refused, site_residual, offsets, camera)
 
 
 def _warnings(name: str, site_names: list[str], good: np.ndarray, refused: np.ndarray, site_residual: np.ndarray,

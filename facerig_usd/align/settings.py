@@ -51,6 +51,13 @@ class AlignSettings:
     on the tuning seeds 3 and 4) most expressions' eyelids come out nearer the truth, but a browsUp's upper lid,
     which the brows' dots drag up along the globe, folds, and on two of the three held-out seeds that scan got
     worse (benchmarks/RESULTS.md)."""
+    camera_flow: bool = True
+    """After the texture passes, the flow between the neutral's and each expression's scan as one camera in
+    front of the face sees them moves the skin where it slid farther than the rig-UV flow follows
+    (:mod:`facerig_usd.align.views`)."""
+    camera_min_correction: float = 3.0
+    """The camera moves a vertex only where it sees the skin over this many of its pixels from where the texture
+    passes put it (nearer, the rig-UV flow is the more precise; benchmarks/HISTORY.md has the choice)."""
     rigid_radius: float = 0.75
     """Rigid re-fit: the skin within this many spacings of a rigid site."""
     flow_weight: float = 3.0

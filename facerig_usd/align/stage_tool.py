@@ -66,6 +66,7 @@ def alignment_summary(alignment: ScanAlignment) -> dict:
         "site_residual_max_mm": float(np.nanmax(alignment.site_residual)) if np.isfinite(
             alignment.site_residual).any() else None,
         "texture_flow": None,
+        "camera_flow": None,
         "warnings": list(alignment.warnings),
     }
     if alignment.texture is not None:
@@ -73,6 +74,11 @@ def alignment_summary(alignment: ScanAlignment) -> dict:
                                    "median_flow_left_texels": alignment.texture.flow_texels,
                                    "face_coverage": alignment.texture.valid_fraction,
                                    "rigid_correction_mm": alignment.texture.rigid_correction_mm}
+    if alignment.camera is not None:
+        summary["camera_flow"] = {"face_coverage": alignment.camera.valid_fraction,
+                                  "flow_held": alignment.camera.flow_held,
+                                  "corrected_vertices": alignment.camera.corrected,
+                                  "median_correction_mm": alignment.camera.moved_mm}
     return summary
 
 
@@ -101,6 +107,8 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
         if alignment.texture is not None:
             stats.update(flowResidual=alignment.texture.flow_texels, flowCoverage=alignment.texture.valid_fraction,
                          rigidCorrection=alignment.texture.rigid_correction_mm)
+        if alignment.camera is not None:
+            stats.update(cameraCorrected=alignment.camera.corrected, cameraCoverage=alignment.camera.valid_fraction)
         residual_sites = alignment.site_residual[np.isfinite(alignment.site_residual)]
         stats.update(siteCount=int(len(alignment.labels)), labelledSites=int((alignment.labels >= 0).sum()),
                      refusedLabels=int(alignment.refused.sum()),
@@ -119,7 +127,7 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
 
 def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settings: AlignSettings | None = None,
                 dot_radius: float | None = None, texture: bool = True, flow: str | None = None,
-                eye_contact: float | None = None, progress: Progress | None = None
+                eye_contact: float | None = None, camera_flow: bool | None = None, progress: Progress | None = None
                 ) -> tuple[dict[str, ScanAlignment], list[str]]:
     """Align the actor's scans (all, or ``scans``); returns the alignments and the problems of those that
     failed. The neutral is aligned first; with ``texture`` (and rig UVs) every other scan is then refined by
@@ -127,16 +135,18 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settin
     among ``scans``). The shapes layer is rewritten from every aligned scan on disk once the neutral is
     aligned. ``dot_radius`` (stage units) overrides the manifest's and the settings'; ``flow`` the settings'
     choice of whom the texture flows to ("neutral" or "neighbours", :class:`AlignSettings`); ``eye_contact``
-    (stage units) the settings' band of skin that slides on the eyeballs (0: off)."""
+    (stage units) the settings' band of skin that slides on the eyeballs (0: off); ``camera_flow`` the settings'
+    choice of the camera's flow after the texture passes."""
     actor_dir = Path(actor_dir).resolve()
     progress = progress or quiet()
     with actor_lock(actor_dir):
-        return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, eye_contact, progress)
+        return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, eye_contact, camera_flow,
+                             progress)
 
 
 def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSettings | None,
                   dot_radius: float | None, texture: bool, flow: str | None, eye_contact: float | None,
-                  progress: Progress) -> tuple[dict[str, ScanAlignment], list[str]]:
+                  camera_flow: bool | None, progress: Progress) -> tuple[dict[str, ScanAlignment], list[str]]:
     stage = open_actor(actor_dir, load_payloads=False)
     rig = read_rig(stage)
     prims = scan_prims(stage)
@@ -157,6 +167,8 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
         settings = dataclasses.replace(settings, flow=flow)
     if eye_contact is not None:
         settings = dataclasses.replace(settings, eye_contact=float(eye_contact))
+    if camera_flow is not None:
+        settings = dataclasses.replace(settings, camera_flow=bool(camera_flow))
     neutral = neutral_scan_name(prims)
     solver = RigSolver(rig.points, rig.triangles)
     eye_contact = EyeContact.build(rig.points, [(eye.centre, eye.radius) for eye in read_eyes(stage)],
@@ -184,7 +196,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     if layout is not None and not aligning_neutral:
         reference = _stored_reference(stage, layout, neutral, settings, progress)
     neutral_offsets = None if aligning_neutral else _stored_offsets(stage, neutral, len(rig.sites))
-    steps = 4 + (settings.texture_passes if layout is not None else 0)
+    steps = 4 + (settings.texture_passes + settings.camera_flow if layout is not None else 0)
     for prim in prims:
         name = prim.GetName()
         if scans and name not in scans:
@@ -323,4 +335,4 @@ def _reference(layout: TextureLayout, aligned: np.ndarray, scan_to_rig: np.ndarr
                settings: AlignSettings) -> TextureReference:
     surface = ScanSurface(apply(scan_to_rig, scan.points), scan.triangles)
     return texture_reference(layout, aligned, surface, scan.corner_uv, scan.texture,
-                             settings.schedule.lock_distance[-1])
+                             settings.schedule.lock_distance[-1], camera=settings.camera_flow)

@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from facerig_usd.align.locators import marker_spacing
 from facerig_usd.align.rigid import apply, procrustes
 from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface, lock_to_scan
+from facerig_usd.align.views import ViewReference, view_reference
 from facerig_usd.geometry.closest import ScanPoints
 from facerig_usd.geometry.flow import dense_flow, flow_targets, high_pass
 from facerig_usd.geometry.mesh import vertex_normals
@@ -76,11 +77,13 @@ class TextureLayout:
 
 @dataclass
 class TextureReference:
-    """The neutral's skin detail in the rig's UVs (:func:`high_pass` of its projection) and its aligned mesh."""
+    """The neutral's skin detail in the rig's UVs (:func:`high_pass` of its projection) and its aligned mesh;
+    ``view``: the neutral as a camera in front of the face sees it (:mod:`facerig_usd.align.views`)."""
 
     features: np.ndarray
     valid: np.ndarray
     points: np.ndarray
+    view: ViewReference | None = None
 
 
 @dataclass
@@ -102,11 +105,13 @@ def project_features(layout: TextureLayout, aligned: np.ndarray, scan: ScanPoint
 
 
 def texture_reference(layout: TextureLayout, aligned: np.ndarray, surface: ScanSurface, corner_uv: np.ndarray,
-                      texture: np.ndarray, max_distance: float) -> TextureReference:
+                      texture: np.ndarray, max_distance: float, camera: bool = True) -> TextureReference:
     """The neutral's projected texture through its ``aligned`` mesh (``surface``: its scan in rig space), the
-    reference the other scans flow to."""
+    reference the other scans flow to; with ``camera``, its picture too (:func:`view_reference`)."""
     features, valid = project_features(layout, aligned, surface.exact(), corner_uv, texture, max_distance)
-    return TextureReference(features, valid, aligned)
+    view = (view_reference(aligned, layout.triangles, layout.face_vertices, surface, corner_uv, texture, max_distance)
+            if camera else None)
+    return TextureReference(features, valid, aligned, view)
 
 
 def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: TextureReference,

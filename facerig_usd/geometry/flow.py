@@ -26,14 +26,15 @@ def high_pass(rgb: np.ndarray, mask: np.ndarray, sigma: float = 4.0) -> np.ndarr
     return np.clip(128.0 + 40.0 * detail / contrast * m, 0, 255).astype(np.uint8)
 
 
-def dense_flow(reference: np.ndarray, moving: np.ndarray, *, consistency: float = 0.5
-               ) -> tuple[np.ndarray, np.ndarray]:
+def dense_flow(reference: np.ndarray, moving: np.ndarray, *, consistency: float = 0.5,
+               initial: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Flow F (H, W, 2; texels, x right, y down) with reference(p) ~ moving(p + F(p)), and where it holds:
-    the backward flow from ``p + F(p)`` must come back within ``consistency`` texels."""
+    the backward flow from ``p + F(p)`` must come back within ``consistency`` texels. ``initial``: a first
+    guess of F (DIS refines a flow it is given); the backward flow starts from its negation."""
     dis = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     dis.setFinestScale(0)
-    forward = dis.calc(reference, moving, None)
-    backward = dis.calc(moving, reference, None)
+    forward = dis.calc(reference, moving, None if initial is None else np.ascontiguousarray(initial, np.float32))
+    backward = dis.calc(moving, reference, None if initial is None else np.ascontiguousarray(-initial, np.float32))
     h, w = reference.shape
     grid_x, grid_y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     back = cv2.remap(backward, grid_x + forward[..., 0], grid_y + forward[..., 1], cv2.INTER_LINEAR,

@@ -1,0 +1,105 @@
+"""The camera's flow (facerig_usd.align.views): pictures of a textured scan, and skin that slid, against known
+answers."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from conftest import flat_grid
+from facerig_usd.align.deform import RigSolver, ScanSurface
+from facerig_usd.align.views import (PIXEL_TEXELS, ViewCamera, refine_with_views, render_view, view_reference,
+                                     view_targets)
+
+SIZE = 40.0          # mm, the sheet's side
+TEXELS = 256         # its texture: 0.16 mm a texel
+
+
+def _pores(size: int, seed: int = 0) -> np.ndarray:
+    noise = cv2.GaussianBlur(np.random.default_rng(seed).standard_normal((size, size)).astype(np.float32), (0, 0), 1.2)
+    noise /= noise.std()
+    return np.repeat((0.6 - 0.3 * np.clip(noise - 1.0, 0, None))[..., None], 3, axis=2)
+
+
+def _sheet(slide: tuple[float, float] = (0.0, 0.0)):
+    """A dense textured sheet (the scan) whose skin slid by ``slide`` mm: the point p shows the skin that lay at
+    p - slide, so the texture is read at the UV of p - slide."""
+    points, triangles, uv = flat_grid(161, SIZE)
+    corner_uv = (uv - np.asarray(slide) / SIZE)[triangles]
+    return ScanSurface(points, triangles), corner_uv
+
+
+def _rig():
+    points, triangles, _ = flat_grid(21, SIZE)
+    return points, triangles
+
+
+def test_the_camera_sees_the_sheet_where_it_is():
+    scan, corner_uv = _sheet()
+    texture = _pores(TEXELS)
+    camera = ViewCamera.facing(scan.points, np.tile([0.0, 0.0, 1.0], (len(scan.points), 1)), pixel=0.1, margin=0.0)
+    assert camera.shape == (400, 400) and np.isclose(camera.pixel, 0.1)
+    view = render_view(camera, scan.points, scan.triangles, corner_uv, texture)
+    assert view.good[2:-2, 2:-2].all()
+    shown = view.position[view.good]
+    assert np.abs(shown[:, 2]).max() < 1e-9
+    # pixel (row, col)'s ray meets the sheet at the pixel's centre
+    rows, cols = np.nonzero(view.good)
+    expected = camera.origin + (cols[:, None] + 0.5) * 0.1 * camera.right - (rows[:, None] + 0.5) * 0.1 * camera.up
+    assert np.abs(shown[:, :2] - expected[:, :2]).max() < 1e-6
+
+
+def test_a_depth_edge_is_not_trusted():
+    # two sheets, one 5 mm in front of the other's left half: along the front sheet's border the picture jumps
+    points, triangles, uv = flat_grid(81, SIZE)
+    front = points[:, 0] <= SIZE / 2
+    near = points.copy()
+    near[:, 2] = 5.0
+    front_tris = triangles[front[triangles].all(1)]
+    both = np.concatenate([points, near[front]])
+    index = -np.ones(len(points), int)
+    index[front] = len(points) + np.arange(front.sum())
+    tris = np.concatenate([triangles, index[front_tris]])
+    corner_uv = np.concatenate([uv[triangles], uv[front_tris]])
+    camera = ViewCamera.facing(points, np.tile([0.0, 0.0, 1.0], (len(points), 1)), pixel=0.25, margin=0.0)
+    view = render_view(camera, both, tris, corner_uv, _pores(256))
+    x = view.position[..., 0]
+    border = np.abs(np.nan_to_num(x, nan=-1.0) - SIZE / 2) < 0.3
+    assert not view.good[border].any()
+    assert view.good[np.abs(np.nan_to_num(x, nan=-1.0) - SIZE / 2) > 1.0].mean() > 0.95
+
+
+def test_slid_skin_gets_its_targets():
+    slide = np.array([1.2, -0.7, 0.0])
+    rig, triangles = _rig()
+    texture = _pores(TEXELS)
+    neutral, neutral_uv = _sheet()
+    face = np.arange(len(rig))
+    reference = view_reference(rig, triangles, face, neutral, neutral_uv, texture, max_distance=0.5)
+    assert np.isclose(reference.camera.pixel, PIXEL_TEXELS * SIZE / TEXELS)
+    moved, moved_uv = _sheet(tuple(slide[:2]))
+    picture = render_view(reference.camera, moved.points, moved.triangles, moved_uv, texture)
+    inner = np.all(np.abs(rig[:, :2] - SIZE / 2) < SIZE / 2 - 4.0, axis=1)
+    # the flow starts from where the mesh has the skin: from a mesh 0.36 mm (6 pixels) off the truth it holds
+    # nearly everywhere; from one that did not move at all (24 pixels off) on over half the sheet; and where it
+    # holds, it is right to a small fraction of a pixel
+    for current, coverage in ((rig + slide + [0.3, -0.2, 0.0], 0.9), (rig, 0.5)):
+        targets, valid, held = view_targets(reference, picture, current)
+        assert valid[inner].mean() > coverage and held > coverage
+        error = np.linalg.norm(targets[valid & inner] - (rig[valid & inner] + slide), axis=1)
+        assert np.median(error) < 0.1 * reference.camera.pixel and error.max() < 0.5 * reference.camera.pixel
+
+
+def test_the_refinement_moves_the_mesh_with_the_skin():
+    slide = np.array([0.9, 0.5, 0.0])
+    rig, triangles = _rig()
+    texture = _pores(TEXELS)
+    neutral, neutral_uv = _sheet()
+    reference = view_reference(rig, triangles, np.arange(len(rig)), neutral, neutral_uv, texture, max_distance=0.5)
+    moved, moved_uv = _sheet(tuple(slide[:2]))
+    solver = RigSolver(rig, triangles)
+    corner = np.array([0])
+    points, report = refine_with_views(solver, reference, moved, moved_uv, texture, rig, corner, rig[corner] + slide,
+                                       np.arange(len(rig)), max_distance=0.5, min_correction=0.0)
+    inner = np.all(np.abs(rig[:, :2] - SIZE / 2) < SIZE / 2 - 4.0, axis=1)
+    assert np.linalg.norm(points[inner] - (rig[inner] + slide), axis=1).max() < 0.1
+    assert report.valid_fraction > 0.8 and abs(report.moved_mm - np.linalg.norm(slide)) < 0.05
