@@ -98,7 +98,7 @@ def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[
 
 def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path,
         session: Path | None = None, use_texture: bool = True, seed: int = 0, realism: str | None = None,
-        eye_contact: float | None = None, camera_flow: bool = True) -> dict:
+        eye_contact: float | None = None, camera_flow: bool = True, cameras_around: int | None = None) -> dict:
     from scipy.spatial import cKDTree
 
     from facerig_usd.align.rigid import apply
@@ -122,7 +122,7 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     start = time.perf_counter()
     progress = Progress(enabled=False)
     results, problems = align_actor(actor, texture=use_texture, eye_contact=eye_contact, camera_flow=camera_flow,
-                                    progress=progress)
+                                    cameras_around=cameras_around, progress=progress)
     times = progress.durations
     total = time.perf_counter() - start
     peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
@@ -222,6 +222,8 @@ def main() -> None:
                         help="align with `facerig align --eye-contact MM` (default: off, as facerig align)")
     parser.add_argument("--no-camera-flow", action="store_true",
                         help="align with `facerig align --no-camera-flow`: the texture passes only")
+    parser.add_argument("--cameras-around", type=int, default=None, metavar="N",
+                        help="align with `facerig align --cameras-around N` (default: as facerig align)")
     args = parser.parse_args()
     source = "ict" if ICT.exists() else "procedural"
     faces = args.faces or ([50_000] if args.quick else [200_000, 2_000_000])
@@ -235,7 +237,7 @@ def main() -> None:
         for count, seed in ((c, s) for c in faces for s in seeds):
             result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp),
                          args.session, not args.no_texture, seed or 0, args.realism, args.eye_contact,
-                         not args.no_camera_flow)
+                         not args.no_camera_flow, args.cameras_around)
             result["summary"] = summarise(result)
             report["runs"].append(result)
             if not args.json:

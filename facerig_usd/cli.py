@@ -157,7 +157,8 @@ def _cmd_align(args: argparse.Namespace) -> int:
     with _outside(args), _progress(args) as progress:
         results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
                                         texture=not args.no_texture, flow=args.flow, eye_contact=args.eye_contact,
-                                        camera_flow=not args.no_camera_flow, progress=progress)
+                                        camera_flow=not args.no_camera_flow, cameras_around=args.cameras_around,
+                                        progress=progress)
     summaries = [alignment_summary(result) for result in results.values()]
     if args.json:
         print(json.dumps({"actor": str(args.actor), "scans": summaries, "problems": problems}, indent=2))
@@ -485,6 +486,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="skip the camera's flow: the neutral's and each expression's scan as one camera in front "
                             "of the face sees them, which moves the skin the texture flow left over three pixels off "
                             "(a browsUp's upper lid dragged up by the brows' dots)")
+    align.add_argument("--cameras-around", type=_finite(int, 0), default=None, metavar="N",
+                       help="N more cameras for the camera's flow, turned 35 degrees from the front one, evenly "
+                            "round it: they see the skin the front one sees edge-on (under the brows). Each costs "
+                            "as much time as the front one (default 0: benchmarks/HISTORY.md)")
     align.set_defaults(run=_cmd_align)
 
     regions = sub.add_parser(

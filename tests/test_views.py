@@ -7,8 +7,8 @@ import numpy as np
 
 from conftest import flat_grid
 from facerig_usd.align.deform import RigSolver, ScanSurface
-from facerig_usd.align.views import (PIXEL_TEXELS, ViewCamera, refine_with_views, render_view, view_reference,
-                                     view_targets)
+from facerig_usd.align.views import (PIXEL_TEXELS, VIEW_TILT, ViewCamera, refine_with_views, render_view,
+                                     view_directions, view_reference, view_references, view_targets)
 
 SIZE = 40.0          # mm, the sheet's side
 TEXELS = 256         # its texture: 0.16 mm a texel
@@ -46,6 +46,51 @@ def test_the_camera_sees_the_sheet_where_it_is():
     rows, cols = np.nonzero(view.good)
     expected = camera.origin + (cols[:, None] + 0.5) * 0.1 * camera.right - (rows[:, None] + 0.5) * 0.1 * camera.up
     assert np.abs(shown[:, :2] - expected[:, :2]).max() < 1e-6
+
+
+def test_the_z_buffer_agrees_with_a_ray_tracer():
+    # a bumpy closed head-sized ball, seen from an oblique camera: its back and its bumps hide skin, so each
+    # pixel must show the nearest surface, as trimesh's ray-cast finds it
+    import trimesh
+
+    ball = trimesh.creation.icosphere(subdivisions=5, radius=60.0)
+    direction = ball.vertices / np.linalg.norm(ball.vertices, axis=1, keepdims=True)
+    bumps = 4.0 * np.sin(ball.vertices[:, 0] / 7.0) * np.cos(ball.vertices[:, 1] / 5.0)
+    points = ball.vertices + bumps[:, None] * direction
+    triangles = np.asarray(ball.faces)
+    forward = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    camera = ViewCamera.facing(points, np.tile(forward, (len(points), 1)), pixel=0.6, margin=2.0)
+    corner_uv = np.zeros((len(triangles), 3, 2))
+    view = render_view(camera, points, triangles, corner_uv, np.full((4, 4, 3), 0.5))
+    rows, cols = camera.shape
+    col, row = np.meshgrid(np.arange(cols) + 0.5, np.arange(rows) + 0.5)
+    origins = (camera.origin + (col.ravel() * camera.pixel)[:, None] * camera.right
+               - (row.ravel() * camera.pixel)[:, None] * camera.up)
+    mesh = trimesh.Trimesh(points, triangles, process=False)
+    location, ray, _ = mesh.ray.intersects_location(origins, np.tile(-forward, (len(origins), 1)),
+                                                    multiple_hits=False)
+    traced = np.full((rows * cols, 3), np.nan)
+    traced[ray] = location
+    seen = np.isfinite(view.position.reshape(-1, 3)[:, 0])
+    assert seen.sum() > 0.5 * rows * cols
+    # the outline may differ by a pixel's grazing edge; nowhere else
+    assert (seen != np.isfinite(traced[:, 0])).sum() < 0.002 * seen.sum()
+    both = seen & np.isfinite(traced[:, 0])
+    assert np.abs(view.position.reshape(-1, 3)[both] - traced[both]).max() < 1e-6
+
+
+def test_the_cameras_round_the_front_one_are_turned_alike_and_evenly():
+    forward = np.array([0.2, -0.1, 1.0])
+    directions = np.array(view_directions(forward, around=4))
+    assert directions.shape == (5, 3)
+    np.testing.assert_allclose(np.linalg.norm(directions, axis=1), 1.0)
+    np.testing.assert_allclose(directions[0], forward / np.linalg.norm(forward))
+    np.testing.assert_allclose(np.degrees(np.arccos(directions[1:] @ directions[0])), VIEW_TILT)
+    # evenly round: opposite cameras' sideways parts cancel, neighbours' are at right angles
+    side = directions[1:] - np.outer(directions[1:] @ directions[0], directions[0])
+    np.testing.assert_allclose(side.sum(0), 0.0, atol=1e-12)
+    np.testing.assert_allclose(side[0] @ side[1], 0.0, atol=1e-12)
+    assert len(view_directions(forward, around=0)) == 1
 
 
 def test_a_depth_edge_is_not_trusted():
@@ -98,8 +143,34 @@ def test_the_refinement_moves_the_mesh_with_the_skin():
     moved, moved_uv = _sheet(tuple(slide[:2]))
     solver = RigSolver(rig, triangles)
     corner = np.array([0])
-    points, report = refine_with_views(solver, reference, moved, moved_uv, texture, rig, corner, rig[corner] + slide,
+    points, report = refine_with_views(solver, [reference], moved, moved_uv, texture, rig, corner, rig[corner] + slide,
                                        np.arange(len(rig)), max_distance=0.5, min_correction=0.0)
     inner = np.all(np.abs(rig[:, :2] - SIZE / 2) < SIZE / 2 - 4.0, axis=1)
     assert np.linalg.norm(points[inner] - (rig[inner] + slide), axis=1).max() < 0.1
     assert report.valid_fraction > 0.8 and abs(report.moved_mm - np.linalg.norm(slide)) < 0.05
+
+
+def test_cameras_round_the_front_one_agree_with_it():
+    # the sheet seen by the front camera and four turned 35 degrees from it: each vertex takes the target of the
+    # camera it faces most, and every camera's is right
+    slide = np.array([0.9, 0.5, 0.0])
+    rig, triangles = _rig()
+    texture = _pores(TEXELS)
+    neutral, neutral_uv = _sheet()
+    references = view_references(rig, triangles, np.arange(len(rig)), neutral, neutral_uv, texture,
+                                 max_distance=0.5, around=4)
+    assert len(references) == 5
+    moved, moved_uv = _sheet(tuple(slide[:2]))
+    solver = RigSolver(rig, triangles)
+    inner = np.all(np.abs(rig[:, :2] - SIZE / 2) < SIZE / 2 - 4.0, axis=1)
+    for reference in references[1:]:
+        picture = render_view(reference.camera, moved.points, moved.triangles, moved_uv, texture)
+        targets, valid, _ = view_targets(reference, picture, rig, solver=solver)
+        assert valid[inner].mean() > 0.8
+        assert np.linalg.norm(targets[valid & inner] - (rig[valid & inner] + slide), axis=1).max() < 0.1
+    corner = np.array([0])
+    points, report = refine_with_views(solver, references, moved, moved_uv, texture, rig, corner,
+                                       rig[corner] + slide, np.arange(len(rig)), max_distance=0.5,
+                                       min_correction=0.0)
+    assert np.linalg.norm(points[inner] - (rig[inner] + slide), axis=1).max() < 0.1
+    assert report.valid_fraction > 0.8

@@ -94,25 +94,40 @@ class RigSolver:
         """(M, K) each site's one-ring neighbours, padded with the site itself (cached per site set)."""
         key = ("rings", np.asarray(sites).tobytes())
         if key not in self._cache:
-            edges = np.concatenate([self.triangles[:, [0, 1]], self.triangles[:, [1, 2]], self.triangles[:, [2, 0]]])
-            rings = [np.unique(np.concatenate([edges[edges[:, 0] == v, 1], edges[edges[:, 1] == v, 0]]))
-                     for v in sites]
-            width = max((len(r) for r in rings), default=1)
-            self._cache[key] = np.array([np.pad(r, (0, width - len(r)), constant_values=v)
-                                         for r, v in zip(rings, sites)], dtype=np.int64).reshape(len(sites), -1)
+            if "adjacency" not in self._cache:
+                edges = np.concatenate([self.triangles[:, [0, 1]], self.triangles[:, [1, 2]],
+                                        self.triangles[:, [2, 0]]])
+                edges = np.concatenate([edges, edges[:, ::-1]])
+                adjacency = sp.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(self.n, self.n))
+                adjacency.sum_duplicates()
+                self._cache["adjacency"] = adjacency
+            adjacency = self._cache["adjacency"]
+            sites = np.asarray(sites, np.int64)
+            counts = np.diff(adjacency.indptr)[sites]
+            width = max(int(counts.max()) if len(sites) else 1, 1)
+            rings = np.repeat(sites[:, None], width, axis=1)
+            slot = np.arange(width)[None, :] < counts[:, None]
+            first = np.repeat(adjacency.indptr[sites], counts)
+            rings[slot] = adjacency.indices[first + np.arange(len(first)) - np.repeat(np.cumsum(counts) - counts,
+                                                                                   counts)]
+            self._cache[key] = rings
         return self._cache[key]
 
-    def transport(self, current: np.ndarray, sites: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-        """Offsets (M, 3) from each site vertex on the neutral, carried onto ``current``: times the least-squares
-        deformation gradient of the site's one-ring (neutral edges to current edges), so an offset along the skin
-        turns and stretches with it."""
+    def deformation_gradients(self, current: np.ndarray, sites: np.ndarray) -> np.ndarray:
+        """(M, 3, 3) the least-squares deformation gradient of each site's one-ring, neutral edges to
+        ``current`` edges."""
         rings = self._rings(sites)
         rest = self.neutral[rings] - self.neutral[sites][:, None]            # (M, K, 3)
         moved = current[rings] - current[sites][:, None]
         cross = np.einsum("mki,mkj->mij", moved, rest)                      # sum_k moved_k rest_k^T
         gram = np.einsum("mki,mkj->mij", rest, rest)
-        gradient = cross @ np.linalg.pinv(gram, rcond=1e-6)
-        return np.einsum("mij,mj->mi", gradient, offsets)
+        return cross @ np.linalg.pinv(gram, rcond=1e-6)
+
+    def transport(self, current: np.ndarray, sites: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """Offsets (M, 3) from each site vertex on the neutral, carried onto ``current``: times the least-squares
+        deformation gradient of the site's one-ring (:meth:`deformation_gradients`), so an offset along the skin
+        turns and stretches with it."""
+        return np.einsum("mij,mj->mi", self.deformation_gradients(current, sites), offsets)
 
     def smooth_displacement(self, displacement: np.ndarray, strength: float) -> np.ndarray:
         """(I + strength L^T L)^-1 displacement: the implicit Laplacian relaxation of a displacement field."""

@@ -419,8 +419,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     refinement of :mod:`facerig_usd.align.texture`, the sites still unlabelled labelled from the refined
     mesh (:func:`label_near_aligned`), the loop and the refinement again from there
     (``settings.texture_passes``, and more while each pass labels more sites), the camera's flow where the skin
-    slid farther than the rig-UV flow follows (:mod:`facerig_usd.align.views`; with the neutral's picture in
-    ``reference.view``), and the rigid re-fit.
+    slid farther than the rig-UV flow follows (:mod:`facerig_usd.align.views`; with the neutral's pictures in
+    ``reference.views``), and the rigid re-fit.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
     transform to start the rigid search from (default: :func:`~facerig_usd.align.rigid.coarse_pose`, for a
@@ -514,11 +514,11 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                 solver, layout, reference, surface, scan.corner_uv, scan.texture, result.points, sites[good],
                 targets, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
                 rounds=settings.flow_rounds, tolerance=settings.flow_tolerance, eye_contact=eye_contact)
-        if reference.view is not None:
+        if reference.views:
             step("camera flow")
             targets = dots_rig[labels[good]] - solver.transport(points, sites[good], offsets[good])
             points, camera = refine_with_views(
-                solver, reference.view, surface, scan.corner_uv, scan.texture, points, sites[good], targets,
+                solver, reference.views, surface, scan.corner_uv, scan.texture, points, sites[good], targets,
                 layout.face_vertices, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
                 min_correction=settings.camera_min_correction, eye_contact=eye_contact)
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)

@@ -55,6 +55,11 @@ class AlignSettings:
     """After the texture passes, the flow between the neutral's and each expression's scan as one camera in
     front of the face sees them moves the skin where it slid farther than the rig-UV flow follows
     (:mod:`facerig_usd.align.views`)."""
+    cameras_around: int = 0
+    """Cameras round the front one (turned 35 degrees from it, evenly round), each seeing skin that the front
+    camera sees edge-on (:func:`facerig_usd.align.views.view_directions`). None by default: on a tuning seed
+    four more brought a browsUp and a frown nearer (face p95 1.17 -> 1.05, 0.94 -> 0.87 mm) but a jawOpen's
+    p95 went 1.16 -> 1.21, and each camera costs as much again (benchmarks/HISTORY.md)."""
     camera_min_correction: float = 3.0
     """The camera moves a vertex only where it sees the skin over this many of its pixels from where the texture
     passes put it (nearer, the rig-UV flow is the more precise; benchmarks/HISTORY.md has the choice)."""

@@ -127,8 +127,8 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
 
 def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settings: AlignSettings | None = None,
                 dot_radius: float | None = None, texture: bool = True, flow: str | None = None,
-                eye_contact: float | None = None, camera_flow: bool | None = None, progress: Progress | None = None
-                ) -> tuple[dict[str, ScanAlignment], list[str]]:
+                eye_contact: float | None = None, camera_flow: bool | None = None, cameras_around: int | None = None,
+                progress: Progress | None = None) -> tuple[dict[str, ScanAlignment], list[str]]:
     """Align the actor's scans (all, or ``scans``); returns the alignments and the problems of those that
     failed. The neutral is aligned first; with ``texture`` (and rig UVs) every other scan is then refined by
     the optical flow of its texture to the neutral's (the neutral's alignment on disk is used when it is not
@@ -136,17 +136,18 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settin
     aligned. ``dot_radius`` (stage units) overrides the manifest's and the settings'; ``flow`` the settings'
     choice of whom the texture flows to ("neutral" or "neighbours", :class:`AlignSettings`); ``eye_contact``
     (stage units) the settings' band of skin that slides on the eyeballs (0: off); ``camera_flow`` the settings'
-    choice of the camera's flow after the texture passes."""
+    choice of the camera's flow after the texture passes, ``cameras_around`` their cameras round the front one."""
     actor_dir = Path(actor_dir).resolve()
     progress = progress or quiet()
     with actor_lock(actor_dir):
         return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, eye_contact, camera_flow,
-                             progress)
+                             cameras_around, progress)
 
 
 def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSettings | None,
                   dot_radius: float | None, texture: bool, flow: str | None, eye_contact: float | None,
-                  camera_flow: bool | None, progress: Progress) -> tuple[dict[str, ScanAlignment], list[str]]:
+                  camera_flow: bool | None, cameras_around: int | None, progress: Progress
+                  ) -> tuple[dict[str, ScanAlignment], list[str]]:
     stage = open_actor(actor_dir, load_payloads=False)
     rig = read_rig(stage)
     prims = scan_prims(stage)
@@ -169,6 +170,10 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
         settings = dataclasses.replace(settings, eye_contact=float(eye_contact))
     if camera_flow is not None:
         settings = dataclasses.replace(settings, camera_flow=bool(camera_flow))
+    if cameras_around is not None:
+        if cameras_around < 0:
+            raise FaceRigError(f"cameras around the front one: {cameras_around} (0 or more)")
+        settings = dataclasses.replace(settings, cameras_around=int(cameras_around))
     neutral = neutral_scan_name(prims)
     solver = RigSolver(rig.points, rig.triangles)
     eye_contact = EyeContact.build(rig.points, [(eye.centre, eye.radius) for eye in read_eyes(stage)],
@@ -335,4 +340,5 @@ def _reference(layout: TextureLayout, aligned: np.ndarray, scan_to_rig: np.ndarr
                settings: AlignSettings) -> TextureReference:
     surface = ScanSurface(apply(scan_to_rig, scan.points), scan.triangles)
     return texture_reference(layout, aligned, surface, scan.corner_uv, scan.texture,
-                             settings.schedule.lock_distance[-1], camera=settings.camera_flow)
+                             settings.schedule.lock_distance[-1],
+                             cameras_around=settings.cameras_around if settings.camera_flow else None)

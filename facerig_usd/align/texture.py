@@ -9,7 +9,7 @@ pose error column).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from facerig_usd.align.locators import marker_spacing
 from facerig_usd.align.rigid import apply, procrustes
 from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface, lock_to_scan
-from facerig_usd.align.views import ViewReference, view_reference
+from facerig_usd.align.views import ViewReference, view_references
 from facerig_usd.geometry.closest import ScanPoints
 from facerig_usd.geometry.flow import dense_flow, flow_targets, high_pass
 from facerig_usd.geometry.mesh import vertex_normals
@@ -78,12 +78,12 @@ class TextureLayout:
 @dataclass
 class TextureReference:
     """The neutral's skin detail in the rig's UVs (:func:`high_pass` of its projection) and its aligned mesh;
-    ``view``: the neutral as a camera in front of the face sees it (:mod:`facerig_usd.align.views`)."""
+    ``views``: the neutral as the cameras in front of the face see it (:mod:`facerig_usd.align.views`)."""
 
     features: np.ndarray
     valid: np.ndarray
     points: np.ndarray
-    view: ViewReference | None = None
+    views: list[ViewReference] = field(default_factory=list)
 
 
 @dataclass
@@ -105,13 +105,16 @@ def project_features(layout: TextureLayout, aligned: np.ndarray, scan: ScanPoint
 
 
 def texture_reference(layout: TextureLayout, aligned: np.ndarray, surface: ScanSurface, corner_uv: np.ndarray,
-                      texture: np.ndarray, max_distance: float, camera: bool = True) -> TextureReference:
+                      texture: np.ndarray, max_distance: float, cameras_around: int | None = 0
+                      ) -> TextureReference:
     """The neutral's projected texture through its ``aligned`` mesh (``surface``: its scan in rig space), the
-    reference the other scans flow to; with ``camera``, its picture too (:func:`view_reference`)."""
+    reference the other scans flow to; unless ``cameras_around`` is None, its pictures too, from the front
+    camera and that many around it (:func:`view_references`)."""
     features, valid = project_features(layout, aligned, surface.exact(), corner_uv, texture, max_distance)
-    view = (view_reference(aligned, layout.triangles, layout.face_vertices, surface, corner_uv, texture, max_distance)
-            if camera else None)
-    return TextureReference(features, valid, aligned, view)
+    views = ([] if cameras_around is None else
+             view_references(aligned, layout.triangles, layout.face_vertices, surface, corner_uv, texture,
+                             max_distance, around=cameras_around))
+    return TextureReference(features, valid, aligned, views)
 
 
 def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: TextureReference,

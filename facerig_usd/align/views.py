@@ -10,7 +10,9 @@ fit), and the flow between the neutral's picture and an expression's says where 
 skin went, as multi-view capture tracks skin through its cameras' images (Beeler et al., "High-Quality Passive
 Facial Performance Capture using Anchor Frames", SIGGRAPH 2011). Each picture keeps, per pixel, the 3D point of
 the scan it shows, so a flow vector is a 3D correspondence between the two scans; the neutral's points are tied
-to the rig by its aligned mesh, and the rig's vertices get targets on the expression's scan.
+to the rig by its aligned mesh, every rig vertex the picture shows (the eyelids and inner lips too, which lie
+beyond the rig-UV flow's face), and the rig's vertices get targets on the expression's scan. More cameras,
+turned from the front one, see what it sees edge-on (:func:`view_directions`).
 """
 from __future__ import annotations
 
@@ -26,10 +28,11 @@ from facerig_usd.geometry.flow import dense_flow, high_pass
 from facerig_usd.geometry.images import masked_blur
 from facerig_usd.geometry.mesh import vertex_normals
 from facerig_usd.geometry.projection import sample_image
-from facerig_usd.geometry.raster import texel_footprint
+from facerig_usd.geometry.raster import rasterize_nearest, texel_footprint
 
-__all__ = ["ViewCamera", "ScanView", "ViewReference", "ViewRefinement", "render_view", "scan_texel", "view_reference",
-           "predicted_flow", "view_targets", "refine_with_views"]
+__all__ = ["ViewCamera", "ScanView", "ViewReference", "ViewRefinement", "render_view", "scan_texel",
+           "view_directions", "view_reference", "view_references", "predicted_flow", "view_targets",
+           "refine_with_views"]
 
 MAX_PIXELS = 4_000_000      # a camera's picture, at most (the pixel grows past it): DIS takes seconds a megapixel
 PIXEL_TEXELS = 0.7          # a camera pixel, in texels of the neutral scan's texture (its median on the skin): on a
@@ -52,10 +55,12 @@ class ViewCamera:
     shape: tuple[int, int]  # rows, columns
 
     @classmethod
-    def facing(cls, points: np.ndarray, normals: np.ndarray, pixel: float, margin: float) -> ViewCamera:
-        """A camera looking at ``points`` along their mean normal (the face's forward direction), framing
-        them with ``margin`` around, at ``pixel`` (enlarged to keep the picture within ``MAX_PIXELS``)."""
-        forward = normals.mean(0)
+    def facing(cls, points: np.ndarray, normals: np.ndarray, pixel: float, margin: float,
+               forward: np.ndarray | None = None) -> ViewCamera:
+        """A camera looking at ``points`` along ``forward`` (towards the camera; default their mean normal, the
+        face's forward direction), framing those that face it with ``margin`` around, at ``pixel`` (enlarged
+        to keep the picture within ``MAX_PIXELS``)."""
+        forward = normals.mean(0) if forward is None else np.asarray(forward, np.float64).copy()
         forward /= max(np.linalg.norm(forward), 1e-12)
         points = points[normals @ forward > MIN_FACING]  # the skin the camera can use
         helper = np.eye(3)[int(np.argmin(np.abs(forward)))]
@@ -72,13 +77,6 @@ class ViewCamera:
         origin = (x.min() - margin) * right + (y.max() + margin) * up + depth * forward
         return cls(origin, right, up, forward, pixel, shape)
 
-    def rays(self) -> np.ndarray:
-        """(rows * columns, 3) ray origins, row-major."""
-        rows, cols = self.shape
-        col, row = np.meshgrid(np.arange(cols) + 0.5, np.arange(rows) + 0.5)
-        return (self.origin + (col.ravel() * self.pixel)[:, None] * self.right
-                - (row.ravel() * self.pixel)[:, None] * self.up)
-
 
 @dataclass
 class ScanView:
@@ -92,28 +90,30 @@ class ScanView:
 
 def render_view(camera: ViewCamera, points: np.ndarray, triangles: np.ndarray, corner_uv: np.ndarray,
                 texture: np.ndarray) -> ScanView:
-    """Ray-cast the textured scan (``points`` in the camera's space, ``corner_uv`` (T, 3, 2), an (H, W, C)
-    ``texture``) from ``camera``: trimesh's ray queries, with Embree where embreex is installed."""
-    import trimesh
-
-    mesh = trimesh.Trimesh(points, triangles, process=False)
-    origins = camera.rays()
-    directions = np.broadcast_to(-camera.forward, origins.shape)
-    location, ray, tri = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+    """Render the textured scan (``points`` in the camera's space, ``corner_uv`` (T, 3, 2), an (H, W, C)
+    ``texture``) from ``camera``: per pixel the nearest surface along its ray, by a z-buffer
+    (:func:`rasterize_nearest`; an orthographic view needs no ray tracer, and trimesh's Embree ray-cast took
+    8x as long on a 2M-triangle scan)."""
+    rel = points - camera.origin
+    xy = np.stack([rel @ camera.right / camera.pixel - 0.5, -(rel @ camera.up) / camera.pixel - 0.5], axis=1)
+    ids, weights = rasterize_nearest(xy, points @ camera.forward, triangles, camera.shape)
+    hit = np.flatnonzero(ids.ravel() >= 0)
+    tri = ids.ravel()[hit]
+    bary = weights.reshape(-1, 3)[hit]
     corners = points[triangles[tri]]
-    bary = trimesh.triangles.points_to_barycentric(corners, location)
-    uv = (corner_uv[tri] * bary[..., None]).sum(1)
+    location = np.einsum("tki,tk->ti", corners, bary)
+    uv = np.einsum("tki,tk->ti", corner_uv[tri], bary)
     normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    facing = (normal @ camera.forward) / np.maximum(np.linalg.norm(normal, axis=1), 1e-12)
+    facing = (normal @ camera.forward) / np.maximum(np.sqrt(np.einsum("ti,ti->t", normal, normal)), 1e-12)
     rows, cols = camera.shape
     count = rows * cols
     colours = np.zeros((count, texture.shape[2] if texture.ndim == 3 else 1), np.float32)
     image = texture if texture.ndim == 3 else texture[..., None]
-    colours[ray] = sample_image(image.astype(np.float32), uv)
+    colours[hit] = sample_image(image.astype(np.float32), uv)
     position = np.full((count, 3), np.nan)
-    position[ray] = location
+    position[hit] = location
     good = np.zeros(count, bool)
-    good[ray] = facing > MIN_FACING
+    good[hit] = facing > MIN_FACING
     position, good = position.reshape(rows, cols, 3), good.reshape(rows, cols)
     # a depth edge (the lid's margin over the eye, the lips over the mouth): neighbours whose depths differ by
     # more than the steepest skin kept (60 degrees) allows, twice over, are not one surface
@@ -154,26 +154,56 @@ class ViewReference:
     offset: np.ndarray      # (P, 3) the pixel's point minus its vertex, on the aligned neutral
 
 
+VIEW_TILT = 35.0            # degrees the cameras around the front one turn from the face's forward direction
+
+
+def view_directions(forward: np.ndarray, around: int = 4, tilt: float = VIEW_TILT) -> list[np.ndarray]:
+    """The cameras' forward directions: the face's ``forward``, and ``around`` more turned from it by ``tilt``
+    degrees, evenly round it. Each sees skin the front camera sees edge-on: under the brows and the nose, a
+    jawOpen's inner lips, the mouth corners. No up is assumed (a rig's axes are its own)."""
+    forward = np.asarray(forward, np.float64) / np.linalg.norm(forward)
+    helper = np.eye(3)[int(np.argmin(np.abs(forward)))]
+    right = np.cross(helper, forward)
+    right /= np.linalg.norm(right)
+    up = np.cross(forward, right)
+    angle = np.radians(tilt)
+    out = [forward]
+    for k in range(around):
+        azimuth = 2 * np.pi * k / around
+        out.append(np.cos(angle) * forward + np.sin(angle) * (np.cos(azimuth) * right + np.sin(azimuth) * up))
+    return out
+
+
 def view_reference(aligned: np.ndarray, triangles: np.ndarray, face_vertices: np.ndarray, surface: ScanSurface,
                    corner_uv: np.ndarray, texture: np.ndarray, max_distance: float,
-                   pixel_texels: float = PIXEL_TEXELS) -> ViewReference:
-    """The camera (facing the aligned neutral's ``face_vertices``, a pixel ``pixel_texels`` texels of the scan's
-    texture)
-    and the neutral's picture (``surface``: its scan in rig space), its pixels tied to the rig where the
-    aligned mesh is within ``max_distance`` of the point they show."""
+                   pixel_texels: float = PIXEL_TEXELS, forward: np.ndarray | None = None) -> ViewReference:
+    """The camera (looking along ``forward``, default the aligned neutral's ``face_vertices``' mean normal; a
+    pixel ``pixel_texels`` texels of the scan's texture) and the neutral's picture (``surface``: its scan in rig
+    space), its pixels tied to the rig where the aligned mesh is within ``max_distance`` of the point they
+    show."""
     normals = vertex_normals(aligned, triangles)[face_vertices]
     pixel = pixel_texels * scan_texel(surface.points, surface.triangles, corner_uv, texture)
-    camera = ViewCamera.facing(aligned[face_vertices], normals, pixel, margin=4.0 * pixel)
+    camera = ViewCamera.facing(aligned[face_vertices], normals, pixel, margin=4.0 * pixel, forward=forward)
     view = render_view(camera, surface.points, surface.triangles, corner_uv, texture)
     pixels = np.flatnonzero(view.good.ravel())
     shown = view.position.reshape(-1, 3)[pixels]
     tri, bary, distance = ScanPoints(aligned, triangles).closest(shown)
-    face = np.zeros(len(aligned), bool)
-    face[face_vertices] = True
     vertex = triangles[tri, np.argmax(bary, axis=1)]
-    keep = (distance < max_distance) & face[vertex]
+    # any rig vertex the picture shows, not the face's only: the eyelids and the inner lips lie farther from
+    # the dots than the rig-UV flow's face reaches, and it is there that the skin slides farthest
+    keep = distance < max_distance
     pixels, vertex, shown = pixels[keep], vertex[keep], shown[keep]
     return ViewReference(camera, view, pixels, vertex, shown - aligned[vertex])
+
+
+def view_references(aligned: np.ndarray, triangles: np.ndarray, face_vertices: np.ndarray, surface: ScanSurface,
+                    corner_uv: np.ndarray, texture: np.ndarray, max_distance: float,
+                    around: int = 0) -> list[ViewReference]:
+    """:func:`view_reference` from each of :func:`view_directions`' cameras."""
+    forward = vertex_normals(aligned, triangles)[face_vertices].mean(0)
+    return [view_reference(aligned, triangles, face_vertices, surface, corner_uv, texture, max_distance,
+                           forward=direction)
+            for direction in view_directions(forward, around)]
 
 
 def _remap(image: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> np.ndarray:
@@ -213,14 +243,16 @@ def view_targets(reference: ViewReference, moving: ScanView, current: np.ndarray
                  disagreement: float = 3.0) -> tuple[np.ndarray, np.ndarray, float]:
     """Per rig vertex, where the flow from the neutral's picture to ``moving`` (the expression's, same camera)
     says its skin is on the expression's scan: the median over the vertex's pixels of the point their flow lands
-    on, less their offsets from the vertex; kept where ``min_pixels`` pixels have a flow that comes back
-    (:func:`dense_flow`) and lands on trusted picture, and where those pixels agree (their median distance from
-    the median under ``spread`` pixels). Returns (V, 3) targets, the (V,) mask of vertices that have one, and the
-    share of the reference's pixels whose flow held."""
+    on, less their offsets from the vertex (turned and stretched with the skin around the vertex on ``current``
+    when a ``solver`` is given, :meth:`RigSolver.transport`). The flow starts from the one ``current`` predicts
+    (:func:`predicted_flow`). A target is kept where ``min_pixels`` pixels have a flow that comes back
+    (:func:`dense_flow`) and lands on trusted picture, where those pixels agree (their median distance from the
+    median under ``spread`` pixels), and where its correction of ``current`` is within ``disagreement`` pixels
+    of its ``neighbours`` nearest targets' median correction. Returns (V, 3) targets, the (V,) mask of vertices
+    that have one, and the share of the reference's pixels whose flow held."""
     flow, consistent = dense_flow(reference.view.features, moving.features,
                                   initial=predicted_flow(reference, current))
-    rows, cols = moving.good.shape
-    row, col = np.divmod(reference.pixels, cols)
+    row, col = np.divmod(reference.pixels, moving.good.shape[1])
     fx = flow[..., 0].ravel()[reference.pixels]
     fy = flow[..., 1].ravel()[reference.pixels]
     # the landing point's position, bilinear where all four pixels around it are trusted
@@ -235,11 +267,9 @@ def view_targets(reference: ViewReference, moving: ScanView, current: np.ndarray
     offset = reference.offset[ok]
     if solver is not None and len(offset):
         # the pixel's offset from its vertex turns and stretches with the skin around the vertex on ``current``
-        # (:meth:`RigSolver.transport`, one deformation gradient per vertex)
+        # (:meth:`RigSolver.deformation_gradients`, one per vertex)
         unique, inverse = np.unique(reference.vertex[ok], return_inverse=True)
-        gradient = np.stack([solver.transport(current, unique, np.tile(np.eye(3)[k], (len(unique), 1)))
-                             for k in range(3)], axis=-1)
-        offset = np.einsum("pij,pj->pi", gradient[inverse], offset)
+        offset = np.einsum("pij,pj->pi", solver.deformation_gradients(current, unique)[inverse], offset)
     vertex, goal = reference.vertex[ok], landed[ok] - offset
     if not len(vertex):
         return targets, valid, 0.0
@@ -276,34 +306,46 @@ class ViewRefinement:
     moved_mm: float         # their median correction (0: none)
 
 
-def refine_with_views(solver: RigSolver, reference: ViewReference, surface: ScanSurface, corner_uv: np.ndarray,
-                      texture: np.ndarray, points: np.ndarray, sites: np.ndarray, locators: np.ndarray,
-                      face_vertices: np.ndarray, *, max_distance: float, weight: float = 3.0,
+def refine_with_views(solver: RigSolver, references: list[ViewReference], surface: ScanSurface,
+                      corner_uv: np.ndarray, texture: np.ndarray, points: np.ndarray, sites: np.ndarray,
+                      locators: np.ndarray, face_vertices: np.ndarray, *, max_distance: float, weight: float = 3.0,
                       min_correction: float = 3.0, eye_contact: EyeContact | None = None
                       ) -> tuple[np.ndarray, ViewRefinement]:
-    """The expression's scan (``surface``, in rig space) seen by the neutral's camera; each rig vertex with a
-    target (:func:`view_targets`) over ``min_correction`` pixels from where ``points`` has it moved there, those
-    with a nearer target held, with the locators, in the bi-Laplacian deformation (soft constraints; the others
-    follow smoothly); then locked back onto the scan and, with ``eye_contact``, onto the eyeballs."""
-    moving = render_view(reference.camera, surface.points, surface.triangles, corner_uv, texture)
-    targets, valid, held = view_targets(reference, moving, points, solver=solver)
+    """The expression's scan (``surface``, in rig space) seen by each of the neutral's cameras
+    (``references``); each rig vertex with a target (:func:`view_targets`; where several cameras give one, that
+    of the camera its skin faces most) over ``min_correction`` pixels from where ``points`` has it moved there,
+    those with a nearer target held, with the locators, in the bi-Laplacian deformation (soft constraints; the
+    others follow smoothly); then locked back onto the scan and, with ``eye_contact``, onto the eyeballs."""
+    normals = vertex_normals(points, solver.triangles)
+    targets = np.zeros_like(points)
+    valid = np.zeros(len(points), bool)
+    best = np.full(len(points), -np.inf)
+    held = []
+    for reference in references:
+        moving = render_view(reference.camera, surface.points, surface.triangles, corner_uv, texture)
+        seen, sees, flow_held = view_targets(reference, moving, points, solver=solver)
+        facing = normals @ reference.camera.forward
+        better = sees & (facing > best)
+        targets[better], valid[better], best[better] = seen[better], True, facing[better]
+        held.append(flow_held)
+    pixel = min(reference.camera.pixel for reference in references) if references else 1.0
+    flow_held = float(np.mean(held)) if held else 0.0
     moved = np.flatnonzero(valid)
     if not len(moved):
-        return points, ViewRefinement(0.0, held, 0, 0.0)
+        return points, ViewRefinement(0.0, flow_held, 0, 0.0)
     # a correction under ``min_correction`` pixels is within what the camera can tell: those vertices are held
     # where they are (the rig-UV flow placed them more precisely), and only the skin the camera sees far off moves
     goals = targets[moved].copy()
-    small = np.linalg.norm(goals - points[moved], axis=1) <= min_correction * reference.camera.pixel
+    small = np.linalg.norm(goals - points[moved], axis=1) <= min_correction * pixel
     goals[small] = points[moved][small]
     constrained = np.concatenate([moved, sites])
     goals = np.concatenate([goals, locators])
     constrained, first = np.unique(constrained[::-1], return_index=True)  # a site's locator wins
     goals = goals[::-1][first]
-    directions = vertex_normals(points, solver.triangles)
     out = solver.deform(points, constrained, goals, weight, keep=False)
-    out, _ = lock_to_scan(out, directions, surface, max_distance=max_distance)
+    out, _ = lock_to_scan(out, normals, surface, max_distance=max_distance)
     if eye_contact is not None:
         out = eye_contact.apply(out)
     change = np.linalg.norm(targets[moved] - points[moved], axis=1)[~small]
-    return out, ViewRefinement(float(valid[face_vertices].mean()), held, int((~small).sum()),
+    return out, ViewRefinement(float(valid[face_vertices].mean()), flow_held, int((~small).sum()),
                                float(np.median(change)) if len(change) else 0.0)

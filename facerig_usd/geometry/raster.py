@@ -1,13 +1,14 @@
 """Triangles in UV space: a rasterizer (OpenCV fills, numpy barycentrics), the lookup of the triangle under any
-UV (:class:`UVLocator`), and triangle areas in space and in UV."""
+UV (:class:`UVLocator`), and triangle areas in space and in UV; and a z-buffer rasterizer of triangles in a
+picture (:func:`rasterize_nearest`)."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-from facerig_usd.geometry.barycentric import outside_amount, uv_barycentrics
+from facerig_usd.geometry.barycentric import DEGENERATE, outside_amount, uv_barycentrics
 
-__all__ = ["rasterize", "interpolate", "surface_areas", "uv_areas", "texel_footprint", "UVLocator", "udim_tiles",
+__all__ = ["rasterize", "rasterize_nearest", "interpolate", "surface_areas", "uv_areas", "texel_footprint", "UVLocator", "udim_tiles",
            "pack_udim"]
 
 
@@ -34,6 +35,72 @@ def rasterize(tri_uv: np.ndarray, size: int, barycentrics: bool = True) -> tuple
     bary = np.zeros((size, size, 3))
     bary[rows, cols] = weights / weights.sum(1, keepdims=True)
     return ids, bary
+
+
+def rasterize_nearest(xy: np.ndarray, depth: np.ndarray, triangles: np.ndarray, shape: tuple[int, int],
+                      chunk: int = 1 << 22) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel of a ``shape`` (rows, columns) picture: the nearest triangle whose projection covers the
+    pixel's centre (-1 for none) and the centre's barycentrics in it.
+
+    ``xy`` (N, 2) are the vertices' picture coordinates (x along columns, y along rows, pixel (r, c)'s centre at
+    (c, r)) and ``depth`` (N,) their nearness (larger wins). A z-buffer over edge functions (Pineda, "A Parallel
+    Algorithm for Polygon Rasterization", SIGGRAPH 1988), vectorised: each triangle's candidate pixels are the
+    centres in its bounding box, ``chunk`` candidates at a time. Barycentrics are affine in the picture, which
+    for an orthographic view are the triangle's own. A centre on a shared edge goes to either triangle;
+    degenerate triangles (no area in the picture) cover nothing."""
+    rows, cols = shape
+    a, b, c = (xy[triangles[:, k]] for k in range(3))
+    low = np.minimum(np.minimum(a, b), c)
+    high = np.maximum(np.maximum(a, b), c)
+    x0, y0 = np.ceil(low[:, 0]).clip(0, cols), np.ceil(low[:, 1]).clip(0, rows)
+    width = (np.floor(high[:, 0]).clip(-1, cols - 1) - x0 + 1).clip(0).astype(np.int64)
+    height = (np.floor(high[:, 1]).clip(-1, rows - 1) - y0 + 1).clip(0).astype(np.int64)
+    ab, ac = b - a, c - a
+    det = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]
+    count = np.where(np.abs(det) > DEGENERATE, width * height, 0)
+    chosen = np.flatnonzero(count)
+    # per triangle, its barycentrics w1, w2 and its depth as affine functions of the pixel (x, y)
+    a, ab, ac, det = a[chosen], ab[chosen], ac[chosen], det[chosen]
+    w1x, w1y = ac[:, 1] / det, -ac[:, 0] / det
+    w2x, w2y = -ab[:, 1] / det, ab[:, 0] / det
+    z = depth[triangles[chosen]]
+    plane = np.stack([w1x, w1y, -(a[:, 0] * w1x + a[:, 1] * w1y), w2x, w2y, -(a[:, 0] * w2x + a[:, 1] * w2y),
+                      z[:, 0], z[:, 1] - z[:, 0], z[:, 2] - z[:, 0], x0[chosen], y0[chosen]], axis=1)
+    width, height = width[chosen], height[chosen]
+    nearest = np.full(rows * cols, -np.inf)
+    ids = np.full(rows * cols, -1, np.int64)
+    bary = np.zeros((rows * cols, 2))
+    # triangles go in groups of one bounding-box size (past 4 pixels, the next power of two), so each group's
+    # candidates are a broadcast (triangles, box pixels); a box past the triangle's own holds no centre of it
+    def padded(size: np.ndarray) -> np.ndarray:
+        return np.where(size <= 4, size, 2 ** np.ceil(np.log2(np.maximum(size, 1))).astype(np.int64))
+    box_w, box_h = padded(width), padded(height)
+    key = box_w * (2 * max(rows, cols) + 1) + box_h
+    order = np.argsort(key, kind="stable")
+    starts = np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])
+    for lo, hi in zip(starts, np.r_[starts[1:], len(order)]):
+        w, h = int(box_w[order[lo]]), int(box_h[order[lo]])
+        per_step = max(1, chunk // (w * h))
+        for first in range(lo, hi, per_step):
+            group = order[first:min(hi, first + per_step)]
+            f = plane[group]
+            dx, dy = np.meshgrid(np.arange(w), np.arange(h))
+            px = f[:, 9, None] + dx.ravel()[None]
+            py = f[:, 10, None] + dy.ravel()[None]
+            w1 = f[:, 0, None] * px + f[:, 1, None] * py + f[:, 2, None]
+            w2 = f[:, 3, None] * px + f[:, 4, None] * py + f[:, 5, None]
+            inside = (w1 >= -1e-9) & (w2 >= -1e-9) & (w1 + w2 <= 1.0 + 1e-9) & (px < cols) & (py < rows)
+            which, _ = np.nonzero(inside)
+            w1, w2 = w1[inside], w2[inside]
+            pixel = (py[inside] * cols + px[inside]).astype(np.int64)
+            near = f[which, 6] + w1 * f[which, 7] + w2 * f[which, 8]
+            np.maximum.at(nearest, pixel, near)
+            won = near >= nearest[pixel]
+            pixel = pixel[won]
+            ids[pixel], bary[pixel, 0], bary[pixel, 1] = chosen[group[which[won]]], w1[won], w2[won]
+    weights = np.concatenate([1.0 - bary.sum(1, keepdims=True), bary], axis=1)
+    weights[ids < 0] = 0.0
+    return ids.reshape(rows, cols), weights.reshape(rows, cols, 3)
 
 
 def interpolate(ids: np.ndarray, bary: np.ndarray, corner_values: np.ndarray) -> np.ndarray:
