@@ -42,6 +42,14 @@ MIN_FACING = 0.5            # pixels where the skin faces the camera at under 60
 # smears its texture over few pixels, and an occluding contour's flow is the background's
 
 
+def _picture_axes(forward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit right and up axes across a unit ``forward`` (any pair: a rig's axes are its own)."""
+    helper = np.eye(3)[int(np.argmin(np.abs(forward)))]
+    right = np.cross(helper, forward)
+    right /= np.linalg.norm(right)
+    return right, np.cross(forward, right)
+
+
 @dataclass(frozen=True)
 class ViewCamera:
     """An orthographic camera: pixel (row, col)'s ray starts at ``origin + (col + 0.5) * pixel * right -
@@ -63,10 +71,7 @@ class ViewCamera:
         forward = normals.mean(0) if forward is None else np.asarray(forward, np.float64).copy()
         forward /= max(np.linalg.norm(forward), 1e-12)
         points = points[normals @ forward > MIN_FACING]  # the skin the camera can use
-        helper = np.eye(3)[int(np.argmin(np.abs(forward)))]
-        right = np.cross(helper, forward)
-        right /= np.linalg.norm(right)
-        up = np.cross(forward, right)
+        right, up = _picture_axes(forward)
         x, y, z = points @ right, points @ up, points @ forward
         width, height = x.max() - x.min() + 2 * margin, y.max() - y.min() + 2 * margin
         pixel = max(pixel, float(np.sqrt(width * height / MAX_PIXELS)))
@@ -93,7 +98,7 @@ def render_view(camera: ViewCamera, points: np.ndarray, triangles: np.ndarray, c
     """Render the textured scan (``points`` in the camera's space, ``corner_uv`` (T, 3, 2), an (H, W, C)
     ``texture``) from ``camera``: per pixel the nearest surface along its ray, by a z-buffer
     (:func:`rasterize_nearest`; an orthographic view needs no ray tracer, and trimesh's Embree ray-cast took
-    8x as long on a 2M-triangle scan)."""
+    2-5x as long on a 2M-triangle scan, benchmarks/HISTORY.md)."""
     rel = points - camera.origin
     xy = np.stack([rel @ camera.right / camera.pixel - 0.5, -(rel @ camera.up) / camera.pixel - 0.5], axis=1)
     ids, weights = rasterize_nearest(xy, points @ camera.forward, triangles, camera.shape)
@@ -162,10 +167,7 @@ def view_directions(forward: np.ndarray, around: int = 4, tilt: float = VIEW_TIL
     degrees, evenly round it. Each sees skin the front camera sees edge-on: under the brows and the nose, a
     jawOpen's inner lips, the mouth corners. No up is assumed (a rig's axes are its own)."""
     forward = np.asarray(forward, np.float64) / np.linalg.norm(forward)
-    helper = np.eye(3)[int(np.argmin(np.abs(forward)))]
-    right = np.cross(helper, forward)
-    right /= np.linalg.norm(right)
-    up = np.cross(forward, right)
+    right, up = _picture_axes(forward)
     angle = np.radians(tilt)
     out = [forward]
     for k in range(around):
