@@ -221,23 +221,23 @@ def test_eyelids_slide_on_the_eyes_of_an_ict_smile(tmp_path):
     session = tmp_path / "session"
     make_session(session, source="ict", ict_dir=ICT_DIR, scans=2, scan_faces=60_000, texture_size=1024, frames=5,
                  seed=3)
+    actor = tmp_path / "actor"
+    ingest(session, actor)
+    stage = open_actor(actor, load_payloads=False)
+    rig = read_rig(stage)
+    band = EyeContact.build(rig.points, [(eye.centre, eye.radius) for eye in read_eyes(stage)], within=1.0)
+    truth = np.load(session / "truth" / "scans" / "smile.npz")["rig_points"]
+    true_drift = np.median(np.abs(np.linalg.norm(truth[band.vertices] - band.centres, axis=1) - band.distances))
     errors, drift = {}, {}
-    for within in (0.0, 1.0):
-        actor = tmp_path / f"actor_{within}"
-        ingest(session, actor)
-        settings = dataclasses.replace(AlignSettings(), eye_contact=within)
-        results, problems = align_actor(actor, settings=settings)
+    # the neutral and the smile with the contact, then the smile again without it, from the same neutral
+    for within, scans in ((1.0, None), (0.0, ["smile"])):
+        results, problems = align_actor(actor, scans=scans, settings=dataclasses.replace(AlignSettings(),
+                                                                                          eye_contact=within))
         assert not problems
-        stage = open_actor(actor, load_payloads=False)
-        rig = read_rig(stage)
-        eyes = [(eye.centre, eye.radius) for eye in read_eyes(stage)]
-        band = EyeContact.build(rig.points, eyes, within=1.0)
-        truth = np.load(session / "truth" / "scans" / "smile.npz")["rig_points"]
         aligned = results["smile"].points
         errors[within] = np.linalg.norm(aligned - truth, axis=1)[band.vertices].mean()
         drift[within] = np.median(np.abs(np.linalg.norm(aligned[band.vertices] - band.centres, axis=1)
                                          - band.distances))
-        true_drift = np.median(np.abs(np.linalg.norm(truth[band.vertices] - band.centres, axis=1) - band.distances))
     # one run: the truth's band 0.10 mm off its neutral distance (median), the aligned 0.65 without the contact
     # and 0.05 with it; the band's error 1.13 -> 0.87 mm
     assert true_drift < 0.2 < drift[0.0], (true_drift, drift)

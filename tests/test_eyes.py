@@ -201,7 +201,7 @@ def test_eyes_bakes_compresses_and_drives_the_eye_ao_that_the_render_draws(gl, s
     _eyes_poking_out(session)
     actor = tmp_path / "actor"
     assert main(["ingest", str(session), "-o", str(actor), "-q"]) == 0
-    assert main(["align", str(actor), "-q"]) == 0
+    assert main(["align", str(actor), "-q", "--no-texture"]) == 0
     capsys.readouterr()
     assert main(["eyes", str(actor), "-q", "--size", "32", "--rays", "16", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
@@ -264,7 +264,7 @@ def test_eyes_far_from_every_joint_are_refused_by_name(small_session, tmp_path, 
     manifest.write_text(json.dumps(data))
     actor = tmp_path / "actor"
     assert main(["ingest", str(session), "-o", str(actor), "-q"]) == 0
-    assert main(["align", str(actor), "-q"]) == 0
+    assert main(["align", str(actor), "-q", "--no-texture"]) == 0
     capsys.readouterr()
     assert main(["eyes", str(actor), "-q", "--size", "16", "--rays", "4"]) == 2
     assert "/Actor/Rig/Eyes/Eye: no joint of /Actor/Rig/Skeleton lies within two radii of the eye" in \

@@ -159,7 +159,7 @@ def test_teeth_bakes_the_frontal_ao_that_the_jaw_uncovers_and_the_render_draws(g
     capsys.readouterr()
     assert main(["teeth", str(actor), "-q"]) == 2                    # not aligned yet: says which stage to run
     assert "no aligned neutral (run `facerig align` first)" in capsys.readouterr().err
-    assert main(["align", str(actor), "-q"]) == 0
+    assert main(["align", str(actor), "-q", "--no-texture"]) == 0
     capsys.readouterr()
     assert main(["teeth", str(actor), "-q", "--rays", "64", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
