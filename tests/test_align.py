@@ -15,8 +15,8 @@ from facerig_usd.regions.partition import make_regions
 from facerig_usd.align.rigid import apply, procrustes, trimmed_procrustes
 from facerig_usd.align.scan_align import (assign_free_dots, choose_labels, grow_labels, label_locators,
                                          label_near_aligned, unexplained_surface)
-from facerig_usd.align.deform import (RigSolver, ScanSurface, align_mesh, lock_to_scan, pull_to_unexplained,
-                                     relax_mesh, solve_for_locators, vertex_normals)
+from facerig_usd.align.deform import (RigSolver, ScanSurface, align_mesh, as_rigid_as_possible, lock_to_scan,
+                                     pull_to_unexplained, relax_mesh, solve_for_locators, vertex_normals)
 from facerig_usd.capture.ingest import ingest
 from facerig_usd.cli import main
 from facerig_usd.geometry.raster import UVLocator
@@ -138,6 +138,32 @@ def test_recovery_of_a_shear_and_bump():
     inside = np.abs(points[:, :2]).max(1) < 25
     error = np.linalg.norm(result.points - truth, axis=1)[inside]
     assert error.max() < 0.1 and error.mean() < 0.015
+
+
+def test_skin_that_turns_keeps_its_shape_where_only_its_rim_is_known():
+    """A curved patch (a 12 mm cylinder's half, as a lip's band) turned 60 degrees and moved, its rim held where
+    it went. The linear bi-Laplacian, for which turning a curved surface is not free, bends the inside off the
+    turned shape; as-rigid-as-possible, from there, puts it back where the patch went by its shape alone (the
+    scan out of reach); pulled to the scan's closest points as well, it lands between the two, on the scan."""
+    points, tris = _sheet(31, 30.0)
+    angle = points[:, 0] / 30.0 * np.pi
+    neutral = np.c_[12.0 * np.sin(angle), points[:, 1], 12.0 * np.cos(angle)]
+    solver = RigSolver(neutral, tris)
+    turn = np.radians(60.0)
+    rotation = np.array([[1, 0, 0], [0, np.cos(turn), -np.sin(turn)], [0, np.sin(turn), np.cos(turn)]])
+    truth = neutral @ rotation.T + [2.0, -3.0, 5.0]
+    rim = np.abs(points[:, :2]).max(1) > 11.0
+    linear = solver.deform(neutral, np.flatnonzero(rim), truth[rim], 100.0)
+    linear_error = np.linalg.norm(linear - truth, axis=1).max()
+    assert linear_error > 0.3
+    turned = as_rigid_as_possible(solver, linear, ~rim, ScanSurface(truth + [0.0, 0.0, 100.0], tris), iterations=50)
+    np.testing.assert_array_equal(turned[rim], linear[rim])
+    assert np.linalg.norm(turned - truth, axis=1).max() < 0.01
+    scan = ScanSurface(truth, tris)
+    pulled = as_rigid_as_possible(solver, linear, ~rim, scan, iterations=50)
+    assert np.linalg.norm(pulled - truth, axis=1).max() < 0.7 * linear_error
+    assert scan.exact().closest(pulled)[2].max() < 0.02
+    assert as_rigid_as_possible(solver, linear, np.zeros(len(neutral), bool), scan) is linear   # nothing free
 
 
 class TestRigid:

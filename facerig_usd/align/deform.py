@@ -23,11 +23,11 @@ from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 from facerig_usd.geometry.closest import ScanPoints
-from facerig_usd.geometry.laplacian import cotangent_laplacian
+from facerig_usd.geometry.laplacian import cotangent_laplacian, cotangent_weights
 from facerig_usd.geometry.mesh import geodesic_distances, vertex_normals
 
 __all__ = ["RigSolver", "ScanSurface", "EyeContact", "solve_for_locators", "lock_to_scan",
-           "pull_to_unexplained", "relax_mesh", "Schedule", "AlignResult", "align_mesh"]
+           "pull_to_unexplained", "relax_mesh", "as_rigid_as_possible", "Schedule", "AlignResult", "align_mesh"]
 
 
 class RigSolver:
@@ -45,6 +45,11 @@ class RigSolver:
     def neutral_normals(self) -> np.ndarray:
         """(V, 3) the neutral's vertex normals."""
         return vertex_normals(self.neutral, self.triangles)
+
+    @functools.cached_property
+    def cotangent_weights(self) -> sp.csr_matrix:
+        """(V, V) the neutral's symmetric cotangent edge weights."""
+        return cotangent_weights(self.neutral, self.triangles)
 
     @functools.cached_property
     def neutral_surface(self) -> ScanPoints:
@@ -301,6 +306,58 @@ def relax_mesh(solver: RigSolver, current: np.ndarray, strength: float = 0.5, re
     relax around instead of the neutral (a mesh already aligned and refined, whose detail is to be kept)."""
     rest = solver.neutral if rest is None else rest
     return rest + solver.smooth_displacement(current - rest, strength)
+
+
+def as_rigid_as_possible(solver: RigSolver, current: np.ndarray, free: np.ndarray, scan: ScanSurface, *,
+                         data_weight: float = 1.0, max_distance: float = 2.0, iterations: int = 10) -> np.ndarray:
+    """``current`` with its ``free`` vertices (a (V,) mask) re-solved as rigidly as possible from the neutral,
+    the others held: Sorkine and Alexa, "As-Rigid-As-Possible Surface Modeling" (SGP 2007), its local step
+    (each vertex's best rotation of its cotangent-weighted one-ring, neutral to current, by SVD) alternated with
+    its global step (the Poisson system for the free vertices), each free vertex also pulled to its closest scan
+    point within ``max_distance``, with ``data_weight`` times its cotangent degree.
+
+    The bi-Laplacian deformation is linear: it follows a rotation of the whole mesh but not a strip of skin that
+    rolls (a lip's inner band turning out as the jaw opens), which it smears along the skin; where no dot and no
+    texture says where the skin went, the skin keeping its shape is the better guess."""
+    free = np.asarray(free, bool)
+    chosen = np.flatnonzero(free)
+    if not len(chosen):
+        return current
+    held = np.flatnonzero(~free)
+    weights = solver.cotangent_weights
+    coo = weights.tocoo()
+    # only the edges of the free vertices and their neighbours' rings enter the global step
+    near = free.copy()
+    near[coo.col[free[coo.row]]] = True
+    edges = near[coo.row]
+    start, end, weight = coo.row[edges], coo.col[edges], coo.data[edges]
+    degree = np.asarray(weights.sum(axis=1)).ravel()
+    laplacian = (sp.diags(degree) - weights).tocsr()
+    system = laplacian[chosen][:, chosen]
+    coupling = laplacian[chosen][:, held]
+    rest_edges = solver.neutral[start] - solver.neutral[end]
+    out = current.copy()
+    for _ in range(iterations):
+        moved_edges = out[start] - out[end]
+        covariance = np.zeros((solver.n, 3, 3))
+        np.add.at(covariance, start, weight[:, None, None] * moved_edges[:, :, None] * rest_edges[:, None, :])
+        u, _, vt = np.linalg.svd(covariance[near])
+        flip = np.linalg.det(u @ vt) < 0
+        u[flip, :, 2] *= -1
+        rotations = np.tile(np.eye(3), (solver.n, 1, 1))
+        rotations[near] = u @ vt
+        rhs_all = np.zeros((solver.n, 3))
+        np.add.at(rhs_all, start, (0.5 * weight)[:, None]
+                  * np.einsum("eij,ej->ei", rotations[start] + rotations[end], rest_edges))
+        rhs = rhs_all[chosen] - coupling @ out[held]
+        closest, _, distance = scan.closest(out[chosen])
+        # to the closest point, not its tangent plane: where the texture left a vertex the bi-Laplacian put it,
+        # and the skin's shape alone is a weaker guess than that where the skin stretches (a smile's lips;
+        # on tuning seed 3 the tangent plane, which lets the skin slide freely, cost the smile 0.02 mm mean)
+        pull = np.where(distance < max_distance, data_weight * degree[chosen], 0.0)
+        matrix = (system + sp.diags(pull + 1e-9)).tocsc()
+        out[chosen] = splu(matrix, permc_spec="MMD_AT_PLUS_A").solve(rhs + pull[:, None] * closest)
+    return out
 
 
 @dataclass(frozen=True)

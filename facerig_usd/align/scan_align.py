@@ -15,7 +15,7 @@ from facerig_usd.align.locators import (centre_on_surface, dark_texels, detect_d
                                         lift_to_surface, marker_spacing, merge_close)
 from facerig_usd.align.rigid import apply, coarse_pose, icp_points, surface_pose, trimmed_procrustes
 from facerig_usd.actor import ScanData
-from facerig_usd.align.deform import AlignResult, EyeContact, RigSolver, ScanSurface, align_mesh
+from facerig_usd.align.deform import AlignResult, EyeContact, RigSolver, ScanSurface, align_mesh, as_rigid_as_possible
 from facerig_usd.align.settings import AlignSettings
 from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureRefinement, refine_with_texture,
                                        refit_rigid)
@@ -521,6 +521,13 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                 solver, reference.views, surface, scan.corner_uv, scan.texture, points, sites[good], targets,
                 layout.face_vertices, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
                 min_correction=settings.camera_min_correction, eye_contact=eye_contact)
+        if reference.unseen is not None and reference.unseen.any() and settings.unseen_margin >= 0:
+            step("unseen skin")
+            free = cKDTree(solver.neutral[reference.unseen]).query(
+                solver.neutral, distance_upper_bound=settings.unseen_margin)[0] <= settings.unseen_margin
+            free[sites] = False
+            points = as_rigid_as_possible(solver, points, free, surface, data_weight=settings.unseen_data_weight,
+                                          max_distance=2.0 * schedule.lock_distance[-1])
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)

@@ -63,6 +63,13 @@ class AlignSettings:
     camera_min_correction: float = 3.0
     """The camera moves a vertex only where it sees the skin over this many of its pixels from where the texture
     passes put it (nearer, the rig-UV flow is the more precise; benchmarks/HISTORY.md has the choice)."""
+    unseen_margin: float = 2.0
+    """The skin the neutral's scan does not show (farther than the last lock distance from it: the lips' inner
+    bands, shut in the neutral), and this far around it, is re-solved as rigidly as possible after the texture
+    and the camera (:func:`facerig_usd.align.deform.as_rigid_as_possible`): no texture can say where it slid.
+    Negative: off."""
+    unseen_data_weight: float = 1.0
+    """The pull of that skin to the scan against its rigidity (times each vertex's cotangent degree)."""
     rigid_radius: float = 0.75
     """Rigid re-fit: the skin within this many spacings of a rigid site."""
     flow_weight: float = 3.0

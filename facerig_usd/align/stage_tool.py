@@ -201,7 +201,8 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     if layout is not None and not aligning_neutral:
         reference = _stored_reference(stage, layout, neutral, settings, progress)
     neutral_offsets = None if aligning_neutral else _stored_offsets(stage, neutral, len(rig.sites))
-    steps = 4 + (settings.texture_passes + settings.camera_flow if layout is not None else 0)
+    steps = 4 + (settings.texture_passes + settings.camera_flow + (settings.unseen_margin >= 0)
+                 if layout is not None else 0)
     for prim in prims:
         name = prim.GetName()
         if scans and name not in scans:

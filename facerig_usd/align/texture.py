@@ -78,12 +78,14 @@ class TextureLayout:
 @dataclass
 class TextureReference:
     """The neutral's skin detail in the rig's UVs (:func:`high_pass` of its projection) and its aligned mesh;
-    ``views``: the neutral as the cameras in front of the face see it (:mod:`facerig_usd.align.views`)."""
+    ``views``: the neutral as the cameras in front of the face see it (:mod:`facerig_usd.align.views`);
+    ``unseen``: (V,) the rig vertices its scan does not show (the lips' inner bands, shut against each other)."""
 
     features: np.ndarray
     valid: np.ndarray
     points: np.ndarray
     views: list[ViewReference] = field(default_factory=list)
+    unseen: np.ndarray | None = None
 
 
 @dataclass
@@ -109,12 +111,17 @@ def texture_reference(layout: TextureLayout, aligned: np.ndarray, surface: ScanS
                       ) -> TextureReference:
     """The neutral's projected texture through its ``aligned`` mesh (``surface``: its scan in rig space), the
     reference the other scans flow to; unless ``cameras_around`` is None, its pictures too, from the front
-    camera and that many around it (:func:`view_references`)."""
-    features, valid = project_features(layout, aligned, surface.exact(), corner_uv, texture, max_distance)
+    camera and that many around it (:func:`view_references`); and the vertices farther than ``max_distance``
+    from its scan's surface, which it does not show."""
+    exact = surface.exact()
+    features, valid = project_features(layout, aligned, exact, corner_uv, texture, max_distance)
     views = ([] if cameras_around is None else
              view_references(aligned, layout.triangles, layout.face_vertices, surface, corner_uv, texture,
                              max_distance, around=cameras_around))
-    return TextureReference(features, valid, aligned, views)
+    # the true distance to the scan's triangles: the lock put these vertices on the tangent plane of a scan
+    # vertex at a hole's rim, which reaches over the hole
+    unseen = exact.closest(aligned)[2] > max_distance
+    return TextureReference(features, valid, aligned, views, unseen)
 
 
 def refine_with_texture(solver: RigSolver, layout: TextureLayout, reference: TextureReference,

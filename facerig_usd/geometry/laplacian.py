@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["cotangent_laplacian"]
+__all__ = ["cotangent_weights", "cotangent_laplacian"]
 
 
-def cotangent_laplacian(points: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
-    """The cotangent Laplacian L (V x V, rows sum to zero), negative cotangents clamped to keep it stable."""
+def cotangent_weights(points: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
+    """The symmetric cotangent edge weights (V x V): half the sum of the cotangents of the angles opposite each
+    edge, negative cotangents clamped to zero (an obtuse triangle's edge would otherwise pull apart)."""
     n = len(points)
     rows, cols, weights = [], [], []
     for k in range(3):
@@ -19,7 +20,14 @@ def cotangent_laplacian(points: np.ndarray, triangles: np.ndarray) -> sp.csr_mat
         w = 0.5 * np.clip(cot, 0.0, 1e3)
         rows += [i, j]; cols += [j, i]; weights += [w, w]
     rows, cols, weights = np.concatenate(rows), np.concatenate(cols), np.concatenate(weights)
-    adjacency = sp.coo_matrix((weights, (rows, cols)), shape=(n, n)).tocsr()
+    weights_matrix = sp.coo_matrix((weights, (rows, cols)), shape=(n, n)).tocsr()
+    weights_matrix.sum_duplicates()
+    return weights_matrix
+
+
+def cotangent_laplacian(points: np.ndarray, triangles: np.ndarray) -> sp.csr_matrix:
+    """The cotangent Laplacian L (V x V, rows sum to zero), negative cotangents clamped to keep it stable."""
+    adjacency = cotangent_weights(points, triangles)
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     isolated = degree <= 0
     degree[isolated] = 1.0
