@@ -32,8 +32,7 @@ def aligned(tmp_path_factory) -> tuple[Path, Path]:
     motion[list(markers)] = 0.0
     (session / manifest["rig"]["joints"]).write_text(json.dumps({"innerLip": int(np.argmax(motion))}))
     assert main(["ingest", str(root / "session"), "-o", str(root / "actor"), "-q"]) == 0
-    # geometry only: every take here is made from the rig's own aligned shapes, however well they fit the scans
-    assert main(["align", str(root / "actor"), "-q", "--no-texture"]) == 0
+    assert main(["align", str(root / "actor"), "-q"]) == 0
     return root / "session", root / "actor"
 
 

@@ -27,8 +27,7 @@ __all__ = ["Scan", "SurfaceLocator", "SkinTexture", "surface_pores", "dot_outlin
            "true_normal_map",
            "capture_cameras", "seen_by_cameras", "COARSE_FACES"]
 
-COARSE_FACES = 32_000  # the most faces xatlas atlases (its time grows faster than the faces: ~3 s for 20k,
-# over 20 s for 38k); the scan is atlased coarser by quarters, then subdivided to its faces
+COARSE_FACES = 20_000  # xatlas takes ~3 s per 20k faces: atlas about this many, subdivide the rest
 
 
 @dataclass
@@ -307,7 +306,7 @@ def make_scan(head: SourceHead, offsets: np.ndarray, albedo: np.ndarray, *, face
     (3,) the scan's exposure and white balance, applied to its texture."""
     locator = locator or SurfaceLocator(head)
     deformed = head.vertices + offsets
-    levels = max(0, int(np.ceil(np.log(max(faces, 1) / COARSE_FACES) / np.log(4.0) - 1e-9)))
+    levels = max(0, int(round(np.log(max(faces, 1) / COARSE_FACES) / np.log(4.0))))
     coarse = int(np.ceil(faces / 4 ** levels))
     points, rig_uv, tris = _sample_surface(locator, deformed, coarse // 2 + 100, rng)
     neck_cut = np.quantile(deformed[:, 1], 0.03) + rng.uniform(0, 25.0)
