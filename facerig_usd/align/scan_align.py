@@ -420,7 +420,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     mesh (:func:`label_near_aligned`), the loop and the refinement again from there
     (``settings.texture_passes``, and more while each pass labels more sites), the camera's flow where the skin
     slid farther than the rig-UV flow follows (:mod:`facerig_usd.align.views`; with the neutral's pictures in
-    ``reference.views``), and the rigid re-fit.
+    ``reference.views``), the skin the neutral's scan does not show (``reference.unseen``) and
+    ``settings.unseen_margin`` round it re-solved as rigidly as possible
+    (:func:`~facerig_usd.align.deform.as_rigid_as_possible`), and the rigid re-fit.
 
     ``rigid_sites``: (M,) marker sites on rigid anatomy, for the rigid fit. ``initial``: a scan-to-rig
     transform to start the rigid search from (default: :func:`~facerig_usd.align.rigid.coarse_pose`, for a
@@ -528,6 +530,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
             free[sites] = False
             points = as_rigid_as_possible(solver, points, free, surface, data_weight=settings.unseen_data_weight,
                                           max_distance=2.0 * schedule.lock_distance[-1])
+            if eye_contact is not None:
+                points = eye_contact.apply(points)
         correction = refit_rigid(points, reference.points, layout.rigid_area & refinement.valid)
         if correction is not None:
             corrected = apply(correction, points)
