@@ -337,6 +337,7 @@ def as_rigid_as_possible(solver: RigSolver, current: np.ndarray, free: np.ndarra
     coupling = laplacian[chosen][:, held]
     rest_edges = solver.neutral[start] - solver.neutral[end]
     out = current.copy()
+    rotations = np.tile(np.eye(3), (solver.n, 1, 1))
     for _ in range(iterations):
         moved_edges = out[start] - out[end]
         covariance = np.zeros((solver.n, 3, 3))
@@ -344,7 +345,6 @@ def as_rigid_as_possible(solver: RigSolver, current: np.ndarray, free: np.ndarra
         u, _, vt = np.linalg.svd(covariance[near])
         flip = np.linalg.det(u @ vt) < 0
         u[flip, :, 2] *= -1
-        rotations = np.tile(np.eye(3), (solver.n, 1, 1))
         rotations[near] = u @ vt
         rhs_all = np.zeros((solver.n, 3))
         np.add.at(rhs_all, start, (0.5 * weight)[:, None]
@@ -352,8 +352,8 @@ def as_rigid_as_possible(solver: RigSolver, current: np.ndarray, free: np.ndarra
         rhs = rhs_all[chosen] - coupling @ out[held]
         closest, _, distance = scan.closest(out[chosen])
         # to the closest point, not its tangent plane: where the texture left a vertex the bi-Laplacian put it,
-        # and the skin's shape alone is a weaker guess than that where the skin stretches (a smile's lips;
-        # on tuning seed 3 the tangent plane, which lets the skin slide freely, cost the smile 0.02 mm mean)
+        # and the skin's shape alone is a weaker guess than that where the skin stretches (a smile's lips); the
+        # tangent plane, which lets the skin slide freely, measured worse there (benchmarks/HISTORY.md)
         pull = np.where(distance < max_distance, data_weight * degree[chosen], 0.0)
         matrix = (system + sp.diags(pull + 1e-9)).tocsc()
         out[chosen] = splu(matrix, permc_spec="MMD_AT_PLUS_A").solve(rhs + pull[:, None] * closest)
