@@ -68,8 +68,12 @@ class AlignSettings:
     bands, shut in the neutral), and this far around it, is re-solved as rigidly as possible after the texture
     and the camera (:func:`facerig_usd.align.deform.as_rigid_as_possible`): no texture can say where it slid.
     Negative: off."""
-    unseen_data_weight: float = 1.0
-    """The pull of that skin to the scan against its rigidity (times each vertex's cotangent degree)."""
+    unseen_data_weight: float = 0.1
+    """The pull of that skin to the scan's closest points against its rigidity (times each vertex's cotangent
+    degree). Weak: a closest point says where the skin is across the scan, not along it, and pulled hard the
+    skin slides there. On the tuning seeds 3 and 4, 0.1 against 1 brought every jawOpen, browsUp, frown and
+    pucker nearer, and the skin where the scan has no surface too; a smile's lips, which stretch rather than
+    turn, do best near 0.3 (benchmarks/HISTORY.md)."""
     rigid_radius: float = 0.75
     """Rigid re-fit: the skin within this many spacings of a rigid site."""
     flow_weight: float = 3.0
