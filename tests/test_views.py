@@ -134,6 +134,28 @@ def test_slid_skin_gets_its_targets():
         assert np.median(error) < 0.1 * reference.camera.pixel and error.max() < 0.5 * reference.camera.pixel
 
 
+def test_a_patch_that_slid_keeps_its_targets_where_the_skin_may_slide():
+    # the scan did not change, but the mesh has a small patch (9 vertices, a lid dragged up by the brows' dots)
+    # 0.7 mm (6 pixels) off: the camera's targets for it are right, and its flow holds, but its nearest targets
+    # lie mostly outside it and ask for no correction, so the neighbour check refuses most of it, unless the
+    # patch is skin that may slide (the eyelids on the globe)
+    rig, triangles = _rig()
+    texture = _pores(TEXELS)
+    neutral, neutral_uv = _sheet()
+    reference = view_reference(rig, triangles, np.arange(len(rig)), neutral, neutral_uv, texture, max_distance=0.5)
+    picture = render_view(reference.camera, neutral.points, neutral.triangles, neutral_uv, texture)
+    patch = np.linalg.norm(rig - [SIZE / 2, SIZE / 2, 0.0], axis=1) < 3.0
+    assert patch.sum() == 9
+    current = np.where(patch[:, None], rig - [0.0, 0.7, 0.0], rig)
+    _, checked, _ = view_targets(reference, picture, current)
+    targets, sliding, _ = view_targets(reference, picture, current, sliding=patch)
+    assert checked[patch].sum() <= 5 and sliding[patch].all()
+    assert np.array_equal(sliding[~patch], checked[~patch])
+    assert np.linalg.norm(targets[sliding] - rig[sliding], axis=1).max() < 0.1 * reference.camera.pixel
+    # a share of held pixels above one keeps nothing more
+    assert np.array_equal(view_targets(reference, picture, current, sliding=patch, sliding_share=1.01)[1], checked)
+
+
 def test_the_refinement_moves_the_mesh_with_the_skin():
     slide = np.array([0.9, 0.5, 0.0])
     rig, triangles = _rig()

@@ -412,7 +412,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
                initial: np.ndarray | None = None, layout: TextureLayout | None = None,
                reference: TextureReference | None = None, site_offsets: np.ndarray | None = None,
                measure_offsets: bool = False, eye_contact: EyeContact | None = None,
-               on_step: Callable[[str], None] | None = None) -> ScanAlignment:
+               lids: np.ndarray | None = None, on_step: Callable[[str], None] | None = None) -> ScanAlignment:
     """Locators, rigid pre-alignment, labels (the free dots then assigned to the free sites,
     :func:`assign_free_dots`), then the SolveForLocators / LockToScan / RelaxMesh loop, then
     (given the rig's texture ``layout`` and the neutral's ``reference``, and a textured scan) the texture
@@ -431,7 +431,9 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     :attr:`ScanAlignment.site_offsets`); ``measure_offsets`` (the neutral): measure them on this scan
     (:func:`bind_offsets`) after posing it by its surface where that fits the rig (the rig is the actor's
     neutral); else none. ``eye_contact``: the skin that slides on the eyeballs (:class:`EyeContact`), kept on
-    them by the loop and the refinement. ``on_step`` is told the step that starts, for progress."""
+    them by the loop and the refinement. ``lids``: a (V,) mask of the skin over the eyeballs, where the camera's
+    targets need not agree with their neighbours' (``settings.camera_lid_share``). ``on_step`` is told the step
+    that starts, for progress."""
     step = on_step or (lambda what: None)
     rigid_sites = np.zeros(len(sites), bool) if rigid_sites is None else np.asarray(rigid_sites, bool)
     dot_radius, min_locators, schedule = settings.dot_radius, settings.min_locators, settings.schedule
@@ -522,7 +524,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
             points, camera = refine_with_views(
                 solver, reference.views, surface, scan.corner_uv, scan.texture, points, sites[good], targets,
                 layout.face_vertices, max_distance=schedule.lock_distance[-1], weight=settings.flow_weight,
-                min_correction=settings.camera_min_correction, eye_contact=eye_contact)
+                min_correction=settings.camera_min_correction, eye_contact=eye_contact, sliding=lids,
+                sliding_share=settings.camera_lid_share)
         if reference.unseen is not None and reference.unseen.any() and settings.unseen_margin >= 0:
             step("unseen skin")
             free = cKDTree(solver.neutral[reference.unseen]).query(

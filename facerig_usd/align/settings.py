@@ -63,6 +63,15 @@ class AlignSettings:
     camera_min_correction: float = 3.0
     """The camera moves a vertex only where it sees the skin over this many of its pixels from where the texture
     passes put it (nearer, the rig-UV flow is the more precise; benchmarks/HISTORY.md has the choice)."""
+    camera_lid_band: float = 4.0
+    """The skin within this distance of an eyeball's sphere on the neutral (the eyelids) may slide as a patch
+    over the globe: there a camera target that disagrees with its neighbours' is kept when ``camera_lid_share``
+    of its pixels' flow held (a browsUp's upper lid, dragged up by the brows' dots, slid millimetres farther
+    than the skin round it). Only there: kept everywhere, wrong targets on a smile's nose and forehead came
+    through on a tuning seed (benchmarks/HISTORY.md). Negative: off; so is a rig without eyes."""
+    camera_lid_share: float = 0.9
+    """See ``camera_lid_band``. On tuning seed 3 the camera's right targets had a median share of 0.73-1.0 and
+    its wrong ones 0.05-0.34 (benchmarks/HISTORY.md)."""
     unseen_margin: float = 2.0
     """The skin the neutral's scan does not show (farther than the last lock distance from it: the lips' inner
     bands, shut in the neutral), and this far around it, is re-solved as rigidly as possible after the texture

@@ -176,8 +176,13 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
         settings = dataclasses.replace(settings, cameras_around=int(cameras_around))
     neutral = neutral_scan_name(prims)
     solver = RigSolver(rig.points, rig.triangles)
-    eye_contact = EyeContact.build(rig.points, [(eye.centre, eye.radius) for eye in read_eyes(stage)],
-                                   settings.eye_contact)
+    eyes = [(eye.centre, eye.radius) for eye in read_eyes(stage)]
+    eye_contact = EyeContact.build(rig.points, eyes, settings.eye_contact)
+    lid_skin = EyeContact.build(rig.points, eyes, settings.camera_lid_band)
+    lids = None
+    if lid_skin is not None:
+        lids = np.zeros(len(rig.points), bool)
+        lids[lid_skin.vertices] = True
     if eye_contact is not None:
         progress.note(f"{len(eye_contact.vertices)} vertices of the rig rest on its eyeballs (within "
                       f"{settings.eye_contact:g} stage units): they slide on them")
@@ -216,7 +221,7 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
             result = align_scan(solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid, settings=settings,
                                 layout=layout, reference=None if is_neutral else reference,
                                 site_offsets=None if is_neutral else neutral_offsets, measure_offsets=is_neutral,
-                                eye_contact=eye_contact, on_step=progress.callback(name))
+                                eye_contact=eye_contact, lids=lids, on_step=progress.callback(name))
             if is_neutral:
                 neutral_offsets = result.site_offsets
             if settings.flow == "neighbours" and layout is not None and data.texture is not None:

@@ -242,7 +242,8 @@ def predicted_flow(reference: ViewReference, current: np.ndarray) -> np.ndarray:
 
 def view_targets(reference: ViewReference, moving: ScanView, current: np.ndarray, *,
                  solver: RigSolver | None = None, min_pixels: int = 4, spread: float = 2.0, neighbours: int = 8,
-                 disagreement: float = 3.0) -> tuple[np.ndarray, np.ndarray, float]:
+                 disagreement: float = 3.0, sliding: np.ndarray | None = None, sliding_share: float = 0.9
+                 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Per rig vertex, where the flow from the neutral's picture to ``moving`` (the expression's, same camera)
     says its skin is on the expression's scan: the median over the vertex's pixels of the point their flow lands
     on, less their offsets from the vertex (turned and stretched with the skin around the vertex on ``current``
@@ -250,8 +251,10 @@ def view_targets(reference: ViewReference, moving: ScanView, current: np.ndarray
     (:func:`predicted_flow`). A target is kept where ``min_pixels`` pixels have a flow that comes back
     (:func:`dense_flow`) and lands on trusted picture, where those pixels agree (their median distance from the
     median under ``spread`` pixels), and where its correction of ``current`` is within ``disagreement`` pixels
-    of its ``neighbours`` nearest targets' median correction. Returns (V, 3) targets, the (V,) mask of vertices
-    that have one, and the share of the reference's pixels whose flow held."""
+    of its ``neighbours`` nearest targets' median correction, or, on the skin that may slide as a patch over what
+    lies beneath it (``sliding``, a (V,) mask: the eyelids on the globe), where at least ``sliding_share`` of the
+    vertex's pixels held. Returns (V, 3) targets, the (V,) mask of vertices that have one, and the share of the
+    reference's pixels whose flow held."""
     flow, consistent = dense_flow(reference.view.features, moving.features,
                                   initial=predicted_flow(reference, current))
     row, col = np.divmod(reference.pixels, moving.good.shape[1])
@@ -296,6 +299,13 @@ def view_targets(reference: ViewReference, moving: ScanView, current: np.ndarray
         _, near = cKDTree(current[kept]).query(current[kept], k=neighbours + 1)
         typical = np.median(correction[near[:, 1:]], axis=1)
         off = np.linalg.norm(correction - typical, axis=1) > disagreement * reference.camera.pixel
+        if sliding is not None:
+            # a lid slides over the globe as a patch (a browsUp's, dragged up by the brows' dots): its nearest
+            # kept neighbours lie beyond it and ask for less, so there a target whose pixels nearly all held is
+            # kept (the share separates the camera's right targets from its wrong ones: benchmarks/HISTORY.md)
+            share = (np.bincount(reference.vertex[ok], minlength=vertex_count)
+                     / np.maximum(np.bincount(reference.vertex, minlength=vertex_count), 1))
+            off &= ~(np.asarray(sliding, bool)[kept] & (share[kept] >= sliding_share))
         valid[kept[off]] = False
     return targets, valid, float(ok.mean())
 
@@ -311,13 +321,16 @@ class ViewRefinement:
 def refine_with_views(solver: RigSolver, references: list[ViewReference], surface: ScanSurface,
                       corner_uv: np.ndarray, texture: np.ndarray, points: np.ndarray, sites: np.ndarray,
                       locators: np.ndarray, face_vertices: np.ndarray, *, max_distance: float, weight: float = 3.0,
-                      min_correction: float = 3.0, eye_contact: EyeContact | None = None
+                      min_correction: float = 3.0, eye_contact: EyeContact | None = None,
+                      sliding: np.ndarray | None = None, sliding_share: float = 0.9
                       ) -> tuple[np.ndarray, ViewRefinement]:
     """The expression's scan (``surface``, in rig space) seen by each of the neutral's cameras
     (``references``); each rig vertex with a target (:func:`view_targets`; where several cameras give one, that
     of the camera its skin faces most) over ``min_correction`` pixels from where ``points`` has it moved there,
     those with a nearer target held, with the locators, in the bi-Laplacian deformation (soft constraints; the
-    others follow smoothly); then locked back onto the scan and, with ``eye_contact``, onto the eyeballs."""
+    others follow smoothly); then locked back onto the scan and, with ``eye_contact``, onto the eyeballs.
+    ``sliding`` and ``sliding_share``: the skin whose targets need not agree with their neighbours'
+    (:func:`view_targets`)."""
     normals = vertex_normals(points, solver.triangles)
     targets = np.zeros_like(points)
     valid = np.zeros(len(points), bool)
@@ -325,7 +338,8 @@ def refine_with_views(solver: RigSolver, references: list[ViewReference], surfac
     held = []
     for reference in references:
         moving = render_view(reference.camera, surface.points, surface.triangles, corner_uv, texture)
-        seen, sees, flow_held = view_targets(reference, moving, points, solver=solver)
+        seen, sees, flow_held = view_targets(reference, moving, points, solver=solver, sliding=sliding,
+                                             sliding_share=sliding_share)
         facing = normals @ reference.camera.forward
         better = sees & (facing > best)
         targets[better], valid[better], best[better] = seen[better], True, facing[better]
