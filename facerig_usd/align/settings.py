@@ -72,11 +72,13 @@ class AlignSettings:
     camera_lid_share: float = 0.9
     """See ``camera_lid_band``. On tuning seed 3 the camera's right targets had a median share of 0.73-1.0 and
     its wrong ones 0.05-0.34 (benchmarks/HISTORY.md)."""
-    unseen_margin: float = 2.0
+    unseen_margin: float = 3.0
     """The skin the neutral's scan does not show (farther than the last lock distance from it: the lips' inner
-    bands, shut in the neutral), and this far around it, is re-solved as rigidly as possible after the texture
-    and the camera (:func:`facerig_usd.align.deform.as_rigid_as_possible`): no texture can say where it slid.
-    Negative: off."""
+    bands, shut in the neutral; the canthi), and this far around it, is re-solved as rigidly as possible after
+    the texture and the camera (:func:`facerig_usd.align.deform.as_rigid_as_possible`): no texture can say where
+    it slid. Negative: off. On the tuning seeds 3 and 4, with the weak pull below, 3 against 2 brought the
+    expressions nearer (p95 summed over five 4.81 -> 4.29 and 5.03 -> 4.69 mm; one smile 0.02 mm worse); 4 gave
+    the browsUps and frowns more and the mouths less, 6 was worse than 2 (benchmarks/HISTORY.md)."""
     unseen_data_weight: float = 0.1
     """The pull of that skin to the scan's closest points against its rigidity (times each vertex's cotangent
     degree). Weak: a closest point says where the skin is across the scan, not along it, and pulled hard the
