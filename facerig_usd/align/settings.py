@@ -68,23 +68,21 @@ class AlignSettings:
     over the globe: there a camera target that disagrees with its neighbours' is kept when ``camera_lid_share``
     of its pixels' flow held (a browsUp's upper lid, dragged up by the brows' dots, slid millimetres farther
     than the skin round it). Only there: kept everywhere, wrong targets on a smile's nose and forehead came
-    through on a tuning seed (benchmarks/HISTORY.md). Negative: off; so is a rig without eyes."""
+    through (benchmarks/HISTORY.md). Negative: off; so is a rig without eyes."""
     camera_lid_share: float = 0.9
-    """See ``camera_lid_band``. On tuning seed 3 the camera's right targets had a median share of 0.73-1.0 and
-    its wrong ones 0.05-0.34 (benchmarks/HISTORY.md)."""
+    """See ``camera_lid_band``. The share of a vertex's pixels whose flow held separates the camera's right targets
+    from its wrong ones (benchmarks/HISTORY.md has the figures and the choice)."""
     unseen_margin: float = 3.0
     """The skin the neutral's scan does not show (farther than the last lock distance from it: the lips' inner
     bands, shut in the neutral; the canthi), and this far around it, is re-solved as rigidly as possible after
     the texture and the camera (:func:`facerig_usd.align.deform.as_rigid_as_possible`): no texture can say where
-    it slid. Negative: off. On the tuning seeds 3 and 4, with the weak pull below, 3 against 2 brought the
-    expressions nearer (p95 summed over five 4.81 -> 4.29 and 5.03 -> 4.69 mm; one smile 0.02 mm worse); 4 gave
-    the browsUps and frowns more and the mouths less, 6 was worse than 2 (benchmarks/HISTORY.md)."""
+    it slid. Negative: off. Wider, more of the lids round the canthi turn with them: the browsUps and frowns gain
+    and, past a few millimetres, the mouths lose (benchmarks/HISTORY.md has the choice)."""
     unseen_data_weight: float = 0.1
     """The pull of that skin to the scan's closest points against its rigidity (times each vertex's cotangent
     degree). Weak: a closest point says where the skin is across the scan, not along it, and pulled hard the
-    skin slides there. On the tuning seeds 3 and 4, 0.1 against 1 brought every jawOpen, browsUp, frown and
-    pucker nearer, and the skin where the scan has no surface too; a smile's lips, which stretch rather than
-    turn, do best near 0.3 (benchmarks/HISTORY.md)."""
+    skin slides there; held by its shape, it turns as the skin round it does. A smile's lips, which stretch
+    rather than turn, want a stronger pull than the other expressions (benchmarks/HISTORY.md has the choice)."""
     rigid_radius: float = 0.75
     """Rigid re-fit: the skin within this many spacings of a rigid site."""
     flow_weight: float = 3.0
