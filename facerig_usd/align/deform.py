@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 from facerig_usd.geometry.closest import ScanPoints
 from facerig_usd.geometry.laplacian import cotangent_laplacian, cotangent_weights
 from facerig_usd.geometry.mesh import geodesic_distances, vertex_normals
+from facerig_usd.geometry.threads import threads
 
 __all__ = ["RigSolver", "ScanSurface", "EyeContact", "solve_for_locators", "lock_to_scan",
            "pull_to_unexplained", "relax_mesh", "as_rigid_as_possible", "Schedule", "AlignResult", "align_mesh"]
@@ -162,13 +163,14 @@ class ScanSurface:
         used = np.zeros(len(self.points), bool)
         used[self.triangles.ravel()] = True
         self.tree_vertices = np.flatnonzero(used)  # the scan vertices in the tree (those of a triangle)
-        self.tree = cKDTree(self.points[self.tree_vertices])
+        # sliding-midpoint splits, not medians: half the build of a million points, queries as fast
+        self.tree = cKDTree(self.points[self.tree_vertices], balanced_tree=False)
         stride = max(1, int(np.ceil(len(self.tree_vertices) / UNEXPLAINED_SAMPLES)))
         self.samples = self.tree_vertices[::stride]  # the scan vertices pull_to_unexplained looks at
 
     def closest(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Closest points, their normals and distances for (Q, 3) queries."""
-        _, nearest = self.tree.query(queries, k=1, workers=-1)
+        _, nearest = self.tree.query(queries, k=1, workers=threads())
         nearest = self.tree_vertices[nearest]
         q, n = self.points[nearest], self.normals[nearest]
         projected = queries - ((queries - q) * n).sum(1, keepdims=True) * n
@@ -274,7 +276,7 @@ def pull_to_unexplained(current: np.ndarray, normals: np.ndarray, scan: ScanSurf
     inside."""
     # only scan points whose nearest mesh vertex did not lock can have their closest point in a triangle that
     # did not: a KD-tree query leaves the exact closest points to those few (most of the rig locks)
-    samples = scan.samples[~locked[cKDTree(current).query(scan.points[scan.samples], workers=-1)[1]]]
+    samples = scan.samples[~locked[cKDTree(current).query(scan.points[scan.samples], workers=threads())[1]]]
     if not len(samples):
         return current
     points, scan_normals = scan.points[samples], scan.normals[samples]

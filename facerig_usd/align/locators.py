@@ -175,7 +175,14 @@ def lift_to_surface(uv: np.ndarray, points: np.ndarray, triangles: np.ndarray, c
     """3D points on the mesh at atlas coordinates ``uv`` (corner_uv: (F, 3, 2)); returns points and a mask of
     the coordinates found. A coordinate outside every triangle but within ``max_gap`` (UV units) of one is
     lifted from that triangle's nearest point: the texture is bled past the charts, so a dot cut by a chart
-    border has texels outside it, and its fragment's centroid can fall in the margin, a texel or two out."""
+    border has texels outside it, and its fragment's centroid can fall in the margin, a texel or two out.
+
+    Only the triangles whose UV box, ``max_gap`` wider, holds a coordinate are searched (a dense scan's
+    millions of others cannot hold one, and a tree over them all costs a second)."""
+    near = _boxes_holding(corner_uv, uv, max_gap)
+    if not len(near):
+        return np.zeros((len(uv), 3)), np.zeros(len(uv), bool)
+    corner_uv, triangles = corner_uv[near], triangles[near]
     centroids = corner_uv.mean(1)
     tree = cKDTree(centroids)
     _, candidates = tree.query(uv, k=min(k, len(centroids)))
@@ -190,6 +197,22 @@ def lift_to_surface(uv: np.ndarray, points: np.ndarray, triangles: np.ndarray, c
             out[row] = weights[j] @ points[triangles[tris[j]]]
             found[row] = True
     return out, found
+
+
+def _boxes_holding(corner_uv: np.ndarray, uv: np.ndarray, pad: float, cells: int = 1024) -> np.ndarray:
+    """The triangles (of (F, 3, 2) ``corner_uv``) whose UV bounding box, ``pad`` wider each way, holds one of
+    ``uv``: on a ``cells`` x ``cells`` grid of the unit square, by a summed-area table of the cells that hold
+    one (a box is rounded out to whole cells, so a few more come back, never fewer; UVs outside the unit
+    square are clamped to its border cells, on both sides)."""
+    def cell(t: np.ndarray) -> np.ndarray:
+        return np.clip(np.floor(t * cells), 0, cells - 1).astype(np.int64)
+    held = np.zeros((cells + 1, cells + 1), np.int64)
+    np.add.at(held, (cell(uv[:, 1]) + 1, cell(uv[:, 0]) + 1), 1)
+    table = held.cumsum(0).cumsum(1)
+    a, b, c = corner_uv[:, 0], corner_uv[:, 1], corner_uv[:, 2]   # not .min(1): a strided reduce is slow
+    low, high = np.minimum(np.minimum(a, b), c) - pad, np.maximum(np.maximum(a, b), c) + pad
+    u0, u1, v0, v1 = cell(low[:, 0]), cell(high[:, 0]) + 1, cell(low[:, 1]), cell(high[:, 1]) + 1
+    return np.flatnonzero(table[v1, u1] - table[v0, u1] - table[v1, u0] + table[v0, u0] > 0)
 
 
 def _closest_in_triangles(p: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

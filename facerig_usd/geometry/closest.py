@@ -5,6 +5,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from facerig_usd.geometry.barycentric import barycentrics_from_gram, gram_terms, outside_amount
+from facerig_usd.geometry.threads import pool, threads
 
 __all__ = ["ScanPoints", "FAN_SIZES"]
 
@@ -23,7 +24,7 @@ class ScanPoints:
         self.points, self.triangles = points, triangles
         if tree is None:
             tree_vertices = np.unique(triangles.ravel())
-            tree = cKDTree(points[tree_vertices])
+            tree = cKDTree(points[tree_vertices], balanced_tree=False)   # half the build, queries as fast
         self.tree, self.tree_vertices = tree, tree_vertices
         corner_vertex = triangles.ravel()
         order = np.argsort(corner_vertex, kind="stable")
@@ -33,9 +34,9 @@ class ScanPoints:
         self._valence = counts
         self._frames: tuple[np.ndarray, ...] | None = None  # per-triangle origin, edges and Gram terms, on first use
 
-    def closest(self, queries: np.ndarray, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def closest(self, queries: np.ndarray, chunk: int = 16384) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Triangle, barycentrics and distance of the closest point to each query."""
-        _, nearest = self.tree.query(queries, k=1, workers=-1)
+        _, nearest = self.tree.query(queries, k=1, workers=threads())
         vertex = self.tree_vertices[nearest]
         tri = np.empty(len(queries), np.int64)
         bary = np.empty((len(queries), 3))
@@ -45,11 +46,21 @@ class ScanPoints:
         # queries grouped by the size of their vertex's fan (most have six faces, a few up to twelve): a
         # padded fan of the largest size for all would test twice the triangles
         fan_size = FAN_SIZES[np.searchsorted(FAN_SIZES, np.minimum(self._valence[vertex], 12))]
+        jobs = []
         for fan in np.unique(fan_size):
             group = np.flatnonzero(fan_size == fan)
-            for lo in range(0, len(group), chunk):  # in chunks: the (Q, fan, 3) temporaries stay in cache
-                ids = group[lo:lo + chunk]
-                tri[ids], bary[ids], distance[ids] = self._closest_in_fans(queries[ids], vertex[ids], int(fan))
+            # in chunks: the (Q, fan, 3) temporaries stay in cache, and the chunks run side by side (they
+            # write disjoint rows: the answer does not depend on how many threads there are)
+            jobs += [(group[lo:lo + chunk], int(fan)) for lo in range(0, len(group), chunk)]
+
+        def run(job: tuple[np.ndarray, int]) -> None:
+            ids, fan = job
+            tri[ids], bary[ids], distance[ids] = self._closest_in_fans(queries[ids], vertex[ids], fan)
+
+        if len(jobs) > 1:
+            list(pool().map(run, jobs))
+        elif jobs:
+            run(jobs[0])
         return tri, bary, distance
 
     def _closest_in_fans(self, queries: np.ndarray, vertex: np.ndarray, fan: int):

@@ -233,9 +233,9 @@ def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Unit vertex normals (V, 3): the area-weighted sum of the normals of the triangles around each vertex."""
     a, b, c = (points[triangles[:, k]] for k in range(3))
     face = np.cross(b - a, c - a)
-    normals = np.zeros_like(points)
-    for k in range(3):
-        np.add.at(normals, triangles[:, k], face)
+    corner_vertex = triangles.T.ravel()  # the order np.add.at over the columns would add in, in half the time
+    normals = np.stack([np.bincount(corner_vertex, np.tile(face[:, j], 3), len(points)) for j in range(3)],
+                       axis=1).astype(face.dtype, copy=False)
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
 
