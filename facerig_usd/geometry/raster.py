@@ -47,7 +47,8 @@ def rasterize_nearest(xy: np.ndarray, depth: np.ndarray, triangles: np.ndarray, 
     Algorithm for Polygon Rasterization", SIGGRAPH 1988), vectorised: each triangle's candidate pixels are the
     centres in its bounding box, ``chunk`` candidates at a time. Barycentrics are affine in the picture, which
     for an orthographic view are the triangle's own. A centre on a shared edge goes to either triangle;
-    degenerate triangles (no area in the picture) cover nothing."""
+    degenerate triangles (no area in the picture) cover nothing. Triangles facing away from the viewer that
+    lie wholly behind what is drawn in front of them are skipped (their test costs a tenth of drawing them)."""
     rows, cols = shape
     a, b, c = (xy[triangles[:, k]] for k in range(3))
     low = np.minimum(np.minimum(a, b), c)
@@ -59,45 +60,68 @@ def rasterize_nearest(xy: np.ndarray, depth: np.ndarray, triangles: np.ndarray, 
     det = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]
     count = np.where(np.abs(det) > DEGENERATE, width * height, 0)
     chosen = np.flatnonzero(count)
-    # per triangle, its barycentrics w1, w2 and its depth as affine functions of the pixel (x, y)
     a, ab, ac, det = a[chosen], ab[chosen], ac[chosen], det[chosen]
-    w1x, w1y = ac[:, 1] / det, -ac[:, 0] / det
-    w2x, w2y = -ab[:, 1] / det, ab[:, 0] / det
     z = depth[triangles[chosen]]
-    plane = np.stack([w1x, w1y, -(a[:, 0] * w1x + a[:, 1] * w1y), w2x, w2y, -(a[:, 0] * w2x + a[:, 1] * w2y),
-                      z[:, 0], z[:, 1] - z[:, 0], z[:, 2] - z[:, 0], x0[chosen], y0[chosen]], axis=1)
-    width, height = width[chosen], height[chosen]
+    x0, y0, width, height = x0[chosen], y0[chosen], width[chosen], height[chosen]
     nearest = np.full(rows * cols, -np.inf)
     ids = np.full(rows * cols, -1, np.int64)
     bary = np.zeros((rows * cols, 2))
+
+    def planes(subset: np.ndarray) -> np.ndarray:
+        """Per triangle, its barycentrics w1, w2 and its depth as affine functions of the pixel (x, y)."""
+        a_, ab_, ac_, det_, z_ = a[subset], ab[subset], ac[subset], det[subset], z[subset]
+        w1x, w1y = ac_[:, 1] / det_, -ac_[:, 0] / det_
+        w2x, w2y = -ab_[:, 1] / det_, ab_[:, 0] / det_
+        return np.stack([w1x, w1y, -(a_[:, 0] * w1x + a_[:, 1] * w1y), w2x, w2y, -(a_[:, 0] * w2x + a_[:, 1] * w2y),
+                         z_[:, 0], z_[:, 1] - z_[:, 0], z_[:, 2] - z_[:, 0], x0[subset], y0[subset]], axis=1)
+
     # triangles go in groups of one bounding-box size (past 4 pixels, the next power of two), so each group's
     # candidates are a broadcast (triangles, box pixels); a box past the triangle's own holds no centre of it
     def padded(size: np.ndarray) -> np.ndarray:
         return np.where(size <= 4, size, 2 ** np.ceil(np.log2(np.maximum(size, 1))).astype(np.int64))
-    box_w, box_h = padded(width), padded(height)
-    key = box_w * (2 * max(rows, cols) + 1) + box_h
-    order = np.argsort(key, kind="stable")
-    starts = np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])
-    for lo, hi in zip(starts, np.r_[starts[1:], len(order)]):
-        w, h = int(box_w[order[lo]]), int(box_h[order[lo]])
-        per_step = max(1, chunk // (w * h))
-        for first in range(lo, hi, per_step):
-            group = order[first:min(hi, first + per_step)]
-            f = plane[group]
+
+    def draw(subset: np.ndarray) -> None:
+        box_w, box_h = padded(width[subset]), padded(height[subset])
+        key = box_w * (2 * max(rows, cols) + 1) + box_h
+        order = np.argsort(key, kind="stable")
+        plane, triangle = planes(subset[order]), chosen[subset[order]]
+        box_w, box_h, key = box_w[order], box_h[order], key[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        for lo, hi in zip(starts, np.r_[starts[1:], len(order)]):
+            w, h = int(box_w[lo]), int(box_h[lo])
+            per_step = max(1, chunk // (w * h))
             dx, dy = np.meshgrid(np.arange(w), np.arange(h))
-            px = f[:, 9, None] + dx.ravel()[None]
-            py = f[:, 10, None] + dy.ravel()[None]
-            w1 = f[:, 0, None] * px + f[:, 1, None] * py + f[:, 2, None]
-            w2 = f[:, 3, None] * px + f[:, 4, None] * py + f[:, 5, None]
-            inside = (w1 >= -1e-9) & (w2 >= -1e-9) & (w1 + w2 <= 1.0 + 1e-9) & (px < cols) & (py < rows)
-            which, _ = np.nonzero(inside)
-            w1, w2 = w1[inside], w2[inside]
-            pixel = (py[inside] * cols + px[inside]).astype(np.int64)
-            near = f[which, 6] + w1 * f[which, 7] + w2 * f[which, 8]
-            np.maximum.at(nearest, pixel, near)
-            won = near >= nearest[pixel]
-            pixel = pixel[won]
-            ids[pixel], bary[pixel, 0], bary[pixel, 1] = chosen[group[which[won]]], w1[won], w2[won]
+            for first in range(lo, hi, per_step):
+                f = plane[first:min(hi, first + per_step)]
+                px = f[:, 9, None] + dx.ravel()[None]
+                py = f[:, 10, None] + dy.ravel()[None]
+                w1 = f[:, 0, None] * px + f[:, 1, None] * py + f[:, 2, None]
+                w2 = f[:, 3, None] * px + f[:, 4, None] * py + f[:, 5, None]
+                inside = (w1 >= -1e-9) & (w2 >= -1e-9) & (w1 + w2 <= 1.0 + 1e-9) & (px < cols) & (py < rows)
+                which, _ = np.nonzero(inside)
+                w1, w2 = w1[inside], w2[inside]
+                pixel = (py[inside] * cols + px[inside]).astype(np.int64)
+                near = f[which, 6] + w1 * f[which, 7] + w2 * f[which, 8]
+                np.maximum.at(nearest, pixel, near)
+                won = near >= nearest[pixel]
+                pixel = pixel[won]
+                ids[pixel], bary[pixel, 0], bary[pixel, 1] = triangle[first + which[won]], w1[won], w2[won]
+
+    # the triangles that face the viewer first (counter-clockwise with y down); then of those that face away
+    # (the far side of a closed surface: half of a whole head) only those not wholly behind the nearest surface
+    # drawn over their box, which a 4 x 4 minimum of the depths drawn answers for small boxes (the depth inside a
+    # triangle is at most its corners'). The winner of a pixel is the nearest either way.
+    facing = det < 0
+    draw(np.flatnonzero(facing))
+    away = np.flatnonzero(~facing)
+    if len(away):
+        window = cv2.erode(nearest.reshape(rows, cols), np.ones((4, 4), np.uint8), anchor=(0, 0),
+                           borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+        corners = z[away]
+        slack = 1e-6 * (1.0 + np.abs(corners - corners[:, :1]).sum(1))
+        hidden = ((width[away] <= 4) & (height[away] <= 4)
+                  & (corners.max(1) + slack < window[y0[away].astype(np.int64), x0[away].astype(np.int64)]))
+        draw(away[~hidden])
     weights = np.concatenate([1.0 - bary.sum(1, keepdims=True), bary], axis=1)
     weights[ids < 0] = 0.0
     return ids.reshape(rows, cols), weights.reshape(rows, cols, 3)
