@@ -24,6 +24,11 @@ Besides the score over the face: the error over the whole face where the scan ha
 included, ``face_mean_mm``/``face_p95_mm``), and where it has none (``uncovered_mean_mm``: what the delivered
 shape carries there), and the count of scored vertices. With several seeds the top-level figures of ``--json``
 are the worst of every run, and ``heldout_seeds`` names the seeds never used for tuning.
+
+    python benchmarks/bench_align.py --session DIR --jobs 2   # the scans after the neutral two at a time
+
+Time: ``seconds`` per scan is from its start to its end (with ``--jobs`` over 1, while others run beside it);
+``wall_seconds_per_scan`` the whole alignment's wall time over the scans, what a session takes a scan.
 """
 from __future__ import annotations
 
@@ -98,7 +103,8 @@ def _baselines(rig, scan_rig, triangles, landmarks, targets) -> dict[str, tuple[
 
 def run(faces: int, scans: int, texture: int, source: str, baselines: bool, workdir: Path,
         session: Path | None = None, use_texture: bool = True, seed: int = 0, realism: str | None = None,
-        eye_contact: float | None = None, camera_flow: bool = True, cameras_around: int | None = None) -> dict:
+        eye_contact: float | None = None, camera_flow: bool = True, cameras_around: int | None = None,
+        jobs: int = 1) -> dict:
     from scipy.spatial import cKDTree
 
     from facerig_usd.align.rigid import apply
@@ -119,13 +125,17 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
     generator = json.loads((session / "session.json").read_text()).get("generator", {})
     ingest(session, actor)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children_before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss   # the session generator's, if run
     start = time.perf_counter()
     progress = Progress(enabled=False)
     results, problems = align_actor(actor, texture=use_texture, eye_contact=eye_contact, camera_flow=camera_flow,
-                                    cameras_around=cameras_around, progress=progress)
+                                    cameras_around=cameras_around, jobs=jobs, progress=progress)
     times = progress.durations
     total = time.perf_counter() - start
     peak = max(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) / 1e6
+    # the largest child's peak: the workers' where it passed the generator's, else not known (None)
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    worker_peak = children / 1e6 if jobs > 1 and children > children_before else None
     rig = read_rig(open_actor(actor, load_payloads=False))
     mask_face, whole_face = _face_masks(session, rig.points, source)
     rows = []
@@ -173,7 +183,8 @@ def run(faces: int, scans: int, texture: int, source: str, baselines: bool, work
                     row[base] = {"mean_mm": b_mean, "p95_mm": b_p95, "seconds": seconds}
         rows.append(row)
     return {"faces": faces, "texture_size": texture, "source": source, "rows": rows, "problems": problems,
-            "total_seconds": total, "peak_gb": peak, "seed": generator.get("seed"),
+            "total_seconds": total, "jobs": jobs, "peak_gb": peak, "worker_peak_gb": worker_peak,
+            "seed": generator.get("seed"),
             "realism": generator.get("realism")}
 
 
@@ -185,7 +196,9 @@ def summarise(run_result: dict) -> dict:
            "face_mean_mm": max(r["face_mean_mm"] for r in rows), "face_p95_mm": max(r["face_p95_mm"] for r in rows),
            "uncovered_mean_mm": max(uncovered) if uncovered else None,
            "scored_vertices": min(r["scored_vertices"] for r in rows),
-           "seconds_per_scan": float(np.mean([r["seconds"] for r in rows])), "peak_gb": run_result["peak_gb"]}
+           "seconds_per_scan": float(np.mean([r["seconds"] for r in rows])),
+           "wall_seconds_per_scan": run_result["total_seconds"] / len(rows), "jobs": run_result["jobs"],
+           "peak_gb": run_result["peak_gb"]}
     best = None
     for base in ("nricp_sumner", "nricp_amberg"):
         ok = [r[base] for r in rows if base in r and "mean_mm" in r[base]]
@@ -224,6 +237,9 @@ def main() -> None:
                         help="align with `facerig align --no-camera-flow`: the texture passes only")
     parser.add_argument("--cameras-around", type=int, default=None, metavar="N",
                         help="align with `facerig align --cameras-around N` (default: as facerig align)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="align with `facerig align --jobs N`: N scans after the neutral at once (default 1: "
+                             "each scan's seconds are then its own, not shared with another)")
     args = parser.parse_args()
     source = "ict" if ICT.exists() else "procedural"
     faces = args.faces or ([50_000] if args.quick else [200_000, 2_000_000])
@@ -237,13 +253,18 @@ def main() -> None:
         for count, seed in ((c, s) for c in faces for s in seeds):
             result = run(count, scans, texture, source, not args.no_baselines and count <= 500_000, Path(tmp),
                          args.session, not args.no_texture, seed or 0, args.realism, args.eye_contact,
-                         not args.no_camera_flow, args.cameras_around)
+                         not args.no_camera_flow, args.cameras_around, args.jobs)
             result["summary"] = summarise(result)
             report["runs"].append(result)
             if not args.json:
                 held = "held out" if result["seed"] not in TUNING_SEEDS else "a tuning seed"
+                worker_peak = result["worker_peak_gb"]
+                workers = (f", {args.jobs} at a time, worker peak "
+                           f"{'unknown' if worker_peak is None else format(worker_peak, '.2f') + ' GB'}"
+                           if args.jobs > 1 else "")
                 print(f"{source} scans of {count:,} faces, {texture}px textures, seed {result['seed']} ({held}) "
-                      f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s)")
+                      f"(peak {result['peak_gb']:.2f} GB, {result['total_seconds']:.0f} s, "
+                      f"{result['summary']['wall_seconds_per_scan']:.1f} s a scan{workers})")
                 print(f"  {'scan':10} {'tris':>9} {'loc':>7} {'wrong':>5} {'dot mm':>6} {'mean mm':>8} {'p95 mm':>7} "
                       f"{'face mm':>11} {'uncov mm':>8} {'s':>6} "
                       f"{'pose mm':>7} {'flow':>5} {'no-flow mm':>10} {'cam':>5}   {'sumner mean/p95/s':>20}   "

@@ -158,7 +158,7 @@ def _cmd_align(args: argparse.Namespace) -> int:
         results, problems = align_actor(args.actor, scans=args.scans, dot_radius=args.dot_radius,
                                         texture=not args.no_texture, flow=args.flow, eye_contact=args.eye_contact,
                                         camera_flow=not args.no_camera_flow, cameras_around=args.cameras_around,
-                                        progress=progress)
+                                        jobs=args.jobs, progress=progress)
     summaries = [alignment_summary(result) for result in results.values()]
     if args.json:
         print(json.dumps({"actor": str(args.actor), "scans": summaries, "problems": problems}, indent=2))
@@ -490,6 +490,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="N more cameras for the camera's flow, turned 35 degrees from the front one, evenly "
                             "round it: they see the skin the front one sees edge-on (under the brows). Each costs "
                             "as much time as the front one (default 0: benchmarks/HISTORY.md)")
+    align.add_argument("--jobs", type=_finite(int, 1), default=None, metavar="N",
+                       help="align N scans at once after the neutral, each in a process of its own (default: one "
+                            "a core, as many as the free memory holds at 3 GB each; 1: one after the other in "
+                            "this process). The shapes come out the same whatever N")
     align.set_defaults(run=_cmd_align)
 
     regions = sub.add_parser(

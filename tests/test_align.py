@@ -599,3 +599,41 @@ def test_given_marker_positions_are_used(aligned_actor):
     near = cKDTree(rig_points[given_sites]).query(rig_points)[0] < 10.0  # where the given markers are
     error = np.linalg.norm(result.points - truth["rig_points"], axis=1)[near]
     assert error.mean() < 0.2
+
+
+@pytest.mark.slow
+def test_scans_aligned_side_by_side_come_out_as_one_after_the_other(aligned_actor, tmp_path, capsys):
+    """``--jobs 2``: the scans after the neutral in worker processes give the same shapes, bit for bit, as
+    ``--jobs 1``; a scan that fails in a worker is reported and the other still aligned."""
+    from pxr import Sdf
+
+    serial = _copy(aligned_actor, tmp_path / "serial")
+    side_by_side = _copy(aligned_actor, tmp_path / "side_by_side")
+    assert main(["align", str(serial), "--scans", "smile", "jawOpen", "-q", "--jobs", "1"]) == 0
+    layer = Sdf.Layer.FindOrOpen(str(side_by_side / "scans" / "smile.usdc"))
+    points = np.asarray(layer.GetAttributeAtPath("/Scan.points").default) * 10.0  # as if in centimetres
+    layer.GetAttributeAtPath("/Scan.points").default = points.tolist()
+    layer.Save()
+    capsys.readouterr()
+    assert main(["align", str(side_by_side), "--scans", "smile", "jawOpen", "-q", "--jobs", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "scan 'smile': " in err and "is it in other units?" in err
+    stages = [Usd.Stage.Open(str(actor / "actor.usda")) for actor in (serial, side_by_side)]
+    one, two = (stage.GetPrimAtPath("/Actor/Aligned/jawOpen") for stage in stages)
+    np.testing.assert_array_equal(np.asarray(one.GetAttribute("points").Get()),
+                                  np.asarray(two.GetAttribute("points").Get()))
+    for name in ("faceRig:alignment:cameraCorrected", "faceRig:alignment:labelledSites",
+                 "faceRig:alignment:warnings", "faceRig:alignment:siteOffsets"):
+        assert one.GetAttribute(name).Get() == two.GetAttribute(name).Get(), name
+
+
+def test_jobs_by_default_fit_the_cores_the_scans_and_the_memory(monkeypatch):
+    import facerig_usd.align.stage_tool as tool
+
+    monkeypatch.setattr(tool, "usable_cores", lambda: 8)
+    monkeypatch.setattr(tool, "_available_memory_gb", lambda: None)
+    assert [tool.auto_jobs(n) for n in (0, 1, 3, 20)] == [1, 1, 3, 8]
+    monkeypatch.setattr(tool, "_available_memory_gb", lambda: 2.5 * tool.JOB_MEMORY_GB)
+    assert tool.auto_jobs(20) == 2
+    monkeypatch.setattr(tool, "_available_memory_gb", lambda: 0.5)
+    assert tool.auto_jobs(20) == 1

@@ -439,6 +439,7 @@ class TestCommandLine:
     @pytest.mark.parametrize("argv, message", [
         (["align", "x", "--dot-radius", "0"], "argument --dot-radius: 0 must be more than 0"),
         (["align", "x", "--dot-radius", "nan"], "argument --dot-radius: 'nan' is not a finite number"),
+        (["align", "x", "--jobs", "0"], "argument --jobs: 0 must be at least 1"),
         (["samples", "make", "--out", "x", "--noise-mm", "nan"], "argument --noise-mm: 'nan' is not a finite number"),
         (["samples", "make", "--out", "x", "--scan-faces", "-5"], "argument --scan-faces: -5 must be at least 100"),
         (["regions", "x", "--count", "two"], "argument --count: 'two' is not an integer"),

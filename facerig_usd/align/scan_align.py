@@ -354,6 +354,8 @@ class ScanAlignment:
     site_residual: np.ndarray | None = None  # (M,) distance of each site to its dot after the solve (nan: none)
     site_offsets: np.ndarray | None = None   # (M, 3) where each site's dot lies from its vertex on the neutral
     camera: ViewRefinement | None = None    # None: not refined by the camera's flow
+    surface: ScanSurface | None = field(default=None, repr=False)  # the scan at ``scan_to_rig``, for whoever
+    # needs it next (the neutral's texture reference); not stored, and None when the transform moved after it
 
 
 def _refuse(solver: RigSolver, sites: np.ndarray, dots: np.ndarray, labels: np.ndarray, settings: AlignSettings,
@@ -477,7 +479,7 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         offsets = bind_offsets(solver, sites, dots_rig, labels, dot_radius)
     fitted = np.zeros(len(sites), bool)
     fitted[np.flatnonzero(good)[used]] = True
-    surface = ScanSurface(apply(transform, scan.points), scan.triangles)
+    surface, surface_transform = ScanSurface(apply(transform, scan.points), scan.triangles), transform
     if not locators.names:
         # relabelled in the rigid frame from several first guesses; the labels of the ICP frame compete too
         labels = choose_labels(solver, sites, dots_rig, surface,
@@ -545,7 +547,8 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
         points[sites[good]] + solver.transport(points, sites[good], offsets[good]) - dots_rig[labels[good]], axis=1)
     warnings = _warnings(scan.name, site_names, good, refused, site_residual, refinement, dot_radius)
     return ScanAlignment(scan.name, points, transform, result, dots_rig, labels, fitted,
-                         locators.source, warnings, refinement, refused, site_residual, offsets, camera)
+                         locators.source, warnings, refinement, refused, site_residual, offsets, camera,
+                         surface if transform is surface_transform else None)
 
 
 def _warnings(name: str, site_names: list[str], good: np.ndarray, refused: np.ndarray, site_residual: np.ndarray,

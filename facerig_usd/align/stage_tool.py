@@ -9,6 +9,15 @@ FaceRigAlignmentAPI statistics, and the scan's solved rigid transform), then the
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import os
+import pickle
+import queue
+import tempfile
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +35,11 @@ from facerig_usd.align.texture import TextureLayout, TextureReference, texture_r
 from facerig_usd.errors import FaceRigError
 from facerig_usd.geometry.mesh import triangle_edges
 from facerig_usd.geometry.raster import pack_udim
+from facerig_usd.geometry.threads import limit_threads, usable_cores
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import actor_lock, open_actor, write_layer
 
-__all__ = ["check_scan", "align_actor", "alignment_summary"]
+__all__ = ["check_scan", "align_actor", "alignment_summary", "auto_jobs", "JOB_MEMORY_GB"]
 
 
 def check_scan(scan: ScanData, rig: RigData) -> None:
@@ -128,7 +138,8 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
 def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settings: AlignSettings | None = None,
                 dot_radius: float | None = None, texture: bool = True, flow: str | None = None,
                 eye_contact: float | None = None, camera_flow: bool | None = None, cameras_around: int | None = None,
-                progress: Progress | None = None) -> tuple[dict[str, ScanAlignment], list[str]]:
+                jobs: int | None = 1, progress: Progress | None = None
+                ) -> tuple[dict[str, ScanAlignment], list[str]]:
     """Align the actor's scans (all, or ``scans``); returns the alignments and the problems of those that
     failed. The neutral is aligned first; with ``texture`` (and rig UVs) every other scan is then refined by
     the optical flow of its texture to the neutral's (the neutral's alignment on disk is used when it is not
@@ -136,17 +147,101 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settin
     aligned. ``dot_radius`` (stage units) overrides the manifest's and the settings'; ``flow`` the settings'
     choice of whom the texture flows to ("neutral" or "neighbours", :class:`AlignSettings`); ``eye_contact``
     (stage units) the settings' band of skin that slides on the eyeballs (0: off); ``camera_flow`` the settings'
-    choice of the camera's flow after the texture passes, ``cameras_around`` their cameras round the front one."""
+    choice of the camera's flow after the texture passes, ``cameras_around`` their cameras round the front one.
+    ``jobs``: how many scans after the neutral are aligned at once, each in a process of its own (None: as
+    many as :func:`auto_jobs` allows); the alignments are the same whatever the number."""
     actor_dir = Path(actor_dir).resolve()
     progress = progress or quiet()
+    if jobs is not None and jobs < 1:
+        raise FaceRigError(f"jobs: {jobs} (1 or more)")
     with actor_lock(actor_dir):
         return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, eye_contact, camera_flow,
-                             cameras_around, progress)
+                             cameras_around, jobs, progress)
+
+
+JOB_MEMORY_GB = 3.0
+"""What one scan's alignment may take, for :func:`auto_jobs`: a 2M-triangle scan peaks at 2.4 GB
+(benchmarks/RESULTS.md)."""
+
+
+def auto_jobs(scans: int) -> int:
+    """How many scans to align at once by default: one a core this process may use, no more than ``scans``,
+    and no more than the available memory holds at :data:`JOB_MEMORY_GB` each (where the system says)."""
+    jobs = min(usable_cores(), max(scans, 1))
+    available = _available_memory_gb()
+    if available is not None:
+        jobs = min(jobs, max(1, int(available // JOB_MEMORY_GB)))
+    return max(1, jobs)
+
+
+def _available_memory_gb() -> float | None:
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 2 ** 20
+    except OSError:
+        pass
+    return None
+
+
+@dataclass
+class _Aligner:
+    """What aligning any scan of one actor takes, built once per process (this one, or a worker's)."""
+
+    rig: RigData
+    settings: AlignSettings
+    solver: RigSolver
+    layout: TextureLayout | None
+    eye_contact: EyeContact | None
+    lids: np.ndarray | None
+
+    @classmethod
+    def build(cls, stage: Usd.Stage, rig: RigData, settings: AlignSettings, texture: bool,
+              progress: Progress) -> _Aligner:
+        eyes = [(eye.centre, eye.radius) for eye in read_eyes(stage)]
+        eye_contact = EyeContact.build(rig.points, eyes, settings.eye_contact)
+        lid_skin = EyeContact.build(rig.points, eyes, settings.camera_lid_band)
+        lids = None
+        if lid_skin is not None:
+            lids = np.zeros(len(rig.points), bool)
+            lids[lid_skin.vertices] = True
+        if eye_contact is not None:
+            progress.note(f"{len(eye_contact.vertices)} vertices of the rig rest on its eyeballs (within "
+                          f"{settings.eye_contact:g} stage units): they slide on them")
+        layout = None
+        if texture and rig.corner_uv is not None:
+            corner_uv, tiles = pack_udim(rig.corner_uv, f"{RIG_MESH} primvars:st")
+            if len(tiles) > 1:
+                progress.note(f"the rig's UVs span UDIM tiles {', '.join(map(str, tiles))}: the texture flow runs "
+                              "on them packed side by side")
+            layout = TextureLayout.build(rig.points, rig.triangles, corner_uv, rig.sites, rig.rigid,
+                                         size=settings.texture_texels, rigid_radius=settings.rigid_radius)
+        return cls(rig, settings, RigSolver(rig.points, rig.triangles), layout, eye_contact, lids)
+
+    def align(self, data: ScanData, *, neutral: bool, reference: TextureReference | None,
+              neutral_offsets: np.ndarray | None, on_step: Callable[[str], None]) -> ScanAlignment:
+        """Check the scan and align it; FaceRigError for a scan that can not be aligned."""
+        check_scan(data, self.rig)
+        rig = self.rig
+        return align_scan(self.solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid,
+                          settings=self.settings, layout=self.layout, reference=None if neutral else reference,
+                          site_offsets=None if neutral else neutral_offsets, measure_offsets=neutral,
+                          eye_contact=self.eye_contact, lids=self.lids, on_step=on_step)
+
+
+def _read_loaded(prim: Usd.Prim) -> ScanData:
+    """A scan prim's data (:func:`read_scan`), its payload loaded for the read only."""
+    prim.Load()
+    try:
+        return read_scan(prim)
+    finally:
+        prim.Unload()
 
 
 def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSettings | None,
                   dot_radius: float | None, texture: bool, flow: str | None, eye_contact: float | None,
-                  camera_flow: bool | None, cameras_around: int | None, progress: Progress
+                  camera_flow: bool | None, cameras_around: int | None, jobs: int | None, progress: Progress
                   ) -> tuple[dict[str, ScanAlignment], list[str]]:
     stage = open_actor(actor_dir, load_payloads=False)
     rig = read_rig(stage)
@@ -175,32 +270,16 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
             raise FaceRigError(f"cameras around the front one: {cameras_around} (0 or more)")
         settings = dataclasses.replace(settings, cameras_around=int(cameras_around))
     neutral = neutral_scan_name(prims)
-    solver = RigSolver(rig.points, rig.triangles)
-    eyes = [(eye.centre, eye.radius) for eye in read_eyes(stage)]
-    eye_contact = EyeContact.build(rig.points, eyes, settings.eye_contact)
-    lid_skin = EyeContact.build(rig.points, eyes, settings.camera_lid_band)
-    lids = None
-    if lid_skin is not None:
-        lids = np.zeros(len(rig.points), bool)
-        lids[lid_skin.vertices] = True
-    if eye_contact is not None:
-        progress.note(f"{len(eye_contact.vertices)} vertices of the rig rest on its eyeballs (within "
-                      f"{settings.eye_contact:g} stage units): they slide on them")
-    layout = None
-    if texture and rig.corner_uv is not None:
-        corner_uv, tiles = pack_udim(rig.corner_uv, f"{RIG_MESH} primvars:st")
-        if len(tiles) > 1:
-            progress.note(f"the rig's UVs span UDIM tiles {', '.join(map(str, tiles))}: the texture flow runs on "
-                          "them packed side by side")
-        layout = TextureLayout.build(rig.points, rig.triangles, corner_uv, rig.sites, rig.rigid,
-                                     size=settings.texture_texels, rigid_radius=settings.rigid_radius)
+    aligner = _Aligner.build(stage, rig, settings, texture, progress)
+    layout = aligner.layout
     parameters = {"settings": settings.as_dict(), "textureRefinement": layout is not None}
     results: dict[str, ScanAlignment] = {}
     problems: list[str] = []
-    kept: dict[str, tuple[ScanData, ScanAlignment]] = {}   # what the neighbour flow needs of each scan
+    kept: dict[str, tuple[ScanData | None, ScanAlignment]] = {}   # what the neighbour flow needs of each scan
     # the neutral first: its projected texture is what the other scans' textures flow to; when this run does
     # not align it, its alignment on disk is the reference
     prims.sort(key=lambda p: p.GetName() != neutral)
+    chosen = [p for p in prims if not scans or p.GetName() in scans]
     aligning_neutral = neutral is not None and (not scans or neutral in scans)
     reference = None
     if layout is not None and not aligning_neutral:
@@ -208,40 +287,53 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     neutral_offsets = None if aligning_neutral else _stored_offsets(stage, neutral, len(rig.sites))
     steps = 4 + (settings.texture_passes + settings.camera_flow + (settings.unseen_margin >= 0)
                  if layout is not None else 0)
-    for prim in prims:
+    others = [p for p in chosen if p.GetName() != neutral]
+    jobs = auto_jobs(len(others)) if jobs is None else min(jobs, max(len(others), 1))
+    pool = _WorkerPool(actor_dir, settings, texture, jobs) if jobs > 1 and len(others) > 1 else None
+
+    def finished(prim: Usd.Prim, data: ScanData | None, result: ScanAlignment) -> None:
         name = prim.GetName()
-        if scans and name not in scans:
-            continue
-        is_neutral = name == neutral
-        progress.item(name, steps, "read")
-        try:
-            prim.Load()
-            data = read_scan(prim)
-            check_scan(data, rig)
-            result = align_scan(solver, rig.sites, rig.site_names, data, rigid_sites=rig.rigid, settings=settings,
-                                layout=layout, reference=None if is_neutral else reference,
-                                site_offsets=None if is_neutral else neutral_offsets, measure_offsets=is_neutral,
-                                eye_contact=eye_contact, lids=lids, on_step=progress.callback(name))
-            if is_neutral:
-                neutral_offsets = result.site_offsets
-            if settings.flow == "neighbours" and layout is not None and data.texture is not None:
-                kept[name] = (data, result)
-            if is_neutral and layout is not None and data.texture is not None and data.corner_uv is not None:
-                reference = _reference(layout, result.points, result.scan_to_rig, data, settings)
-            _write_aligned(actor_dir, result, rig, prim.GetPath(), parameters)
-            results[name] = result
-            summary = alignment_summary(result)
-            progress.finish(name, f"distance to scan {summary['distance_to_scan_mean_mm']:.3f} mm mean")
-        except FaceRigError as exc:
-            problems.append(str(exc))
-            progress.finish(name, "failed")
-            if is_neutral and layout is not None:
-                progress.note("the neutral failed: the other scans are not refined by the texture")
-        finally:
-            prim.Unload()
+        if settings.flow == "neighbours" and layout is not None and (data is None or data.texture is not None):
+            kept[name] = (data, result)
+        _write_aligned(actor_dir, result, rig, prim.GetPath(), parameters)
+        results[name] = result
+        summary = alignment_summary(result)
+        progress.finish(name, f"distance to scan {summary['distance_to_scan_mean_mm']:.3f} mm mean")
+
+    def failed(prim: Usd.Prim, exc: Exception) -> None:
+        problems.append(str(exc))
+        progress.finish(prim.GetName(), "failed")
+        if prim.GetName() == neutral and layout is not None:
+            progress.note("the neutral failed: the other scans are not refined by the texture")
+
+    try:
+        # with workers, this process aligns the neutral only, while they start
+        for prim in chosen if pool is None else [p for p in chosen if p.GetName() == neutral]:
+            name = prim.GetName()
+            is_neutral = name == neutral
+            progress.item(name, steps, "read")
+            try:
+                data = _read_loaded(prim)
+                result = aligner.align(data, neutral=is_neutral, reference=reference,
+                                       neutral_offsets=neutral_offsets, on_step=progress.callback(name))
+                if is_neutral:
+                    neutral_offsets = result.site_offsets
+                if is_neutral and layout is not None and data.texture is not None and data.corner_uv is not None:
+                    reference = _reference(layout, result.points, result.scan_to_rig, data, settings, result.surface)
+                result.surface = None   # a dense scan's surface is hundreds of megabytes: not kept for every scan
+                finished(prim, data, result)
+            except FaceRigError as exc:
+                failed(prim, exc)
+        if pool is not None:
+            progress.note(f"{len(others)} scans, {jobs} at a time")
+            pool.align(others, reference, neutral_offsets, steps, progress, finished, failed)
+    finally:
+        if pool is not None:
+            pool.close()
+    results = {p.GetName(): results[p.GetName()] for p in chosen if p.GetName() in results}
     if settings.flow == "neighbours" and layout is not None and kept:
-        _neighbour_pass(actor_dir, stage, solver, layout, rig, kept, results, neutral, settings, parameters,
-                        progress, eye_contact)
+        _neighbour_pass(actor_dir, stage, aligner.solver, layout, rig, kept, results, neutral, settings, parameters,
+                        progress, aligner.eye_contact)
     aligned = read_aligned(open_actor(actor_dir, load_payloads=False))
     if neutral in aligned:
         write_shapes(actor_dir, rig, aligned, neutral, parameters)
@@ -250,8 +342,114 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     return results, problems
 
 
+class _WorkerPool:
+    """Scans aligned side by side, each in a worker process of its own (spawned: the parent's threads and USD's
+    do not survive a fork), with what every scan needs built once per worker (:class:`_Aligner`). The neutral's
+    reference goes to the workers in a file; their progress comes back on a queue; this process writes the
+    layers, one at a time."""
+
+    def __init__(self, actor_dir: Path, settings: AlignSettings, texture: bool, jobs: int) -> None:
+        context = multiprocessing.get_context("spawn")
+        self._messages = context.Queue()
+        self._folder = tempfile.TemporaryDirectory(prefix="facerig-align-")
+        self._executor = ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_start,
+                                             initargs=(str(actor_dir), settings, texture, self._messages,
+                                                       max(1, usable_cores() // jobs)))
+        # started now, so that the workers read the rig while this process aligns the neutral
+        for _ in range(jobs):
+            self._executor.submit(_worker_ready)
+
+    def align(self, prims: list[Usd.Prim], reference: TextureReference | None, neutral_offsets: np.ndarray | None,
+              steps: int, progress: Progress, finished: Callable, failed: Callable) -> None:
+        reference_file = None
+        if reference is not None:
+            reference_file = os.path.join(self._folder.name, "reference.pickle")
+            with open(reference_file, "wb") as out:
+                pickle.dump(reference, out, protocol=pickle.HIGHEST_PROTOCOL)
+        pending = {}
+        for prim in prims:
+            try:
+                pending[self._executor.submit(_worker_align, prim.GetName(), reference_file, neutral_offsets)] = prim
+            except BrokenProcessPool:   # a worker died already (starting up, or out of memory)
+                progress.item(prim.GetName(), steps, "read")
+                failed(prim, self._died(prim))
+        started: set[str] = set()
+        while pending:
+            done, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            self._drain(progress, steps, started, pending.values())
+            for future in done:
+                prim = pending.pop(future)
+                if prim.GetName() not in started:   # its first message is still on the way
+                    started.add(prim.GetName())
+                    progress.item(prim.GetName(), steps, "read")
+                try:
+                    result = future.result()
+                except FaceRigError as exc:
+                    failed(prim, exc)
+                except BrokenProcessPool:
+                    failed(prim, self._died(prim))
+                else:
+                    finished(prim, None, result)
+
+    @staticmethod
+    def _died(prim: Usd.Prim) -> FaceRigError:
+        return FaceRigError(f"scan '{prim.GetName()}': the process aligning it died (out of memory?); align it "
+                            "again with --jobs 1")
+
+    def _drain(self, progress: Progress, steps: int, started: set[str], running) -> None:
+        names = {p.GetName() for p in running}
+        while True:
+            try:
+                name, what = self._messages.get_nowait()
+            except queue.Empty:
+                return
+            if name not in names:
+                continue   # finished already
+            if name not in started:
+                started.add(name)
+                progress.item(name, steps, "read")
+            if what is not None:
+                progress.step(name, what)
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)
+        self._folder.cleanup()
+
+
+_WORKER: dict = {}
+
+
+def _worker_start(actor_dir: str, settings: AlignSettings, texture: bool, messages, share: int) -> None:
+    if hasattr(os, "nice"):
+        os.nice(5)   # the workers start while the parent aligns the neutral, which they all wait for
+    limit_threads(share)
+    stage = open_actor(actor_dir, load_payloads=False)
+    _WORKER.update(stage=stage, messages=messages, references={},
+                   aligner=_Aligner.build(stage, read_rig(stage), settings, texture, quiet()))
+
+
+def _worker_ready() -> None:
+    """Nothing: submitted once a worker, so that the pool starts them all at once."""
+
+
+def _worker_align(name: str, reference_file: str | None, neutral_offsets: np.ndarray | None) -> ScanAlignment:
+    messages, references = _WORKER["messages"], _WORKER["references"]
+    messages.put((name, None))
+    reference = None
+    if reference_file is not None:
+        if reference_file not in references:
+            with open(reference_file, "rb") as source:
+                references[reference_file] = pickle.load(source)
+        reference = references[reference_file]
+    data = _read_loaded(_WORKER["stage"].GetPrimAtPath(f"{CAPTURE}/{name}"))
+    result = _WORKER["aligner"].align(data, neutral=False, reference=reference, neutral_offsets=neutral_offsets,
+                                      on_step=lambda what: messages.put((name, what)))
+    result.surface = None
+    return result
+
+
 def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout: TextureLayout, rig: RigData,
-                    kept: dict[str, tuple[ScanData, ScanAlignment]], results: dict[str, ScanAlignment],
+                    kept: dict[str, tuple[ScanData | None, ScanAlignment]], results: dict[str, ScanAlignment],
                     neutral: str | None, settings: AlignSettings, parameters: dict, progress: Progress,
                     eye_contact: EyeContact | None = None) -> None:
     """The talk's flow to each scan's nearest scans and the neutral (:func:`neighbour_flow`) over every aligned
@@ -260,6 +458,13 @@ def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout
     if neutral is None:
         progress.note("no neutral scan: the neighbour flow needs one, skipped")
         return
+    for name, (data, result) in list(kept.items()):
+        if data is None:   # aligned by a worker process: read again here
+            data = _read_loaded(stage.GetPrimAtPath(f"{CAPTURE}/{name}"))
+            if data.texture is None:
+                del kept[name]
+            else:
+                kept[name] = (data, result)
     aligned = read_aligned(stage)
     scans: dict[str, NeighbourScan] = {}
     for prim in scan_prims(stage):
@@ -269,11 +474,7 @@ def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout
             points, transform = result.points, result.scan_to_rig
         elif name in aligned:
             transform = prim.GetAttribute("faceRig:scan:rigTransform").Get()
-            prim.Load()
-            try:
-                data = read_scan(prim)
-            finally:
-                prim.Unload()
+            data = _read_loaded(prim)
             points, transform = aligned[name], np.asarray(transform, dtype=np.float64).T
         else:
             continue
@@ -331,20 +532,18 @@ def _stored_reference(stage: Usd.Stage, layout: TextureLayout, neutral: str | No
         progress.note(f"the neutral '{neutral}' is not aligned yet: the alignment is not refined by the texture")
         return None
     progress.note(f"texture reference from the aligned {neutral}")
-    prim.Load()
-    try:
-        data = read_scan(prim)
-        if data.texture is None or data.corner_uv is None:
-            return None
-        points = np.asarray(UsdGeom.Mesh(aligned).GetPointsAttr().Get(), dtype=np.float64)
-        return _reference(layout, points, np.asarray(transform, dtype=np.float64).T, data, settings)
-    finally:
-        prim.Unload()
+    data = _read_loaded(prim)
+    if data.texture is None or data.corner_uv is None:
+        return None
+    points = np.asarray(UsdGeom.Mesh(aligned).GetPointsAttr().Get(), dtype=np.float64)
+    return _reference(layout, points, np.asarray(transform, dtype=np.float64).T, data, settings)
 
 
 def _reference(layout: TextureLayout, aligned: np.ndarray, scan_to_rig: np.ndarray, scan: ScanData,
-               settings: AlignSettings) -> TextureReference:
-    surface = ScanSurface(apply(scan_to_rig, scan.points), scan.triangles)
+               settings: AlignSettings, surface: ScanSurface | None = None) -> TextureReference:
+    """The neutral's texture reference; ``surface``: its scan at ``scan_to_rig`` when the alignment has it."""
+    if surface is None:
+        surface = ScanSurface(apply(scan_to_rig, scan.points), scan.triangles)
     return texture_reference(layout, aligned, surface, scan.corner_uv, scan.texture,
                              settings.schedule.lock_distance[-1],
                              cameras_around=settings.cameras_around if settings.camera_flow else None)
