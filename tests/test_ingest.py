@@ -98,6 +98,31 @@ def test_scan_without_texture_is_reported_and_the_rest_ingested(session, tmp_pat
     assert not stage.GetPrimAtPath("/Actor/Capture/smile")
 
 
+def test_a_scan_wound_inward_is_ingested_facing_out(session, actor, tmp_path, capsys):
+    """A scanner that winds its faces the other way: ingest reverses them (and their UVs' corners), so the scan
+    stored is the one an outward-wound export gives; measured worse without (benchmarks/HISTORY.md)."""
+    copy = _copy(session, tmp_path)
+    obj = copy / "scans" / "smile.obj"
+    lines = [("f " + " ".join(line.split()[:0:-1])) if line.startswith("f ") else line
+             for line in obj.read_text().splitlines()]
+    obj.write_text("\n".join(lines) + "\n")
+    assert main(["ingest", str(copy), "-o", str(tmp_path / "actor")]) == 0
+    assert (f"scan 'smile' ({obj.resolve()}): its faces were wound inward; ingested with their winding "
+            "reversed, to face out") in capsys.readouterr().err
+    stages = [Usd.Stage.Open(str(a / "actor.usda")) for a in (actor, tmp_path / "actor")]
+    for name in ("faceVertexIndices", "points"):
+        one, two = (np.asarray(stage.GetPrimAtPath("/Actor/Capture/smile").GetAttribute(name).Get())
+                    for stage in stages)
+        np.testing.assert_array_equal(one, two)
+    one, two = (UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/Actor/Capture/smile")).GetPrimvar("st") for stage in stages)
+    np.testing.assert_array_equal(np.asarray(one.GetIndices()), np.asarray(two.GetIndices()))
+    np.testing.assert_array_equal(np.asarray(one.Get()), np.asarray(two.Get()))
+    neutral = stages[1].GetPrimAtPath("/Actor/Capture/neutral")   # the others as they were
+    np.testing.assert_array_equal(np.asarray(neutral.GetAttribute("faceVertexIndices").Get()),
+                                  np.asarray(stages[0].GetPrimAtPath("/Actor/Capture/neutral")
+                                             .GetAttribute("faceVertexIndices").Get()))
+
+
 def test_empty_scan_message(session, tmp_path):
     copy = _copy(session, tmp_path)
     (copy / "scans" / "jawOpen.obj").write_text("# nothing here\n")

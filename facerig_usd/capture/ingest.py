@@ -24,7 +24,7 @@ from facerig_usd.actor import (CAPTURE, MOCAP, RIG, RIG_EYES, RIG_JOINT_SITES, R
 from facerig_usd.capture.manifest import IDENTIFIER, UNITS_TO_MM, ScanEntry, Session, TakeEntry, read_manifest
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import image_spec, read_image, read_json, regular_file
-from facerig_usd.geometry.mesh import MeshData, read_mesh, triangle_edges, weld_and_clean
+from facerig_usd.geometry.mesh import MeshData, read_mesh, triangle_edges, weld_and_clean, wound_inward
 from facerig_usd.geometry.sphere import eye_groups, fit_sphere
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, write_asset_layer,
@@ -306,7 +306,8 @@ def _check_texture(scan: ScanEntry, where: str) -> None:
         read_image(scan.texture, f"texture of {where}")
 
 
-def _prepare_scan(scan: ScanEntry, scale: float) -> tuple[np.ndarray, np.ndarray, MeshData, dict, dict | None]:
+def _prepare_scan(scan: ScanEntry, scale: float
+                  ) -> tuple[np.ndarray, np.ndarray, MeshData, dict, dict | None, bool]:
     where = f"scan '{scan.name}' ({scan.mesh})"
     mesh = read_mesh(scan.mesh)
     if len(mesh.triangles) == 0:
@@ -333,15 +334,19 @@ def _prepare_scan(scan: ScanEntry, scale: float) -> tuple[np.ndarray, np.ndarray
     if len(faces) == 0:
         raise FaceRigError(f"{where}: every face is degenerate")
     uv_index = mesh.uv_index[keep] if mesh.uv_index is not None else None
+    reversed_winding = wound_inward(points, faces)
+    if reversed_winding:   # faces outward, as the alignment's camera and normals take them
+        faces = np.ascontiguousarray(faces[:, ::-1])
+        uv_index = np.ascontiguousarray(uv_index[:, ::-1]) if uv_index is not None else None
     edges = triangle_edges(faces)
     stats = {"triangleCount": len(faces), "vertexCount": len(points),
              "meanEdgeLength": float(np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1).mean()),
              "removedFaceCount": count - len(keep)}
-    return points, faces, mesh._replace(uv_index=uv_index), stats, markers
+    return points, faces, mesh._replace(uv_index=uv_index), stats, markers, reversed_winding
 
 
 def _write_scan_payload(actor_dir: Path, scan: ScanEntry, prepared) -> dict:
-    points, faces, mesh, stats, markers = prepared
+    points, faces, mesh, stats, markers, _ = prepared
     with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
         geom = UsdGeom.Mesh.Define(stage, "/Scan")
         stage.SetDefaultPrim(geom.GetPrim())
@@ -376,6 +381,10 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
                 progress.item(scan.name, 2, "read and check")
                 try:
                     prepared = _prepare_scan(scan, scale)
+                    *_, reversed_winding = prepared
+                    if reversed_winding:
+                        progress.note(f"scan '{scan.name}' ({scan.mesh}): its faces were wound inward; ingested "
+                                      "with their winding reversed, to face out")
                     progress.step(scan.name, "write")
                     ingested.append((scan, _write_scan_payload(actor_dir, scan, prepared)))
                     progress.finish(scan.name, f"{ingested[-1][1]['triangleCount']:,} triangles")

@@ -229,6 +229,15 @@ def weld_and_clean(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     return points, faces[keep], keep
 
 
+def wound_inward(points: np.ndarray, triangles: np.ndarray) -> bool:
+    """Whether the triangles mostly face inward: the volume they enclose, as cones from the points' centroid,
+    is negative. For a head scan, closed or cut at the neck and holed, the centroid lies inside and outward
+    faces make it positive; OBJ and PLY say nothing of which way a scanner winds its faces."""
+    centre = points.mean(0)
+    a, b, c = (points[triangles[:, k]] - centre for k in range(3))
+    return float(np.einsum("ij,ij->", a, np.cross(b, c))) < 0.0
+
+
 def vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Unit vertex normals (V, 3): the area-weighted sum of the normals of the triangles around each vertex."""
     a, b, c = (points[triangles[:, k]] for k in range(3))
