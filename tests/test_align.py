@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -625,6 +627,24 @@ def test_scans_aligned_side_by_side_come_out_as_one_after_the_other(aligned_acto
     for name in ("faceRig:alignment:cameraCorrected", "faceRig:alignment:labelledSites",
                  "faceRig:alignment:warnings", "faceRig:alignment:siteOffsets"):
         assert one.GetAttribute(name).Get() == two.GetAttribute(name).Get(), name
+
+
+@pytest.mark.slow
+def test_a_script_without_a_main_guard_is_told_to_add_one(aligned_actor, tmp_path):
+    """Spawned workers import the calling script again: without a ``__main__`` guard they die as they start, and
+    the scans they were given are reported with what to do, not as out of memory."""
+    actor = _copy(aligned_actor, tmp_path)
+    script = tmp_path / "no_guard.py"
+    script.write_text("import json\nfrom facerig_usd.align.stage_tool import align_actor\n"
+                      f"results, problems = align_actor({str(actor)!r}, scans=['smile', 'jawOpen'], jobs=2)\n"
+                      "print('PROBLEMS', json.dumps(problems))\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
+    printed = [line for line in run.stdout.splitlines() if line.startswith("PROBLEMS ")]
+    assert len(printed) == 1, run.stdout + run.stderr   # the workers' own runs of the script never got there
+    assert json.loads(printed[0][len("PROBLEMS "):]) == [
+        f"scan '{name}': the worker processes died as they started (a script that aligns with jobs over 1 must do "
+        'so under `if __name__ == "__main__":`, since each worker imports the script again); align it again with '
+        "--jobs 1" for name in ("smile", "jawOpen")]
 
 
 def test_jobs_by_default_fit_the_cores_the_scans_and_the_memory(monkeypatch):

@@ -149,7 +149,8 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settin
     (stage units) the settings' band of skin that slides on the eyeballs (0: off); ``camera_flow`` the settings'
     choice of the camera's flow after the texture passes, ``cameras_around`` their cameras round the front one.
     ``jobs``: how many scans after the neutral are aligned at once, each in a process of its own (None: as
-    many as :func:`auto_jobs` allows); the alignments are the same whatever the number."""
+    many as :func:`auto_jobs` allows); the alignments are the same whatever the number. The workers are
+    spawned, so a script that asks for more than one must call this under ``if __name__ == "__main__":``."""
     actor_dir = Path(actor_dir).resolve()
     progress = progress or quiet()
     if jobs is not None and jobs < 1:
@@ -356,8 +357,7 @@ class _WorkerPool:
                                              initargs=(str(actor_dir), settings, texture, self._messages,
                                                        max(1, usable_cores() // jobs)))
         # started now, so that the workers read the rig while this process aligns the neutral
-        for _ in range(jobs):
-            self._executor.submit(_worker_ready)
+        self._ready = [self._executor.submit(_worker_ready) for _ in range(jobs)]
 
     def align(self, prims: list[Usd.Prim], reference: TextureReference | None, neutral_offsets: np.ndarray | None,
               steps: int, progress: Progress, finished: Callable, failed: Callable) -> None:
@@ -391,10 +391,15 @@ class _WorkerPool:
                 else:
                     finished(prim, None, result)
 
-    @staticmethod
-    def _died(prim: Usd.Prim) -> FaceRigError:
-        return FaceRigError(f"scan '{prim.GetName()}': the process aligning it died (out of memory?); align it "
-                            "again with --jobs 1")
+    def _died(self, prim: Usd.Prim) -> FaceRigError:
+        if any(f.done() and not f.cancelled() and f.exception() is None for f in self._ready):
+            return FaceRigError(f"scan '{prim.GetName()}': the process aligning it died (out of memory?); align it "
+                                "again with --jobs 1")
+        # no worker ever started: most often a script that calls align_actor outside a __main__ guard, which
+        # every spawned worker runs again as it imports it
+        return FaceRigError(f"scan '{prim.GetName()}': the worker processes died as they started (a script that "
+                            "aligns with jobs over 1 must do so under `if __name__ == \"__main__\":`, since each "
+                            "worker imports the script again); align it again with --jobs 1")
 
     def _drain(self, progress: Progress, steps: int, started: set[str], running) -> None:
         names = {p.GetName() for p in running}
@@ -429,7 +434,8 @@ def _worker_start(actor_dir: str, settings: AlignSettings, texture: bool, messag
 
 
 def _worker_ready() -> None:
-    """Nothing: submitted once a worker, so that the pool starts them all at once."""
+    """Nothing: submitted once a worker, so that the pool starts them all at once (and that one dying at start
+    can be told from one dying later)."""
 
 
 def _worker_align(name: str, reference_file: str | None, neutral_offsets: np.ndarray | None) -> ScanAlignment:
