@@ -399,6 +399,29 @@ def _register_sublayer(actor_dir: Path, stage_name: str) -> None:
     _atomic_export(updated, root_path)
 
 
+def set_time_range(actor_dir: Path, start: float | None, end: float | None) -> None:
+    """Author ``startTimeCode``/``endTimeCode`` on the actor's root layer (a DCC reads the playback range only
+    there: Blender copies these two and ignores the rest); None clears them."""
+    root_path = Path(actor_dir) / ROOT_LAYER
+    root = Sdf.Layer.FindOrOpen(str(root_path))
+    if root is None:
+        raise FaceRigError(f"{root_path}: no actor root here (create it with `facerig ingest` first)")
+    if start is None or end is None:
+        if not root.HasStartTimeCode() and not root.HasEndTimeCode():
+            return
+    elif root.HasStartTimeCode() and root.HasEndTimeCode() and \
+            (root.startTimeCode, root.endTimeCode) == (float(start), float(end)):
+        return
+    updated = Sdf.Layer.CreateAnonymous(".usda")
+    updated.TransferContent(root)
+    if start is None or end is None:
+        updated.ClearStartTimeCode()
+        updated.ClearEndTimeCode()
+    else:
+        updated.startTimeCode, updated.endTimeCode = float(start), float(end)
+    _atomic_export(updated, root_path)
+
+
 def _provenance(tool: str, parameters: Mapping, inputs: Mapping[str, Path]) -> dict:
     return {
         "tool": tool,

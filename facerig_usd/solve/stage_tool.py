@@ -40,7 +40,8 @@ from facerig_usd.progress import Progress, quiet
 from facerig_usd.solve.frames import texture_weights
 from facerig_usd.solve.take import CHANNEL_MODES, METHODS, SolveRig, TakeSolution, UnsolvableTake, evaluate_sites, \
     solve_take, unseen_shapes
-from facerig_usd.stage import actor_lock, allowed_roots, check_inside, file_sha256, is_current, open_actor, write_layer
+from facerig_usd.stage import (actor_lock, allowed_roots, check_inside, file_sha256, is_current, open_actor,
+                               set_time_range, write_layer)
 
 __all__ = ["SolveSettings", "solve_actor", "read_takes", "SOLVE"]
 
@@ -472,7 +473,19 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             results[take.name] = summary
             progress.finish(take.name, f"{summary['frames']} frames, residual mean {summary['residual_mean_mm']:.3f}"
                                        f" mm, p95 {summary['residual_p95_mm']:.3f} mm")
+        if results:
+            _bound_take_range(actor_dir)
     return {"actor": str(actor_dir), "takes": results, "problems": list(problems.values())}
+
+
+def _bound_take_range(actor_dir: Path) -> None:
+    """The actor plays the take bound to the skeleton: its first and last time codes as the stage's range."""
+    stage = open_actor(actor_dir, load_payloads=False)
+    skeleton = stage.GetPrimAtPath(SKELETON)
+    targets = UsdSkel.BindingAPI(skeleton).GetAnimationSourceRel().GetTargets() if skeleton else []
+    animation = UsdSkel.Animation(stage.GetPrimAtPath(targets[0])) if targets else None
+    times = animation.GetBlendShapeWeightsAttr().GetTimeSamples() if animation else []
+    set_time_range(actor_dir, times[0] if times else None, times[-1] if times else None)
 
 
 def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solution: TakeSolution,
