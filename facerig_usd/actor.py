@@ -6,6 +6,7 @@ rig, the scans, the aligned shapes, as numpy arrays, and the authoring of a mesh
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
@@ -15,7 +16,7 @@ from facerig_usd.files import image_spec, read_image
 from facerig_usd.geometry.mesh import fan_corners
 from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
-__all__ = ["ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
+__all__ = ["read_map_tiles", "ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "REGIONAL_SEPARATOR", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
            "read_aligned", "EyeSphere", "read_eyes", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
@@ -211,6 +212,24 @@ def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:
     group = stage.GetPrimAtPath(ALIGNED)
     return {p.GetName(): np.asarray(UsdGeom.Mesh(p).GetPointsAttr().Get(), dtype=np.float64)
             for p in (group.GetChildren() if group else []) if p.HasAPI("FaceRigAlignmentAPI")}
+
+
+def read_map_tiles(prim: Usd.Prim, attribute: str, tiles: list[int]) -> np.ndarray | None:
+    """The map that ``prim``'s ``faceRig:maps:<attribute>`` names, a UDIM layout's ``tiles`` side by side in
+    tile order (None when the attribute names no file); FaceRigError naming each tile file that is missing."""
+    attr = prim.GetAttribute(f"faceRig:maps:{attribute}")
+    asset = attr.Get() if attr else None
+    if asset is None or not asset.path:
+        return None
+    pattern = asset.resolvedPath or asset.path
+    if "<UDIM>" in asset.path or not asset.resolvedPath:
+        pattern = attr.GetPropertyStack()[0].layer.ComputeAbsolutePath(asset.path)
+    files = [Path(pattern.replace("<UDIM>", str(tile))) for tile in tiles]
+    missing = [str(f) for f in files if not f.exists()]
+    if missing:
+        raise FaceRigError(f"{prim.GetPath()}: faceRig:maps:{attribute} names {', '.join(missing)}, which does not "
+                           "exist (run facerig maps again)")
+    return np.concatenate([read_image(f, f"{prim.GetPath()} {attribute}") for f in files], axis=1)
 
 
 def mm_per_unit(stage: Usd.Stage) -> float:

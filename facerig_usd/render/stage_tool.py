@@ -24,14 +24,14 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 
 from facerig_usd.actor import (REGIONAL_SEPARATOR, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name,
-                               read_aligned, read_rig, region_vertex_weights, scan_prims)
+                               read_aligned, read_map_tiles, read_rig, region_vertex_weights, scan_prims)
 from facerig_usd.errors import FaceRigError
 from facerig_usd.driven import drive, driver_of, read_driven_basis, read_vertex_basis, rebuild
 from facerig_usd.eyes.occlusion import split_eyes
 from facerig_usd.eyes.stage_tool import EYE_AO, read_eyes
 from facerig_usd.teeth.occlusion import jaw_points
 from facerig_usd.teeth.stage_tool import TEETH_AO, jaw_transforms, read_teeth
-from facerig_usd.files import read_image, write_image
+from facerig_usd.files import write_image
 from facerig_usd.geometry.mesh import concatenate_meshes
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approximation, PCAMap, approximation,
@@ -132,17 +132,10 @@ def _packed_maps(stage: Usd.Stage, actor_dir: Path, neutral: str, corner_uv: np.
     tiles = list(prim.GetAttribute("faceRig:maps:tiles").Get() or [1001])
     images = {}
     for key in ("diffuse", "normal"):
-        asset = prim.GetAttribute(f"faceRig:maps:{key}").Get()
-        pattern = asset.resolvedPath or asset.path
-        if "<UDIM>" in asset.path:
-            layer = prim.GetAttribute(f"faceRig:maps:{key}").GetPropertyStack()[0].layer
-            pattern = layer.ComputeAbsolutePath(asset.path)
-        files = [Path(pattern.replace("<UDIM>", str(tile))) for tile in tiles]
-        missing = [str(f) for f in files if not f.exists()]
-        if missing:
-            raise FaceRigError(f"{prim.GetPath()}: faceRig:maps:{key} names {', '.join(missing)}, which does not "
-                               "exist (run facerig maps again)")
-        images[key] = np.concatenate([read_image(f, f"{prim.GetPath()} {key}") for f in files], axis=1)
+        image = read_map_tiles(prim, key, tiles)
+        if image is None:
+            raise FaceRigError(f"{prim.GetPath()}: no faceRig:maps:{key} (run facerig maps again)")
+        images[key] = image
     # the normal map stays as stored (0.5 n + 0.5): the shader decodes it
     uv = np.asarray(corner_uv, np.float64).copy()
     tile_of = (1001 + np.floor(uv[..., 0]).astype(int) + 10 * np.floor(uv[..., 1]).astype(int))
