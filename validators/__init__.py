@@ -5,9 +5,10 @@ from dataclasses import asdict, dataclass
 
 from pxr import Usd, UsdValidation
 
+from facerig_usd.errors import FaceRigError
 from facerig_usd.validators.rules import KEYWORD, RULES, register_rules
 
-__all__ = ["Finding", "validate_stage", "RULES", "KEYWORD"]
+__all__ = ["Finding", "validate_stage", "validate_with", "validator_names", "USDZ_VALIDATORS", "RULES", "KEYWORD"]
 
 _SEVERITY = {
     UsdValidation.ValidationErrorType.Error: "error",
@@ -65,3 +66,24 @@ def _udim_blind(finding: Finding) -> bool:
     """OpenUSD's normal-map validator (usd-core 26.11) resolves ``inputs:file`` as one file and calls a ``<UDIM>``
     template unresolvable; the FaceRig TextureExists and MapSet rules check each of its tiles instead."""
     return finding.id in _UDIM_BLIND and "<UDIM>" in finding.message
+
+
+USDZ_VALIDATORS = ("usdUtilsValidators:RootPackageValidator", "usdUtilsValidators:FileExtensionValidator",
+                   "usdUtilsValidators:UsdzPackageValidator", "usdUtilsValidators:PackageEncapsulationValidator")
+"""OpenUSD's validators of the keyword ``UsdzValidators``, by name."""
+
+
+def validator_names(keyword: str) -> list[str]:
+    """The names of OpenUSD's registered validators that carry ``keyword`` (``UsdSkelValidators``, ...)."""
+    registry = UsdValidation.ValidationRegistry()
+    return sorted(m.name for m in registry.GetValidatorMetadataForKeyword(keyword))
+
+
+def validate_with(stage: Usd.Stage, names: list[str] | tuple[str, ...]) -> list[Finding]:
+    """Run the named OpenUSD validators (``GetOrLoadValidatorsByName``) on ``stage``; findings sorted."""
+    validators = UsdValidation.ValidationRegistry().GetOrLoadValidatorsByName(list(names))
+    if len(validators) != len(names):
+        found = {v.GetMetadata().name for v in validators}
+        raise FaceRigError(f"no OpenUSD validator named {', '.join(n for n in names if n not in found)}")
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    return sorted({_finding(e) for e in errors if not e.HasNoError()}, key=lambda f: (f.path, f.id, f.message))
