@@ -196,6 +196,9 @@ def notes_for(rig: ExportRig) -> list[str]:
                      "normals, so nothing stale is frozen)")
     if any(s.inbetweens for s in rig.shapes):
         notes.append("inbetweens are not exported (Blender drops them); the shapes are linear")
+    if rig.take is not None and rig.fps != 24.0:
+        notes.append(f"framesPerSecond is {rig.fps:g}; Blender's USD import keeps its scene at 24 fps (it reads "
+                     f"the frame range, not the rate): set the scene to {rig.fps:g} fps to play it in time")
     if any(e.kind == "teeth" for e in rig.extras):
         notes.append("the lower teeth ride on the head joint; the jaw's own motion of the render stage is not "
                      "exported")

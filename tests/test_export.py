@@ -30,15 +30,16 @@ pytestmark = pytest.mark.slow   # builds and solves an actor once per module
 ACTOR_NAME = "synthetic_procedural_actor_seed_3"
 HEAD = f"/{ACTOR_NAME}/Head"
 FRAMES = (0, 11, 23)
+BOUND = "take01"     # the take the composed actor binds to the skeleton (the strongest solve part)
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory) -> Path:
-    """A procedural actor taken through every stage up to solve (3 scans, a 24-frame take at 30 fps)."""
+    """A procedural actor taken through every stage up to solve (3 scans, two 24-frame takes at 30 fps)."""
     from facerig_usd.samples.make import make_session
 
     root = tmp_path_factory.mktemp("export")
-    make_session(root / "session", scans=3, scan_faces=6000, texture_size=256, frames=24, seed=3)
+    make_session(root / "session", scans=3, scan_faces=6000, texture_size=256, takes=2, frames=24, seed=3)
     actor = str(root / "actor")
     for command in (["ingest", str(root / "session"), "-o", actor], ["align", actor, "--jobs", "1"],
                     ["maps", actor, "--size", "128", "--ao-size", "32", "--ao-rays", "8"],
@@ -114,7 +115,7 @@ def test_an_existing_output_is_kept_without_overwrite(actor, outputs, capsys):
     assert f"{outputs['gltf']}: exists already (pass --overwrite to replace it)" in capsys.readouterr().err
     assert hashlib.sha256(outputs["gltf"].read_bytes()).hexdigest() == before
     assert main(["export", str(actor), "--to", "gltf", "-o", str(outputs["gltf"]), "--overwrite", "-q"]) == 0
-    assert read_glb(outputs["gltf"]).doc["animations"][0]["name"] == "take01"
+    assert read_glb(outputs["gltf"]).doc["animations"][0]["name"] == BOUND
 
 
 def _without(built: Path, tmp_path: Path, layer: str) -> Path:
@@ -152,8 +153,25 @@ def test_an_uncompressed_actor_is_refused_for_engine(built, tmp_path, capsys):
 
 def test_an_unknown_take_names_the_takes(actor, tmp_path, capsys):
     assert main(["export", str(actor), "--to", "usd", "-o", str(tmp_path / "a.usdc"), "--take", "take99"]) != 0
-    assert "no solved take 'take99' (the takes are take01)" in capsys.readouterr().err
+    assert "no solved take 'take99' (the takes are take01, take02)" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_the_bound_take_is_the_default_and_all_takes_writes_one_file_each(actor, rig, tmp_path):
+    assert rig.take.name == BOUND
+    assert main(["export", str(actor), "--to", "gltf", "-o", str(tmp_path / "head.glb"), "--all-takes", "-q"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["head_take01.glb", "head_take02.glb"]
+    weights = {}
+    for take in ("take01", "take02"):
+        glb = read_glb(tmp_path / f"head_{take}.glb")
+        assert [a["name"] for a in glb.doc["animations"]] == [take]
+        sampler = glb.doc["animations"][0]["samplers"][0]
+        weights[take] = glb.accessor(sampler["output"])
+        chosen = read_export_rig(open_actor(actor), actor, take=take).take
+        names = glb.doc["meshes"][0]["extras"]["targetNames"]
+        order = [chosen.shape_names.index(n) for n in names]
+        np.testing.assert_allclose(weights[take].reshape(24, -1), np.clip(chosen.weights[:, order], 0, 1), atol=1e-6)
+    assert weights["take01"].shape != weights["take02"].shape or not np.allclose(weights["take01"], weights["take02"])
 
 
 def test_solve_sets_the_actor_stage_range_from_the_bound_take(actor):
@@ -337,7 +355,7 @@ def test_three_js_plays_the_glb_in_chromium(outputs, rig, tmp_path):
     shot = tmp_path / "three.png"
     result = external.three_probe(outputs["gltf"], times, 11 / 30.0, vertices, screenshot=shot)
     assert result["errors"] == []
-    assert result["animations"][0]["name"] == "take01"
+    assert result["animations"][0]["name"] == BOUND
     assert result["animations"][0]["duration"] == pytest.approx(23 / 30.0, abs=1e-6)
     assert result["targets"] == 16 and result["targetNames"] == names
     order = [rig.take.shape_names.index(n) for n in names]
