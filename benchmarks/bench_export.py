@@ -43,7 +43,8 @@ ICT_DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "ict-fac
 
 def build_actor(root: Path, source: str, *, scans: int, scan_faces: int, texture_size: int, frames: int,
                 maps_size: int, ict_dir: Path | None = None, seed: int = 3) -> Path:
-    """A session made by ``facerig samples make`` and taken through ingest, align, maps, compress and solve."""
+    """A session made by ``facerig samples make`` and taken through ingest, align (eyes and teeth for the ICT
+    head, which has them), maps, compress and solve."""
     from facerig_usd.cli import main
 
     actor = root / "actor"
@@ -56,6 +57,7 @@ def build_actor(root: Path, source: str, *, scans: int, scan_faces: int, texture
         make += ["--ict-dir", str(ict_dir)]
     steps = [make, ["ingest", str(root / "session"), "-o", str(actor), "--overwrite", "-q"],
              ["align", str(actor), "-q"],
+             *([["eyes", str(actor), "-q"], ["teeth", str(actor), "-q"]] if source == "ict" else []),
              ["maps", str(actor), "--size", str(maps_size), "--ao-size", str(max(32, maps_size // 4)), "-q"],
              ["compress", str(actor), "--base-size", str(maps_size // 2), "--diffuse-size", str(maps_size // 4),
               "--normal-size", str(maps_size // 8), "--mask-size", str(maps_size // 8), "-q"],
