@@ -142,6 +142,10 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     with _progress(args) as progress:
         result = ingest(args.session, args.output, overwrite=args.overwrite, allow_outside=args.allow_outside,
                         progress=progress)
+    if result.removed:
+        print(f"facerig: warning: {result.root}: the re-ingest removed {len(result.removed)} layer(s) made from what "
+              f"the actor held before, whose inputs changed ({', '.join(result.removed)}); run facerig align and "
+              "the stages after it again", file=sys.stderr)
     if args.json:
         print(json.dumps(result.as_dict(), indent=2))
     else:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,9 @@ def read_json(path: Path | str, what: str) -> Any:
                            f"{exc.colno})") from None
     except ValueError as exc:
         raise FaceRigError(f"{path}: {what} is not valid JSON ({exc})") from None
+    except RecursionError:
+        raise FaceRigError(f"{path}: {what} nests its arrays and objects too deeply to read (Python's JSON reader "
+                           f"takes about {sys.getrecursionlimit()} levels; a {what} needs a handful)") from None
 
 
 def image_spec(path: Path | str, what: str) -> tuple[int, int, int, bool]:

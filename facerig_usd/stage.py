@@ -44,7 +44,8 @@ from facerig_usd.schema import SCHEMA_VERSION
 __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", "create_actor", "open_actor",
            "actor_dir_of", "resolve_inside", "write_layer", "write_asset_layer", "layer_provenance", "is_current",
            "file_sha256", "stage_layer_path", "actor_lock", "outside_allowed", "allowed_roots", "check_inside",
-           "is_actor", "stale_leftovers", "replace_folder"]
+           "is_actor", "stale_leftovers", "replace_folder", "stale_layers", "remove_layers", "set_time_range",
+           "composition_assets"]
 
 T = TypeVar("T")
 
@@ -110,11 +111,16 @@ def stale_leftovers(folder: Path) -> list[Path]:
 
 
 @contextlib.contextmanager
-def actor_lock(actor_dir: Path) -> Iterator[Path]:
+def actor_lock(actor_dir: Path, *, create: bool = False) -> Iterator[Path]:
     """Hold the actor folder's write lock (reentrant within a process); a second process is refused with a
     message naming the holder. On first taking it, the temporary files that killed writers left are removed.
-    The lock file is removed on release, so one left behind marks a writer that was killed."""
+    The lock file is removed on release, so one left behind marks a writer that was killed. Only ``create``
+    (an ingest making the actor) makes the folder; otherwise a folder that is not there is refused, and a typo
+    in the path creates nothing."""
     actor_dir = Path(actor_dir).resolve()
+    if not create and not actor_dir.is_dir():
+        raise FaceRigError(f"{actor_dir / ROOT_LAYER}: no such file (no actor folder at {actor_dir}; make one with "
+                           "facerig ingest)")
     held = _held_locks.get(actor_dir)
     if held is not None:
         held[1] += 1
@@ -186,7 +192,7 @@ def stage_layer_path(actor_dir: Path, stage_name: str, part: str | None = None) 
     if part is None:
         return resolve_inside(actor_dir, f"layers/{stage_name}.usda")
     if not part.isidentifier():
-        raise FaceRigError(f"'{part}' cannot name a layer: use letters, digits and _")
+        raise FaceRigError(f"'{part}' cannot name a layer: use ASCII letters, digits and _")
     return resolve_inside(actor_dir, f"layers/{stage_name}/{part}.usda")
 
 
@@ -278,7 +284,7 @@ def create_actor(actor_dir: Path, actor: str, *, meters_per_unit: float = 0.001,
             os.path.relpath(Path(manifest).resolve(), actor_dir).replace(os.sep, "/")))
     del prim, stage                 # no stage recomposes when the sublayers come back
     layer.subLayerPaths = kept
-    with actor_lock(actor_dir):
+    with actor_lock(actor_dir, create=True):
         _atomic_export(layer, root_path)
     return root_path
 
@@ -308,6 +314,24 @@ def check_inside(path: Path | str, roots: list[Path], what: str) -> Path:
                        + "; refusing to read it (pass --allow-outside to allow this)")
 
 
+def composition_assets(layer: Sdf.Layer) -> list[str]:
+    """The asset paths ``layer`` composes (its sublayers, then every reference and payload of its prims and their
+    variants), as ``Sdf.Layer.GetCompositionAssetDependencies`` gives them, gathered by a walk with a stack of its
+    own: that call recurses in C++ and dies (SIGSEGV) on a layer of some 20,000 nested prims."""
+    found = dict.fromkeys(p for p in layer.subLayerPaths if p)
+    stack = list(layer.pseudoRoot.nameChildren.values())
+    while stack:
+        spec = stack.pop()
+        for items in (spec.referenceList, spec.payloadList):
+            for item in items.GetAddedOrExplicitItems():
+                if item.assetPath:
+                    found.setdefault(item.assetPath)
+        for variant_set in spec.variantSets.values():
+            stack.extend(v.primSpec for v in variant_set.variants.values() if v.primSpec)
+        stack.extend(spec.nameChildren.values())
+    return list(found)
+
+
 def _check_layer_tree(layer: Sdf.Layer, roots: list[Path], seen: set[str]) -> None:
     """Every sublayer, reference and payload of ``layer`` and of the layers it composes: inside ``roots``,
     and each sublayer present and readable."""
@@ -315,7 +339,7 @@ def _check_layer_tree(layer: Sdf.Layer, roots: list[Path], seen: set[str]) -> No
         return
     seen.add(layer.identifier)
     sublayers = set(layer.subLayerPaths)
-    for dependency in layer.GetCompositionAssetDependencies():
+    for dependency in composition_assets(layer):
         resolved = layer.ComputeAbsolutePath(dependency)
         kind = "sublayer" if dependency in sublayers else "referenced layer"
         check_inside(resolved, roots, f"{layer.realPath or layer.identifier}: {kind}")
@@ -372,12 +396,20 @@ def open_actor(path: Path | str, *, load_payloads: bool = True) -> Usd.Stage:
 
 
 def _first_line(exc: Exception) -> str:
-    """The human part of a Tf error: the quoted message of its last line, without the C++ location."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    if not lines:
-        return type(exc).__name__
-    match = re.search(r" : '(.*)'$", lines[-1])
-    return match.group(1) if match else lines[-1]
+    """The human part of a Tf error, without the C++ locations: the message that names the file, line and column
+    (a text parse error; its grammar-rule noise cut), with the parser's own explanation beside it, else the last
+    message."""
+    segments = [seg for seg in re.split(r"\n?\s*Error in '[^']*' at line \d+ in file [^:]* : ", str(exc))]
+    messages = [seg.strip().strip("'").strip() for seg in segments[1:] if seg.strip().strip("'").strip()]
+    if not messages:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        return lines[-1] if lines else type(exc).__name__
+    located = next((m for m in messages if re.search(r":\d+:\d+: ", m)), None)
+    if located is None:
+        return " ".join(messages[-1].split())
+    located = re.sub(r"parse error matching .* at (''|'[^']*') in", r"parse error at \1 in", located, flags=re.S)
+    others = [m for m in messages if m is not located and not re.search(r":\d+:\d+: ", m)]
+    return " ".join(located.split()) + (f" ({' '.join(others[0].split())})" if others else "")
 
 
 def _register_sublayer(actor_dir: Path, stage_name: str) -> None:
@@ -566,3 +598,86 @@ def is_current(actor_dir: Path, stage_name: str, *, parameters: Mapping | None =
     expected = _provenance(stage_name, parameters or {}, inputs)
     return (recorded["inputs"] == expected["inputs"]
             and recorded["parameters"] == json.loads(expected["parameters"]))
+
+
+def _composed_stage_layers(actor_dir: Path) -> list[Path]:
+    """The stage layers the actor's root composes (``layers/<stage>.usda``) and the parts each index composes."""
+    root = Sdf.Layer.FindOrOpen(str(actor_dir / ROOT_LAYER))
+    out = []
+    for entry in list(root.subLayerPaths) if root is not None else []:
+        path = actor_dir / entry
+        if not entry.startswith("./layers/") or not path.is_file():
+            continue
+        out.append(path)
+        layer = Sdf.Layer.FindOrOpen(str(path))
+        for sub in list(layer.subLayerPaths) if layer is not None else []:
+            if (path.parent / sub).is_file():
+                out.append(path.parent / sub)
+    return out
+
+
+def stale_layers(actor_dir: Path | str) -> list[tuple[str, str]]:
+    """``(layer, why)`` for every stage layer or part the actor composes whose inputs, as its provenance records
+    them, have changed or gone since it was written (a re-ingest of another session, a hand-edited layer); the
+    layer relative to the actor folder. Reads the provenance and the inputs' hashes; runs nothing."""
+    actor_dir = Path(actor_dir).resolve()
+    digests: dict[Path, str | None] = {}
+
+    def digest(path: Path) -> str | None:
+        if path not in digests:
+            digests[path] = file_sha256(path) if path.is_file() else None
+        return digests[path]
+
+    found = []
+    for path in _composed_stage_layers(actor_dir):
+        recorded = layer_provenance(path)
+        if not recorded:
+            continue
+        gone, changed = [], []
+        for name, expected in sorted(recorded["inputs"].items()):
+            now = digest(actor_dir / name)
+            if now is None:
+                gone.append(name)
+            elif now != expected:
+                changed.append(name)
+        if gone or changed:
+            why = "; ".join(part for part in (f"{', '.join(changed)} changed" if changed else "",
+                                               f"{', '.join(gone)} gone" if gone else "") if part)
+            found.append((path.relative_to(actor_dir).as_posix(), f"{why} since it was written"))
+    return sorted(found)
+
+
+def remove_layers(actor_dir: Path | str, layers: list[str]) -> None:
+    """Take ``layers`` (relative paths, stage layers or parts) out of the actor: each unregistered from the root or
+    its stage's index, then deleted; an index left with no part goes too."""
+    actor_dir = Path(actor_dir).resolve()
+    with actor_lock(actor_dir):
+        root_path = actor_dir / ROOT_LAYER
+        doomed = set(layers)
+        for relative in sorted(doomed):
+            parts = relative.split("/")
+            if len(parts) == 3:         # layers/<stage>/<part>.usda: out of its index
+                index_path = actor_dir / "layers" / f"{parts[1]}.usda"
+                index = Sdf.Layer.FindOrOpen(str(index_path)) if index_path.is_file() else None
+                if index is not None:
+                    kept = [p for p in index.subLayerPaths if p != f"./{parts[1]}/{parts[2]}"]
+                    if not kept:
+                        doomed.add(f"layers/{parts[1]}.usda")
+                    elif kept != list(index.subLayerPaths):
+                        updated = Sdf.Layer.CreateAnonymous(".usda")
+                        updated.TransferContent(index)
+                        updated.subLayerPaths = kept
+                        _atomic_export(updated, index_path)
+        root = Sdf.Layer.FindOrOpen(str(root_path))
+        entries = [f"./{r}" for r in doomed if r.count("/") == 1]
+        if root is not None and any(e in root.subLayerPaths for e in entries):
+            updated = Sdf.Layer.CreateAnonymous(".usda")
+            updated.TransferContent(root)
+            updated.subLayerPaths = [p for p in root.subLayerPaths if p not in entries]
+            _atomic_export(updated, root_path)
+        for relative in sorted(doomed, key=lambda r: -r.count("/")):
+            path = actor_dir / relative
+            path.unlink(missing_ok=True)
+            folder = path.with_suffix("")
+            if relative.count("/") == 1 and folder.is_dir() and not any(folder.iterdir()):
+                folder.rmdir()

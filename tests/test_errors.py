@@ -102,8 +102,9 @@ class TestContainment:
         _edit(session_copy, lambda m: m["rig"].update(markers="rig/markers.json"))
         (session_copy / "rig" / "markers.json").unlink()
         (session_copy / "rig" / "markers.json").symlink_to("/etc/passwd")
-        assert "rig.markers names rig/markers.json, which lies outside the session folder" in \
-            _ingest(session_copy, tmp_path / "actor", capsys)[1]
+        assert _one_error(_ingest(session_copy, tmp_path / "actor", capsys)[1]) == (
+            f"{manifest}: rig.markers names rig/markers.json, a symlink to /etc/passwd, which lies outside the "
+            f"session folder {session_copy} (pass --allow-outside to follow it)")
 
     def test_actor_sublayer_and_texture_outside(self, session_copy, tmp_path, capsys):
         actor = _ingested(session_copy, tmp_path)

@@ -147,8 +147,10 @@ def test_units_are_converted(session, tmp_path, actor):
 @pytest.mark.parametrize("edit, message", [
     (lambda m: m.update(version=2), "manifest version 2 is not 1, the one this facerig-usd reads"),
     (lambda m: m["scans"][0].update(mesh="scans/missing.obj"), "scans[0].mesh names scans/missing.obj, which does not exist"),
-    (lambda m: m["scans"][1].update(name="../evil"), "scans[1].name: '../evil' must be a plain identifier (letters, digits, _; not starting with a digit)"),
+    (lambda m: m["scans"][1].update(name="../evil"), "scans[1].name: '../evil' must be a plain identifier (ASCII letters, digits and _, not starting with a digit)"),
     (lambda m: m["scans"][1].update(neutral=True), "exactly one scan must be marked neutral, found 2 (neutral, smile)"),
+    (lambda m: m["scans"][1].update(name="sourire_é"), "scans[1].name: 'sourire_é' must be a plain identifier (ASCII letters, digits and _, not starting with a digit)"),
+    (lambda m: m["scans"][1].update(name="a" * 10000), "scans[1].name: a name of 10000 characters ('aaaaaaaaaaaaaaaaaaaa'...); names are at most 64 (they name files and prims)"),
     (lambda m: m.update(units="inch"), "units: 'inch' is not one of ['mm', 'cm', 'm']"),
 ])
 def test_manifest_errors(session, tmp_path, edit, message):

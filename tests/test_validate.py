@@ -50,9 +50,25 @@ def test_every_bad_asset_is_listed():
     assert {p.name for p in ASSETS.glob("bad_*.usda")} == set(EXPECTED)
 
 
+ACTOR_FOLDER_RULES = {"faceRig:StaleLayers"}
+"""Rules about an actor folder's layers, not one stage file: tested on a copy of the sample actor below."""
+
+
 def test_every_rule_has_a_bad_asset():
-    covered = {finding.split(".")[0] for ids in EXPECTED.values() for finding in ids}
+    covered = {finding.split(".")[0] for ids in EXPECTED.values() for finding in ids} | ACTOR_FOLDER_RULES
     assert {f"faceRig:{rule.name}" for rule in RULES} <= covered
+
+
+def test_a_layer_whose_input_was_edited_is_stale(minimal_actor_copy):
+    assert validate_stage(Usd.Stage.Open(str(minimal_actor_copy / "actor.usda"))) == []
+    rig = minimal_actor_copy / "layers" / "rig.usda"
+    rig.write_text(rig.read_text() + "\n")          # any change to its bytes: the hash its readers recorded is gone
+    findings = validate_stage(Usd.Stage.Open(str(minimal_actor_copy / "actor.usda")))
+    stale = sorted({(f.id, f.message.split(":")[0]) for f in findings})
+    assert stale == [("faceRig:StaleLayers.StaleLayer", f"layers/{name}.usda")
+                     for name in ("align", "compress", "shapes", "solve")]
+    assert all(f.severity == "error" and "layers/rig.usda changed since it was written" in f.message
+               for f in findings)
 
 
 def test_minimal_actor_is_clean():

@@ -590,6 +590,27 @@ def check_actor_layers(stage: Usd.Stage, time_range=None) -> list:
     return []
 
 
+def check_stale_layers(stage: Usd.Stage, time_range=None) -> list:
+    """Every stage layer (and part) an actor composes was made from its inputs as they are now: the input hashes
+    its provenance records still match (a re-ingest of another session or a hand-edited layer breaks them)."""
+    from facerig_usd.stage import ROOT_LAYER, stale_layers
+
+    root = stage.GetRootLayer()
+    if not root.realPath or Path(root.realPath).name != ROOT_LAYER:
+        return []
+    findings = []
+    for layer, why in stale_layers(Path(root.realPath).parent):
+        stage_name = layer.split("/")[1].removesuffix(".usda")
+        findings.append(_stage_finding("StaleLayer", stage, f"{layer}: {why}; it no longer follows from them "
+                                                            f"(run facerig {_RERUN.get(stage_name, stage_name)} "
+                                                            "again)"))
+    return findings
+
+
+_RERUN = {"shapes": "align", "regional": "solve", "rig": "ingest"}
+"""The command that rewrites a stage layer, where its name is not the stage's."""
+
+
 def check_shapes(stage: Usd.Stage, time_range=None) -> list:
     """Every aligned shape but the neutral is a blendshape of the rig mesh (``skel:blendShapes``)."""
     group = stage.GetPrimAtPath(ALIGNED)
@@ -647,6 +668,7 @@ RULES: tuple[Rule, ...] = (
          schema_types=("UsdGeomMesh", "UsdSkelBlendShape", "FaceRigLocatorSet")),
     Rule("ActorLayers", check_actor_layers.__doc__, check_actor_layers, kind="stage"),
     Rule("Shapes", check_shapes.__doc__, check_shapes, kind="stage"),
+    Rule("StaleLayers", check_stale_layers.__doc__, check_stale_layers, kind="stage"),
     Rule("AlignmentQuality", check_alignment_quality.__doc__, check_alignment_quality,
          schema_types=("UsdGeomMesh",)),
     Rule("MapSet", check_map_set.__doc__, check_map_set, schema_types=("UsdGeomScope",)),

@@ -27,8 +27,8 @@ from facerig_usd.files import image_spec, read_image, read_json, regular_file
 from facerig_usd.geometry.mesh import MeshData, read_mesh, triangle_edges, weld_and_clean, wound_inward
 from facerig_usd.geometry.sphere import eye_groups, fit_sphere
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, write_asset_layer,
-                               write_layer)
+from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, remove_layers,
+                               stale_layers, write_asset_layer, write_layer)
 
 __all__ = ["ingest", "IngestResult", "check_output_folder"]
 
@@ -72,9 +72,12 @@ class IngestResult:
     scans: dict[str, dict]
     takes: dict[str, dict]
     problems: list[str]
+    removed: list[str] = field(default_factory=list)
+    """The layers of the actor's earlier stages that a re-ingest removed, their inputs having changed."""
 
     def as_dict(self) -> dict:
-        return {"actor": str(self.root), "scans": self.scans, "takes": self.takes, "problems": self.problems}
+        return {"actor": str(self.root), "scans": self.scans, "takes": self.takes, "problems": self.problems,
+                "removed": self.removed}
 
 
 def check_output_folder(actor_dir: Path, overwrite: bool) -> None:
@@ -104,7 +107,7 @@ def _read_sites(path: Path, what: str, vertex_count: int, allow_empty: bool = Fa
         raise FaceRigError(f"{path}: {what} must be a JSON object of name -> base-mesh vertex index")
     for name, vertex in sites.items():
         if not _NAME.match(name):
-            raise FaceRigError(f"{path}: {what} name {name!r} must be a plain identifier (letters, digits, _)")
+            raise FaceRigError(f"{path}: {what} name {name!r} must be a plain identifier (ASCII letters, digits and _)")
         if isinstance(vertex, bool) or not isinstance(vertex, int):
             raise FaceRigError(f"{path}: {what} '{name}' must be a vertex index (an integer), not {vertex!r}")
         if not 0 <= vertex < vertex_count:
@@ -306,7 +309,7 @@ def _check_texture(scan: ScanEntry, where: str) -> None:
         read_image(scan.texture, f"texture of {where}")
 
 
-def _prepare_scan(scan: ScanEntry, scale: float
+def _prepare_scan(scan: ScanEntry, scale: float, rig_markers: dict[str, int]
                   ) -> tuple[np.ndarray, np.ndarray, MeshData, dict, dict | None, bool]:
     where = f"scan '{scan.name}' ({scan.mesh})"
     mesh = read_mesh(scan.mesh)
@@ -322,6 +325,11 @@ def _prepare_scan(scan: ScanEntry, scale: float
             raise FaceRigError(f"{scan.markers}: markers of scan '{scan.name}' must be a JSON object of marker "
                                "name -> [x, y, z]")
         markers = {k: np.asarray(v, float) * scale for k, v in given.items()}
+        if not set(markers) & set(rig_markers):
+            names = sorted(markers)
+            raise FaceRigError(f"{scan.markers}: markers of scan '{scan.name}': none of its {len(names)} names "
+                               f"({', '.join(names[:4])}{', ...' if len(names) > 4 else ''}) is a marker site of "
+                               f"the rig (such as {', '.join(sorted(rig_markers)[:4])})")
     if scan.texture is None and markers is None:
         raise FaceRigError(f"{where}: has no texture to find its painted dots in and no marker positions; give "
                            "it a texture or a markers file")
@@ -376,11 +384,11 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
     scans = sorted(session.scans, key=lambda s: not s.neutral)   # the neutral first: without it, nothing
     fresh = not actor_dir.exists() or not any(actor_dir.iterdir())
     try:
-        with actor_lock(actor_dir):
+        with actor_lock(actor_dir, create=True):
             for scan in scans:
                 progress.item(scan.name, 2, "read and check")
                 try:
-                    prepared = _prepare_scan(scan, scale)
+                    prepared = _prepare_scan(scan, scale, rig.markers)
                     *_, reversed_winding = prepared
                     if reversed_winding:
                         progress.note(f"scan '{scan.name}' ({scan.mesh}): its faces were wound inward; ingested "
@@ -396,8 +404,12 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
             create_actor(actor_dir, session.actor, meters_per_unit=0.001, capture_units=session.units,
                          camera_count=session.cameras, camera_resolution=session.resolution, overwrite=True,
                          manifest=session.path)
-            _write_rig_layer(actor_dir, session, rig, scale)
             _write_ingest_layer(actor_dir, session, ingested, takes)
+            _write_rig_layer(actor_dir, session, rig, scale)       # after ingest, which it follows in the order
+            removed = [] if fresh else [layer for layer, _ in stale_layers(actor_dir)]
+            if removed:
+                # what align, maps, ... made from the actor's earlier session no longer follows from its inputs
+                remove_layers(actor_dir, removed)
     except FaceRigError:
         if fresh and actor_dir.exists() and not is_actor(actor_dir):
             for child in actor_dir.iterdir():   # the folder was empty: a refused ingest leaves it so
@@ -405,16 +417,17 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
         raise
     return IngestResult(actor_dir / ROOT_LAYER, {scan.name: stats for scan, stats in ingested},
                         {t.entry.name: {"frames": int(len(t.points)), "fps": t.fps, "markers": len(t.names)}
-                         for t in takes}, problems)
+                         for t in takes}, problems, removed)
 
 
 def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float) -> None:
     points = rig.mesh.points
-    parameters = {"mesh": str(session.rig_mesh)}
+    # paths relative to the actor, so that an actor moved with its session keeps the same provenance
+    parameters = {"mesh": _relative(actor_dir, Path(session.rig_mesh).resolve())}
     if session.rig_eyes:
-        parameters["eyes"] = str(session.rig_eyes)
+        parameters["eyes"] = _relative(actor_dir, Path(session.rig_eyes).resolve())
     if session.rig_teeth:
-        parameters["teeth"] = [str(p) for p in session.rig_teeth]
+        parameters["teeth"] = [_relative(actor_dir, Path(p).resolve()) for p in session.rig_teeth]
     with write_layer(actor_dir, "rig", parameters=parameters) as stage:
         UsdSkel.Root.Define(stage, RIG)
         mesh = UsdGeom.Mesh.Define(stage, RIG_MESH)
@@ -461,7 +474,7 @@ def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float)
 
 def _write_ingest_layer(actor_dir: Path, session: Session, ingested: list[tuple[ScanEntry, dict]],
                         takes: list[_Take]) -> None:
-    with write_layer(actor_dir, "ingest", parameters={"session": str(session.path)}) as stage:
+    with write_layer(actor_dir, "ingest", parameters={"session": _relative(actor_dir, Path(session.path).resolve())}) as stage:
         UsdGeom.Scope.Define(stage, CAPTURE)
         layers_dir = actor_dir / "layers"
         for scan, stats in ingested:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,9 +24,12 @@ __all__ = ["Session", "ScanEntry", "TakeEntry", "read_manifest", "MANIFEST_VERSI
 MANIFEST_VERSION = 1
 UNITS_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 IDENTIFIER = "^[A-Za-z_][A-Za-z0-9_]*$"
+NAME_LENGTH = 64
+"""The longest scan or take name: it names files (with a temporary suffix, well within the file system's 255
+bytes), prims, and in the exports Blender's shape keys (63 bytes at most)."""
 
 _path = {"type": "string", "minLength": 1}
-_name = {"type": "string", "pattern": IDENTIFIER}
+_name = {"type": "string", "pattern": IDENTIFIER, "maxLength": NAME_LENGTH}
 SESSION_SCHEMA: dict = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "type": "object",
@@ -154,7 +158,11 @@ def _schema_error(path: Path, data) -> None:
     elif error.validator == "additionalProperties":
         message = error.message.replace("Additional properties are not allowed", "unknown field(s)")
     elif error.validator == "pattern":
-        message = f"{error.instance!r} must be a plain identifier (letters, digits, _; not starting with a digit)"
+        message = (f"{error.instance!r} must be a plain identifier (ASCII letters, digits and _, not starting with a "
+                   "digit)")
+    elif error.validator == "maxLength":
+        message = (f"a name of {len(error.instance)} characters ({error.instance[:20]!r}...); names are at most "
+                   f"{error.validator_value} (they name files and prims)")
     elif error.validator == "const":
         message = f"must be {error.validator_value!r}, not {error.instance!r}"
     else:
@@ -170,6 +178,10 @@ def _file(root: Path, manifest: Path, where: str, value: str | None, allow_outsi
                            "session folder (pass --allow-outside to read files elsewhere)")
     path = (root / value).resolve()
     if not allow_outside and path != root and root not in path.parents:
+        lexical = Path(os.path.normpath(root / value))
+        if lexical == root or root in lexical.parents:      # inside by name: a symlink on the way leads out
+            raise FaceRigError(f"{manifest}: {where} names {value}, a symlink to {path}, which lies outside the "
+                               f"session folder {root} (pass --allow-outside to follow it)")
         raise FaceRigError(f"{manifest}: {where} names {value}, which lies outside the session folder {root} "
                            "(pass --allow-outside to read files elsewhere)")
     if not path.exists():
