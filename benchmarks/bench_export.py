@@ -26,6 +26,7 @@ hand over before the exporters; its time and size, and each target's as a ratio 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import shutil
@@ -64,7 +65,9 @@ def build_actor(root: Path, source: str, *, scans: int, scan_faces: int, texture
              ["solve", str(actor), "-q"]]
     for step in steps:
         started = time.perf_counter()
-        if main(step) != 0:
+        with contextlib.redirect_stdout(sys.stderr):      # the commands' own summaries, apart from --json
+            code = main(step)
+        if code != 0:
             raise SystemExit(f"bench_export: facerig {' '.join(step)} failed")
         print(f"  built: facerig {step[0]} {time.perf_counter() - started:.0f} s", file=sys.stderr)
     return actor
