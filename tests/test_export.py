@@ -151,6 +151,25 @@ def test_an_uncompressed_actor_is_refused_for_engine(built, tmp_path, capsys):
     assert not list(tmp_path.glob(".pkg*"))
 
 
+def test_a_mirrored_bind_transform_is_refused(built, tmp_path, capsys):
+    """Blender skips the skeletal animation of a skeleton whose bind matrix has a negative determinant."""
+    shutil.copytree(built / "session", tmp_path / "session")
+    shutil.copytree(built / "actor", tmp_path / "actor")
+    stage = Usd.Stage.Open(str(tmp_path / "actor" / "actor.usda"))
+    skeleton = UsdSkel.Skeleton(stage.GetPrimAtPath("/Actor/Rig/Skeleton"))
+    binds = list(skeleton.GetBindTransformsAttr().Get())
+    from pxr import Gf
+
+    binds[0] = Gf.Matrix4d(-1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1) * binds[0]
+    skeleton.GetBindTransformsAttr().Set(binds)      # in the root layer: stronger than the align layer
+    stage.GetRootLayer().Save()
+    assert main(["export", str(tmp_path / "actor"), "--to", "usd", "-o", str(tmp_path / "a.usdc")]) == 2
+    assert capsys.readouterr().err == (
+        "facerig: error: /Actor/Rig/Skeleton: the bind transform of joint(s) head is mirrored (negative "
+        "determinant); Blender skips the skeletal animation of such a skeleton\n")
+    assert not (tmp_path / "a.usdc").exists()
+
+
 def test_an_unknown_take_names_the_takes(actor, tmp_path, capsys):
     assert main(["export", str(actor), "--to", "usd", "-o", str(tmp_path / "a.usdc"), "--take", "take99"]) != 0
     assert "no solved take 'take99' (the takes are take01, take02)" in capsys.readouterr().err
