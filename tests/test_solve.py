@@ -323,3 +323,45 @@ def test_shapes_the_markers_do_not_see_are_left_to_the_joints():
     np.testing.assert_array_equal(unseen_shapes(markers, joints, 0.25), [False, True, False])   # shape 2: still
     np.testing.assert_array_equal(unseen_shapes(markers, joints, 0.0), [False, False, False])
     assert not unseen_shapes(markers, np.zeros((3, 0, 3)), 0.25).any()     # no joint sites: nothing left out
+
+
+def test_a_marker_whose_offsets_are_wrong_for_the_whole_take_is_weighed_out_and_named():
+    """One site's offsets moved 10 mm on every shape (as a site below a scan's border, whose offsets the alignment
+    made up): its residual stays high in every frame, so no spike finds it; the take-wide robust weight does,
+    and the weights come out as without it."""
+    from facerig_usd.solve.take import FLAGGED_BELOW, solve_take
+
+    rng = np.random.default_rng(5)
+    rig = _line_rig([8, 8, 8], 6, rng)
+    frames = 90
+    truth = np.clip(rng.uniform(-0.3, 1.0, (frames, 6)), 0, 1)
+    positions = rig.rest[None] + np.einsum("fs,smk->fmk", truth, rig.offsets) + rng.normal(0, 0.1, (frames, 28, 3))
+    bad = 10
+    wrong = rig.offsets.copy()
+    wrong[:, bad] += [10.0, 0.0, 0.0]                 # the rig believes every shape moves this site 10 mm more
+    from dataclasses import replace
+
+    believed = replace(rig, offsets=wrong)
+    trusting = solve_take(believed, positions, marker_rounds=0)
+    robust = solve_take(believed, positions)
+    clean = solve_take(rig, positions)
+    rmse = {name: np.sqrt(((s.weights - truth[:, None]) ** 2).mean())
+            for name, s in (("trusting", trusting), ("robust", robust), ("clean", clean))}
+    assert np.flatnonzero(robust.marker_weights < FLAGGED_BELOW).tolist() == [bad]
+    assert robust.marker_weights[bad] == 0.0
+    assert rmse["robust"] < 0.5 * rmse["trusting"]
+    assert rmse["robust"] < 1.5 * rmse["clean"]
+    assert (clean.marker_weights > FLAGGED_BELOW).all()      # a clean take flags nothing
+
+
+def test_take_marker_weights_are_tukey_s_biweight_of_each_marker_s_median_residual():
+    from facerig_usd.solve.take import MARKER_TUKEY, take_marker_weights
+
+    residual = np.full((20, 5), 0.3)
+    residual[:, 3] = 0.3 * MARKER_TUKEY * 0.5                  # half the cut-off: (1 - 0.25)^2
+    residual[:, 4] = 50.0                                      # far past it
+    residual[:3, 0] = np.nan                                   # gaps do not matter
+    residual[::3, 1] = 9.0                                     # high in a third of its frames: the median holds
+    weights = take_marker_weights(residual, floor=0.01)
+    np.testing.assert_allclose(weights, [(1 - (1 / MARKER_TUKEY) ** 2) ** 2] * 3 + [0.5625, 0.0], atol=1e-9)
+    assert take_marker_weights(np.full((10, 3), np.nan), floor=0.01).tolist() == [1.0, 1.0, 1.0]

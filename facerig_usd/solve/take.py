@@ -28,8 +28,8 @@ from facerig_usd.solve.frames import fill_gaps, spikes
 from facerig_usd.solve.head import MIN_RIGID_MARKERS, head_motion, remove_head_motion
 from facerig_usd.solve.nnls import bounded_systems, nnls_systems, six_channel
 
-__all__ = ["SolveRig", "TakeSolution", "solve_take", "evaluate_sites", "unseen_shapes", "marker_energy_share", "CHANNEL_MODES", "METHODS",
-           "UnsolvableTake"]
+__all__ = ["SolveRig", "TakeSolution", "solve_take", "evaluate_sites", "unseen_shapes", "marker_energy_share",
+           "take_marker_weights", "site_trust", "CHANNEL_MODES", "METHODS", "UnsolvableTake", "MARKER_TUKEY", "FLAGGED_BELOW"]
 
 CHANNEL_MODES = ("threeChannel", "sixChannel")
 METHODS = ("nnls", "boundedLeastSquares", "leastSquares")
@@ -77,6 +77,9 @@ class TakeSolution:
     outliers: np.ndarray
     tracked: np.ndarray | None = None
     """(F, T, 3) the tracked joint sites in the rig's rest frame (filled in short gaps, NaN where unknown)."""
+    marker_weights: np.ndarray | None = None
+    """(M,) each marker's take-wide robust weight (:func:`take_marker_weights`): 1 trusted, 0 left out; its rows
+    were weighted by this times the ``site_trust`` the solve was given."""
 
     @property
     def residual(self) -> np.ndarray:
@@ -114,6 +117,64 @@ def unseen_shapes(marker_offsets: np.ndarray, joint_offsets: np.ndarray, min_sha
     return marker_energy_share(marker_offsets, joint_offsets) < min_share
 
 
+MARKER_TUKEY = 4.685
+"""Tukey's biweight constant (95% efficiency under Gaussian noise; Holland and Welsch 1977)."""
+FLAGGED_BELOW = 0.5
+"""A marker whose take-wide weight ends below this is named in the take's summary."""
+
+
+def take_marker_weights(residual: np.ndarray, floor: float, *, groups: np.ndarray | None = None,
+                        tukey: float = MARKER_TUKEY, min_seen: float = 0.1) -> np.ndarray:
+    """(M,) one robust weight per marker over the whole take, from the (F, M) residuals of the solved rig (NaN
+    where a sample is not used): Tukey's biweight (as the head's fit weighs its markers across one frame,
+    Holland and Welsch 1977) of each marker's median residual over the take, against a scale: the median of
+    those medians over the take, or over the marker's group (``groups`` (M,), its region) where that is larger,
+    and at least ``floor``. A sample that jumps is an outlier of its frame; a marker whose residual stays high
+    for the whole take (an offset the shapes have wrong, a slipped marker, a label swapped for the take) gets a
+    low weight here; a region whose markers all fit worse than the face's (its shapes cannot make what its
+    markers do) is not emptied by it. Markers seen in under ``min_seen`` of the frames keep 1."""
+    residual = np.asarray(residual, np.float64)
+    seen = np.isfinite(residual)
+    counts = seen.sum(0)
+    typical = np.full(residual.shape[1], np.nan)
+    some = counts > 0
+    typical[some] = np.nanmedian(residual[:, some], axis=0)
+    judged = np.isfinite(typical) & (counts >= max(1, min_seen * len(residual)))
+    if not judged.any():
+        return np.ones(residual.shape[1])
+    scale = np.full(residual.shape[1], max(float(np.median(typical[judged])), floor))
+    if groups is not None:
+        groups = np.asarray(groups)
+        for group in np.unique(groups[judged]):
+            members = judged & (groups == group)
+            scale[groups == group] = np.maximum(scale[groups == group], float(np.median(typical[members])))
+    u = np.where(judged, typical / (tukey * scale), 0.0)
+    return np.where(u < 1.0, (1.0 - u ** 2) ** 2, 0.0)
+
+
+def site_trust(confidence: np.ndarray, active: np.ndarray, site_region: np.ndarray, *,
+               trust_inferred: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How far to trust each marker site's rows, from how far the scans showed the active shapes' offsets there
+    (``confidence`` (S, M) in [0, 1], :data:`facerig_usd.actor.OBSERVED_BY_DOT` ...): the lowest confidence of
+    any active shape (``active`` (S,)) at the site, so that a site whose offset some shape only inferred (0: skin
+    past a scan's border) is left out; unless ``trust_inferred``, or its region (``site_region`` (M,)) has no
+    site any better, where they are kept at 1 (nothing else speaks for that region). Returns (trust (M,), the
+    sites left out (M,), the inferred sites kept for want of others (M,))."""
+    confidence = np.asarray(confidence, np.float64)
+    if not active.any() or trust_inferred:
+        ones = np.ones(confidence.shape[1])
+        return ones, np.zeros(len(ones), bool), np.zeros(len(ones), bool)
+    trust = confidence[active].min(axis=0)
+    out = trust == 0.0
+    kept = np.zeros_like(out)
+    for region in np.unique(site_region):
+        members = site_region == region
+        if out[members].all():
+            kept |= members
+    trust = np.where(kept, 1.0, trust)
+    return trust, out & ~kept, kept
+
+
 def _encode(offsets: np.ndarray, channels: str) -> np.ndarray:
     """(..., J, 3) offsets as the solve's rows: 6 channels per joint or plain xyz."""
     if channels == "sixChannel":
@@ -134,7 +195,7 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeCh
                weight_max: float = 1.0, excluded: np.ndarray | None = None, max_gap: int = 10,
                region_prior: float = 0.1, joint_driven: np.ndarray | None = None,
                tracked: np.ndarray | None = None, outlier_scale: float = 6.0, outlier_rounds: int = 2,
-               head_rounds: int = 6) -> TakeSolution:
+               head_rounds: int = 6, marker_rounds: int = 4, site_trust: np.ndarray | None = None) -> TakeSolution:
     """Solve (F, M, 3) take positions of the rig's sites (NaN where the take has no sample: a gap, or a marker
     the take lacks). ``excluded`` (S,) marks shapes left out (their weights stay 0). A sample whose residual jumps
     above its neighbours' in time (:func:`.frames.spikes`, ``outlier_scale``) is an outlier (a reflection, a
@@ -145,7 +206,9 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeCh
     eyelids': :func:`unseen_shapes`); with ``tracked`` (F, T, 3), take positions of ``rig.tracked``'s joint
     sites (NaN where the tracker lost them), those shapes' weights are fitted to what the tracked joints do
     beyond the solved shapes ("find weights for shapes that match joint animation"), the same in every
-    region; without, they stay 0. Raises
+    region; without, they stay 0. Each marker's rows are weighted by ``site_trust`` (M,) in [0, 1] (how far
+    the scans showed its offsets; default 1) times its take-wide robust weight, found again after each solve
+    (:func:`take_marker_weights`, at most ``marker_rounds`` times; 0 trusts every marker alike). Raises
     :class:`UnsolvableTake` when a frame has fewer than :data:`MIN_RIGID_MARKERS` rigid markers, naming the
     first such frames."""
     if channels not in CHANNEL_MODES:
@@ -173,6 +236,8 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeCh
     floor = 1e-3 * float(np.linalg.norm(np.ptp(rig.rest, axis=0)))
     moves_rigid = np.abs(rig.offsets[:, rigid]).max(initial=0.0) > 0
     weights = np.zeros((frames, len(rig.region_names), len(rig.shape_names)))
+    trust = np.ones(sites) if site_trust is None else np.clip(np.asarray(site_trust, np.float64), 0.0, 1.0)
+    robust = np.ones(sites)
     for round_ in range(1 + head_rounds):
         if round_:
             # shapes that move the rigid sites a little (an aligned shape is never perfectly still on the skull):
@@ -189,7 +254,7 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeCh
         outliers = np.zeros_like(known)
         for attempt in range(1 + outlier_rounds):
             weights = _solve_regions(rig, local, known & ~outliers, active, channels, method, weight_max,
-                                     region_prior)
+                                     region_prior, trust * robust)
             if attempt == outlier_rounds:
                 break
             residual = np.where(known, np.linalg.norm(evaluate_sites(rig, weights) - local, axis=-1), np.nan)
@@ -197,6 +262,15 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeCh
             if np.array_equal(flagged, outliers):
                 break
             outliers = flagged
+        for _ in range(marker_rounds):      # iteratively reweighted: each marker by its residual over the take
+            residual = np.where(known & ~outliers, np.linalg.norm(evaluate_sites(rig, weights) - local, axis=-1),
+                                np.nan)
+            updated = take_marker_weights(residual, floor, groups=rig.site_region)
+            if np.abs(updated - robust).max() < 1e-3:
+                break
+            robust = updated
+            weights = _solve_regions(rig, local, known & ~outliers, active, channels, method, weight_max,
+                                     region_prior, trust * robust)
         if not moves_rigid:
             break
     known &= ~outliers
@@ -206,7 +280,7 @@ def solve_take(rig: SolveRig, positions: np.ndarray, *, channels: str = "threeCh
         if driven.any():
             weights = _solve_tracked(rig.tracked, tracked_local, weights, driven, channels, method, weight_max)
     return TakeSolution(head, weights, np.where(known[..., None], local, np.nan), seen & ~outliers, filled,
-                        evaluate_sites(rig, weights), outliers, tracked_local)
+                        evaluate_sites(rig, weights), outliers, tracked_local, robust)
 
 
 def _solve_tracked(joints: SolveRig, local: np.ndarray, weights: np.ndarray, driven: np.ndarray, channels: str,
@@ -229,9 +303,11 @@ def _solve_tracked(joints: SolveRig, local: np.ndarray, weights: np.ndarray, dri
 
 def _solve_sites(rig: SolveRig, offsets: np.ndarray, use_samples: np.ndarray, members: np.ndarray,
                  active: np.ndarray, channels: str, method: str, weight_max: float,
-                 prior: np.ndarray | None = None, strength: float = 0.0) -> np.ndarray:
+                 prior: np.ndarray | None = None, strength: float = 0.0,
+                 site_weight: np.ndarray | None = None) -> np.ndarray:
     """(F, S') the weights of the active shapes that make the offsets (F, M, 3) of the sites ``members``, from
-    the samples in ``use_samples`` (F, M); with ``prior`` (F, S'), drawn towards it by ``strength``."""
+    the samples in ``use_samples`` (F, M); with ``prior`` (F, S'), drawn towards it by ``strength``; each site's
+    rows weighted by ``site_weight`` (M,) (weighted least squares: rows scaled by its square root)."""
     frames, columns = len(offsets), np.flatnonzero(active)
     out = np.zeros((frames, len(columns)))
     patterns, group = np.unique(use_samples[:, members], axis=0, return_inverse=True)
@@ -246,6 +322,9 @@ def _solve_sites(rig: SolveRig, offsets: np.ndarray, use_samples: np.ndarray, me
             continue
         matrix = _encode(rig.offsets[columns][:, use], channels).T                # (rows, S')
         targets = _encode(offsets[chosen][:, use], channels).T                     # (rows, f)
+        if site_weight is not None:
+            root = np.repeat(np.sqrt(site_weight[use]), len(matrix) // len(use))    # rows are site-major
+            matrix, targets = matrix * root[:, None], targets * root[:, None]
         if prior is not None and strength > 0:
             energy = (matrix ** 2).sum(0)
             # a shape that does not move these markers keeps the whole face's weight
@@ -260,9 +339,10 @@ def _solve_sites(rig: SolveRig, offsets: np.ndarray, use_samples: np.ndarray, me
 
 
 def _solve_regions(rig: SolveRig, local: np.ndarray, use_samples: np.ndarray, active: np.ndarray, channels: str,
-                   method: str, weight_max: float, region_prior: float = 0.0) -> np.ndarray:
+                   method: str, weight_max: float, region_prior: float = 0.0,
+                   site_weight: np.ndarray | None = None) -> np.ndarray:
     """(F, R, S) every region's weights from the samples in ``use_samples`` (F, M), each drawn towards the whole
-    face's by ``region_prior`` (the module doc)."""
+    face's by ``region_prior`` (the module doc), each site's rows weighted by ``site_weight`` (M,)."""
     frames = len(local)
     offsets = np.where(use_samples[..., None], local - rig.rest[None], 0.0)
     weights = np.zeros((frames, len(rig.region_names), len(rig.shape_names)))
@@ -271,7 +351,7 @@ def _solve_regions(rig: SolveRig, local: np.ndarray, use_samples: np.ndarray, ac
     whole = None
     if region_prior > 0 and len(rig.region_names) > 1:
         whole = _solve_sites(rig, offsets, use_samples, np.arange(len(rig.site_names)), active, channels, method,
-                             weight_max)
+                             weight_max, site_weight=site_weight)
     for r in range(len(rig.region_names)):
         members = np.flatnonzero(rig.site_region == r)
         if not len(members):
@@ -279,5 +359,5 @@ def _solve_regions(rig: SolveRig, local: np.ndarray, use_samples: np.ndarray, ac
                 weights[:, r][:, active] = whole
             continue
         weights[:, r][:, active] = _solve_sites(rig, offsets, use_samples, members, active, channels, method,
-                                                weight_max, whole, region_prior)
+                                                weight_max, whole, region_prior, site_weight)
     return weights
