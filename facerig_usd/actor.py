@@ -16,7 +16,7 @@ from facerig_usd.files import image_spec, read_image
 from facerig_usd.geometry.mesh import fan_corners
 from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
-__all__ = ["read_map_tiles", "ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
+__all__ = ["read_map_tiles", "observed_joints", "OBSERVED_BY_DOT", "OBSERVED_BY_SURFACE", "ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "REGIONAL_SEPARATOR", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
            "read_aligned", "EyeSphere", "read_eyes", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
@@ -212,6 +212,40 @@ def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:
     group = stage.GetPrimAtPath(ALIGNED)
     return {p.GetName(): np.asarray(UsdGeom.Mesh(p).GetPointsAttr().Get(), dtype=np.float64)
             for p in (group.GetChildren() if group else []) if p.HasAPI("FaceRigAlignmentAPI")}
+
+
+OBSERVED_BY_DOT = 1.0
+"""A joint site's offset on a scan where its dot was labelled."""
+OBSERVED_BY_SURFACE = 0.5
+"""A joint site's offset on a scan with no dot there, where the skin was locked to the scan's surface."""
+
+
+def observed_joints(stage: Usd.Stage, rig: RigData) -> dict[str, np.ndarray]:
+    """Per aligned scan, how far it showed each joint of the rig's skeleton (the head, the marker sites, the
+    joint sites without a dot): :data:`OBSERVED_BY_DOT` where the site's dot was labelled
+    (``faceRig:alignment:siteLabelled``) and the scan's surface lies under it (``faceRig:alignment:jointShown``),
+    :data:`OBSERVED_BY_SURFACE` where only one of the two holds (no dot; or a dot at the scan's border), 0 where
+    neither (inferred: past the scan's border, in a hole). Scans aligned before these were recorded are missing
+    from the result.""" 
+    group = stage.GetPrimAtPath(ALIGNED)
+    out = {}
+    joints = len(rig.sites) + len(rig.joint_vertices)
+    for prim in group.GetChildren() if group else []:
+        if not prim.HasAPI("FaceRigAlignmentAPI"):
+            continue
+        labelled = prim.GetAttribute("faceRig:alignment:siteLabelled").Get()
+        shown = prim.GetAttribute("faceRig:alignment:jointShown").Get()
+        if not labelled or len(labelled) != len(rig.sites) or not shown or len(shown) != joints:
+            continue
+        shown = np.asarray(shown, bool)
+        seen = np.where(shown, OBSERVED_BY_SURFACE, 0.0)
+        dot = np.asarray(labelled, bool)
+        # a labelled dot at the scan's border (a dot the border cuts, its centre pulled towards the rim) is
+        # trusted as far as the surface there
+        seen[:len(rig.sites)] = np.where(dot & shown[:len(rig.sites)], OBSERVED_BY_DOT,
+                                         np.where(dot, OBSERVED_BY_SURFACE, seen[:len(rig.sites)]))
+        out[prim.GetName()] = np.concatenate([[1.0], seen])        # the head joint: the rigid pose, always known
+    return out
 
 
 def read_map_tiles(prim: Usd.Prim, attribute: str, tiles: list[int]) -> np.ndarray | None:

@@ -305,7 +305,8 @@ def _cmd_solve(args: argparse.Namespace) -> int:
 
     settings = SolveSettings(channels=args.channels, method=args.method, weight_max=args.weight_max,
                              excluded=tuple(args.exclude or ()), max_gap=args.max_gap,
-                             region_prior=args.region_prior, min_marker_share=args.min_marker_share)
+                             region_prior=args.region_prior, min_marker_share=args.min_marker_share,
+                             trust_inferred=args.trust_inferred_offsets)
     with _outside(args), _progress(args) as progress:
         result = solve_actor(args.actor, settings, takes=args.takes, force=args.force, progress=progress,
                              joint_animations=tuple(args.joint_animation or ()))
@@ -325,6 +326,17 @@ def _cmd_solve(args: argparse.Namespace) -> int:
                   + (f"; no trajectory for {', '.join(take['missing_markers'])}" if take["missing_markers"] else "")
                   + (f"; {len(take['tracked_joints'])} joint sites tracked, residual mean "
                      f"{take['tracked_residual_mean_mm']:.3f} mm" if take["tracked_joints"] else ""))
+            if take.get("inferred_markers_left_out"):
+                print(f"facerig: warning: take '{name}': left out marker(s) "
+                      f"{', '.join(take['inferred_markers_left_out'])}: some shape's offset there was only inferred "
+                      "(no dot and no scan surface on its scan); --trust-inferred-offsets uses them",
+                      file=sys.stderr)
+            if take.get("flagged_markers"):
+                weights = take["marker_weights"]
+                print(f"facerig: warning: take '{name}': marker(s) "
+                      + ", ".join(f"{m} (weight {weights[m]:.2f})" for m in take["flagged_markers"])
+                      + " stayed far from the solved rig for the whole take and were weighed down: check their "
+                        "labels, and the shapes' offsets there", file=sys.stderr)
     for problem in result["problems"]:
         print(f"facerig: error: {problem}", file=sys.stderr)
     return 1 if result["problems"] else 0
@@ -682,6 +694,11 @@ def build_parser() -> argparse.ArgumentParser:
                             "energy there and at the joint sites without a dot (eyelid shapes, whose motion is on "
                             "the eyelid margins: the talk's "
                             "\"ignore blendshapes for eyelids, just use joint animation\"; default 0.25; 0: none)")
+    solve.add_argument("--trust-inferred-offsets", action="store_true",
+                       help="solve with every marker site alike; by default a site where some shape's offset was "
+                            "only inferred by the alignment (no dot labelled and no scan surface there on that "
+                            "shape's scan, as past a scan's border) is left out, unless its region has no better "
+                            "one (the shapes layer's faceRig:shape:jointConfidence)")
     solve.add_argument("--region-prior", type=_finite(float, 0.0), default=0.1, metavar="STRENGTH",
                        help="solve the whole face first and draw each region's weights towards it, a shape's "
                             "whole-face weight counting STRENGTH times its own motion on the region's markers "

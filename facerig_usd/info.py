@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdSkel
 
 from facerig_usd.stage import layer_provenance, open_actor
@@ -26,7 +27,7 @@ def summarize(path: str | Path) -> dict:
         "metersPerUnit": UsdGeom.GetStageMetersPerUnit(stage),
         "upAxis": str(UsdGeom.GetStageUpAxis(stage)),
         "timeCodesPerSecond": stage.GetTimeCodesPerSecond(),
-        "layers": [], "scans": [], "aligned": [], "mapSets": [], "blendShapes": {}, "regions": {}, "pcaBases": [],
+        "layers": [], "scans": [], "aligned": [], "mapSets": [], "blendShapes": {}, "observedJoints": {}, "regions": {}, "pcaBases": [],
         "eyes": [], "teeth": [], "takes": [],
         "renders": [],
     }
@@ -54,6 +55,12 @@ def summarize(path: str | Path) -> dict:
                 summary["blendShapes"][str(prim.GetPath())] = list(names)
             if region_instances(prim):
                 summary["regions"][str(prim.GetPath())] = region_instances(prim)
+        if prim.HasAPI("FaceRigShapeJointsAPI") and not prim.HasAttribute("faceRig:regional:shape"):
+            confidence = np.asarray(prim.GetAttribute("faceRig:shape:jointConfidence").Get() or [], float)
+            if len(confidence):
+                summary["observedJoints"][prim.GetName()] = {
+                    "dot": int((confidence >= 1.0).sum()), "surface": int(((confidence > 0) & (confidence < 1)).sum()),
+                    "inferred": int((confidence == 0).sum())}
         if prim.HasAPI("FaceRigEyeAPI"):
             summary["eyes"].append({"path": str(prim.GetPath()),
                                     "center": list(prim.GetAttribute("faceRig:eye:center").Get()),
@@ -148,6 +155,9 @@ def _text(s: dict) -> str:
         whole = [n for n in names if "__" not in n]      # <shape>__<region>: the solve's regional split
         regional = f", and {len(names) - len(whole)} regional (<shape>__<region>)" if len(whole) < len(names) else ""
         lines.append(f"  blendshapes on {mesh}: {len(whole)} ({', '.join(whole)}){regional}")
+    if s["observedJoints"]:
+        lines.append("  joint offsets the scans showed (by a dot / by the surface / inferred): " + ", ".join(
+            f"{name} {c['dot']}/{c['surface']}/{c['inferred']}" for name, c in s["observedJoints"].items()))
     for mesh, names in s["regions"].items():
         lines.append(f"  regions on {mesh}: {len(names)} ({', '.join(names)})")
     if s["eyes"]:

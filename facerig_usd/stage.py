@@ -45,7 +45,7 @@ __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", 
            "actor_dir_of", "resolve_inside", "write_layer", "write_asset_layer", "layer_provenance", "is_current",
            "file_sha256", "stage_layer_path", "actor_lock", "outside_allowed", "allowed_roots", "check_inside",
            "is_actor", "stale_leftovers", "replace_folder", "stale_layers", "remove_layers", "set_time_range",
-           "composition_assets"]
+           "composition_assets", "is_outside_allowed", "allow_outside"]
 
 T = TypeVar("T")
 
@@ -70,6 +70,16 @@ def outside_allowed(allowed: bool = True) -> Iterator[None]:
         yield
     finally:
         _allow_outside.reset(token)
+
+
+def is_outside_allowed() -> bool:
+    """Whether :func:`outside_allowed` is in force here (a worker process is told it with :func:`allow_outside`)."""
+    return _allow_outside.get()
+
+
+def allow_outside(allowed: bool) -> None:
+    """Set :func:`outside_allowed` for the rest of this thread: a worker process, told what its parent allows."""
+    _allow_outside.set(allowed)
 
 
 def replace_folder(folder: Path, write_files: Callable[[Path], None], then: Callable[[], T]) -> T:

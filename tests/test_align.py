@@ -641,10 +641,10 @@ def test_a_script_without_a_main_guard_is_told_to_add_one(aligned_actor, tmp_pat
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600)
     printed = [line for line in run.stdout.splitlines() if line.startswith("PROBLEMS ")]
     assert len(printed) == 1, run.stdout + run.stderr   # the workers' own runs of the script never got there
-    assert json.loads(printed[0][len("PROBLEMS "):]) == [
+    assert sorted(json.loads(printed[0][len("PROBLEMS "):])) == [   # in the order the pool found them dead
         f"scan '{name}': the worker processes died as they started (a script that aligns with jobs over 1 must do "
         'so under `if __name__ == "__main__":`, since each worker imports the script again); align it again with '
-        "--jobs 1" for name in ("smile", "jawOpen")]
+        "--jobs 1" for name in ("jawOpen", "smile")]
 
 
 def test_jobs_by_default_fit_the_cores_the_scans_and_the_memory(monkeypatch):

@@ -40,6 +40,7 @@ EXPECTED = {
     "bad_actor_layers.usda": {"faceRig:ActorLayers.MissingStageLayer"},
     "bad_shapes_missing.usda": {"faceRig:Shapes.AlignedWithoutBlendShape"},
     "bad_alignment_suspect.usda": {"faceRig:AlignmentQuality.SuspectAlignment"},
+    "bad_shape_confidence.usda": {"faceRig:ShapeConfidence.LengthMismatch", "faceRig:ShapeConfidence.OutOfRange"},
     "bad_map_set.usda": {"faceRig:MapSet.MissingMap", "faceRig:MapSet.MissingSHAO",
                          "usdUtilsValidators:MissingReferenceValidator.UnresolvableDependency"},
 }

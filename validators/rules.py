@@ -158,6 +158,27 @@ def check_blendshape_point_indices(prim: Usd.Prim, time_range=None) -> list:
     return findings
 
 
+def check_shape_confidence(prim: Usd.Prim, time_range=None) -> list:
+    """A blendshape's joint confidences (FaceRigShapeJointsAPI), where recorded, are one per joint offset, each
+    in [0, 1]."""
+    if not prim.HasAPI("FaceRigShapeJointsAPI"):
+        return []
+    confidence = prim.GetAttribute("faceRig:shape:jointConfidence").Get()
+    if not confidence:
+        return []
+    offsets = prim.GetAttribute("faceRig:shape:jointOffsets").Get() or []
+    values = np.asarray(confidence, np.float64)
+    findings = []
+    if len(values) != len(offsets):
+        findings.append(_finding("LengthMismatch", prim, f"{len(values)} joint confidences for {len(offsets)} "
+                                                         "joint offsets"))
+    bad = np.flatnonzero(~np.isfinite(values) | (values < 0) | (values > 1))
+    if len(bad):
+        findings.append(_finding("OutOfRange", prim, f"joint confidence {values[bad[0]]:g} at joint {bad[0]} is "
+                                                     f"outside [0, 1] ({len(bad)} such)"))
+    return findings
+
+
 def check_animation_weights(prim: Usd.Prim, time_range=None) -> list:
     """A SkelAnimation's blendShapeWeights hold one weight per blendShapes name at every time sample."""
     anim = UsdSkel.Animation(prim)
@@ -649,6 +670,8 @@ RULES: tuple[Rule, ...] = (
     Rule("BlendShapeTargets", check_blendshape_targets.__doc__, check_blendshape_targets,
          schema_types=("UsdGeomMesh",)),
     Rule("BlendShapePointIndices", check_blendshape_point_indices.__doc__, check_blendshape_point_indices,
+         schema_types=("UsdSkelBlendShape",)),
+    Rule("ShapeConfidence", check_shape_confidence.__doc__, check_shape_confidence,
          schema_types=("UsdSkelBlendShape",)),
     Rule("AnimationWeights", check_animation_weights.__doc__, check_animation_weights,
          schema_types=("UsdSkelAnimation",)),

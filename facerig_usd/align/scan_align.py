@@ -21,6 +21,7 @@ from facerig_usd.align.texture import (TextureLayout, TextureReference, TextureR
                                        refit_rigid)
 from facerig_usd.align.views import ViewRefinement, refine_with_views
 from facerig_usd.errors import FaceRigError
+from facerig_usd.geometry.closest import shown_by_surface
 
 __all__ = ["Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
            "unexplained_surface", "grow_labels", "coherent_point_drift", "assign_free_dots", "label_near_aligned",
@@ -354,6 +355,7 @@ class ScanAlignment:
     site_residual: np.ndarray | None = None  # (M,) distance of each site to its dot after the solve (nan: none)
     site_offsets: np.ndarray | None = None   # (M, 3) where each site's dot lies from its vertex on the neutral
     camera: ViewRefinement | None = None    # None: not refined by the camera's flow
+    shown: np.ndarray | None = None         # (V,) rig vertices with the scan's surface under them (not past its border)
     surface: ScanSurface | None = field(default=None, repr=False)  # the scan at ``scan_to_rig``, for whoever
     # needs it next (the neutral's texture reference); not stored, and None when the transform moved after it
 
@@ -546,9 +548,14 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     site_residual[good] = np.linalg.norm(
         points[sites[good]] + solver.transport(points, sites[good], offsets[good]) - dots_rig[labels[good]], axis=1)
     warnings = _warnings(scan.name, site_names, good, refused, site_residual, refinement, dot_radius)
+    # which of the rig's vertices the scan shows: in the frame the surface was built in
+    in_surface = points if transform is surface_transform else \
+        apply(surface_transform @ np.linalg.inv(transform), points)
+    shown = shown_by_surface(in_surface, surface.exact(), max_distance=schedule.lock_distance[-1],
+                             margin=2.0 * schedule.lock_distance[-1])
     return ScanAlignment(scan.name, points, transform, result, dots_rig, labels, fitted,
                          locators.source, warnings, refinement, refused, site_residual, offsets, camera,
-                         surface if transform is surface_transform else None)
+                         shown, surface if transform is surface_transform else None)
 
 
 def _warnings(name: str, site_names: list[str], good: np.ndarray, refused: np.ndarray, site_residual: np.ndarray,

@@ -20,8 +20,11 @@ SHAPE_OFFSET_EPSILON = 1e-3
 
 
 def write_shapes(actor_dir: Path, rig: RigData, aligned: dict[str, np.ndarray], neutral: str,
-                 parameters: dict) -> list[str]:
-    """Write the shapes layer from every aligned shape; returns the blendshape names."""
+                 parameters: dict, observed: dict[str, np.ndarray] | None = None) -> list[str]:
+    """Write the shapes layer from every aligned shape; returns the blendshape names. ``observed``: per scan,
+    how far it showed each joint (:func:`facerig_usd.actor.observed_joints`); a shape's joint confidence is the
+    lower of its scan's and the neutral's."""
+    observed = observed or {}
     base = aligned[neutral]
     joint_names = ["head"] + [f"head/{n}" for n in rig.site_names + rig.joint_names]
     joint_vertices = np.concatenate([rig.sites, rig.joint_vertices]).astype(np.int64)
@@ -57,6 +60,9 @@ def write_shapes(actor_dir: Path, rig: RigData, aligned: dict[str, np.ndarray], 
             shape.GetPrim().ApplyAPI("FaceRigShapeJointsAPI")
             joint_offsets = np.vstack([np.zeros((1, 3)), offsets[joint_vertices]]).astype(np.float32)
             shape.GetPrim().GetAttribute("faceRig:shape:jointOffsets").Set(Vt.Vec3fArray.FromNumpy(joint_offsets))
+            if name in observed and neutral in observed:
+                confidence = np.minimum(observed[name], observed[neutral]).astype(np.float32)
+                shape.GetPrim().GetAttribute("faceRig:shape:jointConfidence").Set(Vt.FloatArray.FromNumpy(confidence))
             names.append(name)
             targets.append(shape.GetPath())
         binding.CreateBlendShapesAttr().Set(names)

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, neutral_scan_name, read_aligned,
-                               read_eyes, read_rig, read_scan, scan_prims, set_mesh)
+from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, neutral_scan_name, observed_joints,
+                               read_aligned, read_eyes, read_rig, read_scan, scan_prims, set_mesh)
 from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface
 from facerig_usd.align.neighbours import NeighbourScan, neighbour_flow
 from facerig_usd.align.rigid import apply
@@ -37,7 +37,7 @@ from facerig_usd.geometry.mesh import triangle_edges
 from facerig_usd.geometry.raster import pack_udim
 from facerig_usd.geometry.threads import limit_threads, usable_cores
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.stage import actor_lock, open_actor, write_layer
+from facerig_usd.stage import actor_lock, allow_outside, is_outside_allowed, open_actor, write_layer
 
 __all__ = ["check_scan", "align_actor", "alignment_summary", "auto_jobs", "JOB_MEMORY_GB"]
 
@@ -124,6 +124,13 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
                      refusedLabels=int(alignment.refused.sum()),
                      siteResidualMax=float(residual_sites.max()) if len(residual_sites) else 0.0)
         prim.GetAttribute("faceRig:alignment:warnings").Set(list(alignment.warnings))
+        labelled = (alignment.labels >= 0) & ~(alignment.refused if alignment.refused is not None
+                                               else np.zeros(len(alignment.labels), bool))
+        prim.GetAttribute("faceRig:alignment:siteLabelled").Set(Vt.BoolArray(labelled.tolist()))
+        if alignment.shown is not None:
+            joint_vertices = np.concatenate([rig.sites, rig.joint_vertices]).astype(np.int64)
+            prim.GetAttribute("faceRig:alignment:jointShown").Set(Vt.BoolArray(
+                alignment.shown[joint_vertices].tolist()))
         prim.GetAttribute("faceRig:alignment:siteOffsets").Set(Vt.Vec3fArray.FromNumpy(
             alignment.site_offsets.astype(np.float32)))
         for key, value in stats.items():
@@ -335,9 +342,10 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     if settings.flow == "neighbours" and layout is not None and kept:
         _neighbour_pass(actor_dir, stage, aligner.solver, layout, rig, kept, results, neutral, settings, parameters,
                         progress, aligner.eye_contact)
-    aligned = read_aligned(open_actor(actor_dir, load_payloads=False))
+    final = open_actor(actor_dir, load_payloads=False)
+    aligned = read_aligned(final)
     if neutral in aligned:
-        write_shapes(actor_dir, rig, aligned, neutral, parameters)
+        write_shapes(actor_dir, rig, aligned, neutral, parameters, observed_joints(final, rig))
     elif neutral is not None:
         problems.append(f"scan '{neutral}': the neutral is not aligned, so no blendshapes were written")
     return results, problems
@@ -355,7 +363,7 @@ class _WorkerPool:
         self._folder = tempfile.TemporaryDirectory(prefix="facerig-align-")
         self._executor = ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_start,
                                              initargs=(str(actor_dir), settings, texture, self._messages,
-                                                       max(1, usable_cores() // jobs)))
+                                                       max(1, usable_cores() // jobs), is_outside_allowed()))
         # started now, so that the workers read the rig while this process aligns the neutral
         self._ready = [self._executor.submit(_worker_ready) for _ in range(jobs)]
 
@@ -424,7 +432,9 @@ class _WorkerPool:
 _WORKER: dict = {}
 
 
-def _worker_start(actor_dir: str, settings: AlignSettings, texture: bool, messages, share: int) -> None:
+def _worker_start(actor_dir: str, settings: AlignSettings, texture: bool, messages, share: int,
+                  outside: bool = False) -> None:
+    allow_outside(outside)            # --allow-outside reaches the workers: a spawned process starts without it
     if hasattr(os, "nice"):
         os.nice(5)   # the workers start while the parent aligns the neutral, which they all wait for
     limit_threads(share)

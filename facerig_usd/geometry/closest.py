@@ -7,7 +7,7 @@ from scipy.spatial import cKDTree
 from facerig_usd.geometry.barycentric import barycentrics_from_gram, gram_terms, outside_amount
 from facerig_usd.geometry.threads import pool, threads
 
-__all__ = ["ScanPoints", "FAN_SIZES"]
+__all__ = ["ScanPoints", "FAN_SIZES", "boundary_edges", "shown_by_surface"]
 
 FAN_SIZES = np.array([4, 6, 8, 12])  # the fan sizes queries are grouped by (valences over 12 are cut at 12)
 
@@ -77,3 +77,35 @@ class ScanPoints:
         best = np.argmin(distance, axis=1)
         rows = np.arange(len(queries))
         return faces[rows, best], bary[rows, best], distance[rows, best]
+
+
+def boundary_edges(triangles: np.ndarray) -> set[tuple[int, int]]:
+    """The edges (sorted vertex pairs) that only one triangle has: the mesh's border and its holes' rims."""
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    return {(int(a), int(b)) for a, b in unique[counts == 1]}
+
+
+def shown_by_surface(queries: np.ndarray, surface: ScanPoints, max_distance: float, margin: float = 0.0,
+                     border: set[tuple[int, int]] | None = None, tolerance: float = 1e-6) -> np.ndarray:
+    """(Q,) whether each query point has the surface under it: its closest point within ``max_distance``, inside
+    the surface (not on its border; ``border``: :func:`boundary_edges`, found when not given) and at least
+    ``margin`` from the border's vertices. Skin past a scan's border has its closest point on the border itself,
+    and skin an alignment dragged onto the border lies right at it: the scan does not show either."""
+    border = boundary_edges(surface.triangles) if border is None else border
+    queries = np.asarray(queries, np.float64)
+    tri, bary, distance = surface.closest(queries)
+    shown = distance < max_distance
+    corners = surface.triangles[tri]
+    for k in range(3):          # on the edge opposite corner k when its barycentric coordinate is 0
+        on_edge = bary[:, k] < tolerance
+        a, b = corners[:, (k + 1) % 3], corners[:, (k + 2) % 3]
+        for i in np.flatnonzero(on_edge & shown):
+            if (min(a[i], b[i]), max(a[i], b[i])) in border:
+                shown[i] = False
+    if margin > 0 and border and shown.any():
+        rim = np.unique(np.asarray(list(border)).ravel())
+        on_surface = (bary[:, :, None] * surface.points[corners]).sum(1)
+        near = cKDTree(surface.points[rim]).query(on_surface[shown], distance_upper_bound=margin)[0] < margin
+        shown[np.flatnonzero(shown)[near]] = False
+    return shown

@@ -38,7 +38,7 @@ from facerig_usd.align.shapes import SHAPE_OFFSET_EPSILON
 from facerig_usd.errors import FaceRigError
 from facerig_usd.progress import Progress, quiet
 from facerig_usd.solve.frames import texture_weights
-from facerig_usd.solve.take import CHANNEL_MODES, METHODS, SolveRig, TakeSolution, UnsolvableTake, evaluate_sites, \
+from facerig_usd.solve.take import CHANNEL_MODES, FLAGGED_BELOW, METHODS, SolveRig, site_trust, TakeSolution, UnsolvableTake, evaluate_sites, \
     solve_take, unseen_shapes
 from facerig_usd.stage import (actor_lock, allowed_roots, check_inside, file_sha256, is_current, open_actor,
                                set_time_range, write_layer)
@@ -61,6 +61,10 @@ class SolveSettings:
     max_gap: int = 10
     region_prior: float = 0.1
     min_marker_share: float = 0.25
+    trust_inferred: bool = False
+    """Trust the offsets that the scans did not show (inferred, skin past a scan's border) like the observed
+    ones; by default a marker site where any shape's offset was only inferred is left out of the solve, unless
+    its region has nothing better."""
 
     def __post_init__(self) -> None:
         if self.channels not in CHANNEL_MODES:
@@ -99,6 +103,7 @@ class _Rig:
     regions: list[str]
     vertex_weights: np.ndarray        # (V, R)
     neutral: str | None
+    joint_confidence: np.ndarray | None = None   # (S, J) how far the scans showed each offset; None: not recorded
 
 
 def _read_rig(stage: Usd.Stage) -> _Rig:
@@ -116,7 +121,7 @@ def _read_rig(stage: Usd.Stage) -> _Rig:
     binding = UsdSkel.BindingAPI(head)
     names = list(binding.GetBlendShapesAttr().Get() or [])
     targets = list(binding.GetBlendShapeTargetsRel().GetTargets())
-    shapes, paths, offsets = [], [], []
+    shapes, paths, offsets, confidences = [], [], [], []
     for name, target in zip(names, targets):
         prim = stage.GetPrimAtPath(target)
         if prim and prim.HasAttribute("faceRig:regional:shape"):
@@ -129,9 +134,14 @@ def _read_rig(stage: Usd.Stage) -> _Rig:
             raise FaceRigError(f"{target}: blendshape '{name}' has {len(values)} joint offsets for the skeleton's "
                                f"{len(joints)} joints" if values.shape[:1] != (len(joints),) else
                                f"{target}: blendshape '{name}' has a joint offset that is not finite")
+        confidence = np.asarray(prim.GetAttribute("faceRig:shape:jointConfidence").Get() or [], np.float64)
+        if len(confidence) not in (0, len(joints)):
+            raise FaceRigError(f"{target}: blendshape '{name}' has {len(confidence)} joint confidences for the "
+                               f"skeleton's {len(joints)} joints (run `facerig align` again)")
         shapes.append(name)
         paths.append(target)
         offsets.append(values)
+        confidences.append(confidence if len(confidence) else None)
     if not shapes:
         raise FaceRigError(f"{RIG_MESH}: the rig has no blendshapes to solve for (run `facerig align`)")
     regions, vertex_weights = region_vertex_weights(stage, len(rig.points))
@@ -145,8 +155,11 @@ def _read_rig(stage: Usd.Stage) -> _Rig:
                        offsets[:, free_joints], regions, joint_region[free_joints]) if len(free_joints) else None
     sites = SolveRig(rig.site_names, rest[site_joints], rig.rigid, shapes, offsets[:, site_joints], regions,
                      joint_region[site_joints], tracked=tracked)
+    recorded = None
+    if all(c is not None for c in confidences):
+        recorded = np.clip(np.stack(confidences), 0.0, 1.0)
     return _Rig(joints, rest, offsets, joint_region, sites, shapes, paths, regions, vertex_weights,
-                neutral_scan_name(scan_prims(stage)))
+                neutral_scan_name(scan_prims(stage)), recorded)
 
 
 def _split_tracked(take: _Take, markers: int) -> _Take:
@@ -442,6 +455,19 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
         if unseen.any():
             progress.note(f"left to the joints (the markers see less than {settings.min_marker_share:g} of their "
                           f"motion's energy): {', '.join(np.asarray(rig.shapes)[unseen])}")
+        trust, left_out, kept = np.ones(len(rig.sites.site_names)), [], []
+        if rig.joint_confidence is not None:
+            site_joints = np.arange(1, 1 + len(rig.sites.site_names))
+            trust, out_mask, kept_mask = site_trust(rig.joint_confidence[:, site_joints], ~excluded,
+                                                    rig.sites.site_region, trust_inferred=settings.trust_inferred)
+            left_out = [n for n, o in zip(rig.sites.site_names, out_mask) if o]
+            kept = [n for n, k in zip(rig.sites.site_names, kept_mask) if k]
+            if left_out:
+                progress.note(f"left out of the solve, their offsets only inferred on some shape's scan (no dot, no "
+                              f"scan surface there): {', '.join(left_out)}")
+            if kept:
+                progress.note(f"kept though only inferred, their regions having no marker better seen: "
+                              f"{', '.join(kept)}")
         regional = _write_regional(actor_dir, stage, rig)
         bases = _texture_bases(stage, rig)
         results = {}
@@ -461,14 +487,16 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
                 solution = solve_take(rig.sites, take.positions, channels=settings.channels,
                                       method=settings.method, weight_max=settings.weight_max,
                                       excluded=user_excluded, joint_driven=unseen, tracked=take.tracked,
-                                      max_gap=settings.max_gap, region_prior=settings.region_prior)
+                                      max_gap=settings.max_gap, region_prior=settings.region_prior,
+                                      site_trust=trust)
             except UnsolvableTake as exc:
                 problems[take.name] = f"take '{take.name}' ({take.where}): {exc}"
                 progress.finish(take.name, "not solved")
                 continue
             progress.step(take.name, "write the animation")
             summary = _write_take(actor_dir, stage, rig, take, solution, settings, parameters, regional, bases,
-                                  mode, factor, [s for s, e in zip(rig.shapes, excluded) if e])
+                                  mode, factor, [s for s, e in zip(rig.shapes, excluded) if e], trust)
+            summary["inferred_markers_left_out"], summary["inferred_markers_kept"] = left_out, kept
             summary["seconds"] = time.perf_counter() - started
             results[take.name] = summary
             progress.finish(take.name, f"{summary['frames']} frames, residual mean {summary['residual_mean_mm']:.3f}"
@@ -490,7 +518,7 @@ def _bound_take_range(actor_dir: Path) -> None:
 
 def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solution: TakeSolution,
                 settings: SolveSettings, parameters: dict, regional: list[str], bases: dict, mode: str,
-                factor: int, excluded: list[str]) -> dict:
+                factor: int, excluded: list[str], trust: np.ndarray) -> dict:
     mm = mm_per_unit(stage)
     residual = solution.residual
     seen_residual = residual[np.isfinite(residual)]
@@ -521,6 +549,10 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         joints = _linear(times, joints, out_times)
         times = out_times
     path = f"{SOLVE}/{take.name}"
+    robust = (solution.marker_weights if solution.marker_weights is not None
+              else np.ones(len(rig.sites.site_names)))
+    flagged = [n for n, w in zip(rig.sites.site_names, robust) if w < FLAGGED_BELOW]
+    marker_weights = robust * trust
     summary = {
         "frames": int(len(times)), "take_frames": int(len(take.times)), "take_fps": take.fps,
         "stage_fps": stage.GetTimeCodesPerSecond(), "resampling": mode, "factor": factor,
@@ -535,6 +567,9 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         "tracked_residual_mean_mm": float(tracked_residual.mean() * mm) if tracked_joints else None,
         "nonzero_weights": float((weights > 0).mean()), "animation": f"{path}/Animation",
         "texture_weights": sorted(bases),
+        "flagged_markers": flagged,
+        "marker_weights": {n: float(w) for n, w in zip(rig.sites.site_names, robust)},
+        "marker_trust": {n: float(w) for n, w in zip(rig.sites.site_names, trust)},
     }
     with write_layer(actor_dir, "solve", parameters=parameters, part=take.name) as out:
         UsdGeom.Scope.Define(out, SOLVE)
@@ -573,6 +608,8 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         solver.GetAttribute("unsolvedSamples").Set(summary["unsolved_samples"])
         solver.GetAttribute("outlierSamples").Set(summary["outlier_samples"])
         solver.GetAttribute("missingMarkers").Set(take.missing)
+        solver.GetAttribute("markerWeights").Set(Vt.FloatArray.FromNumpy(np.asarray(marker_weights, np.float32)))
+        solver.GetAttribute("flaggedMarkers").Set(flagged)
         for key in ("mean", "p95", "max"):
             value = summary[f"residual_{key}_mm"] / mm
             solver.GetAttribute(f"residual{key.capitalize() if key != 'p95' else 'P95'}").Set(float(value))
