@@ -79,6 +79,10 @@ def test_sites_past_a_scan_s_border_are_inferred_and_left_out_of_the_solve(cut_s
     assert len(unlabelled) >= 4
     assert [by_name[m] for m in unlabelled] == [0.0] * len(unlabelled)    # no dot and no surface under them
     assert all(by_name[m] <= 0.5 for m in below)          # a dot the border cuts: no more than the surface
+    # the aligner tells on itself: the cut scan's made-up skin moved far from what the seen skin did
+    warnings = list(aligned.GetAttribute("faceRig:alignment:warnings").Get())
+    assert any(w.startswith("scan 'smile': ") and "vertices the scan does not show (no dot, no surface under them) "
+               "moved over 3 mm further than the seen skin within 15 mm, most in region '" in w for w in warnings)
     assert (confidence[1:] == 1.0).sum() > 20                 # the dots found above the cut
     assert main(["info", str(actor)]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if "joint offsets the scans showed" in x)
@@ -117,3 +121,17 @@ def test_allow_outside_reaches_align_s_workers(tmp_path, capsys):
     stage = Usd.Stage.Open(str(actor / "actor.usda"))
     shapes = stage.GetPrimAtPath("/Actor/Rig/Head").GetAttribute("skel:blendShapes").Get()
     assert sorted(shapes) == sorted(s["name"] for s in manifest["scans"] if not s.get("neutral"))
+
+
+def test_unseen_skin_that_moves_further_than_its_seen_neighbours_is_found():
+    from facerig_usd.align.scan_align import dragged_unseen
+
+    x = np.linspace(0.0, 100.0, 101)
+    rest = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+    moved = rest + [0.0, 2.0, 0.0]                        # the whole strip rises 2 mm
+    shown = x <= 60.0                                     # the scan ends at 60 mm
+    moved[x > 70.0, 1] += 10.0                            # past 70 mm the unseen skin was dragged 10 mm further
+    found = dragged_unseen(rest, moved, shown, radius=15.0, excess=3.0)
+    # judged where shown skin lies within 15 mm (61-75 mm); farther out there is nothing to compare with
+    np.testing.assert_array_equal(np.flatnonzero(found), np.flatnonzero((x > 70.0) & (x <= 75.0)))
+    assert not dragged_unseen(rest, rest + [0.0, 2.0, 0.0], shown, radius=15.0, excess=3.0).any()

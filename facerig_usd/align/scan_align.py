@@ -23,7 +23,7 @@ from facerig_usd.align.views import ViewRefinement, refine_with_views
 from facerig_usd.errors import FaceRigError
 from facerig_usd.geometry.closest import shown_by_surface
 
-__all__ = ["Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
+__all__ = ["dragged_unseen", "DRAG_RADIUS_MM", "DRAG_EXCESS_MM", "Locators", "find_locators", "label_locators", "label_candidates", "choose_labels",
            "unexplained_surface", "grow_labels", "coherent_point_drift", "assign_free_dots", "label_near_aligned",
            "align_scan", "ScanAlignment", "unsupported_labels", "bind_offsets"]
 
@@ -556,6 +556,31 @@ def align_scan(solver: RigSolver, sites: np.ndarray, site_names: list[str], scan
     return ScanAlignment(scan.name, points, transform, result, dots_rig, labels, fitted,
                          locators.source, warnings, refinement, refused, site_residual, offsets, camera,
                          shown, surface if transform is surface_transform else None)
+
+
+DRAG_RADIUS_MM = 15.0
+"""How far around an unseen vertex the seen skin it is compared with lies (on the rest mesh)."""
+DRAG_EXCESS_MM = 3.0
+"""How much further than the seen skin beside it an unseen vertex may move before the aligner says so."""
+
+
+def dragged_unseen(rest: np.ndarray, points: np.ndarray, shown: np.ndarray, *, radius: float,
+                   excess: float) -> np.ndarray:
+    """(V,) the vertices the scan does not show (``shown`` False: no surface under them, past its border or in a
+    hole) that moved from ``rest`` more than ``excess`` further than the mean of the shown vertices within
+    ``radius`` of them on the rest mesh: skin the alignment made up, dragged away from what its seen
+    neighbours did. Vertices with no shown vertex that near are not judged (the mouth's inside)."""
+    motion = np.linalg.norm(np.asarray(points) - np.asarray(rest), axis=1)
+    unseen = np.flatnonzero(~shown)
+    out = np.zeros(len(rest), bool)
+    if not len(unseen) or not shown.any():
+        return out
+    seen = np.flatnonzero(shown)
+    neighbours = cKDTree(rest[seen]).query_ball_point(rest[unseen], r=radius)
+    for vertex, near in zip(unseen, neighbours):
+        if near:
+            out[vertex] = motion[vertex] - motion[seen[near]].mean() > excess
+    return out
 
 
 def _warnings(name: str, site_names: list[str], good: np.ndarray, refused: np.ndarray, site_residual: np.ndarray,

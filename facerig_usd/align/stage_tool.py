@@ -23,12 +23,13 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, neutral_scan_name, observed_joints,
-                               read_aligned, read_eyes, read_rig, read_scan, scan_prims, set_mesh)
+from facerig_usd.actor import (ALIGNED, CAPTURE, RIG_MESH, RigData, ScanData, mm_per_unit, neutral_scan_name,
+                               observed_joints, read_aligned, read_eyes, read_rig, read_scan, region_vertex_weights,
+                               scan_prims, set_mesh)
 from facerig_usd.align.deform import EyeContact, RigSolver, ScanSurface
 from facerig_usd.align.neighbours import NeighbourScan, neighbour_flow
 from facerig_usd.align.rigid import apply
-from facerig_usd.align.scan_align import ScanAlignment, align_scan
+from facerig_usd.align.scan_align import DRAG_EXCESS_MM, DRAG_RADIUS_MM, ScanAlignment, align_scan, dragged_unseen
 from facerig_usd.align.settings import DEFAULT_DOT_RADIUS_MM, AlignSettings
 from facerig_usd.align.shapes import write_shapes
 from facerig_usd.align.texture import TextureLayout, TextureReference, texture_reference
@@ -92,8 +93,34 @@ def alignment_summary(alignment: ScanAlignment) -> dict:
     return summary
 
 
+def drag_warning(alignment: ScanAlignment, rig: RigData, regions: tuple[list[str], np.ndarray] | None,
+                 mm: float) -> str | None:
+    """The aligner telling on itself: skin with no dot and no scan under it that moved a few mm further than
+    the seen skin beside it (:func:`dragged_unseen`), by count and the region that holds most of it."""
+    if alignment.shown is None:
+        return None
+    shown = alignment.shown.copy()
+    shown[rig.sites[alignment.labels >= 0]] = True
+    dragged = dragged_unseen(rig.points, alignment.points, shown, radius=DRAG_RADIUS_MM / mm,
+                             excess=DRAG_EXCESS_MM / mm)
+    if not dragged.any():
+        return None
+    where = ""
+    if regions is not None:
+        names, weights = regions
+        share = weights[dragged].sum(0)
+        where = f", most in region '{names[int(np.argmax(share))]}' ({share.max():.0f})"
+    excess = np.linalg.norm(alignment.points - rig.points, axis=1)[dragged].max() * mm
+    return (f"scan '{alignment.name}': {int(dragged.sum())} vertices the scan does not show (no dot, no surface "
+            f"under them) moved over {DRAG_EXCESS_MM:g} mm further than the seen skin within {DRAG_RADIUS_MM:g} mm"
+            f"{where}, up to {excess:.1f} mm from rest: skin past the scan's border dragged, or a hole")
+
+
 def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan_path: Sdf.Path,
-                   parameters: dict) -> None:
+                   parameters: dict, regions: tuple[list[str], np.ndarray] | None = None, mm: float = 1.0) -> None:
+    warning = drag_warning(alignment, rig, regions, mm)
+    if warning and warning not in alignment.warnings:
+        alignment.warnings.append(warning)
     with write_layer(actor_dir, "align", part=alignment.name, parameters=parameters) as out:
         UsdGeom.Scope.Define(out, ALIGNED)
         mesh = UsdGeom.Mesh.Define(out, f"{ALIGNED}/{alignment.name}")
@@ -299,11 +326,13 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     jobs = auto_jobs(len(others)) if jobs is None else min(jobs, max(len(others), 1))
     pool = _WorkerPool(actor_dir, settings, texture, jobs) if jobs > 1 and len(others) > 1 else None
 
+    regions, mm = _regions_and_scale(stage, rig)
+
     def finished(prim: Usd.Prim, data: ScanData | None, result: ScanAlignment) -> None:
         name = prim.GetName()
         if settings.flow == "neighbours" and layout is not None and (data is None or data.texture is not None):
             kept[name] = (data, result)
-        _write_aligned(actor_dir, result, rig, prim.GetPath(), parameters)
+        _write_aligned(actor_dir, result, rig, prim.GetPath(), parameters, regions, mm)
         results[name] = result
         summary = alignment_summary(result)
         progress.finish(name, f"distance to scan {summary['distance_to_scan_mean_mm']:.3f} mm mean")
@@ -523,7 +552,17 @@ def _neighbour_pass(actor_dir: Path, stage: Usd.Stage, solver: RigSolver, layout
                        "median of the neighbour flow left it out")
             result.warnings.append(warning)
             progress.note(warning)
-        _write_aligned(actor_dir, result, rig, stage.GetPrimAtPath(f"{CAPTURE}/{name}").GetPath(), parameters)
+        _write_aligned(actor_dir, result, rig, stage.GetPrimAtPath(f"{CAPTURE}/{name}").GetPath(), parameters,
+                       *_regions_and_scale(stage, rig))
+
+
+def _regions_and_scale(stage: Usd.Stage, rig: RigData) -> tuple[tuple[list[str], np.ndarray] | None, float]:
+    """The rig's regions (None where it has none yet) and the stage's millimetres per unit."""
+    try:
+        regions = region_vertex_weights(stage, len(rig.points))
+    except FaceRigError:
+        regions = None
+    return regions, mm_per_unit(stage)
 
 
 def _stored_offsets(stage: Usd.Stage, neutral: str | None, count: int) -> np.ndarray | None:
