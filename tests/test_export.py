@@ -100,6 +100,40 @@ def test_the_four_targets_are_entry_points_and_listed(capsys):
         exporters.load("fbx")
 
 
+def test_a_package_of_another_name_adds_an_exporter(actor, tmp_path, monkeypatch, capsys):
+    """A studio's exporter, declared under the entry-point group by a distribution of its own, is listed and run."""
+    import importlib
+    import sys
+
+    site = tmp_path / "site"
+    (site / "studio_exporter-1.0.dist-info").mkdir(parents=True)
+    (site / "studio_exporter-1.0.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: studio-exporter\n"
+                                                                     "Version: 1.0\n")
+    (site / "studio_exporter-1.0.dist-info" / "entry_points.txt").write_text(
+        "[facerig_usd.exporters]\npoints = studio_points\n")
+    (site / "studio_points.py").write_text(
+        "from facerig_usd.exporters import ExportReport\n"
+        "from facerig_usd.exporters.base import prepare_output\n"
+        "from facerig_usd.exporters.rig import read_export_rig\n"
+        "from facerig_usd.stage import open_actor\n"
+        "NAME, DESCRIPTION, SUFFIX = 'points', 'the rest points as text, one vertex a line', '.txt'\n"
+        "def export(actor, out, options):\n"
+        "    out = prepare_output(out, options.overwrite, 'points')\n"
+        "    rig = read_export_rig(open_actor(actor), actor, animation=False, maps=False)\n"
+        "    out.write_text('\\n'.join(' '.join(f'{x:.4f}' for x in p) for p in rig.points))\n"
+        "    return ExportReport(NAME, outputs=[str(out)], bytes=out.stat().st_size, targets=len(rig.shapes))\n")
+    monkeypatch.syspath_prepend(str(site))
+    importlib.invalidate_caches()
+    assert exporters.available()["points"] == "studio_points"
+    assert main(["export", "--list"]) == 0
+    assert "points   the rest points as text, one vertex a line" in capsys.readouterr().out
+    assert main(["export", str(actor), "--to", "points", "-o", str(tmp_path / "head.txt"), "-q"]) == 0
+    rows = np.loadtxt(tmp_path / "head.txt")
+    rig = read_export_rig(open_actor(actor), actor, animation=False, maps=False)
+    np.testing.assert_allclose(rows, rig.points, atol=1e-4)
+    sys.modules.pop("studio_points", None)
+
+
 def test_help_documents_each_target(capsys):
     with pytest.raises(SystemExit):
         main(["export", "--help"])
