@@ -477,7 +477,12 @@ def test_geometry_only_scans_and_a_symlinked_actor(session_copy, tmp_path, capsy
     assert [s["scan"] for s in report["scans"]] == ["smile"] and report["scans"][0]["texture_flow"] is None
     stage = Usd.Stage.Open(str(actor / "actor.usda"))
     assert list(stage.GetPrimAtPath("/Actor/Rig/Head").GetAttribute("skel:blendShapes").Get()) == ["smile"]
-    assert validate_stage(stage) == []
+    findings = validate_stage(stage)
+    assert [f for f in findings if f.severity == "error"] == []
+    # what the warnings may say: without a texture the skin under the neck cut, which no dot or scan shows, is
+    # made up (against the truth it moves 9-10 mm where the truth does not move), and the aligner says so
+    assert all(f.id == "faceRig:AlignmentQuality.SuspectAlignment" and "the scan does not show" in f.message
+               for f in findings)
 
 
 class TestObjReaderAgainstTrimesh:
