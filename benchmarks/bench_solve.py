@@ -5,6 +5,7 @@ rows, 70 shapes; "do this for each region separately (8 times)"), against a per-
     python benchmarks/bench_solve.py            # 4000 frames; the ICT take 1800 frames
     python benchmarks/bench_solve.py --quick    # 1000 frames; the ICT take 600 frames
     python benchmarks/bench_solve.py --json
+    python benchmarks/bench_solve.py --wrong-marker [--quick]   # one marker's offsets wrong on every shape
 
 Part 1, speed. The problem is synthetic: 150 joints in 8 regions; each of 70 shapes moves
 the joints of one region, or of two neighbouring ones, by smooth random offsets; a take's weights are smooth
@@ -247,6 +248,53 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
             "dropped_fraction": dropped / count, "rows": rows}
 
 
+def wrong_marker(frames: int, ict_dir: Path | None, shift_mm: float = 10.0) -> dict:
+    """The accuracy part's rig and clean take, but the rig believes one marker's offsets are ``shift_mm`` off on
+    every shape (as a site past a scan's border whose offsets the alignment made up): the weights solved as
+    ``facerig solve`` does (its take-wide marker weight), trusting every marker alike (``marker_rounds=0``, the
+    solve before), and on the right offsets; and the markers the take-wide weight flags."""
+    from dataclasses import replace
+
+    from facerig_usd.errors import FaceRigError
+    from facerig_usd.samples.heads import ict_head
+    from facerig_usd.samples.mocap import marker_trajectories, weight_curves
+    from facerig_usd.solve.stage_tool import SolveSettings
+    from facerig_usd.solve.take import FLAGGED_BELOW, SolveRig, solve_take, unseen_shapes
+
+    try:
+        head = ict_head(ict_dir)
+    except FaceRigError as exc:
+        return {"skipped": str(exc)}
+    names = sorted(head.shapes)
+    mv = head.marker_vertices
+    regions = [f"region{r}" for r in range(head.region_weights.shape[1])]
+    joint_sites = np.array(list(head.joint_sites.values()), np.int64)
+    tracked_offsets = np.stack([head.shapes[n][joint_sites] for n in names])
+    rig = SolveRig(head.marker_names, head.vertices[mv], head.rigid, names,
+                   np.stack([head.shapes[n][mv] for n in names]), regions, head.region_weights[mv])
+    rng = np.random.default_rng([7, 1000])
+    truth = weight_curves(names, frames, rng)
+    take, _ = marker_trajectories(head, [head.shapes[n] for n in names], truth, rng, noise_mm=0.2, gap_count=4)
+    excluded = unseen_shapes(rig.offsets, tracked_offsets, SolveSettings().min_marker_share)
+    moving = np.linalg.norm(rig.offsets[~excluded], axis=-1).max(0)            # how far any solved shape moves it
+    moving[rig.rigid] = 0.0
+    bad = int(np.argsort(moving)[len(moving) // 2])                             # a marker of middling motion
+    wrong = rig.offsets.copy()
+    wrong[:, bad] += np.where(np.linalg.norm(rig.offsets[:, bad], axis=-1, keepdims=True) > 0,
+                              [shift_mm, 0.0, 0.0], 0.0)                          # every shape that moves it
+    believed = replace(rig, offsets=wrong)
+    out = {"frames": frames, "marker": rig.site_names[bad], "shift_mm": shift_mm}
+    for label, solve_rig, rounds in (("right_offsets", rig, 4), ("trusting", believed, 0),
+                                     ("take_wide_weight", believed, 4)):
+        solution = solve_take(solve_rig, take, joint_driven=excluded, marker_rounds=rounds)
+        error = _effective_weights(rig, solution.weights) - truth
+        out[f"weight_rmse_{label}"] = float(np.sqrt(np.mean(error[:, ~excluded] ** 2)))
+        if label == "take_wide_weight":
+            out["flagged_markers"] = [rig.site_names[i] for i in np.flatnonzero(solution.marker_weights < FLAGGED_BELOW)]
+            out["weight_of_the_wrong_marker"] = float(solution.marker_weights[bad])
+    return out
+
+
 def end_to_end(ict_dir: Path, scans: int, faces: int, frames: int, texture_size: int = 2048) -> dict:
     """The issue's protocol: an ICT session as ``facerig samples make --source ict`` makes it (honest realism;
     its take played on the scanned expressions, 0.2 mm of noise per axis; scan textures of ``texture_size``, in
@@ -364,7 +412,21 @@ def main() -> None:
                              "the dots are found in it)")
     parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
                         "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
+    parser.add_argument("--wrong-marker", action="store_true",
+                        help="only the ICT take solved with one marker's offsets 10 mm wrong on every shape: the "
+                             "take-wide marker weight against trusting every marker")
     args = parser.parse_args()
+    if args.wrong_marker:
+        result = wrong_marker(600 if args.quick else 1800, args.ict_dir)
+        if args.json or "skipped" in result:
+            print(json.dumps(result, indent=2))
+            return
+        print(f"{result['frames']} frames; marker {result['marker']}'s offsets {result['shift_mm']:g} mm wrong on "
+              f"every shape: weight RMSE {result['weight_rmse_take_wide_weight']:.4f} with the take-wide weight "
+              f"(the marker weighed {result['weight_of_the_wrong_marker']:.2f}; flagged "
+              f"{', '.join(result['flagged_markers']) or 'none'}), {result['weight_rmse_trusting']:.4f} trusting "
+              f"every marker, {result['weight_rmse_right_offsets']:.4f} on the right offsets")
+        return
     if args.end_to_end:
         if not (args.ict_dir / "generic_neutral_mesh.obj.gz").exists():
             print(json.dumps({"skipped": f"{args.ict_dir} absent"}))
