@@ -13,6 +13,7 @@ Each is found where ``.ci/install`` puts it, or where an environment variable sa
 from __future__ import annotations
 
 import base64
+import functools
 import json
 import os
 import shutil
@@ -47,8 +48,10 @@ def chromium() -> str | None:
     return os.environ.get("FACERIG_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
 
 
+@functools.lru_cache(maxsize=None)
 def missing(reader: str) -> str | None:
-    """Why ``reader`` ("gltf-validator", "blender", "three") cannot run on this machine; None when it can."""
+    """Why ``reader`` ("gltf-validator", "blender", "three") cannot run on this machine; None when it can. Found
+    once a process: asking Blender's Python whether it imports bpy takes a second or two."""
     if reader in ("gltf-validator", "three"):
         if shutil.which("node") is None and reader == "gltf-validator":
             return "no node on the PATH (.ci/install installs nodejs)"
