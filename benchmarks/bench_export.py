@@ -12,7 +12,7 @@ at the first, middle and last frames of the take; each target's error is the lar
 it, over those frames, as a fraction of the head's size (its bounding box's longest side):
 
 - usd and usdz: UsdSkel evaluating the exported file;
-- gltf: the .glb read back with numpy (``facerig_usd.validators.glb``), and, where installed, Blender's glTF
+- gltf (and gltf-sparse, the same with ``--sparse`` accessors): the .glb read back with numpy (``facerig_usd.validators.glb``), and, where installed, Blender's glTF
   importer and three.js in headless Chromium (one frame);
 - usd in Blender: Blender's USD importer's evaluated mesh;
 - engine: mesh.glb's morph targets weighted by weights.bin's blocks and moved by its head motion, as the manifest
@@ -142,9 +142,11 @@ def measure(actor: Path, label: str, out: Path, readers: bool = True) -> dict:
     stage.Flatten().Export(str(flat))
     result["baseline"] = {"what": "the actor stage flattened into one usdc", "seconds": time.perf_counter() - started,
                           "bytes": _size(flat)}
-    files = {"usd": out / "head.usdc", "usdz": out / "head.usdz", "gltf": out / "head.glb", "engine": out / "engine"}
+    files = {"usd": out / "head.usdc", "usdz": out / "head.usdz", "gltf": out / "head.glb",
+             "gltf-sparse": out / "head_sparse.glb", "engine": out / "engine"}
     for target, path in files.items():
-        report = exporters.export(actor, target, path, exporters.ExportOptions(overwrite=True))
+        report = exporters.export(actor, target.split("-")[0], path,
+                                  exporters.ExportOptions(overwrite=True, sparse=target == "gltf-sparse"))
         result["seconds"][target] = report.seconds
         result["bytes"][target] = report.bytes
         result["targets"][target] = report.targets
@@ -161,18 +163,20 @@ def measure(actor: Path, label: str, out: Path, readers: bool = True) -> dict:
     result["validator_errors"]["usd"] = len(validate_with(Usd.Stage.Open(str(files["usd"])),
                                                           validator_names("UsdSkelValidators")))
     result["validator_errors"]["usdz"] = len(check(files["usdz"]))
-    glb = read_glb(files["gltf"])
-    result["max_error"]["gltf"] = max(
-        float(np.abs(glb.world_points("Head", (c - start) / rig.fps) - truth_gltf[f][source]).max())
-        for f, c in zip(picks, codes)) / size_m
+    for target in ("gltf", "gltf-sparse"):
+        glb = read_glb(files[target])
+        result["max_error"][target] = max(
+            float(np.abs(glb.world_points("Head", (c - start) / rig.fps) - truth_gltf[f][source]).max())
+            for f, c in zip(picks, codes)) / size_m
     result["max_error"]["engine"] = max(
         float(np.abs(_engine_points(files["engine"], f) - truth_gltf[f][source]).max()) for f in picks) / size_m
     result["validator_errors"]["engine"] = _engine_errors(files["engine"])
-    if external.missing("gltf-validator") is None:
-        issues = external.gltf_validate(files["gltf"])["issues"]
-        result["validator_errors"]["gltf"] = issues["numErrors"] + issues["numWarnings"]
-    else:
-        result["validator_errors"]["gltf"] = None
+    for target in ("gltf", "gltf-sparse"):
+        if external.missing("gltf-validator") is None:
+            issues = external.gltf_validate(files[target])["issues"]
+            result["validator_errors"][target] = issues["numErrors"] + issues["numWarnings"]
+        else:
+            result["validator_errors"][target] = None
     if readers and external.missing("blender") is None:
         for kind in ("usd", "gltf"):
             started = time.perf_counter()
@@ -204,11 +208,11 @@ def _table(result: dict) -> str:
     lines = [f"{result['label']}: {result['vertices']:,} vertices, {result['bound_shapes']} bound blendshapes, "
              f"{result['frames']} frames; baseline (flattened actor) {base['seconds']:.2f} s, "
              f"{base['bytes'] / 2**20:.1f} MiB",
-             f"{'target':<8} {'seconds':>8} {'vs base':>8} {'MiB':>8} {'vs base':>8} {'targets':>8} "
+             f"{'target':<11} {'seconds':>8} {'vs base':>8} {'MiB':>8} {'vs base':>8} {'targets':>8} "
              f"{'max error':>10} {'validator':>9}"]
-    for target in ("usd", "usdz", "gltf", "engine"):
+    for target in ("usd", "usdz", "gltf", "gltf-sparse", "engine"):
         errors = result["validator_errors"][target]
-        lines.append(f"{target:<8} {result['seconds'][target]:>8.2f} {result['seconds'][target] / base['seconds']:>7.2f}x "
+        lines.append(f"{target:<11} {result['seconds'][target]:>8.2f} {result['seconds'][target] / base['seconds']:>7.2f}x "
                      f"{result['bytes'][target] / 2**20:>8.2f} {result['bytes'][target] / base['bytes']:>7.2f}x "
                      f"{result['targets'][target]:>8} {result['max_error'][target]:>10.1e} "
                      f"{'-' if errors is None else errors:>9}")
