@@ -167,7 +167,7 @@ def _effective_weights(rig, weights: np.ndarray) -> np.ndarray:
     return np.einsum("frs,rs->fs", weights, energy) / np.maximum(energy.sum(0), 1e-300)
 
 
-def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
+def accuracy(frames: int, ict_dir: Path | None, trust_every_marker: bool = False) -> dict | None:
     from facerig_usd.errors import FaceRigError
     from facerig_usd.samples.heads import ict_head
     from facerig_usd.samples.make import CONTOUR_NOISE_MM
@@ -219,13 +219,14 @@ def accuracy(frames: int, ict_dir: Path | None) -> dict | None:
         row = {"channels": channels, "method": method, "region_prior": prior}
         for label, take in (("clean", clean), ("gaps_outliers", harsh)):
             t = time.perf_counter()
+            rounds = {"marker_rounds": 0} if trust_every_marker else {}    # 0: the solve before the take-wide weight
             solution = solve_take(rig, take, channels=channels, method=method, joint_driven=excluded,
-                                  region_prior=prior)
+                                  region_prior=prior, **rounds)
             seconds = time.perf_counter() - t
             error = _effective_weights(rig, solution.weights) - truth
             residual = solution.residual[np.isfinite(solution.residual)]
             tracked = solve_take(rig, take, channels=channels, method=method, joint_driven=excluded,
-                                 region_prior=prior, tracked=tracks)
+                                 region_prior=prior, tracked=tracks, **rounds)
             tracked_error = _effective_weights(rig, tracked.weights) - truth
             row[label] = {"weight_rmse": float(np.sqrt(np.mean(error[:, solved] ** 2))),
                           "weight_rmse_with_excluded": float(np.sqrt(np.mean(error ** 2))),
@@ -412,6 +413,9 @@ def main() -> None:
                              "the dots are found in it)")
     parser.add_argument("--ict-dir", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" /
                         "ict-facekit", help="the ICT-FaceKit folder (default ../shared/data/ict-facekit)")
+    parser.add_argument("--trust-every-marker", action="store_true",
+                        help="the accuracy part with the take-wide marker weight off (the solve before it), to "
+                             "compare")
     parser.add_argument("--wrong-marker", action="store_true",
                         help="only the ICT take solved with one marker's offsets 10 mm wrong on every shape: the "
                              "take-wide marker weight against trusting every marker")
@@ -448,7 +452,7 @@ def main() -> None:
         return
     result = run(1000 if args.quick else args.frames)
     result["accuracy"] = {"skipped": "--no-accuracy"} if args.no_accuracy else \
-        accuracy(600 if args.quick else 1800, args.ict_dir)
+        accuracy(600 if args.quick else 1800, args.ict_dir, args.trust_every_marker)
     default = next((r for r in result["accuracy"].get("rows", []) if r["channels"] == "threeChannel"
                     and r["method"] == "nnls" and r["region_prior"] == 0.1), None)
     if default:      # the issue's keys, for the default solve (`facerig solve`'s defaults)
