@@ -422,6 +422,15 @@ def _first_line(exc: Exception) -> str:
     return " ".join(located.split()) + (f" ({' '.join(others[0].split())})" if others else "")
 
 
+def _rewrite(layer: Sdf.Layer, destination: Path, edit: Callable[[Sdf.Layer], None]) -> None:
+    """``layer`` copied, changed by ``edit``, and written over ``destination`` atomically (never edited in place:
+    another reader may hold it open)."""
+    updated = Sdf.Layer.CreateAnonymous(".usda")
+    updated.TransferContent(layer)
+    edit(updated)
+    _atomic_export(updated, destination)
+
+
 def _register_sublayer(actor_dir: Path, stage_name: str) -> None:
     """Make the root compose ``layers/<stage>.usda``, keeping STAGE_ORDER (later stages stronger)."""
     root_path = actor_dir / ROOT_LAYER
@@ -435,10 +444,7 @@ def _register_sublayer(actor_dir: Path, stage_name: str) -> None:
     rank = {f"./layers/{name}.usda": i for i, name in enumerate(STAGE_ORDER)}
     paths.append(entry)
     paths.sort(key=lambda p: -rank.get(p, -1))
-    updated = Sdf.Layer.CreateAnonymous(".usda")
-    updated.TransferContent(root)
-    updated.subLayerPaths = paths
-    _atomic_export(updated, root_path)
+    _rewrite(root, root_path, lambda updated: setattr(updated, "subLayerPaths", paths))
 
 
 def set_time_range(actor_dir: Path, start: float | None, end: float | None) -> None:
@@ -454,14 +460,13 @@ def set_time_range(actor_dir: Path, start: float | None, end: float | None) -> N
     elif root.HasStartTimeCode() and root.HasEndTimeCode() and \
             (root.startTimeCode, root.endTimeCode) == (float(start), float(end)):
         return
-    updated = Sdf.Layer.CreateAnonymous(".usda")
-    updated.TransferContent(root)
-    if start is None or end is None:
-        updated.ClearStartTimeCode()
-        updated.ClearEndTimeCode()
-    else:
-        updated.startTimeCode, updated.endTimeCode = float(start), float(end)
-    _atomic_export(updated, root_path)
+    def edit(updated: Sdf.Layer) -> None:
+        if start is None or end is None:
+            updated.ClearStartTimeCode()
+            updated.ClearEndTimeCode()
+        else:
+            updated.startTimeCode, updated.endTimeCode = float(start), float(end)
+    _rewrite(root, root_path, edit)
 
 
 def _provenance(tool: str, parameters: Mapping, inputs: Mapping[str, Path]) -> dict:
@@ -674,17 +679,12 @@ def remove_layers(actor_dir: Path | str, layers: list[str]) -> None:
                     if not kept:
                         doomed.add(f"layers/{parts[1]}.usda")
                     elif kept != list(index.subLayerPaths):
-                        updated = Sdf.Layer.CreateAnonymous(".usda")
-                        updated.TransferContent(index)
-                        updated.subLayerPaths = kept
-                        _atomic_export(updated, index_path)
+                        _rewrite(index, index_path, lambda updated: setattr(updated, "subLayerPaths", kept))
         root = Sdf.Layer.FindOrOpen(str(root_path))
         entries = [f"./{r}" for r in doomed if r.count("/") == 1]
         if root is not None and any(e in root.subLayerPaths for e in entries):
-            updated = Sdf.Layer.CreateAnonymous(".usda")
-            updated.TransferContent(root)
-            updated.subLayerPaths = [p for p in root.subLayerPaths if p not in entries]
-            _atomic_export(updated, root_path)
+            remaining = [p for p in root.subLayerPaths if p not in entries]
+            _rewrite(root, root_path, lambda updated: setattr(updated, "subLayerPaths", remaining))
         for relative in sorted(doomed, key=lambda r: -r.count("/")):
             path = actor_dir / relative
             path.unlink(missing_ok=True)
