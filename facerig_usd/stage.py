@@ -39,27 +39,49 @@ from pxr import Gf, Sdf, Tf, Usd, UsdGeom
 from facerig_usd import __version__
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import regular_file
+from facerig_usd.pipeline import STAGE_ORDER
 from facerig_usd.schema import SCHEMA_VERSION
 
 __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", "create_actor", "open_actor",
            "actor_dir_of", "resolve_inside", "write_layer", "write_asset_layer", "layer_provenance", "is_current",
            "file_sha256", "stage_layer_path", "actor_lock", "outside_allowed", "allowed_roots", "check_inside",
            "is_actor", "stale_leftovers", "replace_folder", "stale_layers", "remove_layers", "set_time_range",
-           "composition_assets", "is_outside_allowed", "allow_outside"]
+           "composition_assets", "is_outside_allowed", "allow_outside", "SPEC_MARK", "spec_sha256",
+           "input_sha256", "source_digests", "STAT_CACHE", "read_layer_fresh", "farm_task",
+           "register_parts"]
 
 T = TypeVar("T")
 
 ROOT_LAYER = "actor.usda"
 ACTOR_PRIM = "/Actor"
-STAGE_ORDER = ("ingest", "rig", "regions", "align", "shapes", "maps", "compress", "eyes", "teeth", "regional",
-               "solve", "render")
-"""Pipeline order; a later stage's layer is stronger, so it may refine what an earlier one wrote."""
 LOCK_FILE = ".facerig.lock"
 TEMP_MARK = ".facerig-tmp"
 """Part of the name of every temporary file a writer makes; a killed writer's leftovers are known by it."""
 
 _allow_outside: contextvars.ContextVar[bool] = contextvars.ContextVar("facerig_allow_outside", default=False)
 _held_locks: dict[Path, list] = {}  # actor folder -> [open lock file, depth]: the lock is reentrant in-process
+_farm_task: contextvars.ContextVar[Path | None] = contextvars.ContextVar("facerig_farm_task", default=None)
+
+
+@contextlib.contextmanager
+def farm_task(actor_dir: Path | str) -> Iterator[None]:
+    """Within this block (a farm worker's task), this process writes parts of ``actor_dir``
+    (``layers/<stage>/<part>.usda``, each atomically) on behalf of the build that holds the actor's lock: it does
+    not take the lock, does not register its parts in their stage's index (the build does, once the task is
+    back) and may write no stage-level layer."""
+    token = _farm_task.set(Path(actor_dir).resolve())
+    try:
+        yield
+    finally:
+        _farm_task.reset(token)
+
+
+def register_parts(actor_dir: Path | str, stage_name: str, parts: list[str]) -> None:
+    """Compose ``parts`` of ``stage_name`` (written by farm tasks) in the stage's index layer."""
+    actor_dir = Path(actor_dir).resolve()
+    with actor_lock(actor_dir):
+        for part in parts:
+            _register_part(actor_dir, stage_name, part)
 
 
 @contextlib.contextmanager
@@ -131,6 +153,9 @@ def actor_lock(actor_dir: Path, *, create: bool = False) -> Iterator[Path]:
     if not create and not actor_dir.is_dir():
         raise FaceRigError(f"{actor_dir / ROOT_LAYER}: no such file (no actor folder at {actor_dir}; make one with "
                            "facerig ingest)")
+    if _farm_task.get() == actor_dir:   # a farm task: its client holds the lock for it
+        yield actor_dir
+        return
     held = _held_locks.get(actor_dir)
     if held is not None:
         held[1] += 1
@@ -193,6 +218,43 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+STAT_CACHE = ".facerig-stat.json"
+"""Beside the root: the size, mtime and sha256 of each source file last hashed, so that a rerun hashes only the
+files whose size or mtime changed (as git's index does)."""
+
+
+def source_digests(actor_dir: Path, paths: list[Path]) -> dict[str, str]:
+    """The sha256 of each file, keyed by its path relative to the actor folder (the form provenance records);
+    a file whose size and mtime match :data:`STAT_CACHE` is not read again."""
+    actor_dir = Path(actor_dir)
+    cache_path = actor_dir / STAT_CACHE
+    try:
+        cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    except (OSError, ValueError):
+        cache = {}
+    out, changed = {}, False
+    for path in paths:
+        path = Path(path).resolve()
+        relative = os.path.relpath(path, actor_dir).replace(os.sep, "/")
+        try:
+            info = path.stat()
+        except OSError as exc:
+            raise FaceRigError(f"{path}: {exc.strerror.lower() if exc.strerror else exc}") from None
+        key = str(path)
+        known = cache.get(key)
+        if known and known["size"] == info.st_size and known["mtime_ns"] == info.st_mtime_ns:
+            out[relative] = known["sha256"]
+            continue
+        out[relative] = file_sha256(path)
+        cache[key] = {"size": info.st_size, "mtime_ns": info.st_mtime_ns, "sha256": out[relative]}
+        changed = True
+    if changed and actor_dir.is_dir():
+        temporary = actor_dir / f".{STAT_CACHE}.{os.getpid()}{TEMP_MARK}"
+        temporary.write_text(json.dumps(cache, indent=0, sort_keys=True))
+        os.replace(temporary, cache_path)
+    return out
 
 
 def stage_layer_path(actor_dir: Path, stage_name: str, part: str | None = None) -> Path:
@@ -280,6 +342,8 @@ def create_actor(actor_dir: Path, actor: str, *, meters_per_unit: float = 0.001,
             existing = None  # a truncated root from a killed run: replaced whole
         if existing is not None:  # held in a name: the list editor expires with its layer
             kept = [p for p in existing.subLayerPaths]
+            if existing.HasStartTimeCode() and existing.HasEndTimeCode():   # the solve's; it may not run again
+                layer.startTimeCode, layer.endTimeCode = existing.startTimeCode, existing.endTimeCode
     stage = Usd.Stage.Open(layer)   # before the sublayers: relative to an anonymous layer, they would not resolve
     prim = UsdGeom.Xform.Define(stage, ACTOR_PRIM).GetPrim()
     Usd.ModelAPI(prim).SetKind("component")
@@ -469,14 +533,72 @@ def set_time_range(actor_dir: Path, start: float | None, end: float | None) -> N
     _rewrite(root, root_path, edit)
 
 
+SPEC_MARK = "#"
+"""An input named ``<file>#<prim path>`` is one prim's specs in that layer, not the whole file (see
+:func:`spec_sha256`): the ingest layer holds every scan and every take, and a part that reads one scan must not
+go stale when another scan or a take changes."""
+
+
+_fresh_layers: dict[str, tuple[tuple[int, int], Sdf.Layer]] = {}
+
+
+def read_layer_fresh(path: Path) -> Sdf.Layer | None:
+    """The layer as the file holds it now (never a copy some stage of this process still holds, which may predate
+    the file), read again only when the file's size or mtime changed; None when it is not there. Do not edit it."""
+    try:
+        info = Path(path).stat()
+    except OSError:
+        return None
+    key, stamp = str(Path(path).resolve()), (info.st_mtime_ns, info.st_size)
+    known = _fresh_layers.get(key)
+    if known is None or known[0] != stamp:
+        layer = Sdf.Layer.OpenAsAnonymous(key)
+        if layer is None:
+            return None
+        _fresh_layers.pop(key, None)
+        while len(_fresh_layers) >= 8:   # the oldest out: a take's layer may hold megabytes
+            _fresh_layers.pop(next(iter(_fresh_layers)))
+        known = _fresh_layers[key] = (stamp, layer)
+    return known[1]
+
+
+def spec_sha256(layer_path: Path, prim_path: str) -> str | None:
+    """The sha256 of the specs a layer holds at ``prim_path`` and below (the prim exported alone into an empty
+    layer); None when the layer or the prim is not there."""
+    layer = read_layer_fresh(layer_path)
+    if layer is None or not layer.GetPrimAtPath(prim_path):
+        return None
+    alone = Sdf.Layer.CreateAnonymous(".usda")
+    Sdf.CreatePrimInLayer(alone, Sdf.Path(prim_path).GetParentPath())
+    Sdf.CopySpec(layer, prim_path, alone, prim_path)
+    return hashlib.sha256(alone.ExportToString().encode()).hexdigest()
+
+
+def input_sha256(actor_dir: Path, name: str, path: Path | None = None) -> str | None:
+    """The digest of the input ``name`` (a path relative to the actor folder, or ``<file>#<prim path>``) as a
+    layer's provenance records it; None when it is not there. ``path``: where the file is, when not at
+    ``actor_dir / name``."""
+    file_part, mark, prim_path = name.partition(SPEC_MARK)
+    target = Path(path) if path is not None else Path(actor_dir) / file_part
+    if mark:
+        return spec_sha256(target, prim_path)
+    return file_sha256(target) if target.is_file() else None
+
+
 def _provenance(tool: str, parameters: Mapping, inputs: Mapping[str, Path]) -> dict:
+    digests = {}
+    for name, path in sorted(inputs.items()):
+        digest = input_sha256(Path(path).parent, name, Path(path))
+        if digest is None:
+            raise FaceRigError(f"{path}: an input of {tool} is not there ({name})")
+        digests[name] = digest
     return {
         "tool": tool,
         "version": __version__,
         "schemaVersion": SCHEMA_VERSION,
         # JSON text: a VtDictionary cannot hold None or mixed lists, and the text compares exactly.
         "parameters": json.dumps(dict(parameters), sort_keys=True, default=str),
-        "inputs": {name: file_sha256(Path(path)) for name, path in sorted(inputs.items())},
+        "inputs": digests,
     }
 
 
@@ -536,6 +658,10 @@ def write_layer(actor_dir: Path, stage_name: str, *, parameters: Mapping | None 
     template = Sdf.Layer.FindOrOpen(str(root_path)) if root_path.exists() else None
     if template is None:
         raise FaceRigError(f"{root_path}: no actor root here")
+    farm = _farm_task.get() == actor_dir
+    if farm and part is None:
+        raise FaceRigError(f"{destination}: a farm task writes only parts (layers/<stage>/<part>.usda), not the "
+                           f"stage layer of {stage_name}")
     with actor_lock(actor_dir):
         if inputs is None:
             inputs = _upstream_layers(actor_dir, stage_name)
@@ -549,7 +675,7 @@ def write_layer(actor_dir: Path, stage_name: str, *, parameters: Mapping | None 
             _export_with_provenance(layer, destination, stage_name, parameters, inputs)
         if part is None:
             _register_sublayer(actor_dir, stage_name)
-        else:
+        elif not farm:
             _register_part(actor_dir, stage_name, part)
 
 
@@ -636,12 +762,12 @@ def stale_layers(actor_dir: Path | str) -> list[tuple[str, str]]:
     them, have changed or gone since it was written (a re-ingest of another session, a hand-edited layer); the
     layer relative to the actor folder. Reads the provenance and the inputs' hashes; runs nothing."""
     actor_dir = Path(actor_dir).resolve()
-    digests: dict[Path, str | None] = {}
+    digests: dict[str, str | None] = {}
 
-    def digest(path: Path) -> str | None:
-        if path not in digests:
-            digests[path] = file_sha256(path) if path.is_file() else None
-        return digests[path]
+    def digest(name: str) -> str | None:
+        if name not in digests:
+            digests[name] = input_sha256(actor_dir, name)
+        return digests[name]
 
     found = []
     for path in _composed_stage_layers(actor_dir):
@@ -650,7 +776,7 @@ def stale_layers(actor_dir: Path | str) -> list[tuple[str, str]]:
             continue
         gone, changed = [], []
         for name, expected in sorted(recorded["inputs"].items()):
-            now = digest(actor_dir / name)
+            now = digest(name)
             if now is None:
                 gone.append(name)
             elif now != expected:

@@ -138,11 +138,11 @@ def test_a_hand_edited_input_makes_validate_report_each_stale_layer(actor_copy, 
     assert main(["validate", str(actor_copy), "--facerig-only"]) == 1
     out = capsys.readouterr().out
     stale = [line for line in out.splitlines() if "StaleLayer" in line]
+    # only what reads the smile's prim: not the neutral's alignment, not the rig (pipeline.part_inputs)
     assert [line.split("  ")[-1] for line in stale] == [
-        f"{layer}: layers/ingest.usda changed since it was written; it no longer follows from them (run facerig "
-        f"{command} again)" for layer, command in (("layers/align/neutral.usda", "align"),
-                                                    ("layers/align/smile.usda", "align"), ("layers/rig.usda", "ingest"),
-                                                    ("layers/shapes.usda", "align"))]
+        f"{layer}: layers/ingest.usda#/Actor/Capture/smile changed since it was written; it no longer follows from "
+        f"them (run facerig {command} again)" for layer, command in (("layers/align/smile.usda", "align"),
+                                                                      ("layers/shapes.usda", "align"))]
 
 
 def test_markers_that_name_no_site_are_refused_by_ingest_naming_them(session_copy, tmp_path, capsys):

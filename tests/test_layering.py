@@ -8,10 +8,11 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO
+from facerig_usd.pipeline import STAGES as PIPELINE
 
-SHARED = {"errors", "files", "geometry", "stage", "actor", "schema", "schemas", "progress", "driven", "jit"}
-STAGES = ["capture", "regions", "align", "maps", "compress", "eyes", "teeth", "render"]   # data-flow order: later after
-TOOLS = {"cli", "info", "validators", "exporters", "samples"}
+SHARED = {"errors", "files", "geometry", "stage", "actor", "schema", "schemas", "progress", "driven", "jit", "pipeline"}
+STAGES = [spec.package for spec in PIPELINE]   # data-flow order, as the pipeline declares it: later after earlier
+TOOLS = {"cli", "info", "validators", "exporters", "samples", "build"}
 
 
 def _modules() -> dict[str, Path]:

@@ -11,6 +11,7 @@ from pxr import Gf, Sdf, UsdSkel, Vt
 
 from facerig_usd.actor import RIG_MESH, SKELETON, RigData
 from facerig_usd.geometry.mesh import vertex_normals
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import write_layer
 
 __all__ = ["write_shapes", "SHAPE_OFFSET_EPSILON"]
@@ -30,7 +31,7 @@ def write_shapes(actor_dir: Path, rig: RigData, aligned: dict[str, np.ndarray], 
     joint_vertices = np.concatenate([rig.sites, rig.joint_vertices]).astype(np.int64)
     base_normals = vertex_normals(base, rig.triangles)
     names = []
-    with write_layer(actor_dir, "shapes", parameters=parameters) as out:
+    with write_layer(actor_dir, "shapes", parameters=parameters, inputs=part_inputs(actor_dir, "shapes")) as out:
         skeleton = UsdSkel.Skeleton.Define(out, SKELETON)
         skeleton.GetJointsAttr().Set(joint_names)
         rest = [Gf.Matrix4d(1.0)] + [Gf.Matrix4d(1.0).SetTranslate(Gf.Vec3d(*map(float, base[v])))

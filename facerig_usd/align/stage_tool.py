@@ -38,9 +38,12 @@ from facerig_usd.geometry.mesh import triangle_edges
 from facerig_usd.geometry.raster import pack_udim
 from facerig_usd.geometry.threads import limit_threads, usable_cores
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.stage import actor_lock, allow_outside, is_outside_allowed, open_actor, write_layer
+from facerig_usd.pipeline import part_inputs
+from facerig_usd.stage import (actor_lock, allow_outside, is_outside_allowed, layer_provenance, open_actor,
+                               stage_layer_path, write_layer)
 
-__all__ = ["check_scan", "align_actor", "alignment_summary", "auto_jobs", "JOB_MEMORY_GB"]
+__all__ = ["check_scan", "align_actor", "alignment_summary", "auto_jobs", "JOB_MEMORY_GB", "effective_settings",
+           "rewrite_shapes"]
 
 
 def check_scan(scan: ScanData, rig: RigData) -> None:
@@ -121,7 +124,8 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
     warning = drag_warning(alignment, rig, regions, mm)
     if warning and warning not in alignment.warnings:
         alignment.warnings.append(warning)
-    with write_layer(actor_dir, "align", part=alignment.name, parameters=parameters) as out:
+    with write_layer(actor_dir, "align", part=alignment.name, parameters=parameters,
+                     inputs=part_inputs(actor_dir, "align", alignment.name)) as out:
         UsdGeom.Scope.Define(out, ALIGNED)
         mesh = UsdGeom.Mesh.Define(out, f"{ALIGNED}/{alignment.name}")
         set_mesh(mesh, alignment.points, rig.indices, counts=rig.counts)
@@ -172,7 +176,7 @@ def _write_aligned(actor_dir: Path, alignment: ScanAlignment, rig: RigData, scan
 def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settings: AlignSettings | None = None,
                 dot_radius: float | None = None, texture: bool = True, flow: str | None = None,
                 eye_contact: float | None = None, camera_flow: bool | None = None, cameras_around: int | None = None,
-                jobs: int | None = 1, progress: Progress | None = None
+                jobs: int | None = 1, progress: Progress | None = None, shapes: bool = True
                 ) -> tuple[dict[str, ScanAlignment], list[str]]:
     """Align the actor's scans (all, or ``scans``); returns the alignments and the problems of those that
     failed. The neutral is aligned first; with ``texture`` (and rig UVs) every other scan is then refined by
@@ -184,14 +188,16 @@ def align_actor(actor_dir: Path | str, *, scans: list[str] | None = None, settin
     choice of the camera's flow after the texture passes, ``cameras_around`` their cameras round the front one.
     ``jobs``: how many scans after the neutral are aligned at once, each in a process of its own (None: as
     many as :func:`auto_jobs` allows); the alignments are the same whatever the number. The workers are
-    spawned, so a script that asks for more than one must call this under ``if __name__ == "__main__":``."""
+    spawned, so a script that asks for more than one must call this under ``if __name__ == "__main__":``.
+    ``shapes=False`` leaves the shapes layer as it is (a farm task, whose build writes it once every scan is back).
+    """
     actor_dir = Path(actor_dir).resolve()
     progress = progress or quiet()
     if jobs is not None and jobs < 1:
         raise FaceRigError(f"jobs: {jobs} (1 or more)")
     with actor_lock(actor_dir):
         return _align_locked(actor_dir, scans, settings, dot_radius, texture, flow, eye_contact, camera_flow,
-                             cameras_around, jobs, progress)
+                             cameras_around, jobs, progress, shapes)
 
 
 JOB_MEMORY_GB = 3.0
@@ -274,19 +280,11 @@ def _read_loaded(prim: Usd.Prim) -> ScanData:
         prim.Unload()
 
 
-def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSettings | None,
-                  dot_radius: float | None, texture: bool, flow: str | None, eye_contact: float | None,
-                  camera_flow: bool | None, cameras_around: int | None, jobs: int | None, progress: Progress
-                  ) -> tuple[dict[str, ScanAlignment], list[str]]:
-    stage = open_actor(actor_dir, load_payloads=False)
-    rig = read_rig(stage)
-    prims = scan_prims(stage)
-    if not prims:
-        raise FaceRigError(f"{actor_dir}: no scans under {CAPTURE} (run facerig ingest)")
-    known = {p.GetName() for p in prims}
-    unknown = sorted(set(scans or []) - known)
-    if unknown:
-        raise FaceRigError(f"{actor_dir}: no scan named {', '.join(unknown)} (scans: {', '.join(sorted(known))})")
+def effective_settings(stage: Usd.Stage, rig: RigData, settings: AlignSettings | None = None, *,
+                       dot_radius: float | None = None, flow: str | None = None, eye_contact: float | None = None,
+                       camera_flow: bool | None = None, cameras_around: int | None = None) -> AlignSettings:
+    """The settings an alignment of this actor runs with (and records): ``settings`` (default: the defaults
+    at the stage's scale) with the rig's dot radius and each option given over them."""
     mm = 0.001 / UsdGeom.GetStageMetersPerUnit(stage)  # stage units per millimetre
     settings = settings or AlignSettings(dot_radius=DEFAULT_DOT_RADIUS_MM * mm)
     radius = dot_radius if dot_radius is not None else rig.dot_radius
@@ -304,6 +302,24 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
         if cameras_around < 0:
             raise FaceRigError(f"cameras around the front one: {cameras_around} (0 or more)")
         settings = dataclasses.replace(settings, cameras_around=int(cameras_around))
+    return settings
+
+
+def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSettings | None,
+                  dot_radius: float | None, texture: bool, flow: str | None, eye_contact: float | None,
+                  camera_flow: bool | None, cameras_around: int | None, jobs: int | None, progress: Progress,
+                  shapes: bool = True) -> tuple[dict[str, ScanAlignment], list[str]]:
+    stage = open_actor(actor_dir, load_payloads=False)
+    rig = read_rig(stage)
+    prims = scan_prims(stage)
+    if not prims:
+        raise FaceRigError(f"{actor_dir}: no scans under {CAPTURE} (run facerig ingest)")
+    known = {p.GetName() for p in prims}
+    unknown = sorted(set(scans or []) - known)
+    if unknown:
+        raise FaceRigError(f"{actor_dir}: no scan named {', '.join(unknown)} (scans: {', '.join(sorted(known))})")
+    settings = effective_settings(stage, rig, settings, dot_radius=dot_radius, flow=flow, eye_contact=eye_contact,
+                                  camera_flow=camera_flow, cameras_around=cameras_around)
     neutral = neutral_scan_name(prims)
     aligner = _Aligner.build(stage, rig, settings, texture, progress)
     layout = aligner.layout
@@ -371,6 +387,8 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     if settings.flow == "neighbours" and layout is not None and kept:
         _neighbour_pass(actor_dir, stage, aligner.solver, layout, rig, kept, results, neutral, settings, parameters,
                         progress, aligner.eye_contact)
+    if not shapes:
+        return results, problems
     final = open_actor(actor_dir, load_payloads=False)
     aligned = read_aligned(final)
     if neutral in aligned:
@@ -378,6 +396,23 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
     elif neutral is not None:
         problems.append(f"scan '{neutral}': the neutral is not aligned, so no blendshapes were written")
     return results, problems
+
+
+def rewrite_shapes(actor_dir: Path | str) -> list[str]:
+    """Write the shapes layer again from the alignments on disk (what align does after its scans), with the
+    neutral's recorded settings; returns the blendshape names. For a shapes layer lost or stale while every
+    scan's alignment is current."""
+    actor_dir = Path(actor_dir).resolve()
+    with actor_lock(actor_dir):
+        stage = open_actor(actor_dir, load_payloads=False)
+        rig = read_rig(stage)
+        neutral = neutral_scan_name(scan_prims(stage))
+        aligned = read_aligned(stage)
+        if neutral not in aligned:
+            raise FaceRigError(f"scan '{neutral}': the neutral is not aligned, so no blendshapes can be written")
+        recorded = layer_provenance(stage_layer_path(actor_dir, "align", neutral)) or {}
+        return write_shapes(actor_dir, rig, aligned, neutral, recorded.get("parameters", {}),
+                            observed_joints(stage, rig))
 
 
 class _WorkerPool:

@@ -9,6 +9,8 @@ known good. A scan that fails is reported and left out (exit 1); a bad rig, take
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import re
 import shutil
@@ -27,10 +29,11 @@ from facerig_usd.files import image_spec, read_image, read_json, regular_file
 from facerig_usd.geometry.mesh import MeshData, read_mesh, triangle_edges, weld_and_clean, wound_inward
 from facerig_usd.geometry.sphere import eye_groups, fit_sphere
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, remove_layers,
-                               stale_layers, write_asset_layer, write_layer)
+from facerig_usd import __version__
+from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, layer_provenance,
+                               remove_layers, source_digests, stale_layers, write_asset_layer, write_layer)
 
-__all__ = ["ingest", "IngestResult", "check_output_folder"]
+__all__ = ["ingest", "IngestResult", "check_output_folder", "payload_sources"]
 
 _NAME = re.compile(IDENTIFIER)
 
@@ -74,10 +77,12 @@ class IngestResult:
     problems: list[str]
     removed: list[str] = field(default_factory=list)
     """The layers of the actor's earlier stages that a re-ingest removed, their inputs having changed."""
+    current: list[str] = field(default_factory=list)
+    """The scans whose payloads were made from the same files before, so not read again."""
 
     def as_dict(self) -> dict:
         return {"actor": str(self.root), "scans": self.scans, "takes": self.takes, "problems": self.problems,
-                "removed": self.removed}
+                "removed": self.removed, "current": self.current}
 
 
 def check_output_folder(actor_dir: Path, overwrite: bool) -> None:
@@ -353,9 +358,49 @@ def _prepare_scan(scan: ScanEntry, scale: float, rig_markers: dict[str, int]
     return points, faces, mesh._replace(uv_index=uv_index), stats, markers, reversed_winding
 
 
-def _write_scan_payload(actor_dir: Path, scan: ScanEntry, prepared) -> dict:
+def _entry_digest(scan: ScanEntry, session: Session) -> str:
+    """A digest of what the manifest says of one scan (and the session's units), so that an edit of another
+    scan's entry or of the takes leaves this scan's payload current; paths relative to the manifest, so that a
+    session moved whole keeps it."""
+    folder = Path(session.path).resolve().parent
+
+    def plain(value):
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+        if isinstance(value, Path):
+            return os.path.relpath(Path(value).resolve(), folder).replace(os.sep, "/")
+        return value
+
+    fields = {k: plain(v) for k, v in vars(scan).items()}
+    return hashlib.sha256(json.dumps([fields, session.units], sort_keys=True).encode()).hexdigest()
+
+
+def payload_sources(actor_dir: Path, session: Session, scan: ScanEntry,
+                    rig_sources: dict[str, str] | None = None) -> dict[str, str]:
+    """What a scan's payload is made from, as its provenance records it: the sha256 of the rig's files and of the
+    scan's, and a digest of the scan's entry in the manifest."""
+    if rig_sources is None:
+        rig_sources = source_digests(actor_dir, session.rig_files())
+    return {**rig_sources, **source_digests(actor_dir, session.scan_files(scan)),
+            "entry": _entry_digest(scan, session)}
+
+
+def _current_payload(actor_dir: Path, scan: ScanEntry, sources: dict) -> dict | None:
+    """The statistics of the scan's payload when it was made from these very ``sources``; else None."""
+    path = actor_dir / "scans" / f"{scan.name}.usdc"
+    recorded = layer_provenance(path) if path.is_file() else None
+    if not recorded or recorded.get("version") != __version__:
+        return None
+    parameters = recorded["parameters"]
+    if parameters.get("sources") != sources or "stats" not in parameters:
+        return None
+    return parameters["stats"]
+
+
+def _write_scan_payload(actor_dir: Path, scan: ScanEntry, prepared, sources: dict) -> dict:
     points, faces, mesh, stats, markers, _ = prepared
-    with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters={"mesh": str(scan.mesh)}) as stage:
+    parameters = {"mesh": _relative(actor_dir, Path(scan.mesh).resolve()), "sources": sources, "stats": stats}
+    with write_asset_layer(actor_dir, f"scans/{scan.name}.usdc", parameters=parameters) as stage:
         geom = UsdGeom.Mesh.Define(stage, "/Scan")
         stage.SetDefaultPrim(geom.GetPrim())
         set_mesh(geom, points, faces, mesh.uv, mesh.uv_index)
@@ -385,8 +430,17 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
     fresh = not actor_dir.exists() or not any(actor_dir.iterdir())
     try:
         with actor_lock(actor_dir, create=True):
+            rig_sources = source_digests(actor_dir, session.rig_files())
+            reused: list[str] = []
             for scan in scans:
                 progress.item(scan.name, 2, "read and check")
+                sources = payload_sources(actor_dir, session, scan, rig_sources)
+                stats = _current_payload(actor_dir, scan, sources)
+                if stats is not None:   # the same files as the payload was made from: not read again
+                    ingested.append((scan, stats))
+                    reused.append(scan.name)
+                    progress.finish(scan.name, f"{stats['triangleCount']:,} triangles (current)")
+                    continue
                 try:
                     prepared = _prepare_scan(scan, scale, rig.markers)
                     *_, reversed_winding = prepared
@@ -394,7 +448,7 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
                         progress.note(f"scan '{scan.name}' ({scan.mesh}): its faces were wound inward; ingested "
                                       "with their winding reversed, to face out")
                     progress.step(scan.name, "write")
-                    ingested.append((scan, _write_scan_payload(actor_dir, scan, prepared)))
+                    ingested.append((scan, _write_scan_payload(actor_dir, scan, prepared, sources)))
                     progress.finish(scan.name, f"{ingested[-1][1]['triangleCount']:,} triangles")
                 except FaceRigError as exc:
                     if scan.neutral:
@@ -417,7 +471,7 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
         raise
     return IngestResult(actor_dir / ROOT_LAYER, {scan.name: stats for scan, stats in ingested},
                         {t.entry.name: {"frames": int(len(t.points)), "fps": t.fps, "markers": len(t.names)}
-                         for t in takes}, problems, removed)
+                         for t in takes}, problems, removed, reused)
 
 
 def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float) -> None:
@@ -428,7 +482,9 @@ def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float)
         parameters["eyes"] = _relative(actor_dir, Path(session.rig_eyes).resolve())
     if session.rig_teeth:
         parameters["teeth"] = [_relative(actor_dir, Path(p).resolve()) for p in session.rig_teeth]
-    with write_layer(actor_dir, "rig", parameters=parameters) as stage:
+    parameters["sources"] = source_digests(actor_dir, session.rig_files())
+    # made from the rig's files alone: the ingest layer, which a change of any scan or take rewrites, is no input
+    with write_layer(actor_dir, "rig", parameters=parameters, inputs={}) as stage:
         UsdSkel.Root.Define(stage, RIG)
         mesh = UsdGeom.Mesh.Define(stage, RIG_MESH)
         set_mesh(mesh, points, rig.mesh.triangles, rig.mesh.uv, rig.mesh.uv_index)
@@ -474,7 +530,9 @@ def _write_rig_layer(actor_dir: Path, session: Session, rig: _Rig, scale: float)
 
 def _write_ingest_layer(actor_dir: Path, session: Session, ingested: list[tuple[ScanEntry, dict]],
                         takes: list[_Take]) -> None:
-    with write_layer(actor_dir, "ingest", parameters={"session": _relative(actor_dir, Path(session.path).resolve())}) as stage:
+    parameters = {"session": _relative(actor_dir, Path(session.path).resolve()),
+                  "sources": source_digests(actor_dir, session.files())}
+    with write_layer(actor_dir, "ingest", parameters=parameters) as stage:
         UsdGeom.Scope.Define(stage, CAPTURE)
         layers_dir = actor_dir / "layers"
         for scan, stats in ingested:

@@ -120,6 +120,21 @@ class Session:
     rig_eyes: Path | None = None   # the eyeballs, a mesh in the rig's frame
     rig_teeth: tuple[Path, Path] | None = None   # the upper and the lower teeth, meshes in the rig's frame
 
+    def rig_files(self) -> list[Path]:
+        """The rig's files, which every scan is read against."""
+        return [Path(p) for p in (self.rig_mesh, self.rig_markers, self.rig_regions, self.rig_joints,
+                                  self.rig_eyes, *(self.rig_teeth or ())) if p is not None]
+
+    def scan_files(self, scan: ScanEntry) -> list[Path]:
+        """The files one scan is made of."""
+        return [Path(p) for p in (scan.mesh, scan.texture, scan.markers) if p is not None]
+
+    def files(self) -> list[Path]:
+        """Every file of the session, each once: what an ingest reads."""
+        found = [Path(self.path)] + self.rig_files() + [f for scan in self.scans for f in self.scan_files(scan)] + \
+            [Path(take.c3d) for take in self.takes]
+        return list(dict.fromkeys(found))
+
 
 def _where(error) -> str:
     parts = []

@@ -38,6 +38,7 @@ from facerig_usd.files import image_spec, read_image
 from facerig_usd.geometry.raster import udim_tiles
 from facerig_usd.maps.stage_tool import ATTRIBUTES, CROPPED, MAPS
 from facerig_usd.progress import Progress, quiet
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import TEMP_MARK, actor_lock, open_actor, replace_folder, write_layer
 
 __all__ = ["CompressSettings", "COMPRESSION", "compress_actor", "compress_folder"]
@@ -296,7 +297,8 @@ def _write_layer(actor_dir: Path, bases: dict[str, ChannelBasis], shapes: list[s
     layout = {"diffuse": ("Diffuse", "diffuse_base.dds", ["r", "g", "b"], "sRGB", settings.diffuse_size, 3),
               "normal": ("Normal", "normal_base.dds", ["r", "g", "b"], "raw", settings.normal_size, 3),
               "ao": ("AO", "normal_base.dds", ["a"], "raw", settings.normal_size, 1)}
-    with write_layer(actor_dir, "compress", parameters=parameters) as out:
+    with write_layer(actor_dir, "compress", parameters=parameters,
+                     inputs=part_inputs(actor_dir, "compress")) as out:
         UsdGeom.Scope.Define(out, COMPRESSION)
         for key, basis in bases.items():
             prim_name, mean, mean_channels, colour_space, size, channels = layout[key]

@@ -24,6 +24,7 @@ from facerig_usd.driven import DrivenBasis, aligned_shapes, author_driven_basis,
 from facerig_usd.eyes.occlusion import driver_joints, eye_occlusion
 from facerig_usd.maps.occlusion import Occluder
 from facerig_usd.progress import Progress, quiet
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import actor_lock, is_current, open_actor, replace_folder, write_layer
 
 __all__ = ["EyeSettings", "EYES", "EYE_AO", "EyeSphere", "read_eyes", "make_eyes", "eyes_folder"]
@@ -59,7 +60,7 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
         raise FaceRigError(f"--size must be an even number of texels, at least 8, not {settings.size}")
     progress = progress or quiet()
     parameters = {"settings": settings.as_dict()}
-    if not force and is_current(actor_dir, "eyes", parameters=parameters):
+    if not force and is_current(actor_dir, "eyes", parameters=parameters, inputs=part_inputs(actor_dir, "eyes")):
         return {"actor": str(actor_dir), "skipped": True, "layer": "layers/eyes.usda"}
     stage = open_actor(actor_dir, load_payloads=False)
     eyes = read_eyes(stage)
@@ -90,7 +91,7 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
     basis = DrivenBasis(shapes, maps, offsets[:, drivers, 1], settings.components, [joints[j] for j in drivers])
 
     def write_stage_layer() -> Path:
-        with write_layer(actor_dir, "eyes", parameters=parameters) as out:
+        with write_layer(actor_dir, "eyes", parameters=parameters, inputs=part_inputs(actor_dir, "eyes")) as out:
             author_driven_basis(out, EYE_AO, "eyes", "latlong", "../textures/eyes", basis)
         return actor_dir / "layers" / "eyes.usda"
 

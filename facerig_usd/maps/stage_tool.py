@@ -25,6 +25,7 @@ from facerig_usd.maps.bake import (MapSettings, ScanSurfaceMaps, TileMaps, bake_
                                    shape_sh_occlusion)
 from facerig_usd.maps.normals import encode_normals
 from facerig_usd.progress import Progress, quiet
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import actor_lock, open_actor, replace_folder, write_layer
 
 __all__ = ["MAPS", "ATTRIBUTES", "CROPPED", "make_maps", "maps_folder", "map_file"]
@@ -216,7 +217,8 @@ def _write_layer(actor_dir: Path, name: str, tile_maps: list[TileMaps], crops: d
     detail = max((m.stats for m in tile_maps), key=lambda s: s.get("detailSamples", -1))
     stats["detail"] = {key: detail[key] for key in ("detailGain", "detailCorrelation", "detailSamples",
                                                     "detailUsed") if key in detail}
-    with write_layer(actor_dir, "maps", part=name, parameters=parameters) as out:
+    with write_layer(actor_dir, "maps", part=name, parameters=parameters,
+                     inputs=part_inputs(actor_dir, "maps", name)) as out:
         UsdGeom.Scope.Define(out, MAPS)
         scope = UsdGeom.Scope.Define(out, f"{MAPS}/{name}")
         prim = scope.GetPrim()

@@ -9,6 +9,7 @@ from pxr import Vt
 from facerig_usd.actor import RIG_MESH, read_rig, region_instances
 from facerig_usd.errors import FaceRigError
 from facerig_usd.regions.partition import DEFAULT_REGION_COUNT, make_regions
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import actor_lock, open_actor, write_layer
 
 __all__ = ["write_regions"]
@@ -30,7 +31,8 @@ def write_regions(actor_dir: Path | str, count: int = DEFAULT_REGION_COUNT, repl
                                "--replace to make new ones from the marker sites")
         weights, assignment = make_regions(rig.points, rig.points[rig.sites], count)
         names = [f"region{k}" for k in range(count)]
-        with write_layer(actor_dir, "regions", parameters={"count": count}) as out:
+        with write_layer(actor_dir, "regions", parameters={"count": count},
+                         inputs=part_inputs(actor_dir, "regions")) as out:
             head = out.OverridePrim(RIG_MESH)
             for name in existing:
                 head.RemoveAPI("FaceRigRegionAPI", name)

@@ -39,6 +39,7 @@ from facerig_usd.render.realtime import (APPROXIMATIONS, TESSELLATION, Approxima
 from facerig_usd.render.reference import BOUNDARIES, render_reference, slab_reflectance
 from facerig_usd.render.scene import (Camera, PointLight, RenderEye, RenderMesh, RenderTeeth, digest, four_lights,
                                       frame_camera, render_eye, render_mesh, render_teeth)
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import open_actor, write_layer
 
 __all__ = ["RENDER", "SKIN_MATERIAL", "MATERIAL", "RenderSettings", "render_actor", "compare_renders", "frame_name",
@@ -570,7 +571,8 @@ def skin_shading(stage: Usd.Stage) -> Approximation:
 
 def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: RenderSettings, result: dict) -> None:
     parameters = {"settings": json.loads(json.dumps(asdict(settings)))}
-    with write_layer(actor_dir, "render", part=name, parameters=parameters) as out:
+    with write_layer(actor_dir, "render", part=name, parameters=parameters,
+                     inputs=part_inputs(actor_dir, "render")) as out:
         _author_camera_and_lights(out, scene.camera, scene.lights, scene.sky)
         # the skin material the engine would ship: the schema's fallbacks (the talk's) unless a stronger layer
         # authors its FaceRigSkinShadingAPI attributes

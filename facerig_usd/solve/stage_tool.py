@@ -40,10 +40,11 @@ from facerig_usd.progress import Progress, quiet
 from facerig_usd.solve.frames import texture_weights
 from facerig_usd.solve.take import CHANNEL_MODES, FLAGGED_BELOW, METHODS, SolveRig, site_trust, TakeSolution, UnsolvableTake, evaluate_sites, \
     solve_take, unseen_shapes
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import (actor_lock, allowed_roots, check_inside, file_sha256, is_current, open_actor,
                                set_time_range, write_layer)
 
-__all__ = ["SolveSettings", "solve_actor", "read_takes", "SOLVE"]
+__all__ = ["bound_take_range", "SolveSettings", "solve_actor", "read_takes", "SOLVE"]
 
 SOLVE = "/Actor/Solve"
 COMPRESSION = "/Actor/Compression"
@@ -351,9 +352,11 @@ def _write_regional(actor_dir: Path, stage: Usd.Stage, rig: _Rig) -> list[str]:
         raise FaceRigError(f"{RIG_MESH}: blendshape '{clash[0]}' has the name of a regional shape "
                            f"(<shape>{REGIONAL_SEPARATOR}<region>); rename the scan")
     parameters = {"epsilon": SHAPE_OFFSET_EPSILON}
-    if is_current(actor_dir, "regional", parameters=parameters):
+    if is_current(actor_dir, "regional", parameters=parameters,
+                  inputs=part_inputs(actor_dir, "regional")):
         return names
-    with write_layer(actor_dir, "regional", parameters=parameters) as out:
+    with write_layer(actor_dir, "regional", parameters=parameters,
+                     inputs=part_inputs(actor_dir, "regional")) as out:
         head = out.OverridePrim(RIG_MESH)
         sources = []
         for source in rig.targets:
@@ -475,7 +478,8 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             parameters = {**asdict(settings), "take": take.name}
             if take.source_file is not None:
                 parameters["jointAnimation"] = {"file": str(take.source_file), "sha256": file_sha256(take.source_file)}
-            if not force and is_current(actor_dir, "solve", parameters=parameters, part=take.name):
+            if not force and is_current(actor_dir, "solve", parameters=parameters, part=take.name,
+                                            inputs=part_inputs(actor_dir, "solve", take.name)):
                 results[take.name] = {"status": "current"}
                 progress.note(f"{take.name}: current (its inputs and settings did not change); --force to solve "
                               "it again")
@@ -502,11 +506,11 @@ def solve_actor(actor_dir: Path | str, settings: SolveSettings | None = None, *,
             progress.finish(take.name, f"{summary['frames']} frames, residual mean {summary['residual_mean_mm']:.3f}"
                                        f" mm, p95 {summary['residual_p95_mm']:.3f} mm")
         if results:
-            _bound_take_range(actor_dir)
+            bound_take_range(actor_dir)
     return {"actor": str(actor_dir), "takes": results, "problems": list(problems.values())}
 
 
-def _bound_take_range(actor_dir: Path) -> None:
+def bound_take_range(actor_dir: Path) -> None:
     """The actor plays the take bound to the skeleton: its first and last time codes as the stage's range."""
     stage = open_actor(actor_dir, load_payloads=False)
     skeleton = stage.GetPrimAtPath(SKELETON)
@@ -571,7 +575,8 @@ def _write_take(actor_dir: Path, stage: Usd.Stage, rig: _Rig, take: _Take, solut
         "marker_weights": {n: float(w) for n, w in zip(rig.sites.site_names, robust)},
         "marker_trust": {n: float(w) for n, w in zip(rig.sites.site_names, trust)},
     }
-    with write_layer(actor_dir, "solve", parameters=parameters, part=take.name) as out:
+    with write_layer(actor_dir, "solve", parameters=parameters, part=take.name,
+                     inputs=part_inputs(actor_dir, "solve", take.name)) as out:
         UsdGeom.Scope.Define(out, SOLVE)
         UsdGeom.Scope.Define(out, path)
         animation = UsdSkel.Animation.Define(out, f"{path}/Animation")

@@ -21,6 +21,7 @@ from facerig_usd.errors import FaceRigError
 from facerig_usd.geometry.mesh import concatenate_meshes, vertex_normals
 from facerig_usd.maps.occlusion import Occluder
 from facerig_usd.progress import Progress, quiet
+from facerig_usd.pipeline import part_inputs
 from facerig_usd.stage import actor_lock, is_current, open_actor, write_layer
 from facerig_usd.teeth.occlusion import apply_rigid, frontal_occlusion, mouth_joints
 
@@ -98,7 +99,7 @@ def make_teeth(actor_dir: Path | str, settings: TeethSettings | None = None, *, 
         raise FaceRigError("--front must be a nonzero direction")
     progress = progress or quiet()
     parameters = {"settings": settings.as_dict()}
-    if not force and is_current(actor_dir, "teeth", parameters=parameters):
+    if not force and is_current(actor_dir, "teeth", parameters=parameters, inputs=part_inputs(actor_dir, "teeth")):
         return {"actor": str(actor_dir), "skipped": True, "layer": "layers/teeth.usda"}
     stage = open_actor(actor_dir, load_payloads=False)
     rows = read_teeth(stage)
@@ -132,7 +133,7 @@ def make_teeth(actor_dir: Path | str, settings: TeethSettings | None = None, *, 
     basis = DrivenBasis(shapes, maps, offsets[:, drivers, 1], settings.components, [joints[j] for j in drivers],
                         stored=np.float32)
     with actor_lock(actor_dir):
-        with write_layer(actor_dir, "teeth", parameters=parameters) as out:
+        with write_layer(actor_dir, "teeth", parameters=parameters, inputs=part_inputs(actor_dir, "teeth")) as out:
             author_vertex_basis(out, TEETH_AO, "teeth", [r.path for r in rows], basis)
     return {"actor": str(actor_dir), "skipped": False, "layer": "layers/teeth.usda",
             "rows": [r.row for r in rows], "vertices": int(len(all_teeth)), "jaw_at_rest": at_rest,
