@@ -16,6 +16,7 @@ from pathlib import Path
 
 from facerig_usd import __version__
 from facerig_usd.errors import FaceRigError
+from facerig_usd.pipeline import STAGES
 
 __all__ = ["main", "build_parser"]
 
@@ -399,6 +400,118 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stage_settings(assignments: list[str]) -> dict:
+    """``--set STAGE.FIELD=VALUE`` into each stage's settings dataclass (VALUE as JSON, else as text)."""
+    import dataclasses
+    import importlib
+
+    from facerig_usd.pipeline import stage_spec
+
+    changes: dict[str, dict] = {}
+    for text in assignments:
+        key, equals, value = text.partition("=")
+        stage, dot, name = key.partition(".")
+        if not equals or not dot:
+            raise FaceRigError(f"--set {text}: give STAGE.FIELD=VALUE, such as maps.size=1024")
+        spec = stage_spec(stage)
+        if spec.settings is None:
+            raise FaceRigError(f"--set {text}: stage '{stage}' has no settings")
+        try:
+            parsed = json.loads(value)
+        except ValueError:
+            parsed = value
+        changes.setdefault(stage, {})[name] = tuple(parsed) if isinstance(parsed, list) else parsed
+    out = {}
+    for stage, fields in changes.items():
+        module, cls = stage_spec(stage).settings.split(":")
+        kind = getattr(importlib.import_module(module), cls)
+        known = {f.name for f in dataclasses.fields(kind)}
+        unknown = sorted(set(fields) - known)
+        if unknown:
+            raise FaceRigError(f"--set {stage}.{unknown[0]}: {kind.__name__} has no such field (its fields: "
+                               f"{', '.join(sorted(known))})")
+        try:
+            out[stage] = kind(**fields)
+        except (TypeError, ValueError) as exc:
+            raise FaceRigError(f"--set {stage}: {exc}") from None
+    return out
+
+
+def _build_options(args: argparse.Namespace):
+    from facerig_usd.build import BuildOptions
+
+    return BuildOptions(from_stage=args.from_stage, until=args.until, scans=tuple(args.scans or ()),
+                        takes=tuple(args.takes or ()), jobs=args.jobs, force=tuple(args.force or ()),
+                        exports=tuple(args.export) if args.export is not None else BuildOptions().exports,
+                        settings=_stage_settings(args.set or []), scheduler=args.scheduler,
+                        dask_local=args.dask_local)
+
+
+def _print_build(report, args: argparse.Namespace) -> int:
+    if args.json:
+        print(json.dumps(report.as_dict(), indent=2, default=str))
+    else:
+        print(report.table())
+        for problem in report.problems:
+            print(f"facerig: error: {problem}", file=sys.stderr)
+    return 1 if report.problems else 0
+
+
+def _cmd_build(args: argparse.Namespace) -> int:
+    from facerig_usd.build import build
+
+    options = _build_options(args)
+    with _outside(args), _progress(args) as progress:
+        report = build(args.session, args.output, options, progress=progress)
+    return _print_build(report, args)
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from facerig_usd.build import status
+
+    with _outside(args):
+        states = status(args.actor)
+    if args.json:
+        print(json.dumps([s.as_dict() for s in states], indent=2))
+        return 0
+    width = max([len(s.path) for s in states] + [10])
+    for s in states:
+        print(f"{s.stage:<9} {s.path:<{width}} {'current' if s.current else 'stale':<8} {s.why}".rstrip())
+    stale = sum(not s.current for s in states)
+    print(f"{args.actor}: {len(states) - stale} current, {stale} stale" + ("" if not stale else
+          " (facerig build remakes them)"))
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from facerig_usd.report import write_report
+
+    with _outside(args), _progress(args) as progress:
+        print(write_report(args.actor, size=args.size, progress=progress))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from facerig_usd.build import BuildOptions, build
+    from facerig_usd.samples.make import make_session
+
+    out = Path(args.out)
+    with _progress(args) as progress:
+        session = out / "session"
+        if not (session / "session.json").is_file():
+            progress.note(f"making the embedded procedural sample in {session}")
+            make_session(session, source="procedural", overwrite=True, progress=progress.note)
+        report = build(session, out / "actor", BuildOptions(jobs=args.jobs), progress=progress)
+    code = _print_build(report, args)
+    actor = (out / "actor").resolve()
+    print(f"stage:   {actor / 'actor.usda'}")
+    if (actor / "report" / "index.html").is_file():
+        print(f"report:  {actor / 'report' / 'index.html'}")
+    for export in sorted((actor / "exports").glob("*")) if (actor / "exports").is_dir() else []:
+        print(f"export:  {export}")
+    return code
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="facerig",
@@ -412,6 +525,75 @@ def build_parser() -> argparse.ArgumentParser:
                               "by default)")
     quiet = argparse.ArgumentParser(add_help=False)
     quiet.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+
+    from facerig_usd.pipeline import BUILD_STAGES
+
+    build_options = argparse.ArgumentParser(add_help=False)
+    build_options.add_argument("--from", dest="from_stage", choices=BUILD_STAGES, metavar="STAGE",
+                               help="start at this stage, taking the earlier ones as they are")
+    build_options.add_argument("--until", choices=BUILD_STAGES, metavar="STAGE", help="stop after this stage")
+    build_options.add_argument("--scans", nargs="+", metavar="SCAN", help="only these scans' parts")
+    build_options.add_argument("--takes", nargs="+", metavar="TAKE", help="only these takes' solves")
+    build_options.add_argument("--jobs", type=_finite(int, 1), default=None,
+                               help="scans aligned at once, each in a process of its own (default: as many as the "
+                                    "cores and memory allow)")
+    build_options.add_argument("--force", nargs="+", choices=BUILD_STAGES, metavar="STAGE",
+                               help="redo every part of these stages, current or not")
+    build_options.add_argument("--export", nargs="*", metavar="TARGET",
+                               help="export targets written to ACTOR/exports/ (default: usd gltf; none: --export)")
+    build_options.add_argument("--set", action="append", metavar="STAGE.FIELD=VALUE",
+                               help="one setting of a stage's settings, such as maps.size=1024 (repeatable; "
+                                    "VALUE as JSON)")
+    build_options.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                               help="make the scans' alignments and maps (after the neutral's) on this running "
+                                    "dask.distributed cluster, whose workers share the actor folder")
+    build_options.add_argument("--dask-local", type=_finite(int, 1), metavar="N",
+                               help="start a local dask cluster of N worker processes for them")
+    build_options.add_argument("--json", action="store_true", help="print the build's summary as JSON")
+    stages_text = "; ".join(f"{spec.name}: {spec.summary}" for spec in STAGES)
+    build_cmd = sub.add_parser(
+        "build", parents=[outside, quiet, build_options],
+        help="run the whole pipeline on a capture session, redoing only what changed",
+        description=f"Run the stages in order ({stages_text}; then validate, with the image diffs of the render, "
+                    "and export). Each scan's and take's part is compared with the provenance its layer records "
+                    "(its inputs' sha256, its settings, the version) and only what is not current runs: change "
+                    "one scan and that scan and what depends on it are redone, one take and only its solve and "
+                    "the render, the rig and everything. A scan that fails is named and the others finish (exit "
+                    "1; a rerun retries it). A build killed at any point is finished by a rerun. The summary "
+                    "(time, peak memory, parts made and current, figures) is also in ACTOR/build.json, the "
+                    "log in ACTOR/build.log.")
+    build_cmd.add_argument("session", type=Path, help="the capture session folder or its session.json")
+    build_cmd.add_argument("-o", "--output", type=Path, required=True, help="the actor folder (made or updated)")
+    build_cmd.set_defaults(run=_cmd_build)
+
+    status_cmd = sub.add_parser(
+        "status", parents=[outside], help="which layers of an actor are current and why the others are not",
+        description="Per stage and part (scan, take), whether its layer is current (made from its inputs as they "
+                    "are now, with the default settings, by this version) or stale, and why: which input changed. "
+                    "A part whose input is stale is stale too. Runs nothing.")
+    status_cmd.add_argument("actor", type=Path, help="the actor folder")
+    status_cmd.add_argument("--json", action="store_true", help="print the states as JSON")
+    status_cmd.set_defaults(run=_cmd_status)
+
+    report = sub.add_parser(
+        "report", parents=[outside, quiet], help="write the actor's report page (report/index.html)",
+        description="Write ACTOR/report/index.html, a static page with its pictures beside it: the last build's "
+                    "summary, the scans, each aligned shape coloured by its distance to the scan, the maps, the PCA "
+                    "textures and the memory table, the solved weight curves per take and region, the render "
+                    "sheets and the validation findings. facerig build writes it as its last step.")
+    report.add_argument("actor", type=Path, help="the actor folder")
+    report.add_argument("--size", type=_finite(int, 64), default=256, help="pixel size of each picture (default 256)")
+    report.set_defaults(run=_cmd_report)
+
+    demo = sub.add_parser(
+        "demo", parents=[quiet],
+        help="make the embedded procedural sample and build it",
+        description="Make the embedded procedural capture session in DIR/session (kept when it is there) and run "
+                    "facerig build on it into DIR/actor; prints where the stage, the report and the exports are.")
+    demo.add_argument("--out", type=Path, default=Path("demo"), help="the folder (default demo/)")
+    demo.add_argument("--jobs", type=_finite(int, 1), default=None, help="scans aligned at once")
+    demo.add_argument("--json", action="store_true", help="print the build's summary as JSON")
+    demo.set_defaults(run=_cmd_demo)
 
     validate = sub.add_parser(
         "validate", parents=[outside], help="check an actor stage against OpenUSD's validators and the FaceRig rules",

@@ -119,6 +119,7 @@ def summarize(path: str | Path) -> dict:
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "textureWeights",
                                      "frames": _frame_range(prim.GetAttribute("weights"))})
     summary["memory"] = _memory(stage)
+    summary["build"] = _last_build(Path(stage.GetRootLayer().realPath).parent)
     summary["text"] = _text(summary)
     return summary
 
@@ -133,6 +134,16 @@ def _memory(stage: Usd.Stage) -> dict | None:
     except FaceRigError as exc:
         return {"error": str(exc)}
     return table.as_dict() | {"text": table.text()} if table.rows else None
+
+
+def _last_build(actor_dir: Path) -> dict | None:
+    """The summary ``facerig build`` left in ``build.json``, when it did."""
+    import json
+
+    try:
+        return json.loads((actor_dir / "build.json").read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _text(s: dict) -> str:
@@ -202,4 +213,13 @@ def _text(s: dict) -> str:
                      else "no reference")
         lines.append(f"  render {r['frame']} of {r['source']}: {reference}, realtime "
                      f"{', '.join(r['realtime']) or 'none'} (facerig validate --render compares them)")
+    if s.get("build"):
+        from facerig_usd.build import BuildReport, StageResult
+
+        record = s["build"]
+        stages = [StageResult(**{k: v for k, v in stage.items() if k in StageResult.__dataclass_fields__})
+                  for stage in record.get("stages", [])]
+        lines.append(f"  last build (facerig-usd {record.get('version')}):")
+        lines.extend("    " + line for line in BuildReport(Path(record["actor"]), stages, record.get("seconds", 0.0),
+                                                          record.get("peak_gb", 0.0)).table().splitlines())
     return "\n".join(lines)

@@ -17,8 +17,11 @@ class Progress:
     Everything goes to ``stream`` (stderr by default), so stdout stays free for a command's result and ``--json``.
     """
 
-    def __init__(self, stream: TextIO | None = None, *, enabled: bool = True, rich: bool | None = None) -> None:
+    def __init__(self, stream: TextIO | None = None, *, enabled: bool = True, rich: bool | None = None,
+                 log: TextIO | None = None) -> None:
         self.stream = stream or sys.stderr
+        self.log = log
+        """Where every line also goes, timestamped, shown or not (a build's log file)."""
         self.enabled = enabled
         self.use_rich = enabled and (self.stream.isatty() if rich is None else rich)
         self._bar = None
@@ -46,6 +49,7 @@ class Progress:
 
     def item(self, name: str, steps: int, what: str = "") -> None:
         self._started[name] = time.perf_counter()
+        self._log(f"{name}: {what or 'started'}")
         if self._bar is not None:
             self._tasks[name] = self._bar.add_task(what, total=steps, name=name)
         elif self.enabled:
@@ -53,6 +57,7 @@ class Progress:
 
     def step(self, name: str, what: str) -> None:
         """``name`` has done one more step and is now doing ``what``."""
+        self._log(f"{name}: {what}")
         if self._bar is not None and name in self._tasks:
             self._bar.update(self._tasks[name], advance=1, description=what)
         elif self.enabled:
@@ -60,6 +65,7 @@ class Progress:
 
     def finish(self, name: str, summary: str) -> None:
         self.durations[name] = time.perf_counter() - self._started.get(name, time.perf_counter())
+        self._log(f"{name}: {summary} ({self.durations[name]:.1f} s)")
         if self._bar is not None and name in self._tasks:
             task = self._bar.tasks[[t.id for t in self._bar.tasks].index(self._tasks[name])]
             self._bar.update(self._tasks[name], completed=task.total, description=summary)
@@ -67,6 +73,7 @@ class Progress:
             self._line(f"{name}: {summary} ({self.durations[name]:.1f} s)")
 
     def note(self, text: str) -> None:
+        self._log(text)
         if self._bar is not None:
             self._bar.console.print(text, markup=False, highlight=False)
         elif self.enabled:
@@ -75,6 +82,11 @@ class Progress:
     def callback(self, name: str) -> Callable[[str], None]:
         """``step`` bound to one item, for algorithms that report what they are doing."""
         return lambda what: self.step(name, what)
+
+    def _log(self, text: str) -> None:
+        if self.log is not None:
+            self.log.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+            self.log.flush()
 
     def _line(self, text: str) -> None:
         print(f"  {text}", file=self.stream, flush=True)

@@ -27,7 +27,7 @@ import numpy as np
 
 from facerig_usd.errors import FaceRigError
 
-__all__ = ["READERS", "node_modules", "blender_python", "chromium", "missing", "gltf_validate", "blender_probe",
+__all__ = ["READERS", "node_modules", "blender_python", "chromium", "missing", "gltf_validate", "blender_probe", "page_probe",
            "three_probe"]
 
 READERS = Path(__file__).parent / "readers"
@@ -50,7 +50,7 @@ def chromium() -> str | None:
 
 @functools.lru_cache(maxsize=None)
 def missing(reader: str) -> str | None:
-    """Why ``reader`` ("gltf-validator", "blender", "three") cannot run on this machine; None when it can. Found
+    """Why ``reader`` ("gltf-validator", "blender", "three", "chromium") cannot run on this machine; None when it can. Found
     once a process: asking Blender's Python whether it imports bpy takes a second or two."""
     if reader in ("gltf-validator", "three"):
         if shutil.which("node") is None and reader == "gltf-validator":
@@ -61,6 +61,9 @@ def missing(reader: str) -> str | None:
         if reader == "three" and chromium() is None:
             return "no chromium on the PATH (.ci/install installs Debian's chromium; or set FACERIG_CHROMIUM)"
         return None
+    if reader == "chromium":
+        return None if chromium() else ("no chromium on the PATH (.ci/install installs Debian's chromium; or set "
+                                        "FACERIG_CHROMIUM)")
     if reader == "blender":
         python = blender_python()
         if not python.exists():
@@ -70,7 +73,7 @@ def missing(reader: str) -> str | None:
         if probe.returncode != 0:
             return f"{python} cannot import bpy: {probe.stderr.strip().splitlines()[-1:] or '?'}"
         return None
-    raise FaceRigError(f"no outside reader named '{reader}' (known: gltf-validator, blender, three)")
+    raise FaceRigError(f"no outside reader named '{reader}' (known: gltf-validator, blender, three, chromium)")
 
 
 def _require(reader: str) -> None:
@@ -134,7 +137,10 @@ class _Handler(BaseHTTPRequestHandler):
             return self.send_error(404)
         if not file.is_file():
             return self.send_error(404)
-        kind = {".html": "text/html", ".js": "text/javascript", ".json": "application/json",
+        self.send_file(file)
+
+    def send_file(self, file: Path) -> None:
+        kind = {".html": "text/html", ".js": "text/javascript", ".json": "application/json", ".png": "image/png",
                 ".glb": "model/gltf-binary"}.get(file.suffix, "application/octet-stream")
         data = file.read_bytes()
         self.send_response(200)
@@ -149,6 +155,96 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_response(204)
         self.end_headers()
         type(self).done.set()
+
+
+def _browse(url: str, profile: Path, window: str, done: threading.Event, timeout: float,
+            flags: tuple[str, ...] = ()) -> tuple[bool, str]:
+    """Headless Chromium on ``url`` until the page posts its result (``done``) or ``timeout``; whether it did,
+    and what Chromium said on stderr."""
+    browser = subprocess.Popen(
+        [chromium(), "--headless", "--no-sandbox", *flags, "--disable-background-networking", "--disable-extensions",
+         "--no-first-run", "--no-default-browser-check", f"--user-data-dir={profile}", f"--window-size={window}",
+         url], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        finished = done.wait(timeout)
+    finally:
+        browser.kill()
+        _, stderr = browser.communicate()
+    return finished, stderr
+
+
+class _PageHandler(BaseHTTPRequestHandler):
+    page: Path = Path()
+    result: dict = {}
+    missing: list = []
+    done: threading.Event
+
+    def log_message(self, *args) -> None:
+        pass
+
+    def do_GET(self) -> None:
+        path = self.path.split("?")[0]
+        if path == "/":
+            file = READERS / "page_probe.html"
+        elif path.startswith("/page/"):
+            file = (self.page / path[len("/page/"):]).resolve()
+            if self.page.resolve() not in file.parents:
+                return self.send_error(403)
+        else:
+            file = None
+        if file is None or not file.is_file():
+            if path != "/favicon.ico":    # the browser asks for one whatever the page says
+                type(self).missing.append(path)
+            return self.send_error(404)
+        self.send_file(file)
+
+    send_file = _Handler.send_file
+    do_POST = _Handler.do_POST
+
+
+def _console_lines(stderr: str) -> list[str]:
+    return [line for line in stderr.splitlines() if ":CONSOLE" in line]
+
+
+def page_probe(folder: Path | str, screenshot: Path | str | None = None, width: int = 1280,
+               timeout: float = 90.0) -> dict:
+    """Load ``folder``/index.html (a static page) in headless Chromium: its images (how many, which did not load
+    or decode), the requests that found nothing, the console's messages, its headings, and a screenshot of the
+    whole page (written to ``screenshot`` as PNG when given)."""
+    _require("chromium")
+    folder = Path(folder)
+    with tempfile.TemporaryDirectory(prefix="facerig-page-") as temporary:
+        temporary = Path(temporary)
+        handler = type("Handler", (_PageHandler,), {"page": folder, "result": {}, "missing": [],
+                                                    "done": threading.Event()})
+        server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        port = server.server_address[1]
+        flags = ("--disable-gpu", "--hide-scrollbars", "--enable-logging=stderr", "--v=0")
+        finished, stderr = _browse(f"http://127.0.0.1:{port}/", temporary / "profile", f"{width + 40},900",
+                                   handler.done, timeout, flags)
+        try:
+            if not finished:
+                raise FaceRigError(f"{folder}/index.html: Chromium posted no result within {timeout:g} s "
+                                   f"(chromium said: {stderr.strip()[-1500:]})")
+            result = dict(handler.result)
+            result["missing"] = list(handler.missing)
+            result["console"] = _console_lines(stderr)
+            if screenshot is not None:
+                height = int(min(max(result.get("height", 900), 200), 16000))
+                shot = subprocess.run([chromium(), "--headless", "--no-sandbox", *flags, "--no-first-run",
+                                       f"--user-data-dir={temporary / 'shot'}", f"--window-size={width},{height}",
+                                       f"--screenshot={Path(screenshot).resolve()}",
+                                       f"http://127.0.0.1:{port}/page/index.html"],
+                                      capture_output=True, text=True, timeout=timeout)
+                result["console"] += _console_lines(shot.stderr)
+                result["missing"] = list(handler.missing)
+                if not Path(screenshot).is_file():
+                    raise FaceRigError(f"{folder}/index.html: Chromium wrote no screenshot ({shot.stderr[-800:]})")
+        finally:
+            server.shutdown()
+            server.server_close()
+    return result
 
 
 def three_probe(glb: Path | str, times: list[float], position_time: float, vertices: list[int],
@@ -170,17 +266,11 @@ def three_probe(glb: Path | str, times: list[float], position_time: float, verti
         server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
         thread = threading.Thread(target=server.serve_forever, daemon=True)
         thread.start()
-        browser = subprocess.Popen(
-            [chromium(), "--headless", "--no-sandbox", "--disable-gpu-sandbox", "--use-angle=swiftshader",
-             "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-extensions",
-             "--no-first-run", "--no-default-browser-check", f"--user-data-dir={folder / 'profile'}",
-             f"--window-size={size},{size}", f"http://127.0.0.1:{server.server_address[1]}/"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
-            finished = handler.done.wait(timeout)
+            finished, stderr = _browse(f"http://127.0.0.1:{server.server_address[1]}/", folder / "profile",
+                                       f"{size},{size}", handler.done, timeout,
+                                       ("--disable-gpu-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"))
         finally:
-            browser.kill()
-            _, stderr = browser.communicate()
             server.shutdown()
             server.server_close()
         if not finished:
