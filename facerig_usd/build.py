@@ -522,13 +522,23 @@ def _neutral(ctx: _Context) -> str | None:
 
 
 def _per_scan(ctx: _Context, result: StageResult, stage: str, layer: str,
-              make: Callable[[list[str]], tuple[list[str], list[str]]]) -> None:
+              make: Callable[[list[str]], tuple[list[str], list[str]]], together: bool = False) -> None:
     """Run ``make`` on the stale scans of ``layer``: the neutral first and alone, here, then the others (on the
-    farm, when there is one), whose currency is looked at again once the neutral is made (they read it)."""
+    farm, when there is one), whose currency is looked at again once the neutral is made (they read it).
+    ``together``: a stale neutral and every other scan in one call (its workers start while it makes the
+    neutral), for a stage that gives the others the neutral as they would read it from disk."""
     force = stage in ctx.options.force
     neutral = _neutral(ctx)
     scan_states = [s for s in part_states(ctx.actor, stage, ctx.options) if s.layer == layer]
     run, skipped = _stale([s for s in scan_states if s.part == neutral], ctx.options.scans, force)
+    if run and together and ctx.client is None:
+        names = [s.part for s in scan_states if s.part == neutral or not ctx.options.scans
+                 or s.part in ctx.options.scans]
+        made, problems = make(names)
+        result.problems += problems
+        result.ran += made
+        result.skipped += [s.part for s in scan_states if s.part not in names]
+        return
     if run:
         made, problems = make([neutral])
         result.problems += problems
@@ -559,7 +569,8 @@ def _run_align(ctx: _Context, result: StageResult) -> None:
         summaries.extend(alignment_summary(r) for r in results.values())
         return list(results), problems
 
-    _per_scan(ctx, result, "align", "align", lambda names: _farm_or_here(ctx, "align", names, make, summaries))
+    _per_scan(ctx, result, "align", "align", lambda names: _farm_or_here(ctx, "align", names, make, summaries),
+              together=True)
     shapes = [s for s in part_states(ctx.actor, "align", ctx.options) if s.layer == "shapes"]
     if shapes and not shapes[0].current:   # written by align_actor, but not after a farm's parts
         rewrite_shapes(ctx.actor)

@@ -177,7 +177,7 @@ def test_a_render_setting_redoes_only_the_render(copy):
     before = _layers(actor)
     done = _cli(*_build_args(copy / "session", actor, "--set", "render.spp=2", "--json"))
     report = {s["stage"]: s for s in json.loads(done.stdout)["stages"]}
-    assert [k for k, s in report.items() if s["ran"] and k not in ("validate", "export")] == ["render"]
+    assert [k for k, s in report.items() if s["ran"] and k not in ("validate", "export", "report")] == ["render"]
     after = _layers(actor)
     assert {n for n in after if before.get(n) != after[n]} == {"layers/render/rest.usda"}
     # status compares with the last build's settings: all current

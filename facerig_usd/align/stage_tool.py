@@ -369,10 +369,13 @@ def _align_locked(actor_dir: Path, scans: list[str] | None, settings: AlignSetti
                 data = _read_loaded(prim)
                 result = aligner.align(data, neutral=is_neutral, reference=reference,
                                        neutral_offsets=neutral_offsets, on_step=progress.callback(name))
+                # the others get the neutral as they would read it from disk (float32 points and offsets): the
+                # same alignments whether they are made in this run or a later one
                 if is_neutral:
-                    neutral_offsets = result.site_offsets
+                    neutral_offsets = result.site_offsets.astype(np.float32).astype(np.float64)
                 if is_neutral and layout is not None and data.texture is not None and data.corner_uv is not None:
-                    reference = _reference(layout, result.points, result.scan_to_rig, data, settings, result.surface)
+                    reference = _reference(layout, result.points.astype(np.float32).astype(np.float64),
+                                           result.scan_to_rig, data, settings)
                 result.surface = None   # a dense scan's surface is hundreds of megabytes: not kept for every scan
                 finished(prim, data, result)
             except FaceRigError as exc:
