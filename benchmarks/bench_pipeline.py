@@ -10,6 +10,7 @@ render, validate --render, export), in the same run.
     python benchmarks/bench_pipeline.py --case b --scans 8 --scan-faces 200000    # a smaller (b)
     python benchmarks/bench_pipeline.py --case c      # (c) the talk's scale: 70 scans at 1M triangles, 2k maps
     python benchmarks/bench_pipeline.py --json
+    python benchmarks/bench_pipeline.py --case a --farm 2 --no-baseline   # and a 2-worker dask farm vs --jobs 2
 
 Each case builds into a fresh folder with ``--jobs`` (default: as many as the machine allows). Peak memory is the
 largest resident memory of the build's process and its align workers, sampled every 0.2 s. ``one_scan_share`` is
@@ -81,8 +82,18 @@ def baseline(session: Path, actor: Path, source: str, maps_size: int) -> float:
     return time.perf_counter() - started
 
 
+def _layers(actor: Path) -> dict[str, str]:
+    """Every layer's and payload's sha256, the render's timings (like timestamps) left out."""
+    import hashlib
+    import re
+
+    timing = re.compile(rb"(Seconds|_ms|Ms) = [-0-9.e]+")
+    return {p.relative_to(actor).as_posix(): hashlib.sha256(timing.sub(b"", p.read_bytes())).hexdigest()
+            for p in sorted([*actor.glob("layers/**/*.usda"), *actor.glob("scans/*.usdc"), actor / "actor.usda"])}
+
+
 def run_case(name: str, work: Path, *, jobs: int | None, ict_dir: Path, with_baseline: bool,
-             scans: int | None = None, scan_faces: int | None = None) -> dict:
+             scans: int | None = None, scan_faces: int | None = None, farm: int | None = None) -> dict:
     from facerig_usd.build import BuildOptions, build
     from facerig_usd.cli import _stage_settings
     from facerig_usd.progress import Progress
@@ -118,6 +129,21 @@ def run_case(name: str, work: Path, *, jobs: int | None, ict_dir: Path, with_bas
            "stage_peak_gb": {s.stage: round(s.peak_gb, 3) for s in report.stages},
            "rerun_seconds": rerun, "one_scan_rerun_seconds": one_scan, "one_scan_share": one_scan / report.seconds,
            "one_scan_redone": {s.stage: s.ran for s in one.stages if s.ran}, "changed_scan": changed.stem}
+    if farm:
+        import dataclasses
+
+        shutil.rmtree(folder / "farm", ignore_errors=True)
+        shutil.rmtree(folder / "jobs", ignore_errors=True)
+        with Progress() as progress:
+            timed = {}
+            for label, farm_options in (("jobs", dataclasses.replace(options, jobs=farm)),
+                                        ("farm", dataclasses.replace(options, jobs=1, dask_local=farm))):
+                started = time.perf_counter()
+                build(session, folder / label, farm_options, progress=progress)
+                timed[label] = time.perf_counter() - started
+        row.update(farm_workers=farm, farm_seconds=timed["farm"], farm_jobs_seconds=timed["jobs"],
+                   farm_vs_jobs=timed["farm"] / timed["jobs"],
+                   farm_same_layers=_layers(folder / "farm") == _layers(folder / "jobs"))
     if with_baseline:
         shutil.rmtree(folder / "chain", ignore_errors=True)
         row["baseline_chain_seconds"] = baseline(session, folder / "chain", source, maps_size)
@@ -128,6 +154,7 @@ def run_case(name: str, work: Path, *, jobs: int | None, ict_dir: Path, with_bas
 def table(rows: list[dict]) -> str:
     lines = [f"{'case':<8} {'scans':>5} {'faces':>9} {'maps':>5} {'build s':>8} {'peak GB':>7} {'rerun s':>7} "
              f"{'1-scan s':>8} {'1-scan %':>8} {'chain s':>8} {'build/chain':>11}"]
+    farms = [r for r in rows if "farm_seconds" in r]
     for r in rows:
         if "skipped" in r:
             lines.append(f"{r['case']:<8} skipped: {r['skipped']}")
@@ -140,6 +167,10 @@ def table(rows: list[dict]) -> str:
         lines.append("         stages (s): " + ", ".join(f"{k} {v:g}" for k, v in r["stages"].items()))
         lines.append("         one-scan rerun redid: " + "; ".join(
             f"{k} {', '.join(v)}" for k, v in r["one_scan_redone"].items()))
+    for r in farms:
+        lines.append(f"{r['case']:<8} farm of {r['farm_workers']} dask workers {r['farm_seconds']:.1f} s, --jobs "
+                     f"{r['farm_workers']} {r['farm_jobs_seconds']:.1f} s: {r['farm_vs_jobs']:.2f}x; same layers: "
+                     f"{r['farm_same_layers']}")
     return "\n".join(lines)
 
 
@@ -151,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scan-faces", type=int, help="override the case's triangles per scan")
     parser.add_argument("--jobs", type=int, default=None, help="facerig build --jobs (default: automatic)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the stage-by-stage chain")
+    parser.add_argument("--farm", type=int, metavar="N",
+                        help="also build with a local dask cluster of N workers and with --jobs N, each from "
+                             "scratch: their times and whether their layers are the same")
     parser.add_argument("--ict-dir", type=Path, default=ICT_DEFAULT)
     parser.add_argument("--work", type=Path, help="keep the sessions and actors here (default: a temporary folder)")
     parser.add_argument("--json", action="store_true")
@@ -159,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as temporary:
         work = args.work or Path(temporary)
         rows = [run_case(c, work, jobs=args.jobs, ict_dir=args.ict_dir, with_baseline=not args.no_baseline,
-                         scans=args.scans, scan_faces=args.scan_faces) for c in cases]
+                         scans=args.scans, scan_faces=args.scan_faces, farm=args.farm) for c in cases]
     print(json.dumps(rows, indent=2) if args.json else table(rows))
     return 0
 

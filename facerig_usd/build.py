@@ -362,9 +362,9 @@ def part_states(actor_dir: Path | str, stage: str, options: BuildOptions | None 
         elif layer == "solve":
             parts = take_names(actor_dir)
         elif layer == "render":
-            from facerig_usd.render.stage_tool import frame_name
+            from facerig_usd.render.stage_tool import PATCH, frame_name
 
-            parts = [frame_name(settings.frame)]
+            parts = [frame_name(settings.frame)] + ([PATCH] if settings.patch else [])
         else:
             parts = [None]
         for part in parts:
@@ -572,7 +572,8 @@ def _run_align(ctx: _Context, result: StageResult) -> None:
     _per_scan(ctx, result, "align", "align", lambda names: _farm_or_here(ctx, "align", names, make, summaries),
               together=True)
     shapes = [s for s in part_states(ctx.actor, "align", ctx.options) if s.layer == "shapes"]
-    if shapes and not shapes[0].current:   # written by align_actor, but not after a farm's parts
+    neutral_aligned = (ctx.actor / "layers" / "align" / f"{_neutral(ctx)}.usda").is_file()
+    if shapes and not shapes[0].current and neutral_aligned:   # align_actor writes it, but not after a farm's parts
         rewrite_shapes(ctx.actor)
         result.ran.append("shapes")
     if summaries:
@@ -690,11 +691,14 @@ def _run_render(ctx: _Context, result: StageResult) -> None:
 
 
 def _layers_digest(actor_dir: Path) -> str:
-    """One digest of every layer and payload the actor holds: what validation and the exports are made from."""
+    """One digest of the name, size and mtime of every layer and payload the actor holds (what validation, the
+    exports and the report are made from): a rewritten layer has a new mtime, and at the talk's scale the payloads
+    are gigabytes that a no-change rerun must not read."""
     digest = hashlib.sha256()
-    for path in sorted([*actor_dir.glob("layers/**/*.usda"), *actor_dir.glob("scans/*.usdc")]):
-        digest.update(path.relative_to(actor_dir).as_posix().encode())
-        digest.update(path.read_bytes())
+    for path in sorted([*actor_dir.glob("layers/**/*.usda"), *actor_dir.glob("scans/*.usdc"),
+                        actor_dir / "actor.usda"]):
+        info = path.stat()
+        digest.update(f"{path.relative_to(actor_dir).as_posix()} {info.st_size} {info.st_mtime_ns}\n".encode())
     return digest.hexdigest()
 
 
@@ -723,9 +727,11 @@ def _run_validate(ctx: _Context, result: StageResult) -> None:
         from facerig_usd.render.stage_tool import compare_renders
 
         renders = compare_renders(ctx.actor)
-        for methods in renders.values():
+        for frame, methods in renders.items():
+            where = "patch " if frame == "patch" else ""
             for method, diff in methods.items():
-                result.figures[f"FLIP {method}"] = diff["flip"]
+                name = "noise floor" if method == "reference_noise" else method
+                result.figures[f"{where}FLIP {name}"] = diff["flip"]
     result.ran.append("validate")
     result.figures["layers"] = digest
 

@@ -65,7 +65,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         if args.max_flip is not None:
             over = [f"{frame} {method}: FLIP {diff['flip']:.4f} over --max-flip {args.max_flip:g}"
                     for frame, methods in renders.items() for method, diff in methods.items()
-                    if diff["flip"] > args.max_flip]
+                    if method != "reference_noise" and diff["flip"] > args.max_flip]
     if args.json:
         document = {"stage": str(args.stage), "errors": errors, "findings": [f.as_dict() for f in findings]}
         if renders is not None:
@@ -81,10 +81,20 @@ def _cmd_validate(args: argparse.Namespace) -> int:
             print(f"{frame}: image diffs against the reference, inside the skin mask (rows with _eyes or _teeth: "
                   "inside them, no gain)")
             width = max([18] + [len(method) for method in methods])
-            print(f"  {'approximation':<{width}} {'FLIP':>7} {'PSNR dB':>8} {'dE00 mean':>10} {'dE00 p95':>9}  sheet")
+            print(f"  {'approximation':<{width}} {'FLIP':>7} {'PSNR dB':>8} {'dE00 mean':>10} {'dE00 p95':>9}  "
+                  f"{'':<6}  sheet")
+            floor = methods.get("reference_noise")
             for method, diff in methods.items():
+                if method == "reference_noise":
+                    continue
+                mark = "" if floor is None else ("above" if diff["above_noise_floor"] else "within")
                 print(f"  {method:<{width}} {diff['flip']:7.4f} {diff['psnr']:8.2f} {diff['de2000_mean']:10.3f} "
-                      f"{diff['de2000_p95']:9.3f}  {diff.get('sheet', '')}")
+                      f"{diff['de2000_p95']:9.3f}  {mark:<6}  {diff.get('sheet', '')}")
+            if floor is not None:
+                print(f"  {'noise floor':<{width}} {floor['flip']:7.4f} {floor['psnr']:8.2f} "
+                      f"{floor['de2000_mean']:10.3f} {floor['de2000_p95']:9.3f}  {'':<6}  {floor.get('sheet', '')}"
+                      "\n  (the noise floor: the reference against itself at the next seed; 'within' marks an "
+                      "approximation whose FLIP does not rise above it, so the reference cannot tell it apart)")
         for line in over:
             print(f"facerig: error: {line}", file=sys.stderr)
     return 1 if errors or over else 0
@@ -352,7 +362,9 @@ def _cmd_render(args: argparse.Namespace) -> int:
                               use_shao=not args.no_shao, tessellation=args.tessellation,
                               tessellation_level=args.tessellation_level,
                               reference=both or args.reference,
-                              realtime=both or args.realtime, sky=tuple(args.sky) if args.sky else None)
+                              realtime=both or args.realtime, sky=tuple(args.sky) if args.sky else None,
+                              noise_floor=not args.no_noise_floor, patch=not args.no_patch,
+                              patch_size=args.patch_size)
     with _outside(args), _progress(args) as progress:
         result = render_actor(args.actor, settings, progress=progress)
     if args.json:
@@ -913,7 +925,9 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--frame", type=_finite(float), help="time code to render (default: the neutral at rest)")
     render.add_argument("--reference", action="store_true", help="render the reference (default: both)")
     render.add_argument("--realtime", action="store_true", help="render the realtime images (default: both)")
-    render.add_argument("--spp", type=_finite(int, 1), default=64, help="reference samples per pixel (default 64)")
+    render.add_argument("--spp", type=_finite(int, 1), default=256,
+                        help="reference samples per pixel (default 256, where the skin patch's noise floor is below "
+                             "the approximations' spread)")
     render.add_argument("--seed", type=_finite(int, 0), default=0, help="reference sampler seed (default 0)")
     render.add_argument("--size", type=_finite(int, 8), nargs=2, default=(256, 256), metavar=("W", "H"),
                         help="image size in pixels (default 256 256)")
@@ -940,6 +954,14 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--tessellation-level", type=_finite(int, 1), default=4, metavar="N",
                         help="the most an edge is split (default 4: on the demo head adaptive level 4 puts the "
                              "silhouette where level 4 everywhere does, with 28%% of its triangles)")
+    render.add_argument("--no-noise-floor", action="store_true",
+                        help="render the reference at one seed only (by default also at the next, whose difference "
+                             "is the noise floor validate --render prints)")
+    render.add_argument("--no-patch", action="store_true",
+                        help="leave out the skin patch (rendered by default: a square of skin with bumps under a "
+                             "grazing light, where the approximations separate)")
+    render.add_argument("--patch-size", type=_finite(int, 16), default=256,
+                        help="the skin patch's image side in pixels (default 256)")
     render.add_argument("--json", action="store_true", help="print what was rendered as JSON")
     render.set_defaults(run=_cmd_render)
 

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.slow
 
 SETTINGS = ["maps.size=128", "maps.crop_size=64", "maps.ao_size=32", "maps.ao_rays=8", "compress.base_size=64",
             "compress.diffuse_size=32", "compress.normal_size=16", "compress.mask_size=16", "render.width=48",
-            "render.height=48", "render.spp=4"]
+            "render.height=48", "render.spp=4", "render.patch_size=48"]
 TIMING = re.compile(rb"(Seconds|_ms|Ms) = [-0-9.e]+")
 
 
@@ -80,6 +80,8 @@ def test_a_build_makes_every_stage_and_status_says_current(built):
     assert report["export"]["ran"] == ["gltf"] and (actor / "exports" / "head.glb").stat().st_size > 0
     assert report["report"]["ran"] == ["report"] and (actor / "report" / "index.html").is_file()
     assert report["validate"]["figures"]["errors"] == 0
+    figures = report["validate"]["figures"]
+    assert 0 < figures["FLIP noise floor"] < 1 and 0 < figures["patch FLIP noise floor"] < 1
     assert (actor / "build.log").read_text().count("facerig build") == 1
     done = _cli("status", str(actor), "--json")
     states = json.loads(done.stdout)
@@ -102,7 +104,8 @@ def test_the_report_page_loads_in_chromium_with_every_picture(built, tmp_path):
     # a picture per scan, per aligned shape, per render sheet; the weight curves of the take
     assert result["images"] == page.count("<img ") and page.count("src='scans/") == 3
     assert page.count("src='aligned/") == 3 and "src='weights/take01.png'" in page
-    assert page.count("src='renders/rest_sheet_") == 5
+    # the five approximations and the noise floor, on the head and on the skin patch
+    assert page.count("src='renders/rest_sheet_") == 6 and page.count("src='renders/patch_sheet_") == 6
     import cv2
 
     shot = cv2.imread(str(tmp_path / "report.png"))
@@ -179,7 +182,7 @@ def test_a_render_setting_redoes_only_the_render(copy):
     report = {s["stage"]: s for s in json.loads(done.stdout)["stages"]}
     assert [k for k, s in report.items() if s["ran"] and k not in ("validate", "export", "report")] == ["render"]
     after = _layers(actor)
-    assert {n for n in after if before.get(n) != after[n]} == {"layers/render/rest.usda"}
+    assert {n for n in after if before.get(n) != after[n]} == {"layers/render/rest.usda", "layers/render/patch.usda"}
     # status compares with the last build's settings: all current
     assert all(s["current"] for s in json.loads(_cli("status", str(actor), "--json").stdout))
 
@@ -287,3 +290,21 @@ def test_build_options_are_checked_before_anything_runs(tmp_path):
     assert not (tmp_path / "a").exists()
     done = _cli("status", str(tmp_path / "nothing"), check=False)
     assert done.returncode == 2 and "not an actor" in done.stderr
+
+
+@pytest.mark.heavy
+def test_an_ict_session_builds_with_its_eyes_and_teeth(tmp_path):
+    from conftest import ICT_DIR
+    from facerig_usd.samples.make import make_session
+
+    if not ICT_DIR.exists():
+        pytest.skip("ICT-FaceKit not in ../shared")
+    make_session(tmp_path / "session", source="ict", ict_dir=ICT_DIR, scans=3, scan_faces=50_000, texture_size=1024,
+                 frames=24, seed=5)
+    small = ["eyes.size=32", "eyes.rays=8", "teeth.rays=8"]
+    _cli(*_build_args(tmp_path / "session", tmp_path / "actor", *[a for s in small for a in ("--set", s)]))
+    report = _report(tmp_path / "actor")
+    assert report["eyes"]["ran"] == ["eyes"] and report["teeth"]["ran"] == ["teeth"]
+    assert report["validate"]["figures"]["errors"] == 0
+    states = json.loads(_cli("status", str(tmp_path / "actor"), "--json").stdout)
+    assert all(s["current"] for s in states) and {"layers/eyes.usda", "layers/teeth.usda"} <= {s["layer"] for s in states}

@@ -229,7 +229,7 @@ def test_eyes_bakes_compresses_and_drives_the_eye_ao_that_the_render_draws(gl, s
     assert main(["render", str(actor), "-q", "--size", "48", "48", "--spp", "8", "--approximations", "lambert",
                  "--json"]) == 0
     files = json.loads(capsys.readouterr().out)["files"]
-    assert set(files) == {"reference", "lambert", "lambert_no_ao"}
+    assert set(files) == {"reference", "reference_noise", "lambert", "lambert_no_ao"}
     assert main(["validate", "--render", str(actor), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)["renders"]["rest"]
     assert {"lambert", "lambert_eyes", "lambert_eyes_no_ao"} <= set(report)

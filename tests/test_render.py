@@ -386,7 +386,9 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
     actor = _with_maps(mapped_actor, tmp_path, 128, capsys)
     assert main(["render", str(actor), "-q", "--size", "48", "48", "--spp", "16", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
-    assert set(result["files"]) == {"reference", *APPROXIMATIONS, "material"}
+    # the reference at a second seed (its noise floor), and the skin patch beside the frame
+    assert set(result["files"]) == {"reference", "reference_noise", *APPROXIMATIONS, "material"}
+    assert set(result["patch"]["files"]) == set(result["files"])
     assert not result["reference_cached"]
     for relative in result["files"].values():
         assert (actor / relative).exists()
@@ -407,10 +409,15 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
     assert main(["validate", "--render", str(actor), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["errors"] == 0
-    for name in (*APPROXIMATIONS, "material"):
-        diff = report["renders"]["rest"][name]
-        assert 0.0 < diff["flip"] < 1.0 and diff["pixels"] > 100
-        assert (actor / diff["sheet"]).exists()
+    assert set(report["renders"]) == {"rest", "patch"}
+    for frame in ("rest", "patch"):
+        floor = report["renders"][frame]["reference_noise"]["flip"]
+        assert 0.0 < floor < 1.0
+        for name in (*APPROXIMATIONS, "material"):
+            diff = report["renders"][frame][name]
+            assert 0.0 < diff["flip"] < 1.0 and diff["pixels"] > 100
+            assert (actor / diff["sheet"]).exists()
+            assert diff["above_noise_floor"] == (diff["flip"] > floor)
     assert main(["validate", "--render", str(actor), "--max-flip", "0"]) == 1
     assert "rest lambert: FLIP" in capsys.readouterr().err
     # an image the render layer names must be there
@@ -423,7 +430,8 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
     assert main(["render", str(actor), "-q", "--size", "48", "48", "--realtime", "--approximations", "lambert"]) == 0
     capsys.readouterr()
     assert main(["validate", "--render", str(actor), "--json"]) == 0
-    assert set(json.loads(capsys.readouterr().out)["renders"]["rest"]) == {*APPROXIMATIONS, "material"}
+    renders = json.loads(capsys.readouterr().out)["renders"]
+    assert set(renders["rest"]) == set(renders["patch"]) == {*APPROXIMATIONS, "material", "reference_noise"}
 
 
 @pytest.mark.slow

@@ -207,7 +207,7 @@ def test_teeth_bakes_the_frontal_ao_that_the_jaw_uncovers_and_the_render_draws(g
     assert main(["render", str(actor), "-q", "--size", "48", "48", "--spp", "8", "--approximations", "lambert",
                  "--json"]) == 0
     files = json.loads(capsys.readouterr().out)["files"]
-    assert set(files) == {"reference", "lambert", "lambert_no_ao"}
+    assert set(files) == {"reference", "reference_noise", "lambert", "lambert_no_ao"}
     assert main(["validate", "--render", str(actor), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)["renders"]["rest"]
     assert {"lambert", "lambert_teeth", "lambert_teeth_no_ao"} <= set(report)

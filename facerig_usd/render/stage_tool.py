@@ -17,6 +17,7 @@ cached in ``renders/cache/`` under the hash of everything they depend on.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -58,12 +59,15 @@ SKY = f"{RENDER}/Lights/Sky"
 @dataclass(frozen=True)
 class RenderSettings:
     """What to render: the frame (None: the neutral at rest), image size, samples per pixel and seed of the
-    reference, its boundary, the realtime approximations and whether their unshadowed lights use SH-AO."""
+    reference, its boundary, the realtime approximations and whether their unshadowed lights use SH-AO; whether to
+    measure the reference's noise floor and to render the skin patch."""
 
     frame: float | None = None
     width: int = 256
     height: int = 256
-    spp: int = 64
+    spp: int = 256
+    """Samples per pixel of the reference (head and patch): at 256 the patch's noise floor (FLIP 0.071 at 256 x 256)
+    sits below the approximations' spread there (0.081); at 64 it is 0.108 at 128 x 128, above it."""
     seed: int = 0
     boundary: str = "index_matched"
     approximations: tuple[str, ...] = tuple(APPROXIMATIONS) + (MATERIAL,)
@@ -73,6 +77,12 @@ class RenderSettings:
     reference: bool = True
     realtime: bool = True
     sky: tuple[float, float, float] | None = None   # a uniform environment's radiance; None: the stage's, if any
+    noise_floor: bool = True
+    """Render the reference again at the next seed: the FLIP between the two is its noise floor, below which no
+    approximation's difference from it means anything."""
+    patch: bool = True
+    """Render the skin patch too (:mod:`facerig_usd.render.patch`), where the approximations separate."""
+    patch_size: int = 256
 
     def __post_init__(self) -> None:
         if self.boundary not in BOUNDARIES:
@@ -464,33 +474,26 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
                     "settings": asdict(settings),
                     "triangles": scene.mesh.triangle_count, "files": {}, "realtime_ms": {}}
     if settings.reference:
-        key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
-                     settings.spp, settings.seed, settings.boundary, mitsuba.__version__, repr(scene.sky),
-                     *[eye.positions for eye in scene.eyes],
-                     *([] if scene.teeth is None else [scene.teeth.positions]))
-        cached = actor_dir / "renders" / "cache" / f"{key[:32]}.exr"
-        if cached.exists():
-            rgba = _read_rgba(cached)
-            result.update(reference_seconds=0.0, reference_cached=True)
-        else:
-            passes = max(1, min(8, settings.spp // 16)) * (2 if settings.boundary == "rough" else 1)
-            progress.item("reference", passes, f"{name}: {settings.spp} spp, {scene.camera.width}x"
-                                               f"{scene.camera.height}")
-            image = render_reference(scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp,
-                                     seed=settings.seed, boundary=settings.boundary, eyes=scene.eyes,
-                                     teeth=scene.teeth, ambient=scene.sky,
-                                     progress=lambda what, done: progress.step("reference", f"{what} {done:.0%}"))
-            progress.finish("reference", f"{image.variant}, {image.seconds:.1f} s")
-            if image.variant == "scalar_rgb":
-                result["variant_note"] = ("libLLVM was not found, so the reference rendered with mitsuba's "
-                                          "scalar_rgb variant (slower): install Debian's libllvm19 or set "
-                                          "DRJIT_LIBLLVM_PATH for llvm_ad_rgb")
-                progress.note(result["variant_note"])
-            rgba = np.dstack([image.diffuse, image.alpha])
-            write_image(cached, rgba, channel_names=["R", "G", "B", "A"])
-            result.update(reference_seconds=image.seconds, reference_cached=False, variant=image.variant)
-        write_image(folder / "reference.exr", rgba, channel_names=["R", "G", "B", "A"])
-        result["files"]["reference"] = f"renders/{name}/reference.exr"
+        seeds = (settings.seed, settings.seed + 1) if settings.noise_floor else (settings.seed,)
+        for seed in seeds:
+            key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
+                         settings.spp, seed, settings.boundary, mitsuba.__version__, repr(scene.sky),
+                         *[eye.positions for eye in scene.eyes],
+                         *([] if scene.teeth is None else [scene.teeth.positions]))
+            label = "reference" if seed == settings.seed else "reference_noise"
+            rgba, info = _cached_reference(
+                actor_dir, key, label, f"{name}: {settings.spp} spp, seed {seed}, {scene.camera.width}x"
+                f"{scene.camera.height}", settings, progress,
+                lambda on_step, seed=seed: render_reference(
+                    scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp, seed=seed,
+                    boundary=settings.boundary, eyes=scene.eyes, teeth=scene.teeth, ambient=scene.sky,
+                    progress=on_step))
+            if seed == settings.seed:
+                result.update(info)
+            write_image(folder / f"{label}.exr", rgba, channel_names=["R", "G", "B", "A"])
+            result["files"][label] = f"renders/{name}/{label}.exr"
+        if "variant_note" in result:
+            progress.note(result["variant_note"])
     if settings.realtime:
         # what the reference's skin reflects of the albedo map: its medium's, or all of it for a Lambertian skin
         reflectance = np.ones(3) if settings.boundary == "lambert" else slab_reflectance(boundary=settings.boundary)
@@ -525,7 +528,95 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
         progress.finish("realtime", ", ".join(settings.approximations))
     _keep_earlier_images(stage, actor_dir, name, result)
     _write_render_layer(actor_dir, scene, name, settings, result)
+    if settings.patch:
+        result["patch"] = _render_patch(actor_dir, stage, settings, progress)
     return result
+
+
+def _cached_reference(actor_dir: Path, key: str, label: str, what: str, settings: RenderSettings,
+                      progress: Progress, render: Callable) -> tuple[np.ndarray, dict]:
+    """The reference image (RGBA) from the actor's render cache by ``key``, or rendered by ``render(on_step)``
+    and cached; and what to record of it."""
+    cached = actor_dir / "renders" / "cache" / f"{key[:32]}.exr"
+    if cached.exists():
+        return _read_rgba(cached), {"reference_seconds": 0.0, "reference_cached": True}
+    passes = max(1, min(8, settings.spp // 16)) * (2 if settings.boundary == "rough" else 1)
+    progress.item(label, passes, what)
+    image = render(lambda step, done: progress.step(label, f"{step} {done:.0%}"))
+    progress.finish(label, f"{image.variant}, {image.seconds:.1f} s")
+    info = {"reference_seconds": image.seconds, "reference_cached": False, "variant": image.variant}
+    if image.variant == "scalar_rgb":
+        info["variant_note"] = ("libLLVM was not found, so the reference rendered with mitsuba's scalar_rgb "
+                                "variant (slower): install Debian's libllvm19 or set DRJIT_LIBLLVM_PATH for "
+                                "llvm_ad_rgb")
+    rgba = np.dstack([image.diffuse, image.alpha])
+    write_image(cached, rgba, channel_names=["R", "G", "B", "A"])
+    return rgba, info
+
+
+PATCH = "patch"
+"""The render part and folder of the skin patch (:mod:`facerig_usd.render.patch`)."""
+
+
+def _render_patch(actor_dir: Path, stage: Usd.Stage, settings: RenderSettings, progress: Progress) -> dict:
+    """The skin patch, where the approximations separate (on a head with nearly flat normal maps they agree to
+    1%): the reference at the settings' samples and both seeds, every approximation, and its render part."""
+    import mitsuba
+
+    from facerig_usd.render.patch import skin_patch
+
+    patch = skin_patch(size=settings.patch_size)
+    folder = actor_dir / "renders" / PATCH
+    folder.mkdir(parents=True, exist_ok=True)
+    result: dict = {"name": PATCH, "source": "skin patch (facerig_usd.render.patch)", "files": {}, "realtime_ms": {},
+                    "triangles": patch.realtime_mesh.triangle_count}
+    if settings.reference:
+        for seed in (settings.seed, settings.seed + 1) if settings.noise_floor else (settings.seed,):
+            key = digest(patch.reference_mesh.positions, patch.albedo, repr(patch.camera), repr(patch.lights),
+                         settings.spp, seed, settings.boundary, mitsuba.__version__, "patch")
+            label = "reference" if seed == settings.seed else "reference_noise"
+            rgba, info = _cached_reference(
+                actor_dir, key, label, f"{PATCH}: {settings.spp} spp, seed {seed}, {settings.patch_size}x"
+                f"{settings.patch_size}", settings, progress,
+                lambda on_step, seed=seed: render_reference(
+                    patch.reference_mesh, patch.albedo, patch.camera, patch.lights, spp=settings.spp, seed=seed,
+                    boundary=settings.boundary, progress=on_step))
+            if seed == settings.seed:
+                result.update(info)
+            write_image(folder / f"{label}.exr", rgba, channel_names=["R", "G", "B", "A"])
+            result["files"][label] = f"renders/{PATCH}/{label}.exr"
+    if settings.realtime:
+        reflectance = np.ones(3) if settings.boundary == "lambert" else slab_reflectance(boundary=settings.boundary)
+        for method_name in settings.approximations:
+            method = skin_shading(stage) if method_name == MATERIAL else approximation(method_name)
+            draw = dict(normal_map=patch.normal_map, reflectance=reflectance)
+            render_realtime(patch.realtime_mesh, patch.albedo, patch.camera, patch.lights, method, **draw)
+            image = render_realtime(patch.realtime_mesh, patch.albedo, patch.camera, patch.lights, method, **draw)
+            _write_realtime(folder, method_name, image)
+            result["files"][method_name] = f"renders/{PATCH}/realtime_{method_name}.exr"
+            result["realtime_ms"][method_name] = image.milliseconds
+    _keep_earlier_images(stage, actor_dir, PATCH, result)
+    parameters = {"settings": json.loads(json.dumps(asdict(settings)))}
+    with write_layer(actor_dir, "render", part=PATCH, parameters=parameters,
+                     inputs=part_inputs(actor_dir, "render", PATCH)) as out:
+        UsdGeom.Scope.Define(out, f"{RENDER}/Frames")
+        prim = UsdGeom.Scope.Define(out, f"{RENDER}/Frames/{PATCH}").GetPrim()
+        prim.CreateAttribute("faceRig:render:source", Sdf.ValueTypeNames.String).Set(result["source"])
+        prim.CreateAttribute("faceRig:render:samplesPerPixel", Sdf.ValueTypeNames.Int).Set(settings.spp)
+        prim.CreateAttribute("faceRig:render:seed", Sdf.ValueTypeNames.Int).Set(settings.seed)
+        prim.CreateAttribute("faceRig:render:boundary", Sdf.ValueTypeNames.Token).Set(settings.boundary)
+        _author_images(prim, result)
+    return result
+
+
+def _author_images(prim: Usd.Prim, result: dict) -> None:
+    for key, relative in result["files"].items():
+        attribute = {"reference": "reference", "reference_noise": "referenceNoise"}.get(key, f"realtime:{key}")
+        prim.CreateAttribute(f"faceRig:render:{attribute}", Sdf.ValueTypeNames.Asset).Set(
+            Sdf.AssetPath(f"../../{relative}"))
+    if "reference_seconds" in result:
+        prim.CreateAttribute("faceRig:render:referenceSeconds", Sdf.ValueTypeNames.Double).Set(
+            float(result["reference_seconds"]))
 
 
 def _keep_earlier_images(stage: Usd.Stage, actor_dir: Path, name: str, result: dict) -> None:
@@ -535,13 +626,14 @@ def _keep_earlier_images(stage: Usd.Stage, actor_dir: Path, name: str, result: d
         return
     for attribute in prim.GetAttributes():
         key = attribute.GetName()
-        if key == "faceRig:render:reference":
-            method = "reference"
+        if key in ("faceRig:render:reference", "faceRig:render:referenceNoise"):
+            method = "reference" if key.endswith("reference") else "reference_noise"
         elif key.startswith("faceRig:render:realtime:"):
             method = key.rsplit(":", 1)[1]
         else:
             continue
-        relative = f"renders/{name}/" + ("reference.exr" if method == "reference" else f"realtime_{method}.exr")
+        relative = f"renders/{name}/" + (f"{method}.exr" if method.startswith("reference") else
+                                         f"realtime_{method}.exr")
         if method not in result["files"] and (actor_dir / relative).exists():
             result["files"][method] = relative
 
@@ -593,13 +685,7 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
         if scene.teeth is not None:
             prim.CreateAttribute("faceRig:render:teethOcclusion", Sdf.ValueTypeNames.String).Set(
                 scene.teeth_ao_source)
-        for key, relative in result["files"].items():
-            attribute = "reference" if key == "reference" else f"realtime:{key}"
-            prim.CreateAttribute(f"faceRig:render:{attribute}", Sdf.ValueTypeNames.Asset).Set(
-                Sdf.AssetPath(f"../../{relative}"))
-        if "reference_seconds" in result:
-            prim.CreateAttribute("faceRig:render:referenceSeconds", Sdf.ValueTypeNames.Double).Set(
-                float(result["reference_seconds"]))
+        _author_images(prim, result)
 
 
 NO_AO = "_no_ao"
@@ -629,8 +715,10 @@ def _read_channels(path: Path) -> tuple[np.ndarray, list[str]]:
 
 
 def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_sheets: bool = True) -> dict:
-    """The image diffs of every rendered frame (or one): per approximation FLIP, PSNR and CIEDE2000 against the
-    reference inside the skin mask, with a sheet ``renders/<frame>/sheet_<approximation>.png``."""
+    """The image diffs of every rendered frame (or one) and of the skin patch: per approximation FLIP, PSNR and
+    CIEDE2000 against the reference inside the skin mask, with a sheet ``renders/<frame>/sheet_<approximation>.png``;
+    where the reference was rendered at a second seed, its noise floor (``reference_noise``: the two seeds
+    against each other) and per approximation whether it is above it."""
     from scipy.ndimage import binary_erosion
 
     from facerig_usd.render.compare import compare_images, skin_mask, write_sheet
@@ -650,6 +738,18 @@ def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_
             raise FaceRigError(f"{prim.GetPath()}: no reference image (run facerig render --reference)")
         reference = _read_rgba(Path(reference_attr.Get().resolvedPath))
         entry = {}
+        floor = None
+        noise_attr = prim.GetAttribute("faceRig:render:referenceNoise")
+        if noise_attr and noise_attr.Get() and noise_attr.Get().resolvedPath:
+            # the reference against itself at the next seed: what its Monte Carlo noise alone gives
+            noise = _read_rgba(Path(noise_attr.Get().resolvedPath))
+            floor = compare_images(reference[..., :3], noise[..., :3], skin_mask(reference[..., 3], noise[..., 3]),
+                                   match_gain=False)
+            entry["reference_noise"] = floor.as_dict()
+            if write_sheets:
+                sheet = actor_dir / "renders" / prim.GetName() / "sheet_reference_noise.png"
+                write_sheet(sheet, floor, title=f"{prim.GetName()}  reference | seed + 1 | FLIP {floor.flip:.3f}")
+                entry["reference_noise"]["sheet"] = str(sheet.relative_to(actor_dir))
         for attribute in prim.GetAttributes():
             key = attribute.GetName()
             if not key.startswith("faceRig:render:realtime:"):
@@ -676,6 +776,8 @@ def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_
                         compare_images(reference[..., :3], realtime[..., :3], inside, match_gain=False)
             for key, diff in compared.items():
                 entry[key] = diff.as_dict()
+                if floor is not None:
+                    entry[key]["above_noise_floor"] = bool(diff.flip > floor.flip)
                 if write_sheets:
                     sheet = actor_dir / "renders" / prim.GetName() / f"sheet_{key}.png"
                     write_sheet(sheet, diff, title=f"{prim.GetName()}  reference | {key} | FLIP {diff.flip:.3f}")

@@ -349,22 +349,35 @@ def _weights(page: _Page, stage) -> None:
 
 
 def _renders(page: _Page, actor_dir: Path) -> None:
+    from facerig_usd.render.stage_tool import PATCH, compare_renders
+
     folder = actor_dir / "renders"
-    frames = sorted(p for p in folder.iterdir() if p.is_dir() and p.name != "cache") if folder.is_dir() else []
-    sheets = [(frame, sheet) for frame in frames for sheet in sorted(frame.glob("sheet_*.png"))]
-    if not sheets:
+    if not (actor_dir / "layers" / "render.usda").is_file():
         return
     try:
-        figures = {k[5:]: v for s in json.loads((actor_dir / "build.json").read_text())["stages"]
-                   if s["stage"] == "validate" for k, v in s["figures"].items() if k.startswith("FLIP ")}
-    except (OSError, ValueError, KeyError):
-        figures = {}
-    page.heading("Renders", "Each realtime approximation against the Mitsuba reference: reference | realtime | "
-                            "FLIP error, inside the skin mask.")
-    for frame, sheet in sheets:
-        method = sheet.stem[len("sheet_"):]
-        flip = f", FLIP {figures[method]:.4f}" if method in figures else ""
-        page.picture(f"renders/{frame.name}_{sheet.name}", None, f"{frame.name} {method}{flip}", source=sheet)
+        renders = compare_renders(actor_dir, write_sheets=False)
+    except FaceRigError as exc:
+        page.heading("Renders")
+        page.text(f"No image diffs: {exc}")
+        return
+    page.heading("Renders", "Each realtime approximation against the Mitsuba reference, inside the skin mask: "
+                            "reference | realtime | FLIP error. The noise floor is the reference against itself at "
+                            "the next seed: an approximation 'within' it is as close to the reference as the "
+                            "reference's own noise lets anything be. The skin patch (40 mm of skin, bumps under a "
+                            "grazing light) is where the approximations separate; on the head they differ by about "
+                            "1%.")
+    for frame, methods in sorted(renders.items(), key=lambda item: item[0] == PATCH):
+        floor = methods.get("reference_noise")
+        page.text(f"{'The skin patch' if frame == PATCH else 'Frame ' + frame}:"
+                  + (f" noise floor FLIP {floor['flip']:.4f}" if floor else " no noise floor (one seed)"))
+        page.table(["approximation", "FLIP", "dE00 mean", "dE00 p95", "against the floor"],
+                   [[method, diff["flip"], diff["de2000_mean"], diff["de2000_p95"],
+                     "" if floor is None else ("above" if diff["above_noise_floor"] else "within")]
+                    for method, diff in methods.items() if method != "reference_noise"])
+        for sheet in sorted((folder / frame).glob("sheet_*.png")):
+            method = sheet.stem[len("sheet_"):]
+            flip = f", FLIP {methods[method]['flip']:.4f}" if method in methods else ""
+            page.picture(f"renders/{frame}_{sheet.name}", None, f"{frame} {method}{flip}", source=sheet)
 
 
 def _findings(page: _Page, actor_dir: Path) -> None:
