@@ -216,18 +216,21 @@ def _wait_for(path: Path, process: subprocess.Popen, timeout: float = 600) -> No
         time.sleep(0.05)
 
 
-@pytest.mark.parametrize("after", ["scans/smile.usdc", "layers/align/neutral.usda", "layers/align/smile.usda",
-                                   "layers/maps/neutral.usda", "layers/solve/take01.usda"])
-def test_a_build_killed_anywhere_is_finished_by_a_rerun_with_the_same_layers(built, tmp_path, after):
+def test_a_build_killed_again_and_again_is_finished_by_a_rerun_with_the_same_layers(built, tmp_path):
+    """SIGKILL mid-ingest, after the neutral's alignment, mid-alignment, after the neutral's maps and between the
+    take's layer and the root's time range, each kill on what the run before left; then a rerun to the end."""
     shutil.copytree(built / "session", tmp_path / "session")
     actor = tmp_path / "actor"
-    process = subprocess.Popen([sys.executable, "-m", "facerig_usd.cli", *_build_args(tmp_path / "session", actor)],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        _wait_for(actor / after, process)
-    finally:
-        os.killpg(process.pid, signal.SIGKILL)
-        process.wait()
+    for after in ("scans/smile.usdc", "layers/align/neutral.usda", "layers/align/smile.usda",
+                  "layers/maps/neutral.usda", "layers/solve/take01.usda"):
+        process = subprocess.Popen([sys.executable, "-m", "facerig_usd.cli",
+                                    *_build_args(tmp_path / "session", actor)],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        try:
+            _wait_for(actor / after, process)
+        finally:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
     _cli(*_build_args(tmp_path / "session", actor))
     assert _layers(actor) == _layers(built / "actor")
 
