@@ -4,6 +4,8 @@ subsurface scattering shows, then on one frame of an actor.
     python benchmarks/bench_render.py --actor demo/actor     # 512 x 512, 256 spp (the patch at 256 x 256)
     python benchmarks/bench_render.py --quick                # makes a small actor; 128 x 128, 32 spp
     python benchmarks/bench_render.py --json --sheets DIR
+    python benchmarks/bench_render.py --noise-sweep 128:64 128:256 256:256   # the patch's noise floor against
+                                                      # the approximations' spread, per size:samples
 
 Part 1, the patch (:func:`facerig_usd.render.patch.skin_patch`): 40 x 40 mm of skin with bumps of 3 mm
 wavelength as geometry in the reference and as a normal map on the flat square in the realtime images, a grazing
@@ -247,6 +249,27 @@ def print_table(title: str, result: dict) -> None:
           "(the talk's 0.233, 0.455, 0.649)")
 
 
+def noise_sweep(points: list[str]) -> list[dict]:
+    """Per ``SIZE:SPP``, the skin patch's noise floor (the reference at seeds 0 and 1 against each other) and the
+    spread of the approximations' FLIP (max - min over lambert, one_pass, one_pass_mirror, texture_blur): where the
+    floor is below the spread, the reference tells the approximations apart. What ``facerig render``'s default
+    samples are chosen by."""
+    from facerig_usd.render.patch import skin_patch
+    from facerig_usd.render.realtime import APPROXIMATIONS
+
+    rows = []
+    for point in points:
+        size, spp = (int(v) for v in point.split(":"))
+        patch = skin_patch(size=size)
+        result = measure(patch.reference_mesh, patch.realtime_mesh, patch.albedo, patch.normal_map, patch.camera,
+                         patch.lights, spp)
+        flips = [result["flip"][name] for name in APPROXIMATIONS]
+        rows.append({"size": size, "spp": spp, "noise_flip": result["noise_flip"],
+                     "spread": max(flips) - min(flips), "flip": {n: result["flip"][n] for n in APPROXIMATIONS},
+                     "reference_seconds": result["reference_seconds"]})
+    return rows
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--actor", type=Path, help="an aligned and mapped actor (default: make a small one)")
@@ -262,7 +285,21 @@ def main() -> int:
     parser.add_argument("--ict-dir", type=Path, default=Path(os.environ.get(
         "FACERIG_ICT_DIR", Path(__file__).resolve().parents[2] / "shared" / "data" / "ict-facekit")),
         help="the ICT-FaceKit folder for the SH-AO part (skipped where it is absent)")
+    parser.add_argument("--noise-sweep", nargs="+", metavar="SIZE:SPP",
+                        help="only the skin patch's noise floor against the approximations' spread, per size:spp")
     args = parser.parse_args()
+    if args.noise_sweep:
+        import facerig_usd  # noqa: F401  (registers the schema)
+
+        rows = noise_sweep(args.noise_sweep)
+        if args.json:
+            print(json.dumps(rows, indent=2))
+        else:
+            print(f"{'size':>5} {'spp':>5} {'noise floor':>11} {'spread':>7}  floor below the spread  reference s")
+            for r in rows:
+                print(f"{r['size']:>5} {r['spp']:>5} {r['noise_flip']:>11.4f} {r['spread']:>7.4f}  "
+                      f"{'yes' if r['noise_flip'] < r['spread'] else 'no':<22}  {r['reference_seconds']:.1f}")
+        return 0
     size = args.size or (128 if args.quick else 512)
     spp = args.spp or (32 if args.quick else 256)
     if args.sheets:

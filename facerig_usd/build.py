@@ -5,8 +5,9 @@ Before a stage runs, each of its parts (a scan's alignment, a take's solve) is c
 layer records (:func:`part_states`): the sha256 of its inputs, its settings and the package version. Only the
 parts that are not current run; a scan that fails in one stage is named in the summary and the others finish.
 Every layer is written atomically (:mod:`facerig_usd.stage`), so a build killed at any point leaves each layer
-either as it was or as it is made; a rerun makes the rest. The neutral scan is always aligned and mapped on its
-own before the others, which then read it from disk: a resumed build reads exactly what an uninterrupted one did.
+either as it was or as it is made; a rerun makes the rest. The other scans get the neutral as they would read it
+from disk (its maps are made before theirs, and its alignment reaches them rounded as the align layer stores it),
+so a resumed build makes exactly what an uninterrupted one does.
 The build holds the actor's lock from start to end, so a second build of the same actor is refused with the
 holder's pid.
 """
@@ -91,6 +92,8 @@ class PartState:
     part: str | None
     current: bool
     why: str = ""
+    inputs: tuple[str, ...] = ()
+    """The names of what it is made from (:func:`facerig_usd.pipeline.part_inputs`), where they were looked at."""
 
     @property
     def path(self) -> str:
@@ -161,12 +164,8 @@ def _normalised(value):
 def _settings_of(options: BuildOptions, spec: StageSpec):
     if spec.name in options.settings:
         return options.settings[spec.name]
-    if spec.settings is None:
-        return None
-    import importlib
-
-    module, name = spec.settings.split(":")
-    return getattr(importlib.import_module(module), name)()
+    kind = spec.settings_class()
+    return kind() if kind is not None else None
 
 
 def _difference(recorded, expected, prefix: str = "") -> str | None:
@@ -182,8 +181,7 @@ def _difference(recorded, expected, prefix: str = "") -> str | None:
     return None
 
 
-def layer_state(actor_dir: Path, stage: str, layer: str, part: str | None, expected: dict | None,
-                inputs: dict[str, Path] | None = None) -> PartState:
+def layer_state(actor_dir: Path, stage: str, layer: str, part: str | None, expected: dict | None) -> PartState:
     """Whether ``layers/<layer>[/<part>].usda`` was made by this version from these ``expected`` parameters (each
     key compared; None: not compared) and from :func:`part_inputs` as they are now."""
     from facerig_usd.stage import input_sha256, layer_provenance, stage_layer_path
@@ -203,7 +201,8 @@ def layer_state(actor_dir: Path, stage: str, layer: str, part: str | None, expec
     if not _composed(actor_dir, layer, part):
         state.why = "written but not composed by the actor (a writer killed in between)"
         return state
-    inputs = part_inputs(actor_dir, layer, part) if inputs is None else inputs
+    inputs = part_inputs(actor_dir, layer, part)
+    state.inputs = tuple(inputs)
     now = {name: input_sha256(actor_dir, name, file) for name, file in inputs.items()}
     was = recorded["inputs"]
     changed = sorted(n for n in now if n in was and now[n] != was[n])
@@ -377,15 +376,12 @@ def part_states(actor_dir: Path | str, stage: str, options: BuildOptions | None 
 
 def recorded_options(actor_dir: Path | str) -> BuildOptions:
     """The options of the actor's last build, as far as they decide what is current (its stages' settings)."""
-    import importlib
-
     settings = {}
     for name, fields in _previous(Path(actor_dir)).get("settings", {}).items():
         spec = next((s for s in STAGES if s.name == name), None)
-        if spec is None or spec.settings is None:
+        kind = spec.settings_class() if spec is not None else None
+        if kind is None:
             continue
-        module, cls = spec.settings.split(":")
-        kind = getattr(importlib.import_module(module), cls)
         try:
             settings[name] = kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
         except (TypeError, ValueError):
@@ -408,8 +404,7 @@ def status(actor_dir: Path | str, options: BuildOptions | None = None) -> list[P
     for spec in STAGES[1:]:
         for state in part_states(actor_dir, spec.name, options):
             if state.current:
-                names = set(part_inputs(actor_dir, state.layer, state.part))
-                behind = sorted(names & waiting) or (["the ingest"] if "*" in waiting else [])
+                behind = sorted(set(state.inputs) & waiting) or (["the ingest"] if "*" in waiting else [])
                 if behind:
                     state.current = False
                     state.why = f"after {_names(behind)}, {'which is' if len(behind) == 1 else 'which are'} stale"

@@ -415,7 +415,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
 def _stage_settings(assignments: list[str]) -> dict:
     """``--set STAGE.FIELD=VALUE`` into each stage's settings dataclass (VALUE as JSON, else as text)."""
     import dataclasses
-    import importlib
 
     from facerig_usd.pipeline import stage_spec
 
@@ -435,8 +434,7 @@ def _stage_settings(assignments: list[str]) -> dict:
         changes.setdefault(stage, {})[name] = tuple(parsed) if isinstance(parsed, list) else parsed
     out = {}
     for stage, fields in changes.items():
-        module, cls = stage_spec(stage).settings.split(":")
-        kind = getattr(importlib.import_module(module), cls)
+        kind = stage_spec(stage).settings_class()
         known = {f.name for f in dataclasses.fields(kind)}
         unknown = sorted(set(fields) - known)
         if unknown:

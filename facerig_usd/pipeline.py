@@ -40,6 +40,15 @@ class StageSpec:
         if not self.package:
             object.__setattr__(self, "package", self.name)
 
+    def settings_class(self) -> type | None:
+        """Its settings dataclass, imported (None for a stage without settings)."""
+        if self.settings is None:
+            return None
+        import importlib
+
+        module, name = self.settings.split(":")
+        return getattr(importlib.import_module(module), name)
+
 
 STAGES: tuple[StageSpec, ...] = (
     StageSpec("ingest", ("ingest", "rig"), "scans", None,

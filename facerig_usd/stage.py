@@ -212,12 +212,22 @@ def resolve_inside(root: Path, relative: str | os.PathLike) -> Path:
     return candidate
 
 
+_file_digests: dict[tuple[str, int, int, int], str] = {}
+
+
 def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    """The file's sha256, read once per process while its inode, size and mtime stay (an atomic rewrite changes
+    them): a build compares every scan's part with the neutral's payload and texture, which are read once."""
+    path = Path(path)
+    info = path.stat()
+    key = (str(path.resolve()), info.st_ino, info.st_size, info.st_mtime_ns)
+    if key not in _file_digests:
+        digest = hashlib.sha256()
+        with open(path, "rb") as handle:
+            for block in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(block)
+        _file_digests[key] = digest.hexdigest()
+    return _file_digests[key]
 
 
 STAT_CACHE = ".facerig-stat.json"
@@ -588,7 +598,7 @@ def input_sha256(actor_dir: Path, name: str, path: Path | None = None) -> str | 
 def _provenance(tool: str, parameters: Mapping, inputs: Mapping[str, Path]) -> dict:
     digests = {}
     for name, path in sorted(inputs.items()):
-        digest = input_sha256(Path(path).parent, name, Path(path))
+        digest = input_sha256(Path(path).parent, name, Path(path))   # the path given: the folder is not used
         if digest is None:
             raise FaceRigError(f"{path}: an input of {tool} is not there ({name})")
         digests[name] = digest

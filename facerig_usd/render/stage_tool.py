@@ -474,26 +474,14 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
                     "settings": asdict(settings),
                     "triangles": scene.mesh.triangle_count, "files": {}, "realtime_ms": {}}
     if settings.reference:
-        seeds = (settings.seed, settings.seed + 1) if settings.noise_floor else (settings.seed,)
-        for seed in seeds:
-            key = digest(scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights),
-                         settings.spp, seed, settings.boundary, mitsuba.__version__, repr(scene.sky),
-                         *[eye.positions for eye in scene.eyes],
-                         *([] if scene.teeth is None else [scene.teeth.positions]))
-            label = "reference" if seed == settings.seed else "reference_noise"
-            rgba, info = _cached_reference(
-                actor_dir, key, label, f"{name}: {settings.spp} spp, seed {seed}, {scene.camera.width}x"
-                f"{scene.camera.height}", settings, progress,
-                lambda on_step, seed=seed: render_reference(
-                    scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp, seed=seed,
-                    boundary=settings.boundary, eyes=scene.eyes, teeth=scene.teeth, ambient=scene.sky,
-                    progress=on_step))
-            if seed == settings.seed:
-                result.update(info)
-            write_image(folder / f"{label}.exr", rgba, channel_names=["R", "G", "B", "A"])
-            result["files"][label] = f"renders/{name}/{label}.exr"
-        if "variant_note" in result:
-            progress.note(result["variant_note"])
+        _references(actor_dir, name, settings, progress, result, (
+            scene.mesh.positions, scene.mesh.uv, scene.albedo, repr(scene.camera), repr(scene.lights), settings.spp,
+            settings.boundary, mitsuba.__version__, repr(scene.sky), *[eye.positions for eye in scene.eyes],
+            *([] if scene.teeth is None else [scene.teeth.positions])),
+            f"{scene.camera.width}x{scene.camera.height}",
+            lambda seed, on_step: render_reference(
+                scene.mesh, scene.albedo, scene.camera, scene.lights, spp=settings.spp, seed=seed,
+                boundary=settings.boundary, eyes=scene.eyes, teeth=scene.teeth, ambient=scene.sky, progress=on_step))
     if settings.realtime:
         # what the reference's skin reflects of the albedo map: its medium's, or all of it for a Lambertian skin
         reflectance = np.ones(3) if settings.boundary == "lambert" else slab_reflectance(boundary=settings.boundary)
@@ -533,25 +521,34 @@ def render_actor(actor_dir: Path | str, settings: RenderSettings | None = None, 
     return result
 
 
-def _cached_reference(actor_dir: Path, key: str, label: str, what: str, settings: RenderSettings,
-                      progress: Progress, render: Callable) -> tuple[np.ndarray, dict]:
-    """The reference image (RGBA) from the actor's render cache by ``key``, or rendered by ``render(on_step)``
-    and cached; and what to record of it."""
-    cached = actor_dir / "renders" / "cache" / f"{key[:32]}.exr"
-    if cached.exists():
-        return _read_rgba(cached), {"reference_seconds": 0.0, "reference_cached": True}
-    passes = max(1, min(8, settings.spp // 16)) * (2 if settings.boundary == "rough" else 1)
-    progress.item(label, passes, what)
-    image = render(lambda step, done: progress.step(label, f"{step} {done:.0%}"))
-    progress.finish(label, f"{image.variant}, {image.seconds:.1f} s")
-    info = {"reference_seconds": image.seconds, "reference_cached": False, "variant": image.variant}
-    if image.variant == "scalar_rgb":
-        info["variant_note"] = ("libLLVM was not found, so the reference rendered with mitsuba's scalar_rgb "
-                                "variant (slower): install Debian's libllvm19 or set DRJIT_LIBLLVM_PATH for "
-                                "llvm_ad_rgb")
-    rgba = np.dstack([image.diffuse, image.alpha])
-    write_image(cached, rgba, channel_names=["R", "G", "B", "A"])
-    return rgba, info
+def _references(actor_dir: Path, name: str, settings: RenderSettings, progress: Progress, result: dict,
+                key_parts: tuple, size: str, render: Callable) -> None:
+    """The reference of ``renders/<name>/`` at the settings' seed, and with the noise floor at the next seed too
+    (``reference_noise.exr``): each from the actor's render cache by the digest of ``key_parts`` and its seed, or
+    rendered by ``render(seed, on_step)`` and cached. What the first records goes into ``result``."""
+    folder = actor_dir / "renders" / name
+    for seed in (settings.seed, settings.seed + 1) if settings.noise_floor else (settings.seed,):
+        label = "reference" if seed == settings.seed else "reference_noise"
+        cached = actor_dir / "renders" / "cache" / f"{digest(*key_parts, seed)[:32]}.exr"
+        if cached.exists():
+            rgba, info = _read_rgba(cached), {"reference_seconds": 0.0, "reference_cached": True}
+        else:
+            passes = max(1, min(8, settings.spp // 16)) * (2 if settings.boundary == "rough" else 1)
+            progress.item(label, passes, f"{name}: {settings.spp} spp, seed {seed}, {size}")
+            image = render(seed, lambda step, done: progress.step(label, f"{step} {done:.0%}"))
+            progress.finish(label, f"{image.variant}, {image.seconds:.1f} s")
+            info = {"reference_seconds": image.seconds, "reference_cached": False, "variant": image.variant}
+            if image.variant == "scalar_rgb":
+                info["variant_note"] = ("libLLVM was not found, so the reference rendered with mitsuba's "
+                                        "scalar_rgb variant (slower): install Debian's libllvm19 or set "
+                                        "DRJIT_LIBLLVM_PATH for llvm_ad_rgb")
+                progress.note(info["variant_note"])
+            rgba = np.dstack([image.diffuse, image.alpha])
+            write_image(cached, rgba, channel_names=["R", "G", "B", "A"])
+        if seed == settings.seed:
+            result.update(info)
+        write_image(folder / f"{label}.exr", rgba, channel_names=["R", "G", "B", "A"])
+        result["files"][label] = f"renders/{name}/{label}.exr"
 
 
 PATCH = "patch"
@@ -571,20 +568,12 @@ def _render_patch(actor_dir: Path, stage: Usd.Stage, settings: RenderSettings, p
     result: dict = {"name": PATCH, "source": "skin patch (facerig_usd.render.patch)", "files": {}, "realtime_ms": {},
                     "triangles": patch.realtime_mesh.triangle_count}
     if settings.reference:
-        for seed in (settings.seed, settings.seed + 1) if settings.noise_floor else (settings.seed,):
-            key = digest(patch.reference_mesh.positions, patch.albedo, repr(patch.camera), repr(patch.lights),
-                         settings.spp, seed, settings.boundary, mitsuba.__version__, "patch")
-            label = "reference" if seed == settings.seed else "reference_noise"
-            rgba, info = _cached_reference(
-                actor_dir, key, label, f"{PATCH}: {settings.spp} spp, seed {seed}, {settings.patch_size}x"
-                f"{settings.patch_size}", settings, progress,
-                lambda on_step, seed=seed: render_reference(
-                    patch.reference_mesh, patch.albedo, patch.camera, patch.lights, spp=settings.spp, seed=seed,
-                    boundary=settings.boundary, progress=on_step))
-            if seed == settings.seed:
-                result.update(info)
-            write_image(folder / f"{label}.exr", rgba, channel_names=["R", "G", "B", "A"])
-            result["files"][label] = f"renders/{PATCH}/{label}.exr"
+        _references(actor_dir, PATCH, settings, progress, result, (
+            patch.reference_mesh.positions, patch.albedo, repr(patch.camera), repr(patch.lights), settings.spp,
+            settings.boundary, mitsuba.__version__, "patch"), f"{settings.patch_size}x{settings.patch_size}",
+            lambda seed, on_step: render_reference(
+                patch.reference_mesh, patch.albedo, patch.camera, patch.lights, spp=settings.spp, seed=seed,
+                boundary=settings.boundary, progress=on_step))
     if settings.realtime:
         reflectance = np.ones(3) if settings.boundary == "lambert" else slab_reflectance(boundary=settings.boundary)
         for method_name in settings.approximations:
