@@ -18,7 +18,7 @@ from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
 __all__ = ["read_map_tiles", "observed_joints", "OBSERVED_BY_DOT", "OBSERVED_BY_SURFACE", "ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
            "MOCAP", "REGIONAL_SEPARATOR", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
-           "read_aligned", "EyeSphere", "read_eyes", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
+           "read_aligned", "read_shapes", "EyeSphere", "read_eyes", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
 RIG = "/Actor/Rig"
 RIG_MESH = "/Actor/Rig/Head"
@@ -212,6 +212,36 @@ def read_aligned(stage: Usd.Stage) -> dict[str, np.ndarray]:
     group = stage.GetPrimAtPath(ALIGNED)
     return {p.GetName(): np.asarray(UsdGeom.Mesh(p).GetPointsAttr().Get(), dtype=np.float64)
             for p in (group.GetChildren() if group else []) if p.HasAPI("FaceRigAlignmentAPI")}
+
+
+def read_shapes(stage: Usd.Stage) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The rig as its blendshapes define it, composed (an edit of the neutral, an artist's fix included): the
+    neutral (the rig mesh's points) and every whole blendshape's points by name (not the regional ones the solve
+    adds); FaceRigError before ``facerig align`` has written them."""
+    from pxr import UsdSkel
+
+    head = stage.GetPrimAtPath(RIG_MESH)
+    binding = UsdSkel.BindingAPI(head) if head else None
+    names = list(binding.GetBlendShapesAttr().Get() or []) if binding else []
+    targets = list(binding.GetBlendShapeTargetsRel().GetTargets()) if binding else []
+    if not names:
+        raise FaceRigError(f"{RIG_MESH}: the rig has no blendshapes (run facerig align)")
+    base = np.asarray(UsdGeom.Mesh(head).GetPointsAttr().Get(), np.float64)
+    shapes = {}
+    for name, target in zip(names, targets):
+        prim = stage.GetPrimAtPath(target)
+        if not prim or prim.HasAttribute("faceRig:regional:shape"):
+            continue
+        blend = UsdSkel.BlendShape(prim)
+        offsets = np.asarray(blend.GetOffsetsAttr().Get() or [], np.float64).reshape(-1, 3)
+        indices = np.asarray(blend.GetPointIndicesAttr().Get() or [], np.int64)
+        if len(indices) != len(offsets) or (len(indices) and (indices.min() < 0 or indices.max() >= len(base))):
+            raise FaceRigError(f"{target}: {len(offsets)} offsets and {len(indices)} pointIndices, which must "
+                               f"match and index the rig's {len(base)} points")
+        points = base.copy()
+        points[indices] += offsets
+        shapes[str(name)] = points
+    return base, shapes
 
 
 OBSERVED_BY_DOT = 1.0

@@ -260,6 +260,10 @@ def applies(actor_dir: Path, spec: StageSpec) -> bool:
     brings none)."""
     if spec.only_if is None:
         return True
+    if spec.only_if == "edited":
+        from facerig_usd.edit.stage_tool import SCULPT
+
+        return (actor_dir / SCULPT).is_file()
     if spec.only_if == "no-regions":
         return not _rig_has(actor_dir, "regions") or (actor_dir / "layers" / "regions.usda").is_file()
     return _rig_has(actor_dir, spec.only_if)
@@ -601,13 +605,23 @@ def _run_maps(ctx: _Context, result: StageResult) -> None:
 def _whole(ctx: _Context, result: StageResult, stage: str, make: Callable[[], dict]) -> None:
     states = part_states(ctx.actor, stage, ctx.options)
     if not states:
-        result.note = "not for this rig"
+        result.note = "no edit of the neutral" if stage == "edit" else "not for this rig"
         return
     run, skipped = _stale(states, (), stage in ctx.options.force)
     result.skipped += skipped
     if run:
         result.figures = make() or {}
         result.ran += [s.part or s.layer for s in run]
+
+
+def _run_edit(ctx: _Context, result: StageResult) -> None:
+    from facerig_usd.edit.stage_tool import transfer_edit
+
+    def make() -> dict:
+        outcome = transfer_edit(ctx.actor, ctx.options.settings.get("edit"), force=True, progress=ctx.progress)
+        return {"shapes": outcome["shapes"], "edit max mm": round(outcome["edit_max_mm"], 3)}
+
+    _whole(ctx, result, "edit", make)
 
 
 def _run_regions(ctx: _Context, result: StageResult) -> None:
@@ -772,7 +786,7 @@ def _run_report(ctx: _Context, result: StageResult) -> None:
 
 
 RUNNERS: dict[str, Callable[[_Context, StageResult], None]] = {
-    "ingest": _run_ingest, "regions": _run_regions, "align": _run_align, "maps": _run_maps,
+    "ingest": _run_ingest, "regions": _run_regions, "align": _run_align, "edit": _run_edit, "maps": _run_maps,
     "compress": _run_compress, "eyes": _run_eyes, "teeth": _run_teeth, "solve": _run_solve,
     "render": _run_render, "validate": _run_validate, "export": _run_export, "report": _run_report,
 }
@@ -785,7 +799,7 @@ def build(session: Path | str, actor_dir: Path | str, options: BuildOptions | No
     each stage's result. A stage that cannot run at all (its input missing) stops the build with FaceRigError;
     a scan or take that fails is in its stage's problems, and the others finish."""
     from facerig_usd.capture.ingest import check_output_folder
-    from facerig_usd.stage import actor_lock, is_actor
+    from facerig_usd.stage import ROOT_LAYER, actor_lock, is_actor, sync_fix_layers
 
     options = options or BuildOptions()
     session = Path(session).resolve()
@@ -800,6 +814,12 @@ def build(session: Path | str, actor_dir: Path | str, options: BuildOptions | No
         log.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} facerig build {session} -o {actor_dir} "
                   f"(facerig-usd {__version__}, pid {os.getpid()})\n")
         ctx = _Context(session, actor_dir, options, progress)
+        if (actor_dir / ROOT_LAYER).is_file():
+            # an artist's fix added to (or taken out of) layers/fixes/ since: composed (or not) from now on
+            fixes = sync_fix_layers(actor_dir)
+            if fixes:
+                progress.note(f"keeping {len(fixes)} fix layer{'s' if len(fixes) > 1 else ''} above the stages: "
+                              + ", ".join(f.removeprefix("./") for f in fixes))
         farm = contextlib.nullcontext()
         if options.scheduler or options.dask_local:
             from facerig_usd.farm import connect

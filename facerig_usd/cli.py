@@ -52,10 +52,19 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     from facerig_usd.stage import open_actor
     from facerig_usd.validators import validate_stage
 
+    if args.list_rules:
+        from facerig_usd.validators import RULES
+
+        for rule in RULES:
+            summary = " ".join((rule.doc or "").split())
+            print(f"faceRig:{rule.name}: {summary}")
+        return 0
+    if args.stage is None:
+        raise FaceRigError("validate needs a stage (an actor folder or a .usd file), or --list-rules")
     with _outside(args):
         stage = open_actor(args.stage)
         findings = validate_stage(stage, only_facerig=args.facerig_only)
-    errors = sum(f.severity == "error" for f in findings)
+    errors = sum(f.severity == "error" or (args.strict and f.severity == "warning") for f in findings)
     renders, over = None, []
     if args.render:
         from facerig_usd.render.stage_tool import compare_renders
@@ -75,7 +84,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     else:
         for finding in findings:
             print(finding)
-        warnings = len(findings) - errors
+        warnings = sum(f.severity == "warning" for f in findings) if not args.strict else 0
         print(f"{args.stage}: {errors} error(s), {warnings} warning(s)" if findings else f"{args.stage}: valid")
         for frame, methods in (renders or {}).items():
             print(f"{frame}: image diffs against the reference, inside the skin mask (rows with _eyes or _teeth: "
@@ -285,6 +294,64 @@ def _cmd_eyes(args: argparse.Namespace) -> int:
               f"{result['held_out_rms']:.4f}, against {result['unchanged_rms']:.4f} for the neutral's AO); "
               f"{result['layer']}")
     return 0
+
+
+def _cmd_edit(args: argparse.Namespace) -> int:
+    from facerig_usd.edit.stage_tool import EditSettings, edit_neutral, remove_edit, transfer_edit
+
+    if args.remove:
+        if args.mesh is not None:
+            raise FaceRigError("--remove takes the edit out; give no mesh with it")
+        had = remove_edit(args.actor)
+        print(f"{args.actor}: the neutral's edit taken out (facerig build redoes what read the edited shapes)"
+              if had else f"{args.actor}: no edit of the neutral to take out")
+        return 0
+    settings = EditSettings(frames=args.frames, anchor_mm=args.anchor_mm)
+    with _outside(args), _progress(args) as progress:
+        if args.mesh is None:
+            result = transfer_edit(args.actor, settings, force=args.force, progress=progress)
+        else:
+            result = edit_neutral(args.actor, args.mesh, settings, prim=args.prim, scale=args.scale,
+                                  progress=progress)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    elif result["skipped"]:
+        print(f"{result['layer']}: current, not made again (--force to redo)")
+    else:
+        print(f"{result['shapes']} shapes carried onto the sculpted neutral ({result['edited_vertices']:,} vertices "
+              f"moved, up to {result['edit_max_mm']:.2f} mm; the transfer differs from adding the edit to each "
+              f"shape by up to {result['largest_change_from_naive_mm']:.2f} mm) in {result['seconds']:.1f} s; "
+              f"{result['layer']}. Run facerig build to redo what reads the shapes.")
+    return 0
+
+
+def _cmd_fixes(args: argparse.Namespace) -> int:
+    from facerig_usd.edit.fixes import list_fixes, new_fix, stamp_fix
+
+    if args.new:
+        path = new_fix(args.actor, args.new, note=args.note or "")
+        print(f"{path}: a new fix layer, composed above every stage layer; open {Path(args.actor) / 'actor.usda'} "
+              "in a DCC, make this layer the edit target and override what needs fixing")
+        return 0
+    if args.stamp:
+        stamped = stamp_fix(args.actor, args.stamp)
+        print(f"{args.stamp}: accepted the {len(stamped)} shapes under it as they are now")
+        return 0
+    fixes = list_fixes(args.actor)
+    if args.json:
+        print(json.dumps([f.as_dict() for f in fixes], indent=2))
+        return 0
+    if not fixes:
+        print(f"{args.actor}: no fix layers (facerig fixes ACTOR --new NAME makes one)")
+        return 0
+    for fix in fixes:
+        print(f"{fix.path.relative_to(Path(args.actor).resolve()).as_posix()} (made {fix.made or 'outside facerig'}):"
+              f" {len(fix.overrides)} prims overridden")
+        for prim, properties in fix.overrides.items():
+            mark = " STALE: the shape under it changed since the fix was made" if prim in fix.stale else \
+                " (no record of the shape under it: --stamp to record it)" if prim in fix.unrecorded else ""
+            print(f"  {prim}: {', '.join(properties)}{mark}")
+    return 1 if any(f.stale for f in fixes) and args.strict else 0
 
 
 def _cmd_teeth(args: argparse.Namespace) -> int:
@@ -610,7 +677,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run every registered OpenUSD validator and the FaceRig rules (faceRig:*) on a stage. Prints "
                     "each finding as SEVERITY id prim-path message. Exit status: 0 valid (warnings allowed), "
                     "1 errors found, 2 the stage could not be opened.")
-    validate.add_argument("stage", help="actor folder or .usd/.usda/.usdc file")
+    validate.add_argument("stage", nargs="?", help="actor folder or .usd/.usda/.usdc file")
+    validate.add_argument("--list-rules", action="store_true",
+                          help="print the FaceRig rules, each with what it checks, and exit")
+    validate.add_argument("--strict", action="store_true",
+                          help="count warnings as errors (exit 1 on any), as usdchecker --strict does")
     validate.add_argument("--json", action="store_true", help="print one JSON object for machines")
     validate.add_argument("--facerig-only", action="store_true", help="run only the FaceRig rules")
     validate.add_argument("--render", action="store_true",
@@ -825,6 +896,59 @@ def build_parser() -> argparse.ArgumentParser:
     eyes.add_argument("--force", action="store_true", help="make it again even when current")
     eyes.add_argument("--json", action="store_true", help="print what was made as JSON")
     eyes.set_defaults(run=_cmd_eyes)
+
+    edit = sub.add_parser(
+        "edit", parents=[outside, quiet],
+        help="art direction: sculpt the neutral once, every expression follows (deformation transfer)",
+        description="The talk's conclusions: 'Art director wants a smaller nose, don't want to resculpt 70 "
+                    "expressions'. `facerig edit neutral ACTOR MESH` keeps MESH (an OBJ, PLY or USD mesh with the "
+                    "rig's vertices in the rig's order and its faces, in the actor's units: a sculpt of the rig "
+                    "mesh exported from a DCC) as the actor's neutral, in edits/neutral.usdc, and carries every "
+                    "blendshape onto it by deformation transfer (Sumner and Popovic 2004): each shape keeps its "
+                    "own deformation, so a smaller nose is smaller in every expression and a jaw still opens about "
+                    "its hinge. Writes layers/edit.usda, stronger than the shapes layer: the rig mesh, every "
+                    "blendshape's offsets and joint offsets, the skeleton's rest pose. The scans and their "
+                    "alignments do not change; what reads the shapes is stale and `facerig build` redoes it (and "
+                    "redoes the transfer when the alignment under it changes). Without MESH: the transfer again "
+                    "from the kept sculpt. benchmarks/bench_edit.py measures it against a known truth.")
+    edit.add_argument("what", choices=("neutral",), help="what is edited (the neutral)")
+    edit.add_argument("actor", type=Path, help="actor folder")
+    edit.add_argument("mesh", type=Path, nargs="?", default=None,
+                      help="the sculpted neutral (OBJ, PLY, USD); none: carry the kept sculpt again")
+    edit.add_argument("--prim", default=None,
+                      help="the mesh prim in a USD file (default: the one with the rig's point count)")
+    edit.add_argument("--scale", type=_finite(float, 0, above=True), default=1.0,
+                      help="multiply the mesh's points by this (a sculpt exported in other units; default 1; a USD "
+                           "file's metersPerUnit is applied by itself)")
+    edit.add_argument("--frames", choices=("global", "local"), default="global",
+                      help="the frames each expression's deformation is carried in: the edit's rigid motion "
+                           "(global, the default: a local sculpt leaves a jaw's rotation as it was) or each "
+                           "triangle's rotation under the edit (local); benchmarks/RESULTS.md compares them")
+    edit.add_argument("--anchor-mm", type=_finite(float, 0), default=0.01,
+                      help="vertices no expression moves further than this are held where the edit puts them "
+                           "(default 0.01 mm)")
+    edit.add_argument("--remove", action="store_true", help="take the edit out of the actor")
+    edit.add_argument("--force", action="store_true", help="carry the kept sculpt again even when current")
+    edit.add_argument("--json", action="store_true", help="print what was made as JSON")
+    edit.set_defaults(run=_cmd_edit)
+
+    fixes = sub.add_parser(
+        "fixes", help="list the artists' fix layers, what each overrides, and which are stale; make or stamp one",
+        description="Artists' fix-up layers live in ACTOR/layers/fixes/<name>.usda, the strongest layers of the "
+                    "actor (a later name is stronger). Open actor.usda in a DCC with a fix layer as the edit "
+                    "target and override a blendshape's offsets (the lips, say); facerig build never writes them "
+                    "and keeps them on every rerun. A fix records the shapes under it when it is made; when a new "
+                    "alignment or an edit of the neutral changes a shape it overrides, it is stale (listed here, "
+                    "and a warning of facerig validate). A rig of another topology is refused while a fix "
+                    "records the old one.")
+    fixes.add_argument("actor", type=Path, help="actor folder")
+    fixes.add_argument("--new", metavar="NAME", help="make layers/fixes/NAME.usda (empty) and compose it")
+    fixes.add_argument("--note", help="with --new: what the fix is for (kept in the layer)")
+    fixes.add_argument("--stamp", metavar="NAME",
+                       help="accept the shapes under fix NAME as they are now (after looking at what changed)")
+    fixes.add_argument("--strict", action="store_true", help="exit 1 when a fix is stale")
+    fixes.add_argument("--json", action="store_true", help="print the fixes as JSON")
+    fixes.set_defaults(run=_cmd_fixes)
 
     teeth = sub.add_parser(
         "teeth", parents=[outside, quiet],

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
-from facerig_usd.actor import RIG_MESH, SKELETON, neutral_scan_name, read_aligned, scan_prims
+from facerig_usd.actor import RIG_MESH, SKELETON, neutral_scan_name, read_shapes, scan_prims
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
 
-__all__ = ["aligned_shapes", "pca_about_neutral", "fit_driver", "drive", "rebuild", "held_out_errors", "shape_joint_offsets",
+__all__ = ["rig_shapes", "pca_about_neutral", "fit_driver", "drive", "rebuild", "held_out_errors", "shape_joint_offsets",
            "DrivenBasis", "write_basis_files", "author_driven_basis", "read_driven_basis", "driver_of",
            "author_vertex_basis", "read_vertex_basis"]
 
@@ -95,13 +95,17 @@ def held_out_errors(maps: np.ndarray, y_offsets: np.ndarray, components: int,
     return np.asarray(errors)
 
 
-def aligned_shapes(stage: Usd.Stage, actor_dir: Path) -> tuple[dict[str, np.ndarray], list[str]]:
-    """The aligned shapes by name and their order: the neutral first (the PCA's mean), the rest sorted."""
-    aligned = read_aligned(stage)
+def rig_shapes(stage: Usd.Stage, actor_dir: Path) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The rig's shapes by name, as its blendshapes define them (an edit of the neutral included), and their
+    order: the neutral scan's name first (the rig mesh's points, the PCA's mean), the blendshapes sorted."""
     neutral = neutral_scan_name(scan_prims(stage))
-    if not aligned or neutral not in aligned:
-        raise FaceRigError(f"{actor_dir}: no aligned neutral (run `facerig align` first)")
-    return aligned, [neutral] + sorted(n for n in aligned if n != neutral)
+    try:
+        base, shapes = read_shapes(stage)
+    except FaceRigError:
+        raise FaceRigError(f"{actor_dir}: no aligned neutral (run `facerig align` first)") from None
+    if neutral is None:
+        raise FaceRigError(f"{actor_dir}: no neutral scan (run `facerig ingest` first)")
+    return {neutral: base, **shapes}, [neutral] + sorted(shapes)
 
 
 def shape_joint_offsets(stage: Usd.Stage, shapes: list[str], neutral: str) -> tuple[list[str], np.ndarray, np.ndarray]:

@@ -32,7 +32,8 @@ class StageSpec:
     """``module:Class`` of its settings dataclass, whose docstring and fields the CLI's help reads."""
     summary: str
     only_if: str | None = None
-    """``eyes``, ``teeth`` or ``no-regions``: run only where the rig has eyes, teeth, or no regions of its own."""
+    """``eyes``, ``teeth``, ``no-regions`` or ``edited``: run only where the rig has eyes, teeth, no regions of its
+    own, or where the actor holds a sculpted neutral (``facerig edit neutral``)."""
     package: str = ""
     """The package under ``facerig_usd/`` that holds it (default: its name)."""
 
@@ -57,6 +58,8 @@ STAGES: tuple[StageSpec, ...] = (
               "smooth regions from the marker sites (only where the rig brings none)", only_if="no-regions"),
     StageSpec("align", ("align", "shapes"), "scans", "facerig_usd.align.settings:AlignSettings",
               "fit the base mesh to every scan; the joint rig and blendshapes from them"),
+    StageSpec("edit", ("edit",), "whole", "facerig_usd.edit.stage_tool:EditSettings",
+              "every expression carried onto the sculpted neutral (facerig edit neutral)", only_if="edited"),
     StageSpec("maps", ("maps",), "scans", "facerig_usd.maps.bake:MapSettings",
               "each scan's diffuse, normal, AO, curvature and SH-AO maps in the rig's UVs"),
     StageSpec("compress", ("compress",), "whole", "facerig_usd.compress.stage_tool:CompressSettings",
@@ -125,7 +128,7 @@ def part_inputs(actor_dir: Path | str, layer: str, part: str | None = None) -> d
     import os
 
     from facerig_usd.actor import CAPTURE, MOCAP
-    from facerig_usd.stage import ACTOR_PRIM, ROOT_LAYER, SPEC_MARK
+    from facerig_usd.stage import ACTOR_PRIM, FIXES_FOLDER, ROOT_LAYER, SPEC_MARK, fix_paths, read_layer_fresh
 
     actor_dir = Path(actor_dir).resolve()
     ingest = actor_dir / "layers" / "ingest.usda"
@@ -157,6 +160,13 @@ def part_inputs(actor_dir: Path | str, layer: str, part: str | None = None) -> d
             if folder.is_dir():
                 for child in sorted(folder.glob("*.usda")):
                     add(f"layers/{name}/{child.name}")
+        if STAGE_ORDER.index(before) > STAGE_ORDER.index("edit"):
+            # what reads the shapes reads them as the artists' fixes leave them: their opinions (not what the
+            # fix records of the shapes under it, which --stamp rewrites)
+            for path in fix_paths(actor_dir):
+                layer = read_layer_fresh(path)
+                if layer is not None and layer.GetPrimAtPath(ACTOR_PRIM):
+                    inputs[f"{FIXES_FOLDER}/{path.name}{SPEC_MARK}{ACTOR_PRIM}"] = path
 
     add("layers/rig.usda")
     if layer == "regions":
@@ -167,6 +177,9 @@ def part_inputs(actor_dir: Path | str, layer: str, part: str | None = None) -> d
         if part != neutral:
             add_scan(neutral)
             add(f"layers/align/{neutral}.usda")
+    elif layer == "edit":
+        add("layers/shapes.usda")
+        add("edits/neutral.usdc")
     elif layer == "maps":
         add_scan(part)
         add(f"layers/align/{part}.usda")

@@ -48,7 +48,8 @@ __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", 
            "is_actor", "stale_leftovers", "replace_folder", "stale_layers", "remove_layers", "set_time_range",
            "composition_assets", "is_outside_allowed", "allow_outside", "SPEC_MARK", "spec_sha256",
            "input_sha256", "source_digests", "STAT_CACHE", "read_layer_fresh", "farm_task",
-           "register_parts"]
+           "register_parts", "sync_fix_layers", "register_fix_layer", "export_atomic", "FIXES_ENTRY", "FIXES_FOLDER",
+           "FIX_KEY", "EDIT_SCULPT", "fix_paths", "topology_sha256", "check_rig_topology"]
 
 T = TypeVar("T")
 
@@ -515,10 +516,92 @@ def _register_sublayer(actor_dir: Path, stage_name: str) -> None:
     paths = list(root.subLayerPaths)
     if entry in paths:
         return
-    rank = {f"./layers/{name}.usda": i for i, name in enumerate(STAGE_ORDER)}
     paths.append(entry)
-    paths.sort(key=lambda p: -rank.get(p, -1))
-    _rewrite(root, root_path, lambda updated: setattr(updated, "subLayerPaths", paths))
+    _rewrite(root, root_path, lambda updated: setattr(updated, "subLayerPaths", _stack_order(paths)))
+
+
+FIXES_FOLDER = "layers/fixes"
+"""Artists' fix layers (:mod:`facerig_usd.edit.fixes`), the strongest of the stack."""
+FIXES_ENTRY = f"./{FIXES_FOLDER}/"
+FIX_KEY = "faceRigFix"
+"""The key of a fix layer's ``customLayerData`` that records what it was made on."""
+EDIT_SCULPT = "edits/neutral.usdc"
+"""The sculpted neutral that ``facerig edit neutral`` keeps (:mod:`facerig_usd.edit.stage_tool`)."""
+
+
+def fix_paths(actor_dir: Path | str) -> list[Path]:
+    """The fix layers in the actor's ``layers/fixes/``, in name order (weakest first)."""
+    folder = Path(actor_dir) / FIXES_FOLDER
+    return sorted(folder.glob("*.usda")) if folder.is_dir() else []
+
+
+def topology_sha256(point_count: int, triangles) -> str:
+    """A hash of a mesh's topology: its point count and its triangles' vertex indices."""
+    import numpy as np
+
+    digest = hashlib.sha256(np.int64(point_count).tobytes())
+    digest.update(np.ascontiguousarray(triangles, np.int32).tobytes())
+    return digest.hexdigest()
+
+
+def check_rig_topology(actor_dir: Path | str, point_count: int, triangles) -> None:
+    """FaceRigError naming every fix layer and the sculpted neutral made on a rig of another topology than this
+    one (their per-vertex opinions would land on other vertices); nothing when the actor has none."""
+    actor_dir = Path(actor_dir)
+    now = topology_sha256(point_count, triangles)
+    refused = []
+    for path in fix_paths(actor_dir):
+        layer = Sdf.Layer.FindOrOpen(str(path))
+        recorded = dict(layer.customLayerData.get(FIX_KEY, {})).get("rigTopology") if layer is not None else None
+        if recorded and recorded != now:
+            refused.append(path.relative_to(actor_dir).as_posix())
+    sculpt = actor_dir / EDIT_SCULPT
+    recorded = layer_provenance(sculpt) if sculpt.is_file() else None
+    if recorded and recorded["parameters"].get("rigTopology") not in (None, now):
+        refused.append(EDIT_SCULPT)
+    if refused:
+        raise FaceRigError(f"{actor_dir}: the new rig's topology ({point_count} points, {len(triangles)} triangles) "
+                           f"is not the one {', '.join(refused)} {'was' if len(refused) == 1 else 'were'} made on; "
+                           "their per-vertex opinions would land on other vertices. Port them to the new rig or "
+                           "move them out of the actor, then ingest again")
+
+
+def _stack_order(paths: list[str]) -> list[str]:
+    """The root's sublayers strongest first: the fix layers (a later name stronger), then the stage layers in
+    STAGE_ORDER (a later stage stronger), then anything else the root composed."""
+    rank = {f"./layers/{name}.usda": i for i, name in enumerate(STAGE_ORDER)}
+    fixes = sorted((p for p in paths if p.startswith(FIXES_ENTRY)), reverse=True)
+    stages = sorted((p for p in paths if not p.startswith(FIXES_ENTRY)), key=lambda p: -rank.get(p, -1))
+    return fixes + stages
+
+
+def sync_fix_layers(actor_dir: Path | str) -> list[str]:
+    """Make the root compose exactly the fix layers in ``layers/fixes/`` (strongest of all; one an artist deleted
+    is no longer composed); returns their entries. Writes the root only when that changes it."""
+    actor_dir = Path(actor_dir)
+    root_path = actor_dir / ROOT_LAYER
+    root = Sdf.Layer.FindOrOpen(str(root_path))
+    if root is None:
+        raise FaceRigError(f"{root_path}: no actor root here")
+    folder = actor_dir / FIXES_ENTRY
+    present = [f"{FIXES_ENTRY}{p.name}" for p in sorted(folder.glob("*.usda"))] if folder.is_dir() else []
+    paths = [p for p in root.subLayerPaths if not p.startswith(FIXES_ENTRY)] + present
+    ordered = _stack_order(paths)
+    if ordered != list(root.subLayerPaths):
+        _rewrite(root, root_path, lambda updated: setattr(updated, "subLayerPaths", ordered))
+    return present
+
+
+def register_fix_layer(actor_dir: Path | str, path: Path) -> None:
+    """Compose the fix layer at ``path`` (inside ``layers/fixes/``) from the actor's root."""
+    if Path(path).resolve().parent != (Path(actor_dir) / FIXES_ENTRY).resolve():
+        raise FaceRigError(f"{path}: a fix layer lives in {Path(actor_dir) / FIXES_ENTRY}")
+    sync_fix_layers(actor_dir)
+
+
+def export_atomic(layer: Sdf.Layer, destination: Path) -> None:
+    """Write ``layer`` to ``destination`` atomically (a reader sees the old file or the new, never half)."""
+    _atomic_export(layer, Path(destination))
 
 
 def set_time_range(actor_dir: Path, start: float | None, end: float | None) -> None:

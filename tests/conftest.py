@@ -73,3 +73,48 @@ def gl():
         return gl_context()
     except FaceRigError as error:     # .ci/install installs Mesa's EGL; elsewhere say why
         pytest.skip(str(error))
+
+
+BUILD_SETTINGS = ["maps.size=128", "maps.crop_size=64", "maps.ao_size=32", "maps.ao_rays=8", "compress.base_size=64",
+                  "compress.diffuse_size=32", "compress.normal_size=16", "compress.mask_size=16", "render.width=48",
+                  "render.height=48", "render.spp=4", "render.patch_size=48"]
+"""Small maps, textures and renders: a build of the ``built`` session in about 45 s."""
+
+
+def facerig_cli(*args: str, check: bool = True, env: dict | None = None):
+    """``facerig ARGS`` in a subprocess (as a user runs it); AssertionError with its stderr when it fails."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "facerig_usd.cli", *args], capture_output=True, text=True,
+                          env=env, timeout=900)
+    if check and done.returncode != 0:
+        raise AssertionError(f"facerig {' '.join(args)} exited {done.returncode}:\n{done.stderr[-3000:]}")
+    return done
+
+
+def build_args(session: Path, actor: Path, *extra: str) -> list[str]:
+    return ["build", str(session), "-o", str(actor), "--jobs", "1", "--export", "gltf", "-q",
+            *[a for s in BUILD_SETTINGS for a in ("--set", s)], *extra]
+
+
+@pytest.fixture(scope="session")
+def built(tmp_path_factory) -> Path:
+    """A 3-scan procedural session with one take, built once per run (the build's and the edit's tests share
+    it): ``<folder>/session`` and ``<folder>/actor``. Copy it before changing it."""
+    from facerig_usd.samples.make import make_session
+
+    folder = tmp_path_factory.mktemp("build")
+    make_session(folder / "session", scans=3, scan_faces=6000, texture_size=256, frames=24, seed=3)
+    facerig_cli(*build_args(folder / "session", folder / "actor"))
+    return folder
+
+
+@pytest.fixture
+def built_copy(built, tmp_path) -> Path:
+    """The built session and actor, copied side by side (the actor records the session relative to itself)."""
+    import shutil
+
+    shutil.copytree(built / "session", tmp_path / "session")
+    shutil.copytree(built / "actor", tmp_path / "actor")
+    return tmp_path

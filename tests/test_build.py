@@ -16,27 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import build_args as _build_args
+from conftest import facerig_cli as _cli
 from facerig_usd.errors import FaceRigError
 
 pytestmark = pytest.mark.slow
 
-SETTINGS = ["maps.size=128", "maps.crop_size=64", "maps.ao_size=32", "maps.ao_rays=8", "compress.base_size=64",
-            "compress.diffuse_size=32", "compress.normal_size=16", "compress.mask_size=16", "render.width=48",
-            "render.height=48", "render.spp=4", "render.patch_size=48"]
 TIMING = re.compile(rb"(Seconds|_ms|Ms) = [-0-9.e]+")
-
-
-def _cli(*args: str, check: bool = True, env: dict | None = None) -> subprocess.CompletedProcess:
-    done = subprocess.run([sys.executable, "-m", "facerig_usd.cli", *args], capture_output=True, text=True,
-                          env=env, timeout=900)
-    if check and done.returncode != 0:
-        raise AssertionError(f"facerig {' '.join(args)} exited {done.returncode}:\n{done.stderr[-3000:]}")
-    return done
-
-
-def _build_args(session: Path, actor: Path, *extra: str) -> list[str]:
-    return ["build", str(session), "-o", str(actor), "--jobs", "1", "--export", "gltf", "-q",
-            *[a for s in SETTINGS for a in ("--set", s)], *extra]
 
 
 def _layers(actor: Path) -> dict[str, str]:
@@ -47,23 +33,10 @@ def _layers(actor: Path) -> dict[str, str]:
     return found
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory) -> Path:
-    """A 3-scan procedural session with one take, built once: ``<folder>/session`` and ``<folder>/actor``."""
-    from facerig_usd.samples.make import make_session
-
-    folder = tmp_path_factory.mktemp("build")
-    make_session(folder / "session", scans=3, scan_faces=6000, texture_size=256, frames=24, seed=3)
-    _cli(*_build_args(folder / "session", folder / "actor"))
-    return folder
-
-
 @pytest.fixture
-def copy(built, tmp_path) -> Path:
-    """The session and its built actor, copied side by side (the actor records the session relative to itself)."""
-    shutil.copytree(built / "session", tmp_path / "session")
-    shutil.copytree(built / "actor", tmp_path / "actor")
-    return tmp_path
+def copy(built_copy) -> Path:
+    """The built session and actor (conftest's ``built``), copied side by side."""
+    return built_copy
 
 
 def _report(actor: Path) -> dict[str, dict]:

@@ -51,7 +51,7 @@ def test_every_bad_asset_is_listed():
     assert {p.name for p in ASSETS.glob("bad_*.usda")} == set(EXPECTED)
 
 
-ACTOR_FOLDER_RULES = {"faceRig:StaleLayers"}
+ACTOR_FOLDER_RULES = {"faceRig:StaleLayers", "faceRig:StaleFixes"}   # tests/test_edit.py: StaleFixes
 """Rules about an actor folder's layers, not one stage file: tested on a copy of the sample actor below."""
 
 
@@ -144,3 +144,21 @@ class TestCli:
         assert summary["blendShapes"] == {"/Actor/Rig/Head": ["smile", "jawOpen"]}
         assert [layer["tool"] for layer in summary["layers"]] == ["solve", "compress", "shapes", "align", "rig",
                                                                   "ingest"]
+
+
+def test_strict_counts_warnings_as_errors(capsys):
+    suspect = str(ASSETS / "bad_alignment_suspect.usda")
+    assert main(["validate", "--allow-outside", suspect]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].endswith(": 0 error(s), 1 warning(s)")
+    assert main(["validate", "--allow-outside", "--strict", suspect]) == 1
+    assert capsys.readouterr().out.splitlines()[-1].endswith(": 1 error(s), 0 warning(s)")
+
+
+def test_list_rules_names_every_rule_with_what_it_checks(capsys):
+    assert main(["validate", "--list-rules"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[1] for line in lines] == [rule.name for rule in RULES]
+    assert "faceRig:StaleFixes: An artist's fix layer (``layers/fixes/*.usda``) sits on the shapes it was made " \
+           "on" in lines[[rule.name for rule in RULES].index("StaleFixes")]
+    assert main(["validate"]) == 2
+    assert "validate needs a stage (an actor folder or a .usd file), or --list-rules" in capsys.readouterr().err

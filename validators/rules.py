@@ -628,6 +628,26 @@ def check_stale_layers(stage: Usd.Stage, time_range=None) -> list:
     return findings
 
 
+def check_stale_fixes(stage: Usd.Stage, time_range=None) -> list:
+    """An artist's fix layer (``layers/fixes/*.usda``) sits on the shapes it was made on: the hash it records of
+    each shape it overrides still matches the shape under it (a new alignment or an edit of the neutral changed
+    it: look at the fix again, then ``facerig fixes ACTOR --stamp NAME``)."""
+    from facerig_usd.edit.fixes import list_fixes
+    from facerig_usd.stage import ROOT_LAYER
+
+    root = stage.GetRootLayer()
+    if not root.realPath or Path(root.realPath).name != ROOT_LAYER:
+        return []
+    findings = []
+    for fix in list_fixes(Path(root.realPath).parent):
+        for prim in fix.stale:
+            findings.append(_stage_finding(
+                "StaleFix", stage, f"layers/fixes/{fix.path.name} overrides {prim}, whose shape under it changed "
+                                   f"since the fix was made (look at the fix again, then facerig fixes ACTOR "
+                                   f"--stamp {fix.name})", severity=_Warn))
+    return findings
+
+
 _RERUN = {"shapes": "align", "regional": "solve", "rig": "ingest"}
 """The command that rewrites a stage layer, where its name is not the stage's."""
 
@@ -692,6 +712,7 @@ RULES: tuple[Rule, ...] = (
     Rule("ActorLayers", check_actor_layers.__doc__, check_actor_layers, kind="stage"),
     Rule("Shapes", check_shapes.__doc__, check_shapes, kind="stage"),
     Rule("StaleLayers", check_stale_layers.__doc__, check_stale_layers, kind="stage"),
+    Rule("StaleFixes", check_stale_fixes.__doc__, check_stale_fixes, kind="stage"),
     Rule("AlignmentQuality", check_alignment_quality.__doc__, check_alignment_quality,
          schema_types=("UsdGeomMesh",)),
     Rule("MapSet", check_map_set.__doc__, check_map_set, schema_types=("UsdGeomScope",)),

@@ -30,8 +30,9 @@ from facerig_usd.geometry.mesh import MeshData, read_mesh, triangle_edges, weld_
 from facerig_usd.geometry.sphere import eye_groups, fit_sphere
 from facerig_usd.progress import Progress, quiet
 from facerig_usd import __version__
-from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, create_actor, is_actor, layer_provenance,
-                               remove_layers, source_digests, stale_layers, write_asset_layer, write_layer)
+from facerig_usd.stage import (LOCK_FILE, ROOT_LAYER, actor_lock, check_rig_topology, create_actor, is_actor,
+                               layer_provenance, remove_layers, source_digests, stale_layers, write_asset_layer,
+                               write_layer)
 
 __all__ = ["ingest", "IngestResult", "check_output_folder", "payload_sources"]
 
@@ -423,6 +424,7 @@ def ingest(session_path: Path | str, actor_dir: Path | str, *, overwrite: bool =
     check_output_folder(actor_dir, overwrite)
     scale = UNITS_TO_MM[session.units]
     rig = _read_rig(session, scale)
+    check_rig_topology(actor_dir, len(rig.mesh.points), rig.mesh.triangles)   # an artist's fix, an edit: made on it
     takes = [_read_take(take, rig.markers, session.units, rig.joints) for take in session.takes]
     problems: list[str] = []
     ingested: list[tuple[ScanEntry, dict]] = []

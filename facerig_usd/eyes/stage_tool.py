@@ -20,7 +20,7 @@ import numpy as np
 
 from facerig_usd.actor import RIG_EYES, SKELETON, EyeSphere, read_eyes, read_rig
 from facerig_usd.errors import FaceRigError
-from facerig_usd.driven import DrivenBasis, aligned_shapes, author_driven_basis, shape_joint_offsets, write_basis_files
+from facerig_usd.driven import DrivenBasis, rig_shapes, author_driven_basis, shape_joint_offsets, write_basis_files
 from facerig_usd.eyes.occlusion import driver_joints, eye_occlusion
 from facerig_usd.maps.occlusion import Occluder
 from facerig_usd.progress import Progress, quiet
@@ -66,7 +66,7 @@ def make_eyes(actor_dir: Path | str, settings: EyeSettings | None = None, *, for
     eyes = read_eyes(stage)
     if not eyes:
         raise FaceRigError(f"{RIG_EYES}: the rig has no eyes (give the session's rig.eyes, then `facerig ingest`)")
-    aligned, shapes = aligned_shapes(stage, actor_dir)
+    aligned, shapes = rig_shapes(stage, actor_dir)
     neutral = shapes[0]
     rig = read_rig(stage)
     joints, rest, offsets = shape_joint_offsets(stage, shapes, neutral)

@@ -25,7 +25,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 
 from facerig_usd.actor import (REGIONAL_SEPARATOR, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name,
-                               read_aligned, read_map_tiles, read_rig, region_vertex_weights, scan_prims)
+                               read_aligned, read_map_tiles, read_rig, read_shapes, region_vertex_weights, scan_prims)
 from facerig_usd.errors import FaceRigError
 from facerig_usd.driven import drive, driver_of, read_driven_basis, read_vertex_basis, rebuild
 from facerig_usd.eyes.occlusion import split_eyes
@@ -282,7 +282,8 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
     neutral = _neutral(stage)
     if neutral not in aligned:
         raise FaceRigError(f"{actor_dir}: the neutral scan '{neutral}' is not aligned (run facerig align)")
-    rest = aligned[neutral]
+    # the rig's neutral as its blendshapes define it (an edit of the neutral moves it; the aligned scan does not)
+    rest = read_shapes(stage)[0]
     albedo, normal_map, uv = _packed_maps(stage, actor_dir, neutral, rig.corner_uv)
     shao_primvar = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(f"/Actor/Aligned/{neutral}")).GetPrimvar("faceRig:shao")
     shao = np.asarray(shao_primvar.Get(), np.float64).reshape(-1, 9) if shao_primvar and shao_primvar.HasValue() \

@@ -16,7 +16,7 @@ import numpy as np
 from pxr import Usd, UsdGeom
 
 from facerig_usd.actor import CAPTURE, RIG_TEETH, SKELETON, read_rig
-from facerig_usd.driven import DrivenBasis, aligned_shapes, author_vertex_basis, shape_joint_offsets
+from facerig_usd.driven import DrivenBasis, rig_shapes, author_vertex_basis, shape_joint_offsets
 from facerig_usd.errors import FaceRigError
 from facerig_usd.geometry.mesh import concatenate_meshes, vertex_normals
 from facerig_usd.maps.occlusion import Occluder
@@ -106,7 +106,7 @@ def make_teeth(actor_dir: Path | str, settings: TeethSettings | None = None, *, 
     if not rows:
         raise FaceRigError(f"{RIG_TEETH}: the rig has no teeth (give the session's rig.teeth, then "
                            "`facerig ingest`)")
-    aligned, shapes = aligned_shapes(stage, actor_dir)
+    aligned, shapes = rig_shapes(stage, actor_dir)
     neutral = shapes[0]
     rig = read_rig(stage)
     joints, rest, offsets = shape_joint_offsets(stage, shapes, neutral)
