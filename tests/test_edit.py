@@ -283,3 +283,23 @@ def test_a_fix_survives_rebuilds_byte_for_byte_and_is_stale_once_the_alignment_u
     assert "layers/fixes/lips.usda was made on" in done.stderr + done.stdout
     assert {p: _sha(p) for p in actor.glob("layers/**/*.usda")} == layers
     shutil.rmtree(built_copy / "session")
+
+
+def test_a_usd_sculpt_is_read_in_its_own_units_and_a_mesh_is_picked_by_its_point_count(head, tmp_path):
+    from pxr import UsdGeom
+
+    from facerig_usd.actor import set_mesh
+    from facerig_usd.edit.stage_tool import read_sculpt
+
+    neutral, triangles, _, _ = head
+    path = tmp_path / "sculpt.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)                   # a DCC that exports in metres
+    set_mesh(UsdGeom.Mesh.Define(stage, "/World/Other"), neutral[:30] / 1000.0, triangles[:1])
+    set_mesh(UsdGeom.Mesh.Define(stage, "/World/Face"), neutral / 1000.0 + [0.0, 0.0, 0.002], triangles)
+    stage.Save()
+    points = read_sculpt(path, neutral, triangles, meters_per_unit=0.001)
+    assert np.abs(points - (neutral + [0.0, 0.0, 2.0])).max() < 1e-3        # float32 metres, read as mm
+    with pytest.raises(FaceRigError, match=r"sculpt.usda: no mesh at /World/Nose \(its meshes: /World/Other, "
+                                           r"/World/Face\)"):
+        read_sculpt(path, neutral, triangles, prim="/World/Nose", meters_per_unit=0.001)
