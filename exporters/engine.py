@@ -36,7 +36,7 @@ import numpy as np
 from pxr import Sdf, Usd
 from scipy.spatial.transform import Rotation
 
-from facerig_usd.actor import RIG_MESH, SKELETON
+from facerig_usd.actor import COMPRESSION, RIG_MESH, SKELETON
 from facerig_usd.compress.bc7 import dds_info
 from facerig_usd.compress.decode import load_basis
 from facerig_usd.errors import FaceRigError
@@ -191,8 +191,8 @@ def export(actor: Path, out: Path, options: ExportOptions) -> ExportReport:
     if not options.animation:
         raise FaceRigError("engine: the package carries the take's weights; it has no --no-animation form")
     rig = read_export_rig(stage, Path(actor), take=options.take, animation=True, maps=False)
-    basis_prims = [p for p in (stage.GetPrimAtPath("/Actor/Compression").GetChildren()
-                               if stage.GetPrimAtPath("/Actor/Compression") else [])
+    basis_prims = [p for p in (stage.GetPrimAtPath(COMPRESSION).GetChildren()
+                               if stage.GetPrimAtPath(COMPRESSION) else [])
                    if p.GetTypeName() == "FaceRigPCABasis"]
     if not basis_prims:
         raise FaceRigError(f"{stage.GetRootLayer().identifier}: the actor is not compressed (run facerig compress); "

@@ -17,19 +17,28 @@ from facerig_usd.geometry.mesh import fan_corners
 from facerig_usd.stage import ACTOR_PRIM, allowed_roots, check_inside
 
 __all__ = ["read_map_tiles", "observed_joints", "OBSERVED_BY_DOT", "OBSERVED_BY_SURFACE", "ACTOR_PRIM", "RIG", "RIG_MESH", "RIG_MARKERS", "RIG_JOINT_SITES", "RIG_EYES", "RIG_TEETH", "SKELETON", "CAPTURE", "ALIGNED",
-           "MOCAP", "REGIONAL_SEPARATOR", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
+           "MOCAP", "MAPS", "COMPRESSION", "EYES", "TEETH", "SOLVE", "RENDER", "RENDER_FRAMES", "REGIONAL_SEPARATOR", "RigData", "ScanData", "read_rig", "read_scan", "scan_prims", "neutral_scan_name",
            "read_aligned", "read_shapes", "EyeSphere", "read_eyes", "mm_per_unit", "region_instances", "region_vertex_weights", "corner_uv", "triangulate", "set_mesh"]
 
-RIG = "/Actor/Rig"
-RIG_MESH = "/Actor/Rig/Head"
-RIG_MARKERS = "/Actor/Rig/Markers"
-RIG_JOINT_SITES = "/Actor/Rig/JointSites"
-RIG_EYES = "/Actor/Rig/Eyes"
-RIG_TEETH = "/Actor/Rig/Teeth"
-SKELETON = "/Actor/Rig/Skeleton"
-CAPTURE = "/Actor/Capture"
-ALIGNED = "/Actor/Aligned"
-MOCAP = "/Actor/Mocap"
+RIG = f"{ACTOR_PRIM}/Rig"
+RIG_MESH = f"{RIG}/Head"
+RIG_MARKERS = f"{RIG}/Markers"
+RIG_JOINT_SITES = f"{RIG}/JointSites"
+RIG_EYES = f"{RIG}/Eyes"
+RIG_TEETH = f"{RIG}/Teeth"
+SKELETON = f"{RIG}/Skeleton"
+CAPTURE = f"{ACTOR_PRIM}/Capture"
+ALIGNED = f"{ACTOR_PRIM}/Aligned"
+MOCAP = f"{ACTOR_PRIM}/Mocap"
+MAPS = f"{ACTOR_PRIM}/Maps"
+"""Each scan's map set (``facerig maps``)."""
+COMPRESSION = f"{ACTOR_PRIM}/Compression"
+"""The PCA bases and region masks (``facerig compress``)."""
+EYES = f"{ACTOR_PRIM}/Eyes"
+TEETH = f"{ACTOR_PRIM}/Teeth"
+SOLVE = f"{ACTOR_PRIM}/Solve"
+RENDER = f"{ACTOR_PRIM}/Render"
+RENDER_FRAMES = f"{RENDER}/Frames"
 REGIONAL_SEPARATOR = "__"
 """Between a shape's name and a region's in the name of a regional blendshape (``smile__mouthLeft``)."""
 

@@ -7,7 +7,7 @@ import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdSkel
 
 from facerig_usd.stage import layer_provenance, open_actor
-from facerig_usd.actor import mm_per_unit, region_instances
+from facerig_usd.actor import RENDER_FRAMES, mm_per_unit, region_instances
 
 __all__ = ["summarize"]
 
@@ -107,7 +107,7 @@ def summarize(path: str | Path) -> dict:
                                      "frameCount": positions.GetNumTimeSamples(),
                                      "framesPerSecond": prim.GetAttribute("faceRig:take:framesPerSecond").Get(),
                                      "markers": len(prim.GetAttribute("names").Get() or [])})
-        if prim.GetParent() and prim.GetParent().GetPath() == Sdf.Path("/Actor/Render/Frames"):
+        if prim.GetParent() and prim.GetParent().GetPath() == Sdf.Path(RENDER_FRAMES):
             images = sorted(a.GetName().rsplit(":", 1)[1] for a in prim.GetAttributes()
                             if a.GetName().startswith("faceRig:render:realtime:"))
             summary["renders"].append({

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from facerig_usd.actor import (RIG_MESH, neutral_scan_name, read_aligned, read_rig, region_vertex_weights,
+from facerig_usd.actor import (COMPRESSION, RIG_MESH, neutral_scan_name, read_aligned, read_rig, region_vertex_weights,
                               scan_prims)
 from facerig_usd.compress.basis import ChannelBasis, bc7_round_trip, fit_channel
 from facerig_usd.compress.bc7 import write_dds
@@ -43,7 +43,6 @@ from facerig_usd.stage import TEMP_MARK, actor_lock, open_actor, replace_folder,
 
 __all__ = ["CompressSettings", "COMPRESSION", "compress_actor", "compress_folder"]
 
-COMPRESSION = "/Actor/Compression"
 CHANNELS = ("r", "g", "b", "a")
 
 

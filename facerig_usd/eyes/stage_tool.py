@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facerig_usd.actor import RIG_EYES, SKELETON, EyeSphere, read_eyes, read_rig
+from facerig_usd.actor import EYES, RIG_EYES, SKELETON, EyeSphere, read_eyes, read_rig
 from facerig_usd.errors import FaceRigError
 from facerig_usd.driven import DrivenBasis, rig_shapes, author_driven_basis, shape_joint_offsets, write_basis_files
 from facerig_usd.eyes.occlusion import driver_joints, eye_occlusion
@@ -29,7 +29,6 @@ from facerig_usd.stage import actor_lock, is_current, open_actor, replace_folder
 
 __all__ = ["EyeSettings", "EYES", "EYE_AO", "EyeSphere", "read_eyes", "make_eyes", "eyes_folder"]
 
-EYES = "/Actor/Eyes"
 EYE_AO = f"{EYES}/AO"
 
 

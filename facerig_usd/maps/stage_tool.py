@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
 
-from facerig_usd.actor import ALIGNED, RIG_MESH, neutral_scan_name, read_aligned, read_rig, read_scan, scan_prims
+from facerig_usd.actor import (ALIGNED, MAPS, RIG_MESH, neutral_scan_name, read_aligned, read_rig, read_scan,
+                               scan_prims)
 from facerig_usd.align.rigid import apply
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
@@ -30,7 +31,6 @@ from facerig_usd.stage import actor_lock, open_actor, replace_folder, write_laye
 
 __all__ = ["MAPS", "ATTRIBUTES", "CROPPED", "make_maps", "maps_folder", "map_file"]
 
-MAPS = "/Actor/Maps"
 MAP_NAMES = ("diffuse", "normal", "ao", "curvature", "coverage")
 CROPPED = ("diffuse", "normal", "ao")
 ATTRIBUTES = (("diffuse", "diffuse", False), ("normal", "normal", False), ("ambientOcclusion", "ao", False),

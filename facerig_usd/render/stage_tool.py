@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, UsdSkel, Vt
 
-from facerig_usd.actor import (REGIONAL_SEPARATOR, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name,
-                               read_aligned, read_map_tiles, read_rig, read_shapes, region_vertex_weights, scan_prims)
+from facerig_usd.actor import (ALIGNED, MAPS, REGIONAL_SEPARATOR, RENDER, RENDER_FRAMES, RIG, RIG_MESH, SKELETON,
+                               mm_per_unit, neutral_scan_name, read_aligned, read_map_tiles, read_rig, read_shapes, region_vertex_weights, scan_prims)
 from facerig_usd.errors import FaceRigError
 from facerig_usd.driven import drive, driver_of, read_driven_basis, read_vertex_basis, rebuild
 from facerig_usd.eyes.occlusion import split_eyes
@@ -46,12 +46,10 @@ from facerig_usd.stage import open_actor, write_layer
 __all__ = ["RENDER", "SKIN_MATERIAL", "MATERIAL", "RenderSettings", "render_actor", "compare_renders", "frame_name",
            "skin_shading"]
 
-RENDER = "/Actor/Render"
 SKIN_MATERIAL = f"{RENDER}/SkinMaterial"
 MATERIAL = "material"
 """The approximation the skin material's FaceRigSkinShadingAPI names: what the engine would ship."""
 SHADING_MODES = {"geometryDetailBlend": "one_pass", "textureSpaceBlur": "texture_blur", "lambert": "lambert"}
-MAPS = "/Actor/Maps"
 LIGHT_NAMES = ("Key", "Fill", "Rim", "Under")
 SKY = f"{RENDER}/Lights/Sky"
 
@@ -179,7 +177,7 @@ def _frame_points(stage: Usd.Stage, rest: np.ndarray, frame: float) -> tuple[np.
                            f"{samples[-1]:g})")
     mesh = stage.GetPrimAtPath(RIG_MESH)
     cache = UsdSkel.Cache()
-    cache.Populate(UsdSkel.Root(stage.GetPrimAtPath("/Actor/Rig")), Usd.PrimDefaultPredicate)
+    cache.Populate(UsdSkel.Root(stage.GetPrimAtPath(RIG)), Usd.PrimDefaultPredicate)
     skinning = cache.GetSkinningQuery(mesh)
     query = cache.GetSkelQuery(skeleton).GetAnimQuery()
     weights = skinning.GetBlendShapeMapper().Remap(query.ComputeBlendShapeWeights(frame))
@@ -285,12 +283,12 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
     # the rig's neutral as its blendshapes define it (an edit of the neutral moves it; the aligned scan does not)
     rest = read_shapes(stage)[0]
     albedo, normal_map, uv = _packed_maps(stage, actor_dir, neutral, rig.corner_uv)
-    shao_primvar = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(f"/Actor/Aligned/{neutral}")).GetPrimvar("faceRig:shao")
+    shao_primvar = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(f"{ALIGNED}/{neutral}")).GetPrimvar("faceRig:shao")
     shao = np.asarray(shao_primvar.Get(), np.float64).reshape(-1, 9) if shao_primvar and shao_primvar.HasValue() \
         else None
     if shao is not None and len(shao) != len(rest):
         shao = None
-    points, source, shape_weights = (rest, f"/Actor/Aligned/{neutral}", {}) if settings.frame is None else \
+    points, source, shape_weights = (rest, f"{ALIGNED}/{neutral}", {}) if settings.frame is None else \
         _frame_points(stage, rest, settings.frame)
     mesh = render_mesh(points, rig.triangles, uv, shao=shao, mm_per_unit=mm_per_unit(stage))
     face = rest[rig.sites] if len(rig.sites) else rest
@@ -589,8 +587,8 @@ def _render_patch(actor_dir: Path, stage: Usd.Stage, settings: RenderSettings, p
     parameters = {"settings": json.loads(json.dumps(asdict(settings)))}
     with write_layer(actor_dir, "render", part=PATCH, parameters=parameters,
                      inputs=part_inputs(actor_dir, "render", PATCH)) as out:
-        UsdGeom.Scope.Define(out, f"{RENDER}/Frames")
-        prim = UsdGeom.Scope.Define(out, f"{RENDER}/Frames/{PATCH}").GetPrim()
+        UsdGeom.Scope.Define(out, f"{RENDER_FRAMES}")
+        prim = UsdGeom.Scope.Define(out, f"{RENDER_FRAMES}/{PATCH}").GetPrim()
         prim.CreateAttribute("faceRig:render:source", Sdf.ValueTypeNames.String).Set(result["source"])
         prim.CreateAttribute("faceRig:render:samplesPerPixel", Sdf.ValueTypeNames.Int).Set(settings.spp)
         prim.CreateAttribute("faceRig:render:seed", Sdf.ValueTypeNames.Int).Set(settings.seed)
@@ -611,7 +609,7 @@ def _author_images(prim: Usd.Prim, result: dict) -> None:
 
 def _keep_earlier_images(stage: Usd.Stage, actor_dir: Path, name: str, result: dict) -> None:
     """A run of only --reference or only --realtime keeps the record of the other's images, where they are."""
-    prim = stage.GetPrimAtPath(f"{RENDER}/Frames/{name}")
+    prim = stage.GetPrimAtPath(f"{RENDER_FRAMES}/{name}")
     if not prim:
         return
     for attribute in prim.GetAttributes():
@@ -659,8 +657,8 @@ def _write_render_layer(actor_dir: Path, scene: _Scene, name: str, settings: Ren
         # the skin material the engine would ship: the schema's fallbacks (the talk's) unless a stronger layer
         # authors its FaceRigSkinShadingAPI attributes
         UsdShade.Material.Define(out, SKIN_MATERIAL).GetPrim().ApplyAPI("FaceRigSkinShadingAPI")
-        UsdGeom.Scope.Define(out, f"{RENDER}/Frames")
-        prim = UsdGeom.Scope.Define(out, f"{RENDER}/Frames/{name}").GetPrim()
+        UsdGeom.Scope.Define(out, f"{RENDER_FRAMES}")
+        prim = UsdGeom.Scope.Define(out, f"{RENDER_FRAMES}/{name}").GetPrim()
         prim.CreateAttribute("faceRig:render:frame", Sdf.ValueTypeNames.Double).Set(
             float("nan") if settings.frame is None else float(settings.frame))
         prim.CreateAttribute("faceRig:render:source", Sdf.ValueTypeNames.String).Set(scene.source)
@@ -715,7 +713,7 @@ def compare_renders(actor_dir: Path | str, *, frame: float | None = None, write_
 
     actor_dir = Path(actor_dir).resolve()
     stage = open_actor(actor_dir, load_payloads=False)   # the scans are not drawn: their geometry stays unloaded
-    frames = stage.GetPrimAtPath(f"{RENDER}/Frames")
+    frames = stage.GetPrimAtPath(f"{RENDER_FRAMES}")
     if not frames:
         raise FaceRigError(f"{actor_dir}: nothing rendered yet (run facerig render)")
     wanted = None if frame is None else frame_name(frame)

@@ -12,12 +12,12 @@ from __future__ import annotations
 import html
 import io
 import json
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 
+from facerig_usd.actor import ACTOR_PRIM
 from facerig_usd.errors import FaceRigError
 from facerig_usd.files import read_image, write_image
 from facerig_usd.geometry.raster import interpolate, rasterize_nearest
@@ -403,7 +403,7 @@ def write_report(actor_dir: Path | str, *, size: int = 256, progress: Progress |
         raise FaceRigError(f"{actor_dir / ROOT_LAYER}: no such file (not an actor)")
     with actor_lock(actor_dir):
         stage = open_actor(actor_dir, load_payloads=False)
-        actor = stage.GetPrimAtPath("/Actor").GetAttribute("faceRig:actor").Get() or actor_dir.name
+        actor = stage.GetPrimAtPath(ACTOR_PRIM).GetAttribute("faceRig:actor").Get() or actor_dir.name
         progress.item("report", 7, "summary")
 
         def write_files(folder: Path) -> None:

@@ -32,7 +32,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, Vt
 from scipy.spatial.transform import Rotation, Slerp
 
-from facerig_usd.actor import (MOCAP, REGIONAL_SEPARATOR, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name,
+from facerig_usd.actor import (COMPRESSION, MOCAP, SOLVE, REGIONAL_SEPARATOR, RIG_MESH, SKELETON, mm_per_unit, neutral_scan_name,
                                read_rig, region_vertex_weights, scan_prims)
 from facerig_usd.align.shapes import SHAPE_OFFSET_EPSILON
 from facerig_usd.errors import FaceRigError
@@ -46,8 +46,6 @@ from facerig_usd.stage import (actor_lock, allowed_roots, check_inside, file_sha
 
 __all__ = ["bound_take_range", "SolveSettings", "solve_actor", "read_takes", "SOLVE"]
 
-SOLVE = "/Actor/Solve"
-COMPRESSION = "/Actor/Compression"
 """A regional blendshape is named ``<shape>__<region>``."""
 
 

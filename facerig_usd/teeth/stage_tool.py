@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from facerig_usd.actor import CAPTURE, RIG_TEETH, SKELETON, read_rig
+from facerig_usd.actor import CAPTURE, TEETH, RIG_TEETH, SKELETON, read_rig
 from facerig_usd.driven import DrivenBasis, rig_shapes, author_vertex_basis, shape_joint_offsets
 from facerig_usd.errors import FaceRigError
 from facerig_usd.geometry.mesh import concatenate_meshes, vertex_normals
@@ -27,7 +27,6 @@ from facerig_usd.teeth.occlusion import apply_rigid, frontal_occlusion, mouth_jo
 
 __all__ = ["TeethSettings", "TEETH", "TEETH_AO", "TeethRow", "read_teeth", "jaw_transforms", "make_teeth"]
 
-TEETH = "/Actor/Teeth"
 TEETH_AO = f"{TEETH}/AO"
 
 
