@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdSkel
 
-from facerig_usd.stage import layer_provenance, open_actor
+from facerig_usd.stage import EDIT_SCULPT, fix_paths, layer_provenance, open_actor
 from facerig_usd.actor import RENDER_FRAMES, mm_per_unit, region_instances
 
 __all__ = ["summarize"]
@@ -15,6 +15,15 @@ __all__ = ["summarize"]
 def _frame_range(attr: Usd.Attribute) -> list[float] | None:
     times = attr.GetTimeSamples()
     return [times[0], times[-1]] if times else None
+
+
+def _edit(actor_dir: Path) -> dict | None:
+    layer = actor_dir / "layers" / "edit.usda"
+    sculpt = actor_dir / EDIT_SCULPT
+    if not layer.is_file():
+        return None
+    recorded = (layer_provenance(sculpt) or {}).get("parameters", {}) if sculpt.is_file() else {}
+    return {"layer": "layers/edit.usda", "sculpt": EDIT_SCULPT, "source": recorded.get("source", "?")}
 
 
 def summarize(path: str | Path) -> dict:
@@ -119,7 +128,10 @@ def summarize(path: str | Path) -> dict:
             summary["takes"].append({"path": str(prim.GetPath()), "kind": "textureWeights",
                                      "frames": _frame_range(prim.GetAttribute("weights"))})
     summary["memory"] = _memory(stage)
-    summary["build"] = _last_build(Path(stage.GetRootLayer().realPath).parent)
+    actor_dir = Path(stage.GetRootLayer().realPath).parent
+    summary["edit"] = _edit(actor_dir)
+    summary["fixes"] = [{"layer": path.relative_to(actor_dir).as_posix()} for path in fix_paths(actor_dir)]
+    summary["build"] = _last_build(actor_dir)
     summary["text"] = _text(summary)
     return summary
 
@@ -213,6 +225,13 @@ def _text(s: dict) -> str:
                      else "no reference")
         lines.append(f"  render {r['frame']} of {r['source']}: {reference}, realtime "
                      f"{', '.join(r['realtime']) or 'none'} (facerig validate --render compares them)")
+    if s.get("edit"):
+        e = s["edit"]
+        lines.append(f"  edit of the neutral: {e['layer']}, sculpted from {e['source']} (kept in {e['sculpt']}; "
+                     "facerig edit neutral)")
+    if s.get("fixes"):
+        lines.append("  fix layers (strongest of all; facerig fixes lists what each overrides): "
+                     + ", ".join(f["layer"] for f in s["fixes"]))
     if s.get("build"):
         from facerig_usd.build import BuildReport, StageResult
 

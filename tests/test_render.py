@@ -404,7 +404,7 @@ def test_render_then_validate_render_on_a_small_actor(gl, mapped_actor, tmp_path
     assert stage.GetPrimAtPath("/Actor/Render/Frames/rest").GetAttribute("faceRig:render:samplesPerPixel").Get() == 16
 
     assert main(["info", str(actor)]) == 0
-    assert ("render rest of /Actor/Aligned/neutral: reference (16 spp, index_matched boundary), realtime lambert, "
+    assert ("render rest of /Actor/Rig/Head: reference (16 spp, index_matched boundary), realtime lambert, "
             "material, one_pass, one_pass_mirror, texture_blur") in capsys.readouterr().out
     assert main(["validate", "--render", str(actor), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)

@@ -288,7 +288,7 @@ def _scene(stage: Usd.Stage, actor_dir: Path, settings: RenderSettings) -> _Scen
         else None
     if shao is not None and len(shao) != len(rest):
         shao = None
-    points, source, shape_weights = (rest, f"{ALIGNED}/{neutral}", {}) if settings.frame is None else \
+    points, source, shape_weights = (rest, RIG_MESH, {}) if settings.frame is None else \
         _frame_points(stage, rest, settings.frame)
     mesh = render_mesh(points, rig.triangles, uv, shao=shao, mm_per_unit=mm_per_unit(stage))
     face = rest[rig.sites] if len(rig.sites) else rest
