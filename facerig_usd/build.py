@@ -184,7 +184,7 @@ def _difference(recorded, expected, prefix: str = "") -> str | None:
 def layer_state(actor_dir: Path, stage: str, layer: str, part: str | None, expected: dict | None) -> PartState:
     """Whether ``layers/<layer>[/<part>].usda`` was made by this version from these ``expected`` parameters (each
     key compared; None: not compared) and from :func:`part_inputs` as they are now."""
-    from facerig_usd.stage import input_sha256, layer_provenance, stage_layer_path
+    from facerig_usd.stage import input_sha256, is_composed, layer_provenance, stage_layer_path
 
     state = PartState(stage, layer, part, False)
     path = stage_layer_path(actor_dir, layer, part)
@@ -198,7 +198,7 @@ def layer_state(actor_dir: Path, stage: str, layer: str, part: str | None, expec
     if recorded.get("version") != __version__:
         state.why = f"made by facerig-usd {recorded.get('version')}, this is {__version__}"
         return state
-    if not _composed(actor_dir, layer, part):
+    if not is_composed(actor_dir, layer, part):
         state.why = "written but not composed by the actor (a writer killed in between)"
         return state
     inputs = part_inputs(actor_dir, layer, part)
@@ -220,18 +220,6 @@ def layer_state(actor_dir: Path, stage: str, layer: str, part: str | None, expec
             return state
     state.current = True
     return state
-
-
-def _composed(actor_dir: Path, layer: str, part: str | None) -> bool:
-    from facerig_usd.stage import ROOT_LAYER, read_layer_fresh
-
-    root = read_layer_fresh(actor_dir / ROOT_LAYER)
-    if root is None or f"./layers/{layer}.usda" not in root.subLayerPaths:
-        return False
-    if part is None:
-        return True
-    index = read_layer_fresh(actor_dir / "layers" / f"{layer}.usda")
-    return index is not None and f"./{layer}/{part}.usda" in index.subLayerPaths
 
 
 def _names(names: list[str]) -> str:

@@ -49,7 +49,7 @@ __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", 
            "composition_assets", "is_outside_allowed", "allow_outside", "SPEC_MARK", "spec_sha256",
            "input_sha256", "source_digests", "STAT_CACHE", "read_layer_fresh", "farm_task",
            "register_parts", "sync_fix_layers", "register_fix_layer", "export_atomic", "FIXES_ENTRY", "FIXES_FOLDER",
-           "FIX_KEY", "EDIT_SCULPT", "fix_paths", "topology_sha256", "check_rig_topology"]
+           "FIX_KEY", "EDIT_SCULPT", "fix_paths", "topology_sha256", "check_rig_topology", "is_composed"]
 
 T = TypeVar("T")
 
@@ -822,7 +822,7 @@ def is_current(actor_dir: Path, stage_name: str, *, parameters: Mapping | None =
     from these parameters and unchanged inputs."""
     actor_dir = Path(actor_dir)
     destination = stage_layer_path(actor_dir, stage_name, part)
-    if not destination.exists():
+    if not destination.exists() or not is_composed(actor_dir, stage_name, part):
         return False
     recorded = layer_provenance(destination)
     if recorded is None or recorded.get("version") != __version__:
@@ -832,6 +832,19 @@ def is_current(actor_dir: Path, stage_name: str, *, parameters: Mapping | None =
     expected = _provenance(stage_name, parameters or {}, inputs)
     return (recorded["inputs"] == expected["inputs"]
             and recorded["parameters"] == json.loads(expected["parameters"]))
+
+
+def is_composed(actor_dir: Path | str, stage_name: str, part: str | None = None) -> bool:
+    """Whether the actor's root composes ``layers/<stage>.usda`` (and that index ``<stage>/<part>.usda``): a
+    layer written by a writer killed before it registered it is on disk but not in the actor."""
+    actor_dir = Path(actor_dir)
+    root = read_layer_fresh(actor_dir / ROOT_LAYER)
+    if root is None or f"./layers/{stage_name}.usda" not in root.subLayerPaths:
+        return False
+    if part is None:
+        return True
+    index = read_layer_fresh(actor_dir / "layers" / f"{stage_name}.usda")
+    return index is not None and f"./{stage_name}/{part}.usda" in index.subLayerPaths
 
 
 def _composed_stage_layers(actor_dir: Path) -> list[Path]:

@@ -208,6 +208,23 @@ def test_a_build_killed_again_and_again_is_finished_by_a_rerun_with_the_same_lay
     assert _layers(actor) == _layers(built / "actor")
 
 
+def test_a_take_written_but_never_composed_is_solved_again_and_composed(copy):
+    """A build killed after a take's layer was written and before the solve's index composed it (the moment CI
+    once hit by chance): the rerun's solve must not take the layer on disk for a current one."""
+    from pxr import Sdf
+
+    actor = copy / "actor"
+    expected = _layers(actor)
+    root = Sdf.Layer.FindOrOpen(str(actor / "actor.usda"))
+    root.subLayerPaths.remove("./layers/solve.usda")
+    root.Save()
+    (actor / "layers" / "solve.usda").unlink()
+    assert "written but not composed" in _cli("status", str(actor)).stdout
+    _cli(*_build_args(copy / "session", actor))
+    assert _report(actor)["solve"]["ran"] == ["take01"]
+    assert _layers(actor) == expected
+
+
 def test_a_farm_of_two_workers_one_killed_mid_task_makes_the_same_layers(built, tmp_path):
     pytest.importorskip("distributed")
     from distributed import Client, LocalCluster
