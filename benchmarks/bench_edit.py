@@ -258,7 +258,8 @@ def main() -> None:
         print(f"{r['head']:<11}{r['frames']:<8}{r['edit']:<13}{r['shape']:<11}{r['mean_mm']:7.3f}{r['p95_mm']:7.3f}"
               f"{r['max_mm']:7.3f}{r['naive_mean_mm']:7.3f}{r['naive_p95_mm']:7.3f}{rot}")
     print(f"\nworst shape (global frames): mean {summary['mean_mm']:.3f} mm (target < {TARGET_MEAN_MM}), "
-          f"p95 {summary['p95_mm']:.3f} mm; rotated region ({summary['worst_ratio_head']}): {summary['rotated_mean_mm']:.3f} mm against naive "
+          f"p95 {summary['p95_mm']:.3f} mm; rotated region ({summary['worst_ratio_head']}): "
+          f"{summary['rotated_mean_mm']:.3f} mm against naive "
           f"{summary['naive_mean_mm']:.3f} mm, {summary['naive_ratio']:.1f}x (target >= {TARGET_NAIVE_RATIO}x; "
           f"frames=local: {summary['local_frames_naive_ratio']:.1f}x)")
     if timing:

@@ -249,9 +249,9 @@ def applies(actor_dir: Path, spec: StageSpec) -> bool:
     if spec.only_if is None:
         return True
     if spec.only_if == "edited":
-        from facerig_usd.edit.stage_tool import SCULPT
+        from facerig_usd.stage import EDIT_SCULPT
 
-        return (actor_dir / SCULPT).is_file()
+        return (actor_dir / EDIT_SCULPT).is_file()
     if spec.only_if == "no-regions":
         return not _rig_has(actor_dir, "regions") or (actor_dir / "layers" / "regions.usda").is_file()
     return _rig_has(actor_dir, spec.only_if)

@@ -48,7 +48,7 @@ __all__ = ["ROOT_LAYER", "ACTOR_PRIM", "STAGE_ORDER", "LOCK_FILE", "TEMP_MARK", 
            "is_actor", "stale_leftovers", "replace_folder", "stale_layers", "remove_layers", "set_time_range",
            "composition_assets", "is_outside_allowed", "allow_outside", "SPEC_MARK", "spec_sha256",
            "input_sha256", "source_digests", "STAT_CACHE", "read_layer_fresh", "farm_task",
-           "register_parts", "sync_fix_layers", "register_fix_layer", "export_atomic", "FIXES_ENTRY", "FIXES_FOLDER",
+           "register_parts", "sync_fix_layers", "export_atomic", "FIXES_ENTRY", "FIXES_FOLDER",
            "FIX_KEY", "EDIT_SCULPT", "fix_paths", "topology_sha256", "check_rig_topology", "is_composed"]
 
 T = TypeVar("T")
@@ -590,13 +590,6 @@ def sync_fix_layers(actor_dir: Path | str) -> list[str]:
     if ordered != list(root.subLayerPaths):
         _rewrite(root, root_path, lambda updated: setattr(updated, "subLayerPaths", ordered))
     return present
-
-
-def register_fix_layer(actor_dir: Path | str, path: Path) -> None:
-    """Compose the fix layer at ``path`` (inside ``layers/fixes/``) from the actor's root."""
-    if Path(path).resolve().parent != (Path(actor_dir) / FIXES_ENTRY).resolve():
-        raise FaceRigError(f"{path}: a fix layer lives in {Path(actor_dir) / FIXES_ENTRY}")
-    sync_fix_layers(actor_dir)
 
 
 def export_atomic(layer: Sdf.Layer, destination: Path) -> None:

@@ -114,7 +114,8 @@ def test_the_frames_must_be_named(head):
 
 
 def _write_obj(path: Path, points: np.ndarray, triangles: np.ndarray) -> Path:
-    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in points] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in triangles]
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in points]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in triangles]
     path.write_text("\n".join(lines) + "\n")
     return path
 

@@ -25,7 +25,7 @@ from pxr import Sdf, Usd, UsdSkel
 from facerig_usd.actor import RIG_MESH
 from facerig_usd.errors import FaceRigError
 from facerig_usd.stage import (FIX_KEY, FIXES_FOLDER, actor_lock, export_atomic, fix_paths,
-                               register_fix_layer, topology_sha256)
+                               sync_fix_layers, topology_sha256)
 
 __all__ = ["Fix", "new_fix", "list_fixes", "stamp_fix", "SHAPE_ATTRIBUTES"]
 
@@ -84,11 +84,13 @@ def _shape_prims(stage: Usd.Stage) -> list[Usd.Prim]:
     return out
 
 
-def _rig_topology(stage: Usd.Stage) -> str:
+def _record(stage: Usd.Stage) -> dict:
+    """What a fix records of the stage under it: the rig's topology and every shape's hash."""
     from facerig_usd.actor import read_rig
 
     rig = read_rig(stage)
-    return topology_sha256(len(rig.points), rig.triangles)
+    return {"rigTopology": topology_sha256(len(rig.points), rig.triangles),
+            "shapes": {str(p.GetPath()): _shape_sha256(p) for p in _shape_prims(stage)}}
 
 
 def new_fix(actor_dir: Path | str, name: str, *, note: str = "") -> Path:
@@ -103,12 +105,11 @@ def new_fix(actor_dir: Path | str, name: str, *, note: str = "") -> Path:
     stage = _stage_without_fixes(actor_dir)
     if not stage.GetPrimAtPath(RIG_MESH):
         raise FaceRigError(f"{actor_dir}: no rig mesh at {RIG_MESH} to fix (run facerig build first)")
-    record = {str(p.GetPath()): _shape_sha256(p) for p in _shape_prims(stage)}
     layer = Sdf.Layer.CreateAnonymous(".usda")
     layer.comment = ("An artist's fix-up layer: open the actor's actor.usda, make this layer the edit target and "
                      "override what needs fixing. facerig build never writes it.")
     layer.customLayerData = {FIX_KEY: {"made": time.strftime("%Y-%m-%dT%H:%M:%S"), "note": note,
-                                       "rigTopology": _rig_topology(stage), "shapes": record}}
+                                       **_record(stage)}}
     root = stage.GetRootLayer()
     layer.defaultPrim = root.defaultPrim
     for key in ("metersPerUnit", "upAxis"):
@@ -117,7 +118,7 @@ def new_fix(actor_dir: Path | str, name: str, *, note: str = "") -> Path:
     with actor_lock(actor_dir):
         path.parent.mkdir(parents=True, exist_ok=True)
         export_atomic(layer, path)
-        register_fix_layer(actor_dir, path)
+        sync_fix_layers(actor_dir)
     return path
 
 
@@ -127,9 +128,8 @@ def _overrides(layer: Sdf.Layer) -> dict[str, list[str]]:
     def visit(path: Sdf.Path) -> None:
         if path.IsPropertyPath():
             spec = layer.GetPropertyAtPath(path)
-            if spec is not None and (getattr(spec, "HasDefaultValue", lambda: False)()
-                                     or layer.GetNumTimeSamplesForPath(path)
-                                     or isinstance(spec, Sdf.RelationshipSpec)):
+            if spec is not None and (isinstance(spec, Sdf.RelationshipSpec) or spec.HasDefaultValue()
+                                     or layer.GetNumTimeSamplesForPath(path)):
                 found.setdefault(str(path.GetPrimPath()), []).append(path.name)
     layer.Traverse(Sdf.Path.absoluteRootPath, visit)
     return {prim: sorted(props) for prim, props in sorted(found.items())}
@@ -171,10 +171,9 @@ def stamp_fix(actor_dir: Path | str, name: str) -> list[str]:
     if layer is None:
         raise FaceRigError(f"{path}: no fix of that name (facerig fixes {actor_dir} lists them)")
     stage = _stage_without_fixes(actor_dir)
-    record = {str(p.GetPath()): _shape_sha256(p) for p in _shape_prims(stage)}
+    record = _record(stage)
     data = dict(layer.customLayerData.get(FIX_KEY, {}))
-    data.update({"shapes": record, "rigTopology": _rig_topology(stage),
-                 "stamped": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    data.update({**record, "stamped": time.strftime("%Y-%m-%dT%H:%M:%S")})
     updated = Sdf.Layer.CreateAnonymous(".usda")
     updated.TransferContent(layer)
     custom = dict(updated.customLayerData)
@@ -182,4 +181,4 @@ def stamp_fix(actor_dir: Path | str, name: str) -> list[str]:
     updated.customLayerData = custom
     with actor_lock(actor_dir):
         export_atomic(updated, path)
-    return sorted(record)
+    return sorted(record["shapes"])

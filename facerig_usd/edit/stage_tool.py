@@ -20,13 +20,11 @@ from facerig_usd.actor import RIG_MESH, mm_per_unit, read_rig, read_shapes, set_
 from facerig_usd.errors import FaceRigError
 from facerig_usd.pipeline import part_inputs
 from facerig_usd.progress import Progress, quiet
-from facerig_usd.stage import (EDIT_SCULPT, file_sha256, is_current, topology_sha256, open_actor, read_layer_fresh, remove_layers, write_asset_layer,
-                               write_layer)
+from facerig_usd.stage import (EDIT_SCULPT, file_sha256, is_current, open_actor, read_layer_fresh, remove_layers,
+                               topology_sha256, write_asset_layer, write_layer)
 
-__all__ = ["EditSettings", "SCULPT", "edit_neutral", "transfer_edit", "remove_edit", "read_sculpt"]
+__all__ = ["EditSettings", "edit_neutral", "transfer_edit", "remove_edit", "read_sculpt"]
 
-SCULPT = EDIT_SCULPT
-"""The sculpted neutral, in the actor folder (the input the edit layer is made from)."""
 SCULPT_PRIM = "/Sculpt"
 
 
@@ -45,7 +43,8 @@ class EditSettings:
         return asdict(self)
 
 
-def _mesh_from_usd(path: Path, prim_path: str | None, point_count: int) -> tuple[np.ndarray, np.ndarray, str]:
+def _mesh_from_usd(path: Path, prim_path: str | None, point_count: int
+                   ) -> tuple[np.ndarray, np.ndarray, float | None]:
     stage = Usd.Stage.Open(str(path))
     if stage is None:
         raise FaceRigError(f"{path}: not a readable USD file")
@@ -71,11 +70,11 @@ def _mesh_from_usd(path: Path, prim_path: str | None, point_count: int) -> tuple
     indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], np.int64)
     if counts.sum() != len(indices):
         raise FaceRigError(f"{path}: {prim.GetPath()}'s faceVertexCounts do not add up to its faceVertexIndices")
-    scale = UsdGeom.GetStageMetersPerUnit(stage) if stage.HasAuthoredMetadata("metersPerUnit") else None
+    meters = UsdGeom.GetStageMetersPerUnit(stage) if stage.HasAuthoredMetadata("metersPerUnit") else None
     transform = UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())
     matrix = np.asarray(transform, np.float64)
     points = points @ matrix[:3, :3] + matrix[3, :3]
-    return points, triangulate(counts, indices), ("" if scale is None else f"{scale:g}")
+    return points, triangulate(counts, indices), meters
 
 
 def read_sculpt(path: Path | str, rig_points: np.ndarray, rig_triangles: np.ndarray, *, prim: str | None = None,
@@ -90,7 +89,7 @@ def read_sculpt(path: Path | str, rig_points: np.ndarray, rig_triangles: np.ndar
     if path.suffix.lower() in (".usd", ".usda", ".usdc", ".usdz"):
         points, triangles, file_meters = _mesh_from_usd(path, prim, count)
         if file_meters and scale == 1.0:
-            scale = float(file_meters) / meters_per_unit
+            scale = file_meters / meters_per_unit
     else:
         mesh = read_mesh(path)
         points, triangles = mesh.points, mesh.triangles
@@ -116,10 +115,11 @@ def read_sculpt(path: Path | str, rig_points: np.ndarray, rig_triangles: np.ndar
 
 
 def _read_stored_sculpt(actor_dir: Path) -> np.ndarray:
-    stage = Usd.Stage.Open(str(actor_dir / SCULPT))
+    stage = Usd.Stage.Open(str(actor_dir / EDIT_SCULPT))
     prim = stage.GetPrimAtPath(SCULPT_PRIM) if stage else None
     if not prim:
-        raise FaceRigError(f"{actor_dir / SCULPT}: no sculpted neutral at {SCULPT_PRIM} (run facerig edit neutral)")
+        raise FaceRigError(f"{actor_dir / EDIT_SCULPT}: no sculpted neutral at {SCULPT_PRIM} (run facerig edit "
+                           "neutral)")
     return np.asarray(UsdGeom.Mesh(prim).GetPointsAttr().Get(), np.float64)
 
 
@@ -142,7 +142,7 @@ def edit_neutral(actor_dir: Path | str, mesh: Path | str, settings: EditSettings
     mesh = Path(mesh).resolve()
     recorded = {"source": mesh.name, "sourceSha256": file_sha256(mesh), "scale": scale,
                 "rigTopology": topology_sha256(len(rig.points), rig.triangles)}
-    with write_asset_layer(actor_dir, SCULPT, parameters=recorded, inputs={}) as out:
+    with write_asset_layer(actor_dir, EDIT_SCULPT, parameters=recorded, inputs={}) as out:
         sculpt = UsdGeom.Mesh.Define(out, SCULPT_PRIM)
         set_mesh(sculpt, points, rig.triangles)
         out.SetDefaultPrim(sculpt.GetPrim())
@@ -159,8 +159,8 @@ def transfer_edit(actor_dir: Path | str, settings: EditSettings | None = None, *
     actor_dir = Path(actor_dir).resolve()
     settings = settings or EditSettings()
     progress = progress or quiet()
-    if not (actor_dir / SCULPT).is_file():
-        raise FaceRigError(f"{actor_dir}: no sculpted neutral ({SCULPT}); give one with facerig edit neutral")
+    if not (actor_dir / EDIT_SCULPT).is_file():
+        raise FaceRigError(f"{actor_dir}: no sculpted neutral ({EDIT_SCULPT}); give one with facerig edit neutral")
     parameters = {"settings": settings.as_dict()}
     inputs = part_inputs(actor_dir, "edit")
     if not force and is_current(actor_dir, "edit", parameters=parameters, inputs=inputs):
@@ -172,7 +172,7 @@ def transfer_edit(actor_dir: Path | str, settings: EditSettings | None = None, *
     base, shapes = _unedited_shapes(actor_dir)
     sculpt = _read_stored_sculpt(actor_dir)
     if len(sculpt) != len(base):
-        raise FaceRigError(f"{actor_dir / SCULPT}: {len(sculpt)} points, the rig's neutral has {len(base)} (the "
+        raise FaceRigError(f"{actor_dir / EDIT_SCULPT}: {len(sculpt)} points, the rig's neutral has {len(base)} (the "
                            "rig changed since the sculpt: sculpt it again)")
     names = sorted(shapes)
     stillness = np.max([np.linalg.norm(shapes[n] - base, axis=1) for n in names], axis=0) if names else \
@@ -198,11 +198,11 @@ def transfer_edit(actor_dir: Path | str, settings: EditSettings | None = None, *
 def remove_edit(actor_dir: Path | str) -> bool:
     """Take the edit out of the actor (its layer and the stored sculpt); False when it had none."""
     actor_dir = Path(actor_dir).resolve()
-    had = (actor_dir / SCULPT).is_file() or (actor_dir / "layers" / "edit.usda").is_file()
+    had = (actor_dir / EDIT_SCULPT).is_file() or (actor_dir / "layers" / "edit.usda").is_file()
     if (actor_dir / "layers" / "edit.usda").is_file():
         remove_layers(actor_dir, ["layers/edit.usda"])
-    (actor_dir / SCULPT).unlink(missing_ok=True)
-    folder = (actor_dir / SCULPT).parent
+    (actor_dir / EDIT_SCULPT).unlink(missing_ok=True)
+    folder = (actor_dir / EDIT_SCULPT).parent
     if folder.is_dir() and not any(folder.iterdir()):
         folder.rmdir()
     return had

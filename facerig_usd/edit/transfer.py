@@ -9,8 +9,8 @@ with the edited neutral's cotangent Laplacian ``L = G^T A G``. That matrix depen
 one factorisation serves every shape (the talk: "don't want to resculpt 70 expressions").
 
 The deformation is carried in the frame of the edit's rigid motion (``frames="global"``: the Kabsch fit of the
-edited neutral to the source one, per connected part of the mesh, on the half of it that the edit moves least): a head the sculptor turned as a whole turns
-every expression with it, while a local edit (a chin moved forward) keeps each expression's motion as it was in
+edited neutral to the source one, per connected part of the mesh, on the half of it that the edit moves least):
+a head the sculptor turned as a whole turns every expression with it, while a local edit (a chin moved forward) keeps each expression's motion as it was in
 the world, so a jaw that opens about a hinge still opens about it. ``frames="local"`` rotates each triangle's
 deformation by the edit's own rotation there (the polar part of the edit's deformation gradient), which also
 turns the motion where the sculpt tilts the skin; ``benchmarks/bench_edit.py`` measures both.
@@ -20,8 +20,6 @@ the naive transfer (the edited neutral plus the expression's offsets) puts them,
 is held at its stillest vertex.
 """
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -51,14 +49,6 @@ def naive_transfer(source_neutral: np.ndarray, source_shape: np.ndarray, target_
     """The baseline: the edited neutral plus the expression's offsets (exact where an expression only translates
     skin, wrong wherever it rotates it)."""
     return target_neutral + (source_shape - source_neutral)
-
-
-@dataclass
-class _Part:
-    """A connected part of the mesh and the rotation of the edit's rigid fit on it."""
-
-    vertices: np.ndarray
-    rotation: np.ndarray
 
 
 class DeformationTransfer:
@@ -99,7 +89,7 @@ class DeformationTransfer:
         in_triangles = np.zeros(count, bool)
         in_triangles[self.triangles.ravel()] = True
         held |= ~in_triangles
-        self.parts = []
+        self._vertex_rotation = np.zeros((count, 3, 3))     # each part's: the edit's rigid fit on it
         for label in range(part_count):
             vertices = np.flatnonzero(labels == label)
             if not held[vertices].any():
@@ -107,18 +97,14 @@ class DeformationTransfer:
             # the half of the part the edit moves least: a local sculpt is no rotation of the whole
             transform = trimmed_procrustes(self.source[vertices], self.target[vertices])[0] \
                 if len(vertices) >= 6 else np.eye(4)
-            self.parts.append(_Part(vertices, transform[:3, :3]))
+            self._vertex_rotation[vertices] = transform[:3, :3]
         self.held = np.flatnonzero(held)
         self.free = np.flatnonzero(~held)
         self._free_rows = laplacian[self.free][:, self.free].tocsc()
         self._coupling = laplacian[self.free][:, self.held].tocsr()
         self._solver = splu(self._free_rows) if len(self.free) else None
-        rotation_per_vertex = np.zeros((count, 3, 3))
-        for part in self.parts:
-            rotation_per_vertex[part.vertices] = part.rotation
-        self._vertex_rotation = rotation_per_vertex
         if self.frames == "global":
-            self._triangle_rotation = rotation_per_vertex[self.triangles[:, 0]]
+            self._triangle_rotation = self._vertex_rotation[self.triangles[:, 0]]
         else:
             edit = deformation_gradients(self.source, self.target, self.triangles)
             self._triangle_rotation = polar_rotations(edit)
